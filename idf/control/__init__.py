@@ -1,0 +1,1 @@
+"""Controller cores (QP inverse kinematics, MPPI): pure maths, no transport."""
