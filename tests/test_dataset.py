@@ -1,0 +1,194 @@
+"""The balanced dataset: balance, exactness, determinism, file format, resume and errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import idf.dataset as dataset_module
+from idf.cli.data import main as idf_data
+from idf.dataset import (
+    Dataset,
+    DatasetConfig,
+    generate_dataset,
+    load_dataset,
+    summarize_dataset,
+    write_dataset,
+)
+from idf.distances import ExactDistance
+from idf.errors import ConfigError, ValidationError
+from tests.conftest_ground_truth import brute_force_distances
+
+N = 1800
+CONFIG = DatasetConfig(samples=N, seed=7, chunk_size=450)
+
+
+@pytest.fixture(scope="module")
+def ds() -> Dataset:
+    return generate_dataset(CONFIG, workers=1)
+
+
+def test_balance(ds: Dataset) -> None:
+    m = ds.d.min(axis=1)
+    collided = m < 0.03
+    assert abs(collided.mean() - 0.5) <= 0.02
+    share = np.bincount(ds.d[collided].argmin(axis=1), minlength=9) / len(ds)
+    np.testing.assert_allclose(share, 1 / 18, atol=0.02)
+    # The quotas are exact: within one sample of N / 18.
+    assert np.all(np.abs(share * len(ds) - N / 18) <= 1)
+    # A quarter of the far half lies in the 3-20 cm shell drawn near the surfaces (plus the few
+    # box points that land there).
+    shell = (m[~collided] < 0.2).mean()
+    assert 0.25 <= shell <= 0.35
+
+
+def test_near_half_covers_inside_and_the_band(ds: Dataset) -> None:
+    m = ds.d.min(axis=1)
+    near = m[m < 0.03]
+    assert 0.2 <= (near < 0).mean() <= 0.6
+    assert near.min() < -0.01
+    counts, _ = np.histogram(near, bins=np.linspace(0.0, 0.03, 7))  # 5 mm bins over 0-3 cm
+    assert np.all(counts >= 0.03 * len(near)), counts
+
+
+def test_far_points_cover_the_box(ds: Dataset) -> None:
+    far = ds.d.min(axis=1) >= 0.03
+    lo, hi = ds.y[far].min(axis=0), ds.y[far].max(axis=0)
+    assert np.all(hi - lo >= [2.0, 2.0, 1.8])  # box 2.2 x 2.2 x 2.0 m, sampled densely enough
+    assert np.all(lo >= np.array(CONFIG.box_lower) - 0.25) and np.all(hi <= np.array(CONFIG.box_upper) + 0.25)
+
+
+def test_distances_are_exact_and_configurations_within_limits(ds: Dataset) -> None:
+    ed = ExactDistance("panda")  # check_limits=True: stored float32 q must be inside the limits
+    idx = np.random.default_rng(0).choice(len(ds), 200, replace=False)
+    q, y = ds.q[idx].astype(np.float64), ds.y[idx].astype(np.float64)
+    np.testing.assert_allclose(ed.pairs(q, y), ds.d[idx], atol=2e-7)  # float32 rounding of d
+    for i in idx[:6]:
+        bf = brute_force_distances(ds.q[i].astype(np.float64), ds.y[i : i + 1].astype(np.float64))
+        np.testing.assert_allclose(ds.d[i], bf[0], atol=1e-4)
+
+
+def test_deterministic_for_a_seed_and_any_worker_count(ds: Dataset) -> None:
+    again = generate_dataset(CONFIG, workers=1)
+    parallel = generate_dataset(CONFIG, workers=2)
+    for other in (again, parallel):
+        np.testing.assert_array_equal(other.q, ds.q)
+        np.testing.assert_array_equal(other.y, ds.y)
+        np.testing.assert_array_equal(other.d, ds.d)
+    different = generate_dataset(DatasetConfig(samples=N, seed=8, chunk_size=450), workers=1)
+    assert not np.array_equal(different.q, ds.q)
+
+
+def test_file_format(tmp_path: Path, ds: Dataset) -> None:
+    config = DatasetConfig(samples=300, seed=7, chunk_size=100)
+    out = write_dataset(config, tmp_path / "set.npz", workers=1, progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["set.npz"]  # no temp file, no parts left
+    with np.load(out, allow_pickle=False) as f:
+        assert sorted(f.files) == ["d", "links", "params", "q", "y"]
+        assert f["q"].shape == (300, 7) and f["q"].dtype == np.float32
+        assert f["y"].shape == (300, 3) and f["y"].dtype == np.float32
+        assert f["d"].shape == (300, 9) and f["d"].dtype == np.float32
+        assert f["links"].tolist() == ["link0", "link1", "link2", "link3", "link4", "link5", "link6", "link7", "hand"]
+        params = json.loads(str(f["params"]))
+    for key, value in {
+        "format": "idf-dataset", "version": 1, "robot": "panda", "seed": 7, "samples": 300,
+        "threshold": 0.03, "collided_fraction": 0.5, "box_lower": [-1.1, -1.1, -0.5],
+        "box_upper": [1.1, 1.1, 1.5], "near_offset": [-0.015, 0.03], "far_surface_fraction": 0.25,
+    }.items():
+        assert params[key] == value, key
+    loaded = load_dataset(out)
+    assert loaded.links == ds.links and loaded.params == params and len(loaded) == 300
+
+
+def test_interrupted_run_resumes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    config = DatasetConfig(samples=400, seed=3, chunk_size=100)
+    out = tmp_path / "set.npz"
+    real = dataset_module._run_chunks
+
+    def interrupted(config, todo, labels, workers, robot):
+        for n, item in enumerate(real(config, todo, labels, workers, robot)):
+            if n == 2:
+                raise KeyboardInterrupt
+            yield item
+
+    monkeypatch.setattr(dataset_module, "_run_chunks", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        write_dataset(config, out, workers=1, progress=False)
+    assert not out.exists()
+    parts = tmp_path / "set.parts"
+    assert sorted(p.name for p in parts.iterdir()) == ["chunk-000000.npz", "chunk-000001.npz", "params.json"]
+
+    computed = []
+
+    def recording(config, todo, labels, workers, robot):
+        computed.extend(todo)
+        yield from real(config, todo, labels, workers, robot)
+
+    monkeypatch.setattr(dataset_module, "_run_chunks", recording)
+    with pytest.raises(ConfigError, match="other parameters"):
+        write_dataset(DatasetConfig(samples=400, seed=4, chunk_size=100), out, workers=1, progress=False)
+    write_dataset(config, out, workers=1, progress=False)
+    assert computed == [2, 3] and not parts.exists()
+    fresh = generate_dataset(config, workers=1)
+    np.testing.assert_array_equal(load_dataset(out).d, fresh.d)
+    np.testing.assert_array_equal(load_dataset(out).q, fresh.q)
+
+
+def test_summary(ds: Dataset) -> None:
+    s = summarize_dataset(ds)
+    assert s["samples"] == N and s["collided"] + s["far"] == N
+    assert s["collided_fraction"] == pytest.approx(0.5, abs=0.02)
+    assert sum(s["closest_link_collided"].values()) == s["collided"]
+    assert sum(s["min_distance"]["near_histogram"]["counts"]) == s["collided"]
+    assert s["q_within_limits"] is True
+    json.dumps(s)
+
+
+def test_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        idf_data(["--help"])
+    assert exc.value.code == 0 and "--samples" in capsys.readouterr().out
+    out = tmp_path / "tiny.npz"
+    assert idf_data(["--samples", "90", "--seed", "1", "--out", str(out), "--workers", "1", "--quiet"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["samples"] == 90 and out.exists() and out.with_suffix(".png").stat().st_size > 0
+    assert idf_data(["--summary", str(out), "--plot", str(tmp_path / "s.png")]) == 0
+    assert json.loads(capsys.readouterr().out)["params"]["seed"] == 1 and (tmp_path / "s.png").exists()
+    assert idf_data(["--samples", "-5", "--out", str(out)]) == 2
+    assert "samples: expected a positive integer, got -5" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"samples": -5}, "samples: expected a positive integer, got -5"),
+        ({"samples": 0}, "samples: expected a positive integer"),
+        ({"samples": 2.5}, "samples: expected a positive integer"),
+        ({"seed": -1}, "seed: expected a non-negative integer"),
+        ({"collided_fraction": 1.5}, r"collided_fraction: expected a value in \[0, 1\], got 1.5"),
+        ({"threshold": float("nan")}, "threshold: expected a positive distance"),
+        ({"box_lower": (0, 0, 0), "box_upper": (1, -1, 1)}, "expected lower < upper"),
+        ({"box_lower": (0, 0)}, r"box_lower: expected shape \(3\)"),
+        ({"near_offset": (0.03, -0.01)}, "near_offset: expected \\[low, high\\] with low < high"),
+        ({"chunk_size": 0}, "chunk_size: expected a positive integer"),
+    ],
+)
+def test_bad_config(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValidationError, match=match):
+        DatasetConfig(**kwargs)
+
+
+def test_bad_files_and_arguments(tmp_path: Path) -> None:
+    with pytest.raises(ValidationError, match="out: expected a path ending in .npz"):
+        write_dataset(CONFIG, tmp_path / "set.h5")
+    with pytest.raises(ValidationError, match="workers: expected a positive integer"):
+        generate_dataset(CONFIG, workers=0)
+    np.savez(tmp_path / "other.npz", a=np.zeros(3))
+    missing = r"not an idf dataset, missing arrays \['d', 'links', 'params', 'q', 'y'\]"
+    with pytest.raises(ValidationError, match=missing):
+        load_dataset(tmp_path / "other.npz")
+    with pytest.raises(ValidationError, match="cannot read dataset"):
+        load_dataset(tmp_path / "missing.npz")
