@@ -10,10 +10,8 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-import torch
 
 from idf import validate
-from idf.model.torch_model import IdfMLP
 from idf.model.weights import IdfWeights
 
 
@@ -43,10 +41,14 @@ class TorchProvider:
     """In-process provider over the torch model (tests, offline experiments)."""
 
     def __init__(self, weights: IdfWeights, device: str = "cpu"):
+        from idf.model.torch_model import IdfMLP  # lazy: Zenoh-side controllers need no torch
+
         self.net = IdfMLP.from_weights(weights).to(device).eval()
         self.device = device
 
     def min_distances(self, q, points, radii=None, gradients=True) -> MinDistances:
+        import torch
+
         q = validate.array(q, "q", (None, self.net.arch.dof), np.float32)
         points = validate.array(points, "points", (None, 3), np.float32)
         radii = np.zeros(len(points), np.float32) if radii is None else validate.array(radii, "radii", (len(points),), np.float32)

@@ -1,0 +1,390 @@
+"""Loop utilities shared by the controller services (QP-IK, MPPI); nothing here imports Zenoh.
+
+* :class:`RateLoop` — a fixed-rate tick on absolute deadlines (no drift), counting overruns.
+* :class:`StageTimer` — per-stage wall times (waiting for state, IDF query, solve, publish…)
+  with percentiles over a bounded window and totals since start.
+* :class:`Freshness` — when did an input last arrive; stale after a timeout.
+* :class:`SafeStop` — the safe-stop state machine: which reasons hold now, when it stopped and
+  resumed, how often and for how long.
+* :class:`Reporter` — JSON reports, periodically and once at exit.
+* :func:`install_stop_signals` — SIGINT/SIGTERM set an event instead of killing the loop.
+* :class:`ClientProvider` — the controller cores' :class:`~idf.control.provider.DistanceProvider`
+  over a :class:`protocol.IdfClient` (``min`` mode with gradients).
+* :class:`PipelinedProvider` — overlaps tick t's distance query with tick t's solve, answering
+  with the previous query corrected to first order.
+* :func:`obstacle_points` — an ``ObstacleSet`` as query points, radii and speed bounds.
+
+Clocks are ``time.monotonic`` seconds everywhere (``time.perf_counter`` for durations).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor, wait
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import IO, Callable, Iterator
+
+import numpy as np
+
+from idf.control.provider import MinDistances
+from idf.errors import ConfigError, IdfError
+
+MIN_RATE_HZ = 200.0  # the paper's rate: a controller may not be configured slower
+
+
+class RateLoop:
+    """Ticks at ``rate_hz`` on absolute deadlines t₀ + i/rate.
+
+    :meth:`sleep` waits for the next deadline: ``time.sleep`` until ``spin_s`` before it, then
+    a busy wait (0 = never spin; spinning buys sub-100 µs accuracy at the cost of a core). A tick
+    that ends after its successor's deadline is an overrun; the schedule then skips the missed
+    deadlines instead of bursting to catch up.
+    """
+
+    def __init__(self, rate_hz: float, spin_s: float = 0.0, now: Callable[[], float] = time.monotonic):
+        if not (np.isfinite(rate_hz) and rate_hz > 0):
+            raise ConfigError(f"rate_hz: expected a positive rate in Hz, got {rate_hz!r}")
+        if not (np.isfinite(spin_s) and spin_s >= 0):
+            raise ConfigError(f"spin_s: expected a non-negative time in s, got {spin_s!r}")
+        self.period = 1.0 / rate_hz
+        self.spin_s = spin_s
+        self._now = now
+        self.restart()
+
+    def restart(self) -> None:
+        self._t0 = self._now()
+        self._i = 0
+        self.ticks = 0
+        self.overruns = 0
+        self.skipped = 0
+
+    @property
+    def next_deadline(self) -> float:
+        return self._t0 + (self._i + 1) * self.period
+
+    def sleep(self) -> None:
+        """Block until the next deadline (returns at once after an overrun)."""
+        self.ticks += 1
+        self._i += 1
+        deadline = self._t0 + self._i * self.period
+        now = self._now()
+        if now > deadline + self.period:  # missed at least one whole period
+            self.overruns += 1
+            missed = int((now - deadline) / self.period)
+            self.skipped += missed
+            self._i += missed
+            return
+        if now > deadline:
+            self.overruns += 1
+            return
+        coarse = deadline - self.spin_s - now
+        if coarse > 0:
+            time.sleep(coarse)
+        while self._now() < deadline:
+            pass
+
+    def achieved_hz(self) -> float:
+        """Ticks per second since :meth:`restart`."""
+        elapsed = self._now() - self._t0
+        return self.ticks / elapsed if elapsed > 0 else 0.0
+
+
+class StageTimer:
+    """Wall time of named stages: ``with timer.stage("qp"): ...`` or :meth:`record`.
+
+    Keeps the last ``window`` samples per stage for percentiles, plus count and total since
+    start (or the last :meth:`reset`).
+    """
+
+    def __init__(self, window: int = 10_000):
+        if window < 1:
+            raise ConfigError(f"window: expected ≥ 1 samples, got {window!r}")
+        self.window = window
+        self._samples: dict[str, deque[float]] = {}
+        self._count: dict[str, int] = {}
+        self._total: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.record(name, time.perf_counter() - t0)
+
+    def record(self, name: str, seconds: float) -> None:
+        if name not in self._samples:
+            self._samples[name] = deque(maxlen=self.window)
+            self._count[name] = 0
+            self._total[name] = 0.0
+        self._samples[name].append(seconds)
+        self._count[name] += 1
+        self._total[name] += seconds
+
+    def reset(self) -> None:
+        self._samples.clear()
+        self._count.clear()
+        self._total.clear()
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        """Per stage: count and mean since start; p50/p90/p99/max (ms) over the window."""
+        out = {}
+        for name, buf in self._samples.items():
+            a = np.fromiter(buf, float, len(buf)) * 1e3
+            p50, p90, p99 = np.percentile(a, [50, 90, 99]) if len(a) else (np.nan,) * 3
+            out[name] = {
+                "count": self._count[name],
+                "mean_ms": self._total[name] / self._count[name] * 1e3,
+                "p50_ms": float(p50), "p90_ms": float(p90), "p99_ms": float(p99),
+                "max_ms": float(a.max()) if len(a) else float("nan"),
+            }
+        return out
+
+
+class Freshness:
+    """Arrival time of the latest value of an input; stale once older than ``timeout_s``."""
+
+    def __init__(self, name: str, timeout_s: float, now: Callable[[], float] = time.monotonic):
+        if not (np.isfinite(timeout_s) and timeout_s > 0):
+            raise ConfigError(f"{name} timeout: expected a positive time in s, got {timeout_s!r}")
+        self.name, self.timeout_s, self._now = name, timeout_s, now
+        self.last: float | None = None
+
+    def mark(self, t: float | None = None) -> None:
+        self.last = self._now() if t is None else t
+
+    def age(self, now: float | None = None) -> float:
+        """Seconds since the last value (``inf`` before the first)."""
+        if self.last is None:
+            return float("inf")
+        return (self._now() if now is None else now) - self.last
+
+    def fresh(self, now: float | None = None) -> bool:
+        return self.age(now) <= self.timeout_s
+
+
+@dataclass
+class SafeStop:
+    """Which reasons hold the robot stopped; records every stop/resume transition.
+
+    ``update(reasons)`` once per tick with the set of current reasons (e.g. ``{"state_stale"}``,
+    ``{"idf_timeout"}``, ``{"qp_failed"}``); it returns True while stopped. A stop lasts from
+    the first tick with a reason to the first tick without one.
+    """
+
+    log: Callable[[str], None] | None = None
+    now: Callable[[], float] = time.monotonic
+    active: frozenset = frozenset()
+    stops: int = 0
+    ticks_stopped: int = 0
+    by_reason: dict = field(default_factory=dict)  # reason -> ticks it held
+    stopped_s: float = 0.0
+    _since: float | None = None
+
+    def update(self, reasons: set[str] | frozenset[str]) -> bool:
+        reasons = frozenset(reasons)
+        t = self.now()
+        if reasons and not self.active:
+            self.stops += 1
+            self._since = t
+            self._say(f"safe-stop: {', '.join(sorted(reasons))}")
+        elif self.active and not reasons:
+            self.stopped_s += t - (self._since or t)
+            self._since = None
+            self._say(f"resumed after {', '.join(sorted(self.active))}")
+        elif reasons != self.active:
+            self._say(f"safe-stop reasons now: {', '.join(sorted(reasons))}")
+        self.active = reasons
+        if reasons:
+            self.ticks_stopped += 1
+            for r in reasons:
+                self.by_reason[r] = self.by_reason.get(r, 0) + 1
+        return bool(reasons)
+
+    @property
+    def stopped(self) -> bool:
+        return bool(self.active)
+
+    def summary(self) -> dict:
+        ongoing = self.now() - self._since if self._since is not None else 0.0
+        return {"stopped": self.stopped, "reasons": sorted(self.active), "stops": self.stops,
+                "ticks_stopped": self.ticks_stopped, "ticks_by_reason": dict(self.by_reason),
+                "stopped_s": self.stopped_s + ongoing}
+
+    def _say(self, msg: str) -> None:
+        if self.log is not None:
+            self.log(msg)
+
+
+class Reporter:
+    """Writes one JSON object per line: every ``interval_s`` (0: never) and at exit."""
+
+    def __init__(self, make_report: Callable[[], dict], interval_s: float = 1.0,
+                 stream: IO[str] | None = None, now: Callable[[], float] = time.monotonic):
+        if not (np.isfinite(interval_s) and interval_s >= 0):
+            raise ConfigError(f"report interval: expected a time ≥ 0 s, got {interval_s!r}")
+        self._make, self.interval_s, self._now = make_report, interval_s, now
+        self.stream = stream if stream is not None else sys.stderr
+        self._next = self._now() + interval_s
+
+    def maybe(self) -> None:
+        """Report if the interval has passed (cheap to call every tick)."""
+        if self.interval_s > 0 and self._now() >= self._next:
+            self._next = self._now() + self.interval_s
+            self.emit({"event": "periodic"})
+
+    def emit(self, extra: dict | None = None, stream: IO[str] | None = None) -> dict:
+        rep = dict(extra or {}) | self._make()
+        out = self.stream if stream is None else stream
+        out.write(json.dumps(rep, default=_json_default) + "\n")
+        out.flush()
+        return rep
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def install_stop_signals(event: threading.Event | None = None) -> threading.Event:
+    """SIGINT and SIGTERM set (and return) ``event``; the loop checks it and exits cleanly."""
+    event = event or threading.Event()
+
+    def handler(signum, frame):  # noqa: ARG001 - signal API
+        event.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return event
+
+
+def log_line(name: str) -> Callable[[str], None]:
+    """A logger printing ``[name] message`` to stderr."""
+    def log(msg: str) -> None:
+        print(f"[{name}] {msg}", file=sys.stderr, flush=True)
+    return log
+
+
+class ClientProvider:
+    """:class:`~idf.control.provider.DistanceProvider` over the distance service.
+
+    ``client`` is a :class:`protocol.IdfClient`; each call is one ``min`` query bounded by
+    ``timeout_s`` and raises the protocol's typed errors (``RequestTimeoutError``,
+    ``UnavailableError``, …: all :class:`~idf.errors.IdfError`). The last round trip and server
+    compute time are kept in ``last_latency_s`` / ``last_compute_s``.
+    """
+
+    def __init__(self, client, timeout_s: float):
+        if not (np.isfinite(timeout_s) and timeout_s > 0):
+            raise ConfigError(f"idf timeout: expected a positive time in s, got {timeout_s!r}")
+        self.client, self.timeout_s = client, timeout_s
+        self.last_latency_s = float("nan")
+        self.last_compute_s = float("nan")
+        self.model_id = ""
+
+    def min_distances(self, q, points, radii=None, gradients=True) -> MinDistances:
+        r = self.client.query(np.atleast_2d(q), points, mode="min", gradients=gradients, radii=radii,
+                              timeout=self.timeout_s)
+        self.last_latency_s, self.last_compute_s, self.model_id = r.latency_s, r.compute_time_s, r.model_id
+        grads = None if r.gradients is None else np.asarray(r.gradients, np.float64)
+        return MinDistances(np.asarray(r.distances, np.float64), np.asarray(r.argmin), grads)
+
+
+class PipelinedProvider:
+    """A :class:`~idf.control.provider.DistanceProvider` that hides the query round trip.
+
+    ``min_distances(q, points, …)`` sends the query for ``q`` on a worker thread and returns the
+    latest completed answer, for an earlier configuration q', moved to first order to ``q``:
+    Γ(q) ≈ Γ(q') + ∂Γ/∂q(q') · (q − q'), gradients kept. That answer is used while it is at most
+    ``max_age_s`` old (from when it was asked) and was asked for as many points (the arg-min
+    indices must match); otherwise the call waits for the query in flight and uses it if it is
+    at most ``timeout_s`` old, like a plain query: the first call, the first after a failure and
+    every call while round trips exceed ``max_age_s`` are synchronous. Obstacle motion since q' is
+    not corrected here: the QP's speed term covers it up to speed × age (1 mm at 0.5 m/s and
+    2 ms). Raises the underlying provider's error, or ``RequestTimeoutError``, when no usable
+    answer comes.
+    """
+
+    def __init__(self, provider, max_age_s: float, timeout_s: float, now: Callable[[], float] = time.monotonic):
+        for name, v in (("max_age_s", max_age_s), ("timeout_s", timeout_s)):
+            if not (np.isfinite(v) and v > 0):
+                raise ConfigError(f"{name}: expected a positive time in s, got {v!r}")
+        self.provider, self.max_age_s, self.timeout_s, self._now = provider, max_age_s, timeout_s, now
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="idf-pipeline")
+        self._inflight: tuple[Future, np.ndarray, int, float] | None = None
+        self._answer: tuple[MinDistances, np.ndarray, int, float] | None = None
+        self.blocked = 0  # calls that waited for their own answer
+        self.last_age_s = float("nan")
+
+    def _take(self, wait_s: float) -> BaseException | None:
+        """Collect the query in flight if it finishes within ``wait_s``; its error, if any."""
+        fut, q, n, t = self._inflight
+        if not wait([fut], timeout=wait_s).done:
+            return None
+        self._inflight = None
+        try:
+            md = fut.result()
+        except Exception as exc:  # noqa: BLE001 - handed to the caller
+            return exc
+        self._answer = (md, q, n, t)
+        return None
+
+    def _usable(self, n_points: int, max_age_s: float) -> bool:
+        a = self._answer
+        return a is not None and a[2] == n_points and self._now() - a[3] <= max_age_s
+
+    def min_distances(self, q, points, radii=None, gradients=True) -> MinDistances:
+        if not gradients:
+            raise IdfError("PipelinedProvider: gradients are required for its first-order correction")
+        q = np.atleast_2d(np.asarray(q, np.float64))
+        error = self._take(0.0) if self._inflight is not None and self._inflight[0].done() else None
+        if self._inflight is None:
+            fut = self._pool.submit(self.provider.min_distances, q, points, radii, True)
+            self._inflight = (fut, q, len(points), self._now())
+        if not self._usable(len(points), self.max_age_s):
+            self.blocked += 1
+            error = self._take(max(self.timeout_s - (self._now() - self._inflight[3]), 0.0)) or error
+            if not self._usable(len(points), self.timeout_s):  # what we waited for: as a plain query
+                if error is not None:
+                    raise error
+                from protocol.errors import RequestTimeoutError
+
+                raise RequestTimeoutError(f"pipelined distance query: no usable answer within {self.timeout_s} s")
+        md, q_asked, _, t_asked = self._answer
+        self.last_age_s = self._now() - t_asked
+        dist = md.distances + np.einsum("bkj,bj->bk", md.gradients, q - q_asked)
+        return MinDistances(dist, md.argmin, md.gradients)
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+
+def obstacle_points(obstacles) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points (P, 3) m, radii (P,) m and speed bounds (P,) m/s of a ``protocol.ObstacleSet``.
+
+    Spheres first (their radius, and the norm of their velocity when given), then every cloud
+    point (radius 0, static). ``None`` gives empty arrays.
+    """
+    pts, rad, spd = [np.zeros((0, 3))], [np.zeros(0)], [np.zeros(0)]
+    if obstacles is not None:
+        sph = obstacles.spheres
+        if sph is not None and len(sph):
+            pts.append(np.asarray(sph.centers, np.float64))
+            rad.append(np.asarray(sph.radii, np.float64))
+            v = sph.velocities
+            spd.append(np.zeros(len(sph)) if v is None else np.linalg.norm(np.asarray(v, np.float64), axis=1))
+        cloud = obstacles.all_points()
+        if len(cloud):
+            pts.append(cloud)
+            rad.append(np.zeros(len(cloud)))
+            spd.append(np.zeros(len(cloud)))
+    return np.concatenate(pts), np.concatenate(rad), np.concatenate(spd)

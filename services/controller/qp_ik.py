@@ -1,0 +1,401 @@
+"""``idf-controller qp-ik``: the QP-IK controller (paper eq. (2)) as a Zenoh service.
+
+A thin shell over :func:`idf.control.qp_ik.solve_qp_ik`. Each tick: take the latest joint
+state, query the distance server (``min`` mode with gradients: per link the closest obstacle
+sphere or cloud point), solve the QP, publish a joint velocity command. Every topic, key and
+payload comes from :mod:`protocol`.
+
+Clocks: ``realtime`` ticks at ``--rate-hz`` (default and floor 200 Hz) on the wall clock;
+``lockstep`` answers every new state with exactly one command (the simulator advances one
+control period per command), so set ``--dt`` to the simulator's control period.
+
+Safe stop: a zero velocity command whenever the state is older than ``--state-timeout``, the
+distance server did not answer within ``--idf-timeout``, the obstacles are older than
+``--obstacle-timeout`` (when set), or the QP failed; control resumes on the first good tick.
+Without a goal the controller holds still (zero velocity), which is not a safe stop.
+
+Reports: one JSON line on stderr every ``--report-interval`` s, and a final JSON object as the
+last line on stdout at exit (SIGINT, SIGTERM or ``--duration``): achieved rate, per-stage times
+(state, idf, qp, publish, tick), safe-stop counts, QP and IDF statistics, goal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from idf.control.provider import DistanceProvider, MinDistances
+from idf.control.qp_ik import COLLISION_MODES, CollisionPairs, QpIkConfig, QpWorkspace, solve_qp_ik
+from idf.control.tasks import PoseGoal, pose_error, rotation_from_quaternion_xyzw
+from idf.errors import ConfigError, IdfError
+from idf.robot import Robot, load_robot
+from services.controller.common import (
+    MIN_RATE_HZ,
+    ClientProvider,
+    PipelinedProvider,
+    RateLoop,
+    Reporter,
+    SafeStop,
+    StageTimer,
+    install_stop_signals,
+    log_line,
+    obstacle_points,
+)
+
+CLOCKS = ("realtime", "lockstep")
+DEFAULT_POSITION_TOLERANCE_M = 0.01
+DEFAULT_ORIENTATION_TOLERANCE_RAD = 0.1
+
+
+@dataclass(frozen=True)
+class QpIkServiceConfig:
+    """Settings of the service; ``qp`` holds the QP's own (its ``dt`` is set from here)."""
+
+    robot: str = "panda"  # robot file (idf/robots/<robot>.toml) and key chunk
+    namespace: str = "idf"
+    rate_hz: float = 200.0  # [Hz] realtime tick rate, ≥ 200
+    clock: str = "realtime"  # "realtime" | "lockstep"
+    dt_s: float | None = None  # [s] QP step; default 1 / rate_hz
+    state_timeout_s: float = 0.05  # [s]
+    idf_timeout_s: float = 0.05  # [s] bound on one distance query round trip
+    obstacle_timeout_s: float = 0.0  # [s] 0: obstacles never go stale (and are optional)
+    report_interval_s: float = 1.0  # [s] 0: no periodic report
+    duration_s: float = 0.0  # [s] 0: run until SIGINT/SIGTERM
+    spin_s: float = 0.0  # [s] busy-wait before each deadline (accuracy vs a core)
+    idf_pipeline: bool = False  # overlap each tick's query with its solve (PipelinedProvider)
+    idf_max_age_s: float | None = None  # [s] oldest pipelined answer used; default 3 periods
+    controller_id: str = field(default_factory=lambda: f"qp-ik-{os.getpid()}")
+    qp: QpIkConfig = QpIkConfig()
+
+    def __post_init__(self) -> None:
+        if self.clock not in CLOCKS:
+            raise ConfigError(f"clock: {self.clock!r} unknown; expected one of {CLOCKS}")
+        if not (np.isfinite(self.rate_hz) and self.rate_hz >= MIN_RATE_HZ):
+            raise ConfigError(f"rate_hz: expected ≥ {MIN_RATE_HZ:g} Hz (the paper's rate), got {self.rate_hz!r}")
+        for name in ("state_timeout_s", "idf_timeout_s"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ConfigError(f"{name}: expected a positive time in s, got {v!r}")
+        for name in ("obstacle_timeout_s", "report_interval_s", "duration_s", "spin_s"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ConfigError(f"{name}: expected a time ≥ 0 s, got {v!r}")
+        dt = 1.0 / self.rate_hz if self.dt_s is None else self.dt_s
+        if not (np.isfinite(dt) and dt > 0):
+            raise ConfigError(f"dt_s: expected a positive step in s, got {self.dt_s!r}")
+        if self.qp.dt != dt:
+            object.__setattr__(self, "qp", dataclasses.replace(self.qp, dt=dt))
+        if self.idf_max_age_s is None:
+            object.__setattr__(self, "idf_max_age_s", 3.0 * dt)
+        if not (np.isfinite(self.idf_max_age_s) and self.idf_max_age_s > 0):
+            raise ConfigError(f"idf_max_age_s: expected a positive time in s, got {self.idf_max_age_s!r}")
+
+
+def goal_from_message(msg) -> tuple[PoseGoal, float, float]:
+    """A ``protocol.Goal`` (base frame) as a :class:`PoseGoal` and its tolerances (m, rad)."""
+    rot = None if msg.position_only else rotation_from_quaternion_xyzw(msg.quaternion_xyzw)
+    goal = PoseGoal(np.asarray(msg.position, np.float64), rot)
+    return (goal, msg.position_tolerance_m or DEFAULT_POSITION_TOLERANCE_M,
+            msg.orientation_tolerance_rad or DEFAULT_ORIENTATION_TOLERANCE_RAD)
+
+
+class Latest:
+    """Latest message of a topic and its arrival time (``time.monotonic`` s); thread safe."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self.msg = None
+        self.t: float | None = None
+        self.count = 0
+
+    def put(self, msg) -> None:
+        with self._cond:
+            self.msg, self.t = msg, time.monotonic()
+            self.count += 1
+            self._cond.notify_all()
+
+    def get(self) -> tuple[object, float | None, int]:
+        with self._cond:
+            return self.msg, self.t, self.count
+
+    def wait_newer(self, count: int, timeout: float) -> bool:
+        """Wait until more than ``count`` messages arrived (True) or ``timeout`` s passed."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self.count > count, timeout)
+
+    def age(self, now: float) -> float:
+        return float("inf") if self.t is None else now - self.t
+
+
+class QpIkController:
+    """One control tick, inputs to velocity command, without transport (testable in-process).
+
+    ``provider`` answers distance queries (:class:`ClientProvider` over Zenoh in the service, a
+    :class:`~idf.control.provider.TorchProvider` in tests). Not thread safe: one loop thread.
+    """
+
+    def __init__(self, robot: Robot, config: QpIkServiceConfig, provider: DistanceProvider,
+                 log=None) -> None:
+        self.robot, self.cfg, self.provider = robot, config, provider
+        self.log = log or (lambda msg: None)
+        self.timer = StageTimer()
+        self.safe = SafeStop(log=self.log)
+        self.workspace = QpWorkspace()
+        self.zero = np.zeros(robot.dof)
+        self.goal: PoseGoal | None = None
+        self.tolerances = (DEFAULT_POSITION_TOLERANCE_M, DEFAULT_ORIENTATION_TOLERANCE_RAD)
+        self._obstacles_msg = None
+        self._points = (np.zeros((0, 3)), np.zeros(0), np.zeros(0))
+        self.counts = {"ticks": 0, "idle": 0, "idf_queries": 0, "idf_errors": 0, "qp_solves": 0,
+                       "qp_failures": 0, "qp_softened": 0, "bad_goals": 0, "bad_states": 0}
+        self.last_idf_error = ""
+        self.qp_iterations = 0
+        self.collision_rows = 0
+        self.idf_min_clearance_m = float("inf")  # over the run, as the IDF sees it
+        self.errors = (float("nan"), float("nan"))
+
+    def set_goal(self, msg) -> None:
+        try:
+            self.goal, *tol = goal_from_message(msg)
+            self.tolerances = tuple(tol)
+        except IdfError as exc:
+            self.counts["bad_goals"] += 1
+            self.log(f"goal rejected: {exc}")
+
+    def _obstacle_arrays(self, obstacles):
+        if obstacles is not self._obstacles_msg:  # convert once per message
+            self._points = obstacle_points(obstacles)
+            self._obstacles_msg = obstacles
+        return self._points
+
+    def tick(self, state, state_fresh: bool, obstacles, obstacles_fresh: bool = True) -> np.ndarray:
+        """The joint velocity command (rad/s) for this tick; zero while safe-stopped or idle."""
+        self.counts["ticks"] += 1
+        reasons: set[str] = set()
+        if state is None or not state_fresh:
+            reasons.add("state_stale")
+        elif state.dof != self.robot.dof:
+            self.counts["bad_states"] += 1
+            reasons.add("state_invalid")
+        if not obstacles_fresh:
+            reasons.add("obstacles_stale")
+        if reasons:
+            self.safe.update(reasons)
+            return self.zero
+        if self.goal is None:
+            self.counts["idle"] += 1
+            self.safe.update(reasons)
+            return self.zero
+        q = np.asarray(state.positions, np.float64)
+        pts, radii, speeds = self._obstacle_arrays(obstacles)
+        pairs = None
+        if len(pts):
+            self.counts["idf_queries"] += 1
+            try:
+                with self.timer.stage("idf"):
+                    md = self.provider.min_distances(q[None], pts, radii, True)
+                age = getattr(self.provider, "last_age_s", 0.0)  # pipelined: obstacles moved since
+                if age > 0:
+                    md = MinDistances(md.distances - speeds[md.argmin] * age, md.argmin, md.gradients)
+                pairs = CollisionPairs.from_min_distances(md, speeds)
+                self.idf_min_clearance_m = min(self.idf_min_clearance_m, float(pairs.distances.min()))
+            except (IdfError, TimeoutError) as exc:
+                self.counts["idf_errors"] += 1
+                if str(exc) != self.last_idf_error:
+                    self.log(f"distance query failed: {exc}")
+                self.last_idf_error = str(exc)
+                reasons.add("idf_unavailable")
+        if not reasons:
+            self.counts["qp_solves"] += 1
+            with self.timer.stage("qp"):
+                res = solve_qp_ik(self.robot, q, self.goal, self.cfg.qp, pairs,
+                                  dq=np.asarray(state.velocities, np.float64), workspace=self.workspace)
+            self.qp_iterations += res.iterations
+            self.collision_rows = res.problem.n_collision
+            self.counts["qp_softened"] += res.collision_violation > 1e-9
+            if not res.ok:
+                self.counts["qp_failures"] += 1
+                reasons.add("qp_failed")
+            err = pose_error(self.robot.ee_pose(q), self.goal)
+            self.errors = (float(np.linalg.norm(err[:3])),
+                           float(np.linalg.norm(err[3:])) if len(err) > 3 else 0.0)
+        self.safe.update(reasons)
+        return self.zero if reasons else res.velocity
+
+    def report(self) -> dict:
+        c = self.counts
+        solves = max(c["qp_solves"], 1)
+        pos, rot = self.errors
+        return {
+            "counts": dict(c),
+            "stages": self.timer.summary(),
+            "safe_stop": self.safe.summary(),
+            "qp": {"mean_iterations": self.qp_iterations / solves, "collision_rows": self.collision_rows,
+                   "solver_rebuilds": self.workspace.rebuilds},
+            "idf": {"last_error": self.last_idf_error,
+                    "min_clearance_m": None if not np.isfinite(self.idf_min_clearance_m) else self.idf_min_clearance_m},
+            "goal": {"set": self.goal is not None, "position_error_m": pos, "orientation_error_rad": rot,
+                     "reached": bool(pos <= self.tolerances[0] and rot <= self.tolerances[1])},
+        }
+
+
+def serve(cfg: QpIkServiceConfig, zenoh_args=None, stop: threading.Event | None = None) -> dict:
+    """Run the service until ``stop`` is set or ``cfg.duration_s`` passed; the final report."""
+    from protocol import IdfClient, JointCommand, Keys, Topics, declare_alive, open_session
+
+    log = log_line(f"idf-controller qp-ik {cfg.controller_id}")
+    stop = stop or threading.Event()
+    robot = load_robot(cfg.robot)
+    keys = Keys(cfg.robot, cfg.namespace)
+    lockstep = cfg.clock == "lockstep"
+    with open_session(zenoh_args) as session:
+        topics = Topics(session, keys=keys, dof=robot.dof)
+        client_provider = ClientProvider(IdfClient(session, keys=keys), cfg.idf_timeout_s)
+        provider = client_provider
+        if cfg.idf_pipeline:
+            provider = PipelinedProvider(client_provider, cfg.idf_max_age_s, cfg.idf_timeout_s)
+        ctrl = QpIkController(robot, cfg, provider, log)
+        state_in, obstacles_in, goal_in = Latest(), Latest(), Latest()
+        subs = [topics.state_subscriber(state_in.put, queue_size=1),
+                topics.obstacles_subscriber(obstacles_in.put, queue_size=1),
+                topics.goal_subscriber(goal_in.put, queue_size=1)]
+        commands = topics.command_publisher()
+        token = declare_alive(session, keys, "controller", cfg.controller_id)
+        loop = RateLoop(cfg.rate_hz, cfg.spin_s)
+        t_start = time.monotonic()
+        window = {"t": t_start, "ticks": 0, "hz": 0.0}
+
+        def report() -> dict:
+            now = time.monotonic()
+            if now - window["t"] >= 0.5 * max(cfg.report_interval_s, 0.2):
+                window["hz"] = (ctrl.counts["ticks"] - window["ticks"]) / (now - window["t"])
+                window["t"], window["ticks"] = now, ctrl.counts["ticks"]
+            elapsed = now - t_start
+            return {"controller": "qp-ik", "id": cfg.controller_id, "clock": cfg.clock,
+                    "rate_hz_target": None if lockstep else cfg.rate_hz, "dt_s": cfg.qp.dt,
+                    "uptime_s": elapsed, "control_rate_hz": ctrl.counts["ticks"] / elapsed if elapsed > 0 else 0.0,
+                    "control_rate_hz_recent": window["hz"], "overruns": loop.overruns,
+                    "skipped_ticks": loop.skipped, "idf_latency_ms": client_provider.last_latency_s * 1e3,
+                    "idf_compute_ms": client_provider.last_compute_s * 1e3, "model_id": client_provider.model_id,
+                    "idf_pipeline": cfg.idf_pipeline, "commands": seq} | ctrl.report()
+
+        reporter = Reporter(report, cfg.report_interval_s, sys.stderr)
+        log(f"running: clock={cfg.clock} rate={cfg.rate_hz:g} Hz dt={cfg.qp.dt:g} s on {keys.prefix}")
+        seq, seen_state, seen_goal = 0, 0, 0
+        deadline = t_start + cfg.duration_s if cfg.duration_s > 0 else float("inf")
+        try:
+            while not stop.is_set() and time.monotonic() < deadline:
+                t0 = time.perf_counter()
+                with ctrl.timer.stage("state"):
+                    if lockstep:
+                        state_in.wait_newer(seen_state, cfg.state_timeout_s)
+                    state, _, count = state_in.get()
+                now = time.monotonic()
+                fresh = count > seen_state if lockstep else state_in.age(now) <= cfg.state_timeout_s
+                seen_state = count
+                goal_msg, _, goal_count = goal_in.get()
+                if goal_count != seen_goal:
+                    seen_goal = goal_count
+                    ctrl.set_goal(goal_msg)
+                obstacles, _, _ = obstacles_in.get()
+                obstacles_fresh = cfg.obstacle_timeout_s <= 0 or obstacles_in.age(now) <= cfg.obstacle_timeout_s
+                velocity = ctrl.tick(state, fresh, obstacles, obstacles_fresh)
+                with ctrl.timer.stage("publish"):
+                    seq += 1
+                    commands.put(JointCommand(values=velocity, mode="velocity", stamp_ns=time.time_ns(),
+                                              sequence=seq, state_sequence=state.sequence if state is not None else 0))
+                ctrl.timer.record("tick", time.perf_counter() - t0)
+                reporter.maybe()
+                if not lockstep:
+                    loop.sleep()
+        finally:
+            if not lockstep:  # leave the robot commanded to stand still (lockstep: sim time stops)
+                try:
+                    commands.put(JointCommand(values=np.zeros(robot.dof), mode="velocity",
+                                              stamp_ns=time.time_ns(), sequence=seq + 1))
+                except Exception as exc:  # noqa: BLE001 - the session may be closing
+                    log(f"final zero command not sent: {exc}")
+            final = reporter.emit({"event": "final"}, stream=sys.stdout)
+            token.undeclare()
+            for s in subs:
+                s.close()
+            commands.close()
+            if isinstance(provider, PipelinedProvider):
+                provider.close()
+    log("stopped")
+    return final
+
+
+# ------------------------------------------------------------------------------- CLI
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The ``qp-ik`` flags (the shared Zenoh flags are added by ``idf-controller``)."""
+    d, q = QpIkServiceConfig, QpIkConfig
+    p.add_argument("--robot", default=d.robot, help="robot name (idf/robots) and key chunk")
+    p.add_argument("--namespace", default=d.namespace, help="key namespace")
+    p.add_argument("--rate-hz", type=float, default=d.rate_hz, help=f"tick rate, Hz (≥ {MIN_RATE_HZ:g})")
+    p.add_argument("--clock", choices=CLOCKS, default=d.clock,
+                   help="realtime: fixed rate; lockstep: one command per received state")
+    p.add_argument("--dt", type=float, default=None, help="QP step, s (default 1/rate; lockstep: the sim's control period)")
+    p.add_argument("--state-timeout", type=float, default=d.state_timeout_s, help="s before the state is stale")
+    p.add_argument("--idf-timeout", type=float, default=d.idf_timeout_s, help="s for one distance query")
+    p.add_argument("--obstacle-timeout", type=float, default=d.obstacle_timeout_s,
+                   help="s before obstacles are stale (0: never, obstacles optional)")
+    p.add_argument("--report-interval", type=float, default=d.report_interval_s, help="s between stderr reports (0: none)")
+    p.add_argument("--report-file", default=None, help="also write the final JSON report here")
+    p.add_argument("--duration", type=float, default=d.duration_s, help="run for this long, s (0: until SIGINT/SIGTERM)")
+    p.add_argument("--spin", type=float, default=d.spin_s, help="busy-wait before each deadline, s")
+    p.add_argument("--idf-pipeline", action="store_true",
+                   help="overlap each distance query with the QP (answers one tick old, corrected to first order)")
+    p.add_argument("--idf-max-age", type=float, default=None, help="oldest pipelined answer used, s (default 3 periods)")
+    p.add_argument("--id", default=None, help="controller id (liveliness token)")
+    g = p.add_argument_group("QP (idf.control.qp_ik.QpIkConfig)")
+    g.add_argument("--margin", type=float, default=q.collision_margin, help="clearance kept from obstacles, m")
+    g.add_argument("--influence-distance", type=float, default=q.influence_distance, help="pairs closer than this get a constraint, m")
+    g.add_argument("--collision-gain", type=float, default=q.collision_gain, help="velocity damper gain, 1/s (≥ 1/dt: eq. (2) verbatim)")
+    g.add_argument("--collision-mode", choices=COLLISION_MODES, default=q.collision_mode)
+    g.add_argument("--position-gain", type=float, default=q.position_gain, help="1/s")
+    g.add_argument("--orientation-gain", type=float, default=q.orientation_gain, help="1/s")
+    g.add_argument("--orientation-weight", type=float, default=q.orientation_weight, help="Q of the orientation slack (0: position only)")
+    g.add_argument("--damping", type=float, default=q.damping, help="R, damping of Δq")
+    g.add_argument("--max-linear-speed", type=float, default=q.max_linear_speed, help="m/s")
+    g.add_argument("--max-angular-speed", type=float, default=q.max_angular_speed, help="rad/s")
+    g.add_argument("--velocity-fraction", type=float, default=q.velocity_fraction, help="of the joint velocity limits")
+    g.add_argument("--joint-margin", type=float, default=q.joint_margin, help="rad kept from joint limits")
+
+
+def config_from_args(args: argparse.Namespace) -> QpIkServiceConfig:
+    qp = QpIkConfig(
+        collision_margin=args.margin, influence_distance=args.influence_distance,
+        collision_gain=args.collision_gain, collision_mode=args.collision_mode,
+        position_gain=args.position_gain, orientation_gain=args.orientation_gain,
+        orientation_weight=args.orientation_weight, damping=args.damping,
+        max_linear_speed=args.max_linear_speed, max_angular_speed=args.max_angular_speed,
+        velocity_fraction=args.velocity_fraction, joint_margin=args.joint_margin,
+    )
+    extra = {} if args.id is None else {"controller_id": args.id}
+    return QpIkServiceConfig(
+        robot=args.robot, namespace=args.namespace, rate_hz=args.rate_hz, clock=args.clock, dt_s=args.dt,
+        state_timeout_s=args.state_timeout, idf_timeout_s=args.idf_timeout,
+        obstacle_timeout_s=args.obstacle_timeout, report_interval_s=args.report_interval,
+        duration_s=args.duration, spin_s=args.spin, idf_pipeline=args.idf_pipeline,
+        idf_max_age_s=args.idf_max_age, qp=qp, **extra,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry of ``idf-controller qp-ik`` (parsed arguments → exit code)."""
+    cfg = config_from_args(args)
+    stop = install_stop_signals()
+    final = serve(cfg, args, stop)
+    if args.report_file:
+        with open(args.report_file, "w") as f:
+            json.dump(final, f, indent=2, default=float)
+    return 0
