@@ -1,0 +1,223 @@
+"""idf-sim as a real process over real Zenoh on loopback: lockstep round trips, episode
+control, the watchdog in real time, clean shutdown, and a rerun recording read back."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from idf.robot import load_robot
+from idf.sim import load_scenario
+from protocol import (
+    InvalidArgumentError,
+    JointCommand,
+    Keys,
+    SimClient,
+    Topics,
+    ZenohOptions,
+    live,
+    open_session,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+DT_PERIOD = 0.005  # s, the default lockstep control period
+SEED = 3
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class SimProcess:
+    """``python -m services.sim`` on an explicit loopback endpoint, no rendezvous."""
+
+    def __init__(self, *args: str):
+        self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        self.namespace = f"test{os.getpid()}x{_free_port()}"
+        cmd = [sys.executable, "-m", "services.sim", "--no-rendezvous", "--listen", self.endpoint,
+               "--namespace", self.namespace, "--log-level", "WARNING", *args]
+        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.session = open_session(ZenohOptions(connect=(self.endpoint,), rendezvous=""))
+        self.keys = Keys("panda", self.namespace)
+        self.client = SimClient(self.session, keys=self.keys)
+        self.topics = Topics(self.session, keys=self.keys)
+        deadline = time.monotonic() + 60.0
+        while True:  # ready when episode control answers
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"idf-sim exited early:\n{self.proc.stdout.read()}")
+            try:
+                self.first = self.client.metrics(timeout=1.0)
+                break
+            except Exception:  # noqa: BLE001 - not up yet
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+
+    def stop(self, sig: int = signal.SIGINT) -> int:
+        self.proc.send_signal(sig)
+        try:
+            return self.proc.wait(timeout=20.0)
+        finally:
+            self.session.close()
+
+
+@pytest.fixture(scope="module")
+def rrd(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("rerun") / "sim.rrd"
+
+
+@pytest.fixture(scope="module")
+def lockstep(rrd):
+    sim = SimProcess("--scenario", "fig2", "--clock", "lockstep", "--seed", str(SEED), "--rerun-save", str(rrd))
+    yield sim
+    if sim.proc.poll() is None:
+        sim.stop()
+
+
+def _run_episode(sim: SimProcess, commands: list[np.ndarray]) -> np.ndarray:
+    """Answer each state with the next velocity command; returns [t, q, qd] per state."""
+    states = sim.topics.state_subscriber(queue_size=256)
+    pub = sim.topics.command_publisher()
+    try:
+        reply = sim.client.set_seed(SEED)  # restart the episode; it publishes the first state
+        s = states.recv(timeout=5.0)
+        while s.sequence != reply.state.sequence:  # skip states of the previous episode
+            s = states.recv(timeout=5.0)
+        out = [np.concatenate([[s.stamp_ns * 1e-9], s.positions, s.velocities])]
+        for n, v in enumerate(commands):
+            pub.put(JointCommand(values=v, mode="velocity", sequence=n, state_sequence=s.sequence))
+            nxt = states.recv(timeout=5.0)
+            while nxt.sequence <= s.sequence:  # an idle re-publish of the same state
+                nxt = states.recv(timeout=5.0)
+            assert nxt.sequence == s.sequence + 1
+            s = nxt
+            out.append(np.concatenate([[s.stamp_ns * 1e-9], s.positions, s.velocities]))
+        return np.array(out)
+    finally:
+        states.close()
+        pub.close()
+
+
+def test_lockstep_round_trip_moves_the_robot(lockstep):
+    robot = load_robot("panda")
+    sc = load_scenario("fig2").randomized(SEED)
+    v = np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # rad/s on joint 1
+    traj = _run_episode(lockstep, [v] * 40)
+    t, q, qd = traj[:, 0], traj[:, 1:8], traj[:, 8:]
+    assert np.allclose(t, np.arange(len(t)) * DT_PERIOD, atol=1e-9)  # one period per command
+    assert np.allclose(q[0], sc.start)
+    # Joint 1 ramps at 15 rad/s² to 0.3 rad/s (20 ms), then cruises: analytic position.
+    a, t_r = robot.acceleration_limits[0], 0.3 / robot.acceleration_limits[0]
+    want = np.where(t <= t_r, 0.5 * a * t * t, 0.5 * a * t_r**2 + 0.3 * (t - t_r))
+    assert np.allclose(q[:, 0] - q[0, 0], want, atol=1e-9)
+    assert np.allclose(q[:, 1:], q[0, 1:]) and np.allclose(qd[-1], v)
+
+
+def test_lockstep_is_deterministic_over_zenoh(lockstep):
+    rng = np.random.default_rng(0)
+    commands = [rng.uniform(-0.5, 0.5, 7) for _ in range(25)]
+    a = _run_episode(lockstep, commands)
+    b = _run_episode(lockstep, commands)
+    assert np.array_equal(a, b)
+    metrics = lockstep.client.metrics().metrics
+    assert metrics.seed == SEED and metrics.steps == 25 and metrics.sim_time_s == pytest.approx(0.125)
+
+
+def test_obstacles_and_goal_are_published(lockstep):
+    sc = load_scenario("fig2").randomized(SEED)
+    obstacles = lockstep.topics.obstacles_subscriber()
+    goals = lockstep.topics.goal_subscriber()
+    try:
+        lockstep.client.set_seed(SEED)
+        o, g = obstacles.recv(timeout=5.0), goals.recv(timeout=5.0)
+    finally:
+        obstacles.close()
+        goals.close()
+    t = o.stamp_ns * 1e-9
+    assert np.allclose(o.spheres.centers, [s.center_at(t) for s in sc.spheres])
+    assert np.allclose(o.spheres.radii, [s.radius for s in sc.spheres])
+    assert np.allclose(o.spheres.velocities, [s.velocity_at(t) for s in sc.spheres])
+    assert np.allclose(g.position, sc.goal.position) and np.allclose(g.quaternion_xyzw, sc.goal.orientation)
+    assert g.position_tolerance_m == sc.goal.position_tolerance and not g.position_only
+
+
+def test_episode_control(lockstep):
+    c = lockstep.client
+    q = np.array([0.0, -0.3, 0.0, -1.8, 0.0, 1.8, 0.5])
+    r = c.reset(q, np.array([0.5, 0, 0, 0, 0, 0, 0]))
+    assert np.allclose(r.state.positions, q) and r.metrics.sim_time_s == 0.0
+    # A reset holds no command: the moving joint brakes at once, at 15 rad/s² (0.033 s).
+    r = c.step(40)
+    assert r.metrics.steps == 40 and r.state.stamp_ns == 200_000_000
+    assert np.allclose(r.state.velocities, 0.0)
+    moved = r.state.positions[0] - q[0]
+    assert moved == pytest.approx(0.5**2 / (2 * 15.0), abs=1e-4)
+    with pytest.raises(InvalidArgumentError, match="joint 0"):
+        c.reset(np.full(7, 4.0))
+    with pytest.raises(InvalidArgumentError, match="unknown; expected one of"):
+        c.load_scenario("no-such-scene")
+    text = (REPO / "services/sim/scenarios/table.toml").read_text().replace('name = "table"', 'name = "mytable"')
+    r = c.load_scenario(text=text)
+    assert r.metrics.scenario == "mytable" and r.metrics.min_clearance_m > 0
+    r = c.load_scenario("fig2")
+    assert r.metrics.scenario == "fig2"
+
+
+def test_rerun_recording_and_clean_shutdown(lockstep, rrd):
+    from rerun.chunk import RrdReader
+
+    _run_episode(lockstep, [np.array([0.3, 0, 0.2, 0, 0, 0, 0])] * 30)
+    final = lockstep.client.metrics().metrics
+    token_key = lockstep.keys
+    assert len(live(lockstep.session, token_key, "sim")) == 1
+    assert lockstep.stop(signal.SIGTERM) == 0
+    store = RrdReader(rrd).stream().collect()
+    summary = store.summary()
+    robot = load_robot("panda")
+    for link in robot.link_names:
+        assert f"/world/robot/{link}/" in summary
+    for entity in ("/world/obstacles/spheres", "/world/goal", "/metrics/min_clearance", "/metrics/in_collision",
+                   "/clearance/hand"):
+        assert entity in summary, entity
+    values = []
+    for chunk in store.stream().to_chunks():
+        if chunk.entity_path == "/metrics/min_clearance":
+            batch = chunk.to_record_batch()
+            col = [n for n in batch.schema.names if n.endswith("Scalars:scalars")][0]
+            values += [v[0] for v in batch.column(col).to_pylist()]
+    # 30 Hz of sim time over the episodes logged; every logged clearance ≥ the episode minimum.
+    assert len(values) >= 5
+    assert min(values[-4:]) >= final.min_clearance_m - 1e-9
+
+
+def test_realtime_watchdog_and_sigint():
+    sim = SimProcess("--scenario", "fig2", "--clock", "realtime", "--command-timeout", "0.1")
+    try:
+        states = sim.topics.state_subscriber(queue_size=512)
+        pub = sim.topics.command_publisher()
+        v = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.4, 0.0])
+        t_end = time.monotonic() + 0.5
+        while time.monotonic() < t_end:  # a 50 Hz controller for 0.5 s
+            pub.put(JointCommand(values=v, mode="velocity"))
+            time.sleep(0.02)
+        moving = states.latest()
+        assert moving.velocities[5] > 0.3  # ramped up at 20 rad/s² towards 0.4 rad/s
+        time.sleep(1.0)  # the controller "died": the sim must brake within 0.1 + 0.4/20 s
+        states.drain()
+        stopped = [states.recv(timeout=2.0) for _ in range(3)]
+        assert all(np.allclose(s.velocities, 0.0) for s in stopped)
+        assert stopped[-1].positions[5] > moving.positions[5]
+        assert [s.sequence for s in stopped] == sorted({s.sequence for s in stopped})
+        assert stopped[-1].stamp_ns > stopped[0].stamp_ns  # sim time keeps running in real time
+    finally:
+        assert sim.stop(signal.SIGINT) == 0
