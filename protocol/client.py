@@ -1,0 +1,225 @@
+"""Python client of the distance service (SPEC.md, "Distance service").
+
+>>> with open_session() as session:
+...     client = IdfClient(session, robot="panda")
+...     r = client.query(q, spheres_xyz, mode="min", gradients=True, radii=spheres_r)
+...     r.distances, r.argmin, r.gradients   # (B, K) m, (B, K), (B, K, 7) m/rad
+
+Failures raise :class:`~protocol.errors.ProtocolError` subclasses carrying the code: the server's
+(INVALID_ARGUMENT, TOO_LARGE, …), :class:`UnavailableError` when no server is reachable,
+:class:`RequestTimeoutError` (a ``TimeoutError``) when no reply came in time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import random
+import time
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import zenoh
+
+from protocol.codec import decode, decode_reply, encode
+from protocol.errors import InternalError, InvalidArgumentError, MalformedError, ProtocolError, UnavailableError, error_for
+from protocol.keys import DEFAULT_NAMESPACE, DEFAULT_ROBOT, Keys
+from protocol.liveliness import live
+from protocol.messages import DistanceQuery, QueryMode, ServerStatus
+from protocol.transport import ReplyData, check_first_reply, encoding_for
+
+_QUERY_ENCODING = encoding_for(DistanceQuery)
+
+
+@dataclass(frozen=True)
+class DistanceResult:
+    """A successful answer. Shapes: see :class:`~protocol.messages.DistanceReply`."""
+
+    distances: np.ndarray          # (B, K) or (B, P, K) m
+    gradients: np.ndarray | None   # (..., K, dof) m/rad
+    argmin: np.ndarray | None      # (B, K) point index, MIN only
+    compute_time_s: float          # server compute time
+    latency_s: float               # client-side: encode, round trip, decode
+    model_id: str
+    server_id: str
+    request_id: int
+
+
+class IdfClient:
+    """Distance queries and server status for one robot (thread safe; one session per process)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        robot: str = DEFAULT_ROBOT,
+        namespace: str = DEFAULT_NAMESPACE,
+        *,
+        keys: Keys | None = None,
+    ):
+        self.session = session
+        self.keys = keys or Keys(robot, namespace)
+        self._ids = itertools.count(random.getrandbits(32) << 16)  # distinct across clients, +1 per query
+        self._link_names: tuple[str, ...] | None = None
+
+    # ------------------------------------------------------------ distance queries
+
+    def query(
+        self,
+        q: np.ndarray,
+        points: np.ndarray,
+        mode: str | QueryMode = "min",
+        gradients: bool = False,
+        radii: np.ndarray | None = None,
+        links: Sequence[int | str] | None = None,
+        timeout: float = 1.0,
+    ) -> DistanceResult:
+        """Γ(q, y) − r for q (B, dof) rad and points (P, 3) m in the base frame.
+
+        ``mode``: "min" → (B, K) + argmin, "pairs" (B == P) → (B, K), "grid" → (B, P, K).
+        ``links``: indices or names (names are looked up in the server status once).
+        ``timeout`` s bounds the whole round trip.
+        """
+        dq = self._build(q, points, mode, gradients, radii, links, timeout)
+        t0 = time.perf_counter()
+        first = None
+        for reply in self.session.get(
+            self.keys.distance, payload=encode(dq), encoding=_QUERY_ENCODING, timeout=timeout,
+            target=zenoh.QueryTarget.BEST_MATCHING, consolidation=zenoh.ConsolidationMode.NONE,
+        ):
+            first = ReplyData.of(reply)
+            break
+        return self._finish(dq, first, t0, timeout)
+
+    async def query_async(
+        self,
+        q: np.ndarray,
+        points: np.ndarray,
+        mode: str | QueryMode = "min",
+        gradients: bool = False,
+        radii: np.ndarray | None = None,
+        links: Sequence[int | str] | None = None,
+        timeout: float = 1.0,
+    ) -> DistanceResult:
+        """:meth:`query` for asyncio: no thread is blocked while waiting for the reply."""
+        dq = self._build(q, points, mode, gradients, radii, links, timeout)
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[ReplyData | None] = loop.create_future()
+
+        def settle(value: ReplyData | None) -> None:
+            if not fut.done():
+                fut.set_result(value)
+
+        def post(value: ReplyData | None) -> None:  # from a Zenoh thread
+            if fut.done() or loop.is_closed():
+                return
+            try:
+                loop.call_soon_threadsafe(settle, value)
+            except RuntimeError:  # the loop closed meanwhile: nobody waits any more
+                pass
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            post(ReplyData.of(reply))
+
+        def on_done() -> None:
+            post(None)
+
+        t0 = time.perf_counter()
+        self.session.get(
+            self.keys.distance, zenoh.handlers.Callback(on_reply, on_done), payload=encode(dq),
+            encoding=_QUERY_ENCODING, timeout=timeout,
+            target=zenoh.QueryTarget.BEST_MATCHING, consolidation=zenoh.ConsolidationMode.NONE,
+        )
+        try:
+            first = await asyncio.wait_for(fut, timeout + 1.0)
+        except asyncio.TimeoutError:
+            first = None
+        return self._finish(dq, first, t0, timeout)
+
+    def _build(self, q, points, mode, gradients, radii, links, timeout) -> DistanceQuery:
+        if not isinstance(timeout, (int, float)) or not timeout > 0:
+            raise InvalidArgumentError(f"timeout: expected a number of seconds > 0, got {timeout!r}")
+        return DistanceQuery(q=q, points=points, mode=mode, radii=radii, gradients=gradients,
+                             links=self._resolve_links(links, timeout), request_id=next(self._ids) & ((1 << 64) - 1))
+
+    def _finish(self, dq: DistanceQuery, first: ReplyData | None, t0: float, timeout: float) -> DistanceResult:
+        """Decode the first reply (or its absence) of a query sent at ``t0`` (perf_counter)."""
+        key = self.keys.distance
+        first = check_first_reply(first, time.perf_counter() - t0, timeout, key, dq.request_id)
+        reply = decode_reply(first.payload, None if not first.ok else dq, n_links=None)
+        if reply.error is not None:
+            raise error_for(reply.error.code, reply.error.message, reply.request_id)
+        if not first.ok:
+            raise MalformedError(f"{key}: error reply without an error field", dq.request_id)
+        if reply.request_id != dq.request_id:
+            raise InternalError(f"{key}: reply for request {reply.request_id}, expected {dq.request_id}", dq.request_id)
+        return DistanceResult(reply.distances, reply.gradients, reply.argmin, reply.compute_time_s,  # type: ignore[arg-type]
+                              time.perf_counter() - t0, reply.model_id, reply.server_id, reply.request_id)
+
+    def _resolve_links(self, links: Sequence[int | str] | None, timeout: float) -> tuple[int, ...]:
+        if links is None:
+            return ()
+        if isinstance(links, (str, bytes)):
+            links = [links]  # type: ignore[list-item]
+        names = None
+        out = []
+        for link in links:
+            if isinstance(link, str):
+                names = names or self.link_names(timeout)
+                if link not in names:
+                    raise InvalidArgumentError(f"links: unknown link {link!r}, expected one of {', '.join(names)}")
+                out.append(names.index(link))
+            else:
+                out.append(link)
+        return tuple(out)
+
+    # ------------------------------------------------------------ status, discovery
+
+    def statuses(self, timeout: float = 1.0) -> list[ServerStatus]:
+        """Status of every server that answers within ``timeout`` s (sorted by server id)."""
+        out = []
+        for reply in self.session.get(self.keys.status_all, timeout=timeout, target=zenoh.QueryTarget.ALL,
+                                      consolidation=zenoh.ConsolidationMode.NONE):
+            if reply.ok is not None:
+                try:
+                    out.append(decode(reply.ok.payload.to_bytes(), ServerStatus))
+                except ProtocolError:
+                    continue  # a broken server must not hide the others
+        return sorted(out, key=lambda s: s.server_id)
+
+    def status(self, timeout: float = 1.0) -> ServerStatus:
+        """Status of one server (the first ready one by id); UnavailableError if none answers."""
+        all_ = self.statuses(timeout)
+        if not all_:
+            raise UnavailableError(f"no server answered on {self.keys.status_all!r} within {timeout} s")
+        return next((s for s in all_ if s.ready), all_[0])
+
+    def wait_for_server(self, timeout: float = 10.0, poll_s: float = 0.1) -> ServerStatus:
+        """Block until a ready server answers its status (services starting in any order)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                s = self.status(timeout=min(1.0, max(0.05, deadline - time.monotonic())))
+                if s.ready:
+                    return s
+            except UnavailableError:
+                pass
+            if time.monotonic() >= deadline:
+                raise UnavailableError(f"no ready distance server on {self.keys.prefix!r} within {timeout} s")
+            time.sleep(poll_s)
+
+    def live_servers(self, timeout: float = 1.0) -> list[str]:
+        """Ids of servers holding a liveliness token."""
+        return live(self.session, self.keys, "server", timeout)
+
+    def link_names(self, timeout: float = 1.0) -> tuple[str, ...]:
+        """The model's link names (index = link index), from a server status, cached."""
+        if self._link_names is None:
+            names = self.status(timeout).link_names
+            if not names:
+                raise UnavailableError("server status lists no link names; pass link indices instead")
+            self._link_names = names
+        return self._link_names
+
+
+__all__ = ["DistanceResult", "IdfClient"]

@@ -1,0 +1,249 @@
+"""Server-side helper: serve distance queries, status and liveliness for one model.
+
+``serve_distance(session, keys, handler, info)`` declares
+
+* ``<ns>/<robot>/distance``: each query is decoded and validated (:func:`~protocol.codec.decode_query`),
+  ``handler(DistanceQuery)`` computes the answer on a worker thread, the reply is checked
+  against the query and sent; any failure becomes an error reply with its code (invalid input →
+  INVALID_ARGUMENT / NON_FINITE / TOO_LARGE …, a handler crash → INTERNAL) and the server keeps
+  serving;
+* ``<ns>/<robot>/status/<server_id>``: the :class:`ServerStatus` (counts, latency percentiles);
+* the liveliness token ``<ns>/<robot>/alive/server/<server_id>``.
+
+The handler returns a :class:`DistanceAnswer` or a tuple ``(distances, gradients, argmin)``
+(None for what was not asked). With ``batch_handler``, up to ``max_batch`` queued queries are
+handed over together (Triton-style dynamic batching) and it returns one answer per query, or an
+exception instance for a query that failed.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence, Union
+
+import numpy as np
+import zenoh
+
+import idf
+from protocol.codec import DEFAULT_DOF, DEFAULT_LINKS, decode_query, encode, encode_error, encode_reply
+from protocol.errors import ErrorCode, ProtocolError, code_of
+from protocol.keys import Keys, check_chunk
+from protocol.limits import DEFAULT_LIMITS, Limits
+from protocol.liveliness import declare_alive
+from protocol.messages import DistanceQuery, DistanceReply, LatencyStats, ServerStatus
+from protocol.transport import QueryWorker, encoding_for, payload_bytes
+
+log = logging.getLogger("protocol.server")
+
+_CLIENT_CODES = {ErrorCode.INVALID_ARGUMENT, ErrorCode.NON_FINITE, ErrorCode.TOO_LARGE, ErrorCode.MALFORMED,
+                 ErrorCode.UNSUPPORTED_VERSION, ErrorCode.UNIMPLEMENTED}
+_REPLY_ENCODING = encoding_for(DistanceReply)
+_STATUS_ENCODING = encoding_for(ServerStatus)
+
+
+@dataclass(frozen=True)
+class DistanceAnswer:
+    """distances (…, K) m; gradients (…, K, dof) m/rad or None; argmin (B, K) or None (MIN only)."""
+
+    distances: np.ndarray
+    gradients: np.ndarray | None = None
+    argmin: np.ndarray | None = None
+
+
+Answer = Union[DistanceAnswer, tuple]
+Handler = Callable[[DistanceQuery], Answer]
+BatchHandler = Callable[[list[DistanceQuery]], Sequence[Union[Answer, BaseException]]]
+
+
+@dataclass(frozen=True)
+class ServerInfo:
+    """Identity of a distance server, reported in its status."""
+
+    server_id: str
+    model_id: str
+    device: str = "cpu"
+    dof: int = DEFAULT_DOF
+    joint_names: tuple[str, ...] = ()
+    link_names: tuple[str, ...] = ()
+    software_version: str = field(default_factory=lambda: f"idf {idf.__version__}")
+
+    def __post_init__(self) -> None:
+        check_chunk(self.server_id, "server_id")
+
+    @property
+    def n_links(self) -> int | None:
+        return len(self.link_names) or None
+
+
+class LatencyWindow:
+    """The last ``size`` latency samples (s), thread safe."""
+
+    def __init__(self, size: int = 1024):
+        self._samples: collections.deque[float] = collections.deque(maxlen=size)
+        self._lock = threading.Lock()
+
+    def add(self, seconds: float) -> None:
+        with self._lock:
+            self._samples.append(seconds)
+
+    def stats(self) -> LatencyStats:
+        with self._lock:
+            samples = list(self._samples)
+        return LatencyStats.of(samples)
+
+
+class DistanceService:
+    """Distance queryable + status queryable + liveliness token of one server (see module doc)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        handler: Handler,
+        info: ServerInfo,
+        *,
+        limits: Limits = DEFAULT_LIMITS,
+        batch_handler: BatchHandler | None = None,
+        max_batch: int = 1,
+        queue_size: int = 64,
+        ready: bool = True,
+    ):
+        self.keys, self.info, self.limits = keys, info, limits
+        self._handler, self._batch_handler = handler, batch_handler
+        self._started = time.monotonic()
+        self._ready = ready
+        self._lock = threading.Lock()
+        self._counts = {"ok": 0, "invalid": 0, "failed": 0}
+        self.latency = LatencyWindow()
+        self._worker = QueryWorker(session, keys.distance, self._handle, self._reject,
+                                   max_batch=max_batch if batch_handler else 1, queue_size=queue_size,
+                                   name=f"idf-distance-{info.server_id}")
+        self._status = session.declare_queryable(keys.status(info.server_id), self._on_status, complete=True)
+        self._token = declare_alive(session, keys, "server", info.server_id)
+
+    # ------------------------------------------------------------ state
+
+    def set_ready(self, ready: bool) -> None:
+        """While not ready, queries get UNAVAILABLE (e.g. during a model swap)."""
+        self._ready = bool(ready)
+
+    def set_model(self, model_id: str) -> None:
+        self.info = dataclasses.replace(self.info, model_id=model_id)
+
+    def status(self) -> ServerStatus:
+        with self._lock:
+            counts = dict(self._counts)
+        i = self.info
+        return ServerStatus(
+            server_id=i.server_id, robot=self.keys.robot, model_id=i.model_id, device=i.device,
+            software_version=i.software_version, ready=self._ready, uptime_s=time.monotonic() - self._started,
+            requests_ok=counts["ok"], requests_invalid=counts["invalid"], requests_failed=counts["failed"],
+            compute_latency=self.latency.stats(), dof=i.dof, joint_names=i.joint_names, link_names=i.link_names,
+            limits=self.limits, stamp_ns=time.time_ns(),
+        )
+
+    # ------------------------------------------------------------ serving
+
+    def _count(self, code: ErrorCode) -> None:
+        key = "ok" if code is ErrorCode.OK else "invalid" if code in _CLIENT_CODES else "failed"
+        with self._lock:
+            self._counts[key] += 1
+
+    def _reply_error(self, query: zenoh.Query, code: ErrorCode, message: str, request_id: int) -> None:
+        self._count(code)
+        payload = encode_error(code, message, request_id, server_id=self.info.server_id, model_id=self.info.model_id)
+        query.reply_err(payload, encoding=_REPLY_ENCODING)
+
+    def _reject(self, query: zenoh.Query, reason: str) -> None:
+        log.warning("%s: rejected a query: %s", self.keys.distance, reason)
+        self._reply_error(query, ErrorCode.UNAVAILABLE, reason, 0)
+
+    def _handle(self, queries: list[zenoh.Query]) -> None:
+        decoded: list[tuple[zenoh.Query, DistanceQuery, float]] = []
+        for zq in queries:
+            t0 = time.perf_counter()
+            if not self._ready:
+                self._reply_error(zq, ErrorCode.UNAVAILABLE, f"server {self.info.server_id} is not ready", 0)
+                continue
+            try:
+                dq = decode_query(payload_bytes(zq), dof=self.info.dof, n_links=self.info.n_links or DEFAULT_LINKS, limits=self.limits)
+            except ProtocolError as exc:
+                self._reply_error(zq, exc.code, exc.message, exc.request_id)
+                continue
+            decoded.append((zq, dq, t0))
+        if not decoded:
+            return
+        answers = self._answers([dq for _, dq, _ in decoded])
+        for (zq, dq, t0), answer in zip(decoded, answers):
+            self._send(zq, dq, t0, answer)
+
+    def _answers(self, queries: list[DistanceQuery]) -> list[Answer | BaseException]:
+        if self._batch_handler is not None and len(queries) > 1:
+            try:
+                answers = list(self._batch_handler(queries))
+            except Exception as exc:  # noqa: BLE001 - every query of the batch fails with it
+                return [exc] * len(queries)
+            if len(answers) != len(queries):
+                err = RuntimeError(f"batch_handler returned {len(answers)} answers for {len(queries)} queries")
+                return [err] * len(queries)
+            return answers
+        out: list[Answer | BaseException] = []
+        for q in queries:
+            try:
+                out.append(self._handler(q))
+            except Exception as exc:  # noqa: BLE001 - becomes an error reply
+                out.append(exc)
+        return out
+
+    def _send(self, zq: zenoh.Query, dq: DistanceQuery, t0: float, answer: Answer | BaseException) -> None:
+        if isinstance(answer, BaseException):
+            code = code_of(answer)
+            msg = answer.message if isinstance(answer, ProtocolError) else str(answer)
+            if code is ErrorCode.INTERNAL:
+                msg = f"handler raised {type(answer).__name__}: {answer}"
+                log.error("request %d: %s", dq.request_id, msg, exc_info=answer)
+            self._reply_error(zq, code, msg, dq.request_id)
+            return
+        try:
+            parts = (answer.distances, answer.gradients, answer.argmin) if isinstance(answer, DistanceAnswer) else tuple(answer)
+            if len(parts) != 3:
+                raise TypeError(f"expected (distances, gradients, argmin), got a tuple of {len(parts)}")
+            dt = time.perf_counter() - t0
+            payload = encode_reply(dq, *parts, compute_time_s=dt, model_id=self.info.model_id,
+                                   server_id=self.info.server_id, n_links=None if dq.links else self.info.n_links)
+        except Exception as exc:  # noqa: BLE001 - a bad answer is the server's fault
+            log.error("request %d: handler returned an invalid answer: %s", dq.request_id, exc)
+            self._reply_error(zq, ErrorCode.INTERNAL, f"handler returned an invalid answer: {exc}", dq.request_id)
+            return
+        self.latency.add(dt)
+        self._count(ErrorCode.OK)
+        zq.reply(self.keys.distance, payload, encoding=_REPLY_ENCODING)
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(self.keys.status(self.info.server_id), encode(self.status()), encoding=_STATUS_ENCODING)
+        except Exception as exc:  # noqa: BLE001
+            log.exception("status reply failed")
+            query.reply_err(encode_error(ErrorCode.INTERNAL, f"status failed: {exc}"), encoding=_REPLY_ENCODING)
+
+    def close(self) -> None:
+        """Withdraw the liveliness token and the queryables (pending queries get UNAVAILABLE)."""
+        self._token.undeclare()
+        self._status.undeclare()
+        self._worker.close()
+
+    def __enter__(self) -> "DistanceService":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def serve_distance(session: zenoh.Session, keys: Keys, handler: Handler, info: ServerInfo, **kwargs) -> DistanceService:
+    """Start serving ``handler`` (see :class:`DistanceService` for the keyword arguments)."""
+    return DistanceService(session, keys, handler, info, **kwargs)

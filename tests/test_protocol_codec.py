@@ -1,0 +1,316 @@
+"""Protocol without a network: generated code, vectors, round trips, validation, keys, config."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from idf.errors import IdfError, ValidationError
+from protocol import generate, make_vectors
+from protocol import idf_pb2 as pb
+from protocol.codec import CODECS, PROTOCOL_VERSION, decode, decode_query, decode_reply, encode, encode_error, encode_reply, parse, to_protobuf
+from protocol.errors import ErrorCode, InvalidArgumentError, NonFiniteError, ProtocolError, RequestTimeoutError, TooLargeError, error_for
+from protocol.jsonio import json_to_message, message_to_json
+from protocol.keys import Keys
+from protocol.limits import Limits
+from protocol.messages import (
+    DistanceQuery,
+    EpisodeMetrics,
+    Goal,
+    JointCommand,
+    JointState,
+    LoadScenario,
+    ObstacleSet,
+    QueryMode,
+    Reset,
+    SimControlRequest,
+    Spheres,
+)
+from protocol.zenoh_config import DEFAULT_RENDEZVOUS, RENDEZVOUS_ENV, ZenohOptions, add_zenoh_args, zenoh_config
+from idf.errors import ConfigError
+
+VECTORS = Path(make_vectors.__file__).parent / "vectors"
+BY_PB_NAME = {c.pb_class.DESCRIPTOR.full_name: cls for cls, c in CODECS.items()}
+
+
+# ---------------------------------------------------------------- generated code and vectors
+
+
+def test_generated_code_is_up_to_date():
+    assert generate.stale_outputs() == [], "run `make proto`"
+
+
+def test_vector_files_are_up_to_date():
+    rendered = make_vectors.render()
+    on_disk = {str(p.relative_to(VECTORS)) for p in VECTORS.rglob("*") if p.is_file()}
+    assert on_disk == set(rendered), "run `python -m protocol.make_vectors`"
+    stale = [n for n, b in rendered.items() if (VECTORS / n).read_bytes() != b]
+    assert stale == []
+
+
+def test_every_top_level_message_has_a_vector():
+    names = {json.loads(p.read_text())["message"] for p in VECTORS.glob("*.json")}
+    assert names == set(BY_PB_NAME)
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in VECTORS.glob("*.json")))
+def test_valid_vector_both_ways(name):
+    doc = json.loads((VECTORS / f"{name}.json").read_text())
+    data = (VECTORS / f"{name}.bin").read_bytes()
+    cls = BY_PB_NAME[doc["message"]]
+    assert doc["protocol_version"] == list(PROTOCOL_VERSION)
+    # decode(bin) == json, through the validating decoder and at the protobuf level
+    msg = decode(data, cls)
+    assert message_to_json(to_protobuf(msg)) == doc["content"]
+    assert message_to_json(parse(data, cls)) == doc["content"]
+    # encode(json) == bin, through protobuf and through the dataclass
+    pb_msg = json_to_message(doc["content"], CODECS[cls].pb_class())
+    assert pb_msg.SerializeToString(deterministic=True) == data
+    assert encode(msg) == data
+    assert msg == make_vectors.valid_messages()[name][1]
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in (VECTORS / "invalid").glob("*.json")))
+def test_invalid_vector_is_rejected_with_its_code(name):
+    doc = json.loads((VECTORS / "invalid" / f"{name}.json").read_text())
+    data = (VECTORS / "invalid" / f"{name}.bin").read_bytes()
+    ctx = doc["context"]
+    with pytest.raises(ProtocolError) as info:
+        decode(data, BY_PB_NAME[doc["message"]], dof=ctx["dof"], n_links=ctx["n_links"])
+    assert info.value.code.wire_name == doc["expected_error"], info.value
+
+
+def test_version_is_the_last_field_on_the_wire():
+    for _, msg in make_vectors.valid_messages().values():
+        tail = to_protobuf(msg).version.SerializeToString()
+        assert encode(msg).endswith(b"\xfa\x7f" + bytes([len(tail)]) + tail)
+
+
+def test_minor_version_is_accepted_and_unknown_fields_ignored():
+    m = to_protobuf(make_vectors.valid_messages()["joint_state"][1])
+    m.version.minor = 7
+    data = m.SerializeToString() + b"\xa0\x06\x05"  # field 100 varint 5: a later minor's field
+    assert decode(data, JointState).sequence == 42
+
+
+# ---------------------------------------------------------------- round trips
+
+
+def _round_trip(msg, **ctx):
+    out = decode(encode(msg), type(msg), **ctx)
+    assert out == msg
+    assert encode(out) == encode(msg)
+    return out
+
+
+floats = st.floats(-10, 10, allow_nan=False, width=32)
+
+
+@st.composite
+def queries(draw):
+    mode = draw(st.sampled_from(list(QueryMode)))
+    b = draw(st.integers(1, 6))
+    p = b if mode is QueryMode.PAIRS else draw(st.integers(1, 6))
+    dtype = draw(st.sampled_from([np.float32, np.float64]))
+    arr = lambda shape: np.array(draw(st.lists(floats, min_size=int(np.prod(shape)), max_size=int(np.prod(shape)))), dtype).reshape(shape)  # noqa: E731
+    radii = np.abs(arr((p,))) if draw(st.booleans()) else None
+    links = tuple(draw(st.lists(st.integers(0, 8), unique=True, max_size=9)))
+    return DistanceQuery(q=arr((b, 7)), points=arr((p, 3)), mode=mode, radii=radii, gradients=draw(st.booleans()),
+                         links=links, request_id=draw(st.integers(0, 2**64 - 1)))
+
+
+@settings(max_examples=60, deadline=None)
+@given(queries())
+def test_query_round_trip(query):
+    out = _round_trip(query)
+    assert out.q.dtype == query.q.dtype and out.mode is query.mode
+
+
+@settings(max_examples=40, deadline=None)
+@given(queries(), st.integers(1, 9))
+def test_reply_round_trip_matches_query(query, k_model):
+    k = len(query.links) or k_model
+    shape = query.distances_shape(k)
+    rng = np.random.default_rng(query.request_id % 1000)
+    d = rng.normal(size=shape).astype(np.float32)
+    g = rng.normal(size=(*shape, 7)).astype(np.float32) if query.gradients else None
+    a = rng.integers(0, query.n_points, size=shape).astype(np.int32) if query.mode is QueryMode.MIN else None
+    data = encode_reply(query, d, g, a, compute_time_s=1e-4, model_id="m", n_links=None if query.links else k)
+    reply = decode_reply(data, query)
+    np.testing.assert_array_equal(reply.distances, d)
+    assert reply.request_id == query.request_id and reply.model_id == "m"
+    if g is not None:
+        np.testing.assert_array_equal(reply.gradients, g)
+    if a is not None:
+        np.testing.assert_array_equal(reply.argmin, a)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 64), st.integers(0, 2**63 - 1), st.integers(0, 2**64 - 1), st.sampled_from(["velocity", "acceleration"]))
+def test_state_and_command_round_trip(dof, stamp, seq, mode):
+    q = np.linspace(-1, 1, dof)
+    _round_trip(JointState(positions=q, velocities=-q, stamp_ns=stamp, sequence=seq), dof=dof)
+    _round_trip(JointCommand(values=q.astype(np.float32), mode=mode, stamp_ns=stamp, sequence=seq, state_sequence=seq), dof=dof)
+
+
+def test_every_vector_message_round_trips():
+    for _, msg in make_vectors.valid_messages().values():
+        _round_trip(msg)
+
+
+def test_obstacles_goal_metrics_round_trip_edge_cases():
+    _round_trip(ObstacleSet())
+    _round_trip(ObstacleSet(spheres=Spheres(centers=np.zeros((0, 3)), radii=np.zeros(0))))
+    _round_trip(Goal(position=[0.1, 0.2, 0.3], position_only=True))
+    _round_trip(EpisodeMetrics(min_clearance_m=0.0, reached=True, time_to_goal_s=0.0))  # present zeros stay present
+    _round_trip(EpisodeMetrics(min_clearance_m=-0.01))
+    _round_trip(SimControlRequest(action=LoadScenario(text="")))
+    _round_trip(SimControlRequest(action=Reset(positions=np.zeros(7))))
+
+
+def test_error_reply_round_trip():
+    reply = decode_reply(encode_error(ErrorCode.NON_FINITE, "q: NaN at [0, 1]", 99, server_id="s"))
+    assert reply.error.code is ErrorCode.NON_FINITE and reply.request_id == 99 and reply.distances is None
+    exc = error_for(reply.error.code, reply.error.message, reply.request_id)
+    assert isinstance(exc, NonFiniteError) and isinstance(exc, IdfError) and exc.request_id == 99
+
+
+def test_encoding_is_deterministic_and_canonical():
+    q = DistanceQuery(q=np.zeros((2, 7)), points=np.ones((2, 3)), mode="pairs")
+    assert encode(q) == encode(DistanceQuery(q=np.zeros((2, 7)), points=np.ones((2, 3)), mode=QueryMode.PAIRS))
+    big_endian = DistanceQuery(q=np.zeros((2, 7), ">f8"), points=np.ones((2, 3), ">f8"), mode="pairs")
+    assert encode(big_endian) == encode(q)  # always little-endian on the wire
+
+
+# ---------------------------------------------------------------- validation at construction and decode
+
+
+@pytest.mark.parametrize(
+    "kwargs, code, words",
+    [
+        (dict(q=np.zeros((2, 7)), points=np.zeros((3, 3)), mode="pairs"), ErrorCode.INVALID_ARGUMENT, "equal counts"),
+        (dict(q=np.zeros((2, 7)), points=np.zeros((3, 3)), mode="nearest"), ErrorCode.INVALID_ARGUMENT, "'pairs', 'grid', 'min'"),
+        (dict(q=np.zeros((2, 7)), points=np.zeros((3, 2))), ErrorCode.INVALID_ARGUMENT, "points: expected shape"),
+        (dict(q=np.zeros((0, 7)), points=np.zeros((3, 3))), ErrorCode.INVALID_ARGUMENT, "B >= 1"),
+        (dict(q=np.full((1, 7), np.nan), points=np.zeros((3, 3))), ErrorCode.NON_FINITE, "q: expected finite"),
+        (dict(q=np.zeros((1, 7)), points=np.zeros((3, 3)), radii=[0.1, -1, 0]), ErrorCode.INVALID_ARGUMENT, "radii: expected values >= 0"),
+        (dict(q=np.zeros((1, 7), bool), points=np.zeros((3, 3))), ErrorCode.INVALID_ARGUMENT, "numeric"),
+        (dict(q=np.zeros((1, 7)), points=np.zeros((3, 3)), gradients=1), ErrorCode.INVALID_ARGUMENT, "gradients: expected a bool"),
+        (dict(q=np.zeros((1, 7)), points=np.zeros((3, 3)), links=(1, 1)), ErrorCode.INVALID_ARGUMENT, "unique"),
+        (dict(q=np.zeros((1, 7)), points=np.zeros((3, 3)), request_id=-1), ErrorCode.INVALID_ARGUMENT, "request_id"),
+    ],
+)
+def test_query_construction_errors_name_the_argument(kwargs, code, words):
+    with pytest.raises(InvalidArgumentError) as info:
+        DistanceQuery(**kwargs)
+    assert info.value.code is code and words in str(info.value)
+    assert isinstance(info.value, ValidationError)
+
+
+def test_limits_are_enforced_at_decode():
+    tight = Limits(max_configs=4, max_points=4, max_evaluations=8, max_payload_bytes=10_000)
+    ok = DistanceQuery(q=np.zeros((2, 7)), points=np.zeros((4, 3)))
+    assert decode_query(encode(ok), limits=tight).evaluations == 8
+    for q, p, words in [((5, 7), (1, 3), "5 configurations"), ((1, 7), (5, 3), "5 points"), ((3, 7), (3, 3), "9 evaluations")]:
+        with pytest.raises(TooLargeError, match=words):
+            decode_query(encode(DistanceQuery(q=np.zeros(q), points=np.zeros(p))), limits=tight)
+    with pytest.raises(TooLargeError, match="payload of"):
+        decode_query(b"\x00" * 10_001, limits=tight)
+
+
+def test_reply_shape_checks_against_query():
+    q = DistanceQuery(q=np.zeros((2, 7)), points=np.zeros((3, 3)), mode="min", gradients=True, links=(0, 4))
+    d, g, a = np.zeros((2, 2)), np.zeros((2, 2, 7)), np.zeros((2, 2), np.int32)
+    decode_reply(encode_reply(q, d, g, a), q)
+    for bad, words in [((np.zeros((2, 3)), g, a), "shape"), ((d, None, a), "gradients: missing"),
+                       ((d, g, None), "argmin: missing"), ((d, g, a + 3), "out of range")]:
+        with pytest.raises(InvalidArgumentError, match=words):
+            encode_reply(q, *bad)
+
+
+def test_misc_message_validation():
+    with pytest.raises(InvalidArgumentError, match="velocities"):
+        JointState(positions=np.zeros(7), velocities=np.zeros(6))
+    with pytest.raises(InvalidArgumentError, match="norm"):
+        Goal(position=np.zeros(3), quaternion_xyzw=[0, 0, 0, 0.5])
+    with pytest.raises(InvalidArgumentError, match="'base'"):
+        ObstacleSet(frame="world")
+    with pytest.raises(InvalidArgumentError, match="iff reached"):
+        EpisodeMetrics(reached=True)
+    with pytest.raises(InvalidArgumentError, match="exactly one"):
+        LoadScenario(name="a", text="b")
+    with pytest.raises(InvalidArgumentError, match="not a top-level message"):
+        encode(Spheres(centers=np.zeros((1, 3)), radii=np.zeros(1)))
+
+
+def test_error_classes_carry_codes_and_timeout_is_a_timeout():
+    for code in ErrorCode:
+        if code is ErrorCode.OK:
+            continue
+        exc = error_for(code, "m", 5)
+        assert exc.code is code and isinstance(exc, ProtocolError) and isinstance(exc, IdfError)
+    assert isinstance(error_for(ErrorCode.TIMEOUT, "t"), TimeoutError)
+    assert isinstance(error_for(ErrorCode.TIMEOUT, "t"), RequestTimeoutError)
+    assert error_for(1234, "x").code is ErrorCode.INTERNAL
+    assert {c.wire_name for c in ErrorCode} == set(pb.ErrorCode.keys())
+    assert all(pb.ErrorCode.Value(c.wire_name) == c.value for c in ErrorCode)
+
+
+# ---------------------------------------------------------------- keys and zenoh config
+
+
+def test_key_layout():
+    k = Keys("panda", "lab1/idf")
+    assert k.distance == "lab1/idf/panda/distance"
+    assert k.status("gpu0") == "lab1/idf/panda/status/gpu0" and k.status_all == "lab1/idf/panda/status/*"
+    assert k.alive("server", "gpu0") == "lab1/idf/panda/alive/server/gpu0"
+    assert k.parse_alive("lab1/idf/panda/alive/sim/s1") == ("sim", "s1")
+    assert [k.state, k.command, k.obstacles, k.goal, k.sim_control, k.sim_metrics] == [
+        f"lab1/idf/panda/{s}" for s in ("state", "command", "obstacles", "goal", "sim/control", "sim/metrics")]
+    for bad in ("pa*nda", "", "a/b", "$x", ".."):
+        with pytest.raises(InvalidArgumentError, match="robot"):
+            Keys(robot=bad)
+    with pytest.raises(InvalidArgumentError, match="namespace"):
+        Keys(namespace="idf//x")
+    with pytest.raises(InvalidArgumentError, match="role"):
+        k.alive("robot", "x")
+
+
+def _conf(argv, monkeypatch=None):
+    parser = add_zenoh_args(argparse.ArgumentParser())
+    c = zenoh_config(parser.parse_args(argv))
+    return {k: json.loads(c.get_json(k)) for k in ("mode", "listen/endpoints", "connect/endpoints", "scouting/multicast/enabled")}
+
+
+def test_default_config_is_loopback_only(monkeypatch):
+    monkeypatch.delenv(RENDEZVOUS_ENV, raising=False)
+    c = _conf([])
+    assert c["mode"] == "peer" and c["scouting/multicast/enabled"] is False
+    assert c["listen/endpoints"] == [f"{DEFAULT_RENDEZVOUS}#exit_on_failure=false", "tcp/127.0.0.1:0"]
+    assert c["connect/endpoints"] == [DEFAULT_RENDEZVOUS]
+    assert all("127.0.0.1" in e for e in c["listen/endpoints"])
+
+
+def test_config_flags(monkeypatch, tmp_path):
+    monkeypatch.setenv(RENDEZVOUS_ENV, "tcp/127.0.0.1:17999")
+    c = _conf(["--listen", "tcp/0.0.0.0:7448", "--connect", "tcp/10.0.0.2:7447"])
+    assert c["listen/endpoints"] == ["tcp/127.0.0.1:17999#exit_on_failure=false", "tcp/0.0.0.0:7448"]
+    assert c["connect/endpoints"] == ["tcp/10.0.0.2:7447", "tcp/127.0.0.1:17999"]
+    c = _conf(["--mode", "client", "--no-rendezvous", "--connect", "tcp/10.0.0.2:7447"])
+    assert c["mode"] == "client" and c["connect/endpoints"] == ["tcp/10.0.0.2:7447"]
+    f = tmp_path / "z.json5"
+    f.write_text('{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:17998"] } }')
+    c = _conf(["--config", str(f)])
+    assert c["listen/endpoints"] == ["tcp/127.0.0.1:17998"] and c["connect/endpoints"] == []
+    with pytest.raises(ConfigError, match="--config"):
+        zenoh_config(ZenohOptions(config_file=str(tmp_path / "missing.json5")))
+    with pytest.raises(ConfigError, match="client does not listen"):
+        zenoh_config(ZenohOptions(mode="client", listen=("tcp/127.0.0.1:1",)))
+    with pytest.raises(ConfigError, match="--mode"):
+        ZenohOptions(mode="broker")

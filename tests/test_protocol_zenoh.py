@@ -1,0 +1,393 @@
+"""The protocol over real Zenoh sessions on loopback: client ↔ an in-test distance server,
+error replies, timeouts, status, liveliness, topics, sim control, default discovery, and the
+example controller as a separate process.
+
+The in-test server answers with an analytic model: link k is the point x_k(q) = c_k + A_k q, so
+Γ_k(q, y) = |x_k(q) − y| and ∂Γ_k/∂q = A_kᵀ (x_k − y)/|x_k − y| (checked by finite differences).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from idf.errors import ValidationError
+from protocol import (
+    DistanceAnswer,
+    DistanceQuery,
+    EpisodeMetrics,
+    ErrorCode,
+    ErrorInfo,
+    IdfClient,
+    InternalError,
+    InvalidArgumentError,
+    JointCommand,
+    JointState,
+    Keys,
+    Limits,
+    LoadScenario,
+    ObstacleSet,
+    QueryMode,
+    RequestTimeoutError,
+    Reset,
+    ServerInfo,
+    SimClient,
+    SimControlReply,
+    Spheres,
+    Step,
+    TooLargeError,
+    Topics,
+    UnavailableError,
+    ZenohOptions,
+    decode,
+    encode,
+    open_session,
+    serve_distance,
+    serve_sim_control,
+    watch_alive,
+)
+from protocol.messages import DistanceReply
+from protocol.zenoh_config import RENDEZVOUS_ENV
+
+pytestmark = pytest.mark.timeout(120)
+
+K = 3
+C = np.array([[0.0, 0.0, 0.3], [0.2, 0.0, 0.6], [0.4, 0.1, 0.8]])
+A = np.random.default_rng(0).normal(scale=0.1, size=(K, 3, 7))
+LINKS = ("base", "elbow", "hand")
+NS = f"test{os.getpid()}"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def euclid(q: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """D (B, P, K) m and G (B, P, K, 7) m/rad of the analytic model."""
+    x = C[None] + np.einsum("kij,bj->bki", A, q)           # (B, K, 3)
+    diff = x[:, None] - y[None, :, None]                     # (B, P, K, 3)
+    d = np.linalg.norm(diff, axis=-1)
+    g = np.einsum("kij,bpki->bpkj", A, diff / d[..., None])
+    return d, g
+
+
+def analytic_handler(query: DistanceQuery):
+    q = query.q.astype(np.float64)
+    if q[0, 0] == 99.0:
+        raise RuntimeError("simulated GPU failure")
+    if q[0, 0] == 77.0:
+        return np.zeros((1, 1), np.float32), None, None     # wrong shape: the server's fault
+    if abs(q).max() > 10:
+        raise ValidationError(f"q: value {abs(q).max()} rad outside the joint limits [-10, 10]")
+    d, g = euclid(q, query.points.astype(np.float64))
+    if query.radii is not None:
+        d = d - query.radii[None, :, None]
+    links = list(query.links) or list(range(K))
+    d, g = d[..., links], g[..., links, :]
+    grads = query.gradients
+    if query.mode is QueryMode.PAIRS:
+        i = np.arange(query.batch)
+        return DistanceAnswer(d[i, i], g[i, i] if grads else None)
+    if query.mode is QueryMode.GRID:
+        return DistanceAnswer(d, g if grads else None)
+    arg = d.argmin(axis=1)                                   # (B, K)
+    b, k = np.meshgrid(np.arange(query.batch), np.arange(d.shape[-1]), indexing="ij")
+    return DistanceAnswer(d[b, arg, k], g[b, arg, k] if grads else None, arg)
+
+
+@pytest.fixture(scope="module")
+def port():
+    return free_port()
+
+
+@pytest.fixture(scope="module")
+def server_session(port):
+    with open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), rendezvous="")) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def client_session(port, server_session):
+    with open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",), rendezvous="")) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def keys():
+    return Keys("panda", NS)
+
+
+@pytest.fixture(scope="module")
+def service(server_session, keys):
+    info = ServerInfo("analytic0", "analytic-v1", link_names=LINKS, joint_names=tuple(f"j{i}" for i in range(7)))
+    with serve_distance(server_session, keys, analytic_handler, info, limits=Limits(max_configs=64)) as svc:
+        yield svc
+
+
+@pytest.fixture(scope="module")
+def client(client_session, keys, service):
+    c = IdfClient(client_session, keys=keys)
+    c.wait_for_server(timeout=10)
+    return c
+
+
+RNG = np.random.default_rng(1)
+Q = RNG.uniform(-1, 1, size=(4, 7))
+Y = RNG.uniform(-0.5, 1.0, size=(5, 3))
+R = RNG.uniform(0.0, 0.1, size=5)
+
+
+def test_min_mode_matches_brute_force_and_finite_differences(client):
+    r = client.query(Q, Y, mode="min", gradients=True, radii=R)
+    d, g = euclid(Q, Y)
+    d = d - R[None, :, None]
+    np.testing.assert_allclose(r.distances, d.min(axis=1), atol=1e-6)
+    np.testing.assert_array_equal(r.argmin, d.argmin(axis=1))
+    assert r.gradients.shape == (4, K, 7) and r.model_id == "analytic-v1" and r.server_id == "analytic0"
+    assert r.latency_s >= r.compute_time_s > 0
+    eps = 1e-6  # the reply's gradient is the derivative of the reply's distance w.r.t. q
+    for j in range(7):
+        dq = np.zeros(7)
+        dq[j] = eps
+        fd = (euclid(Q + dq, Y[r.argmin[0]])[0][0, np.arange(K), np.arange(K)]
+              - euclid(Q - dq, Y[r.argmin[0]])[0][0, np.arange(K), np.arange(K)]) / (2 * eps)
+        np.testing.assert_allclose(r.gradients[0, :, j], fd, atol=1e-5)
+
+
+def test_pairs_and_grid_modes_and_link_subsets(client):
+    d, g = euclid(Q, Y[:4])
+    r = client.query(Q, Y[:4], mode="pairs", gradients=True)
+    i = np.arange(4)
+    np.testing.assert_allclose(r.distances, d[i, i], atol=1e-6)
+    np.testing.assert_allclose(r.gradients, g[i, i], atol=1e-6)
+    assert r.argmin is None
+    r = client.query(Q, Y, mode="grid", links=["hand", "base"])
+    np.testing.assert_allclose(r.distances, euclid(Q, Y)[0][..., [2, 0]], atol=1e-6)
+    assert r.gradients is None and r.distances.shape == (4, 5, 2)
+    r = client.query(Q[:1].astype(np.float32), Y.astype(np.float32), mode="min", links=[1])
+    assert r.distances.shape == (1, 1)
+
+
+def test_async_query(client):
+    async def both():
+        return await asyncio.gather(client.query_async(Q, Y), client.query_async(Q[:2], Y, mode="grid"))
+
+    a, b = asyncio.run(both())
+    np.testing.assert_allclose(a.distances, euclid(Q, Y)[0].min(axis=1), atol=1e-6)
+    assert b.distances.shape == (2, 5, K)
+
+
+def test_server_error_replies_and_keeps_serving(client, client_session, keys, service):
+    before = service.status()
+    with pytest.raises(InvalidArgumentError) as info:          # decoder: wrong dof
+        client.query(np.zeros((1, 6)), Y)
+    assert info.value.code is ErrorCode.INVALID_ARGUMENT and "expected dof 7" in info.value.message
+    assert info.value.request_id != 0
+    with pytest.raises(InvalidArgumentError, match="joint limits"):  # core ValidationError
+        client.query(np.full((1, 7), 20.0), Y)
+    with pytest.raises(InvalidArgumentError, match="out of range"):
+        client.query(Q, Y, links=[5])
+    with pytest.raises(TooLargeError, match="65 configurations, limit 64"):
+        client.query(np.zeros((65, 7)), Y)
+    with pytest.raises(InternalError, match="simulated GPU failure"):
+        client.query(np.full((1, 7), 99.0) * np.eye(7)[0], Y)
+    with pytest.raises(InternalError, match="invalid answer"):
+        client.query(np.eye(7)[:1] * 77.0, Y)
+    for raw, code in [(b"\x01\x02garbage", ErrorCode.MALFORMED), (None, ErrorCode.MALFORMED)]:
+        replies = list(client_session.get(keys.distance, payload=raw, timeout=2.0))
+        assert len(replies) == 1 and replies[0].err is not None
+        err = decode(replies[0].err.payload.to_bytes(), DistanceReply, dof=None).error
+        assert err.code is code
+    assert client.query(Q, Y).distances.shape == (4, K)     # still serving
+    after = service.status()
+    assert after.requests_invalid - before.requests_invalid == 6
+    assert after.requests_failed - before.requests_failed == 2
+    assert after.requests_ok - before.requests_ok == 1
+
+
+def test_timeout_and_unavailable(server_session, client_session):
+    keys = Keys("slowbot", NS)
+
+    def slow(query):
+        time.sleep(1.0)
+        return analytic_handler(query)
+
+    with serve_distance(server_session, keys, slow, ServerInfo("slow0", "m", link_names=LINKS)):
+        c = IdfClient(client_session, keys=keys)
+        c.wait_for_server(timeout=10)
+        t0 = time.perf_counter()
+        with pytest.raises(RequestTimeoutError) as info:
+            c.query(Q, Y, timeout=0.3)
+        assert isinstance(info.value, TimeoutError) and info.value.code is ErrorCode.TIMEOUT
+        assert time.perf_counter() - t0 < 1.0
+    with pytest.raises(UnavailableError):
+        IdfClient(client_session, keys=Keys("nobot", NS)).query(Q, Y, timeout=2.0)
+
+
+def test_status_and_liveliness(client, client_session, server_session, keys):
+    s = client.status()
+    assert s.server_id == "analytic0" and s.ready and s.link_names == LINKS and s.dof == 7
+    assert s.limits.max_configs == 64 and s.compute_latency.count >= 1 and s.uptime_s > 0
+    events: list[tuple[str, bool]] = []
+    watcher = watch_alive(client_session, keys, "server", lambda ident, alive: events.append((ident, alive)))
+    _wait(lambda: ("analytic0", True) in events)  # history: the tokens already there
+    temp = serve_distance(server_session, keys, analytic_handler, ServerInfo("temp1", "m", link_names=LINKS))
+    deadline = time.monotonic() + 5
+    while "temp1" not in client.live_servers() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert client.live_servers() == ["analytic0", "temp1"]
+    assert [x.server_id for x in client.statuses()] == ["analytic0", "temp1"]
+    temp.set_ready(False)
+    assert client.status().server_id == "analytic0"          # the ready one
+    temp.close()
+    deadline = time.monotonic() + 5
+    while "temp1" in client.live_servers() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert client.live_servers() == ["analytic0"]
+    _wait(lambda: ("temp1", False) in events)
+    assert events.index(("temp1", True)) < events.index(("temp1", False))
+    watcher.undeclare()
+
+
+def _wait(predicate, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not met in time")
+        time.sleep(0.02)
+
+
+def test_topics_round_trip_and_rejection(server_session, client_session, keys):
+    pub_side, sub_side = Topics(server_session, keys=keys), Topics(client_session, keys=keys)
+    got: list[JointCommand] = []
+    with sub_side.state_subscriber() as states, sub_side.obstacles_subscriber() as obstacles, \
+            pub_side.command_subscriber(got.append) as commands, pub_side.state_publisher() as sp, \
+            sub_side.command_publisher() as cp, pub_side.obstacles_publisher() as op:
+        time.sleep(0.3)  # declarations propagate
+        msg = JointState(positions=Q[0], velocities=Q[1], stamp_ns=5, sequence=1)
+        _wait(lambda: (sp.put(msg), states.latest() is not None)[1])
+        assert states.recv(timeout=2.0) == msg
+        cp.put(JointCommand(values=np.ones(7), mode="acceleration", state_sequence=1))
+        _wait(lambda: len(got) == 1)
+        assert got[0].mode.value == "acceleration" and got[0].state_sequence == 1
+        obs = ObstacleSet(spheres=Spheres(centers=Y, radii=R))
+        op.put(obs)
+        assert obstacles.recv(timeout=2.0) == obs
+        server_session.put(keys.state, b"not a JointState")
+        _wait(lambda: states.rejected == 1)
+        assert states.last_error.code is ErrorCode.MALFORMED
+        server_session.put(keys.state, encode(JointState(positions=np.zeros(6), velocities=np.zeros(6))))
+        _wait(lambda: states.rejected == 2)
+        assert states.last_error.code is ErrorCode.INVALID_ARGUMENT and states.latest() == msg
+        with pytest.raises(InvalidArgumentError, match="expected a JointState"):
+            sp.put(obs)  # type: ignore[arg-type]
+
+
+def test_sim_control(server_session, client_session, keys):
+    state = {"q": np.zeros(7), "t": 0.0, "steps": 0}
+
+    def sim(req):
+        a = req.action
+        if isinstance(a, LoadScenario) and a.name != "two_spheres":
+            return SimControlReply(error=ErrorInfo(ErrorCode.INVALID_ARGUMENT, f"scenario {a.name!r} unknown"))
+        if isinstance(a, Reset):
+            state.update(q=np.zeros(7) if a.positions is None else a.positions, t=0.0, steps=0)
+        if isinstance(a, Step):
+            state["q"] = state["q"] + 0.01 * a.periods
+            state["t"] += 0.005 * a.periods
+            state["steps"] += a.periods
+        return SimControlReply(state=JointState(positions=state["q"], velocities=np.zeros(7), sequence=state["steps"]),
+                               metrics=EpisodeMetrics(scenario="two_spheres", sim_time_s=state["t"], steps=state["steps"]))
+
+    with serve_sim_control(server_session, keys, sim):
+        c = SimClient(client_session, keys=keys)
+        _wait(lambda: _sim_up(c))
+        r = c.reset(positions=np.full(7, 0.5))
+        np.testing.assert_array_equal(r.state.positions, np.full(7, 0.5))
+        r = c.step(10)
+        assert r.metrics.steps == 10 and r.metrics.sim_time_s == pytest.approx(0.05) and r.state.sequence == 10
+        assert c.load_scenario(name="two_spheres").metrics.scenario == "two_spheres"
+        with pytest.raises(InvalidArgumentError, match="'nope' unknown"):
+            c.load_scenario(name="nope")
+        with pytest.raises(InvalidArgumentError, match="7"):  # decoder on the sim side: wrong dof
+            SimClient(client_session, keys=keys, dof=None).reset(positions=np.zeros(3))
+        assert c.metrics().metrics.steps == 10
+    with pytest.raises(UnavailableError):
+        SimClient(client_session, keys=keys).metrics(timeout=2.0)
+
+
+def _sim_up(c: SimClient) -> bool:
+    try:
+        c.metrics(timeout=1.0)
+        return True
+    except UnavailableError:
+        return False
+
+
+def test_default_sessions_find_each_other(monkeypatch):
+    """Three sessions with no flags meet through the loopback rendezvous; the mesh survives
+    the rendezvous holder leaving and a later session joins it."""
+    monkeypatch.setenv(RENDEZVOUS_ENV, f"tcp/127.0.0.1:{free_port()}")
+    key = f"{NS}/discovery"
+    sessions = [open_session() for _ in range(3)]
+    try:
+        for i, s in enumerate(sessions):
+            s.declare_queryable(f"{key}/{i}", lambda q, i=i: q.reply(q.key_expr, str(i).encode()))
+
+        def seen_by(s: zenoh.Session) -> set[str]:
+            return {r.ok.payload.to_bytes().decode() for r in s.get(f"{key}/*", timeout=1.0, target=zenoh.QueryTarget.ALL,
+                                                               consolidation=zenoh.ConsolidationMode.NONE) if r.ok}
+
+        _wait(lambda: all(seen_by(s) == {"0", "1", "2"} for s in sessions), timeout=15)
+        sessions.pop(0).close()                  # the rendezvous holder leaves
+        sessions.append(open_session())          # a newcomer takes the rendezvous over
+        sessions[-1].declare_queryable(f"{key}/3", lambda q: q.reply(q.key_expr, b"3"))
+        _wait(lambda: all(seen_by(s) == {"1", "2", "3"} for s in sessions), timeout=15)
+    finally:
+        for s in sessions:
+            s.close()
+
+
+def test_example_controller_as_a_process(port, server_session, keys, service):
+    """protocol/examples/controller.py answers states with velocity commands using the server."""
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "protocol.examples.controller", "--connect", f"tcp/127.0.0.1:{port}",
+         "--no-rendezvous", "--robot", "panda", "--margin", "5.0"],
+        cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )
+    # the example uses the default namespace: serve the analytic model there too
+    topics = Topics(server_session)
+    got: list[JointCommand] = []
+    try:
+        with serve_distance(server_session, Keys(), analytic_handler, ServerInfo("ex0", "m", link_names=LINKS)) as svc, \
+                topics.command_subscriber(got.append), topics.state_publisher() as sp, topics.obstacles_publisher() as op:
+            seq = 0
+
+            def tick() -> bool:
+                nonlocal seq
+                seq += 1
+                op.put(ObstacleSet(spheres=Spheres(centers=Y[:2], radii=R[:2])))
+                sp.put(JointState(positions=Q[0], velocities=np.zeros(7), sequence=seq))
+                return svc.status().requests_ok >= 1 and len(got) >= 2  # it queried distances and commanded
+
+            _wait(tick, timeout=60)
+            assert svc.status().requests_ok >= 1
+            c = got[-1]
+            assert c.mode.value == "velocity" and c.values.shape == (7,) and np.all(np.abs(c.values) <= 1.0)
+    finally:
+        proc.terminate()
+        out = proc.communicate(timeout=10)[0].decode()
+    assert proc.returncode in (0, -15), out
