@@ -110,6 +110,7 @@ class DistanceService:
         limits: Limits = DEFAULT_LIMITS,
         batch_handler: BatchHandler | None = None,
         max_batch: int = 1,
+        max_wait_s: float = 0.0,
         queue_size: int = 64,
         ready: bool = True,
     ):
@@ -121,7 +122,8 @@ class DistanceService:
         self._counts = {"ok": 0, "invalid": 0, "failed": 0}
         self.latency = LatencyWindow()
         self._worker = QueryWorker(session, keys.distance, self._handle, self._reject,
-                                   max_batch=max_batch if batch_handler else 1, queue_size=queue_size,
+                                   max_batch=max_batch if batch_handler else 1, max_wait_s=max_wait_s,
+                                   queue_size=queue_size,
                                    name=f"idf-distance-{info.server_id}")
         self._status = session.declare_queryable(keys.status(info.server_id), self._on_status, complete=True)
         self._token = declare_alive(session, keys, "server", info.server_id)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from dataclasses import dataclass
 from typing import Callable
 
@@ -88,10 +89,12 @@ class QueryWorker:
         reject: Callable[[zenoh.Query, str], None],
         *,
         max_batch: int = 1,
+        max_wait_s: float = 0.0,
         queue_size: int = 64,
         name: str = "idf-query-worker",
     ):
         self.key = key
+        self._max_wait_s = max(0.0, float(max_wait_s))
         self._handle = handle
         self._reject = reject
         self._max_batch = max(1, int(max_batch))
@@ -124,9 +127,12 @@ class QueryWorker:
                 batch = [self._queue.get(timeout=0.1)]
             except queue.Empty:
                 continue
+            # Dynamic batching: after the first query, wait at most max_wait_s for more.
+            deadline = time.monotonic() + self._max_wait_s
             while len(batch) < self._max_batch:
+                left = deadline - time.monotonic()
                 try:
-                    batch.append(self._queue.get_nowait())
+                    batch.append(self._queue.get(timeout=left) if left > 0 else self._queue.get_nowait())
                 except queue.Empty:
                     break
             try:
