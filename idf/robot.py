@@ -113,7 +113,8 @@ class Robot:
         urdf = share / config.urdf
         if not urdf.exists():
             raise ConfigError(f"robot {config.name!r}: URDF not found at {urdf}")
-        full, geom, _ = pin.buildModelsFromUrdf(str(urdf), package_dirs=[str(share)])
+        full = pin.buildModelFromUrdf(str(urdf))
+        geom = pin.buildGeomFromUrdf(full, str(urdf), pin.GeometryType.COLLISION, package_dirs=[str(share)])
         names = list(full.names)
         for j in config.joints:
             if j not in names:

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from idf.errors import ConfigError
 from idf.model.weights import Architecture, IdfWeights
 
 
@@ -28,7 +29,10 @@ class IdfMLP(nn.Module):
 
     def forward(self, q: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """q (..., dof), y (..., 3) → Γ (..., outputs)."""
-        x = features(q, y)
+        return self.forward_features(features(q, y))
+
+    def forward_features(self, x: torch.Tensor) -> torch.Tensor:
+        """Γ from precomputed (or normalized, in training) features x (..., n_features)."""
         h = x
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
@@ -53,6 +57,21 @@ class IdfMLP(nn.Module):
         ws = [l.weight.detach().cpu().float().numpy().copy() for l in self.layers]
         bs = [l.bias.detach().cpu().float().numpy().copy() for l in self.layers]
         return IdfWeights(self.arch, ws, bs, dict(meta or {}))
+
+
+def resolve_device(spec: str = "auto") -> torch.device:
+    """``"auto"`` → CUDA when available, else CPU; ``"cpu"``, ``"cuda"``, ``"cuda:N"`` as given."""
+    if spec == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(spec)
+    except (RuntimeError, TypeError) as exc:
+        raise ConfigError(f"device: {spec!r} is not a device; expected 'auto', 'cpu' or 'cuda[:N]'") from exc
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigError(f"device: {spec!r} unsupported; expected 'auto', 'cpu' or 'cuda[:N]'")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device: {spec!r} requested but CUDA is not available here; use 'cpu' or 'auto'")
+    return dev
 
 
 def distances_and_jacobian_autograd(
