@@ -1,0 +1,1 @@
+"""Benchmarks (kernels: bench.kernels; the served system: bench.server)."""

@@ -1,0 +1,506 @@
+"""STORM-style sampling MPC (MPPI) over joint accelerations, with the IDF heuristic of eq. (4).
+
+Pure torch on any device; no transport. The controller depends on a
+:class:`~idf.control.provider.DistanceProvider` for Γ (the service passes a Zenoh adapter, tests an
+analytic one).
+
+State x = (q, q̇) in rad, rad/s; control u = q̈ in rad/s². The policy is one diagonal Gaussian per
+horizon step, mean μ_h and standard deviation σ_h (H, dof). One :meth:`Mppi.step`:
+
+1. **shift** μ, σ by the time elapsed since the previous step (linear interpolation in time; past
+   the horizon the last step is repeated, or μ zero-filled with ``shift="zero"``);
+2. **sample** N sequences u = μ + σ ⊙ ε, where ε is white noise at ``knots`` points interpolated
+   linearly over the horizon (smooth samples, STORM's knot sampling); particle 0 is the mean itself,
+   particle 1 a full brake, a ``null_fraction`` of particles are zero accelerations (coasting);
+3. **heuristic** (if enabled and obstacles exist): Γ and ∂Γ/∂q at the current state, closest pair,
+   reprojection of every sample with eq. (4) (:mod:`idf.control.reprojection`);
+4. clamp u to the acceleration limits and **roll out** the double integrator with velocity limits
+   over the step durations dt_h: q̇_{h+1} = clip(q̇_h + u_h dt_h), q_{h+1} = q_h + ½(q̇_h + q̇_{h+1}) dt_h;
+5. **FK** of the end effector for all N·H states (:class:`~idf.control.batched_fk.BatchedFK`);
+6. **collision** query: per state and link, min over obstacle spheres of Γ − r (no gradients),
+   on a worker thread while FK and the goal costs are computed (``overlap_query``); obstacles
+   are taken as static over the horizon (their current positions);
+7. **cost** per state (see :class:`CostConfig`), discounted by γ^h, plus terminal terms;
+8. **update** (eq. 3): w_i ∝ exp(−(C_i − min C)/λ), with λ = temperature · (median C − min C) when
+   ``relative_temperature`` (scale-free, robust to collision outliers), μ_h ← (1 − α_μ) μ_h + α_μ Σ w_i u_ih,
+   σ²_h ← (1 − α_Σ) σ²_h + α_Σ Σ w_i (u_ih − μ_h)², clamped to [σ_min², σ_max²];
+9. return the first mean action μ_0 (rad/s²).
+
+Step durations: uniform ``dt`` = 0.05 s by default, so H = 30 looks ahead 1.5 s. The policy is
+shifted by the time measured between steps (nominal ``control_dt`` = 0.02 s), interpolating
+linearly between steps. STORM's growing schedule (``dt_traj_params``) is available with
+``base_ratio`` < 1: the first base_ratio·H steps last ``dt``, the rest grow linearly to ``max_dt``
+(STORM: 0.02 s, 0.5, 0.2 s → 2.04 s). On an obstacle-free reach benchmark (6 goals, N = 500) the
+uniform 0.05 s schedule needed ≈ 72 iterations, STORM's ≈ 110.
+Frames: positions and goals in the robot base frame.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from idf import validate
+from idf.control.batched_fk import BatchedFK, rotation_error
+from idf.control.provider import DistanceProvider
+from idf.control.tasks import PoseGoal
+from idf.control.reprojection import (
+    ClosestPair,
+    HeuristicConfig,
+    closest_pair,
+    correction_coefficient,
+    reproject,
+)
+from idf.errors import ConfigError, ValidationError
+from idf.robot import Robot
+
+STAGES = ("shift", "sampling", "state_query", "heuristic", "rollout", "fk", "collision", "cost", "update")
+
+
+@dataclass(frozen=True)
+class CostConfig:
+    """Cost weights. Per-state terms are summed over the horizon with discount γ^h."""
+
+    position: float = 100.0  # [cost]/[m] on ‖p_ee − p_goal‖
+    orientation: float = 60.0  # [cost] on sin(θ/2), θ the angle to the goal orientation
+    terminal: float = 10.0  # multiplier of the goal cost added once for the last state
+    joint_limit: float = 1000.0  # [cost]/[rad] hinge of the braking position beyond the soft limits
+    joint_limit_margin: float = 0.05  # [rad] soft limits this far inside the URDF limits
+    stop: float = 100.0  # [cost]/[(rad/s)²] on velocity exceeding a_stop · (time left in horizon)
+    stop_deceleration: float = 1.5  # [rad/s²] a_stop
+    terminal_velocity: float = 1.0  # [cost]/[(rad/s)²] on ‖q̇_H‖²
+    collision: float = 5000.0  # [cost] per link and state at Γ − r = 0, linear hinge
+    collision_margin: float = 0.05  # [m] the hinge starts at Γ − r = margin
+    control: float = 0.0  # [cost]/[(rad/s²)²] on ‖u‖²
+    discount: float = 0.98  # γ
+
+    def __post_init__(self) -> None:
+        for name in ("position", "orientation", "terminal", "joint_limit", "joint_limit_margin", "stop",
+                     "stop_deceleration", "terminal_velocity", "collision", "control"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"cost.{name}: {getattr(self, name)}, expected ≥ 0")
+        if not self.collision_margin > 0:
+            raise ConfigError(f"cost.collision_margin: {self.collision_margin} m, expected > 0")
+        if not 0 < self.discount <= 1:
+            raise ConfigError(f"cost.discount: {self.discount}, expected in (0, 1]")
+
+
+@dataclass(frozen=True)
+class MppiConfig:
+    """Sampling MPC settings. N = 500, H = 30 are STORM's Franka defaults; the rest were tuned on
+    reaching benchmarks here (see the module docstring)."""
+
+    particles: int = 500  # N
+    horizon: int = 30  # H
+    dt: float = 0.05  # [s] rollout step (the first base_ratio·H steps when the schedule grows)
+    base_ratio: float = 1.0  # fraction of the horizon at dt; the rest grows linearly to max_dt
+    max_dt: float = 0.2  # [s] last step when base_ratio < 1 (STORM: dt 0.02, ratio 0.5, max 0.2)
+    control_dt: float = 0.02  # [s] nominal period between steps: default shift, q_next
+    temperature: float = 0.1  # λ; in units of (median − min) of the costs when relative, else [cost]
+    relative_temperature: bool = True  # scale λ by the spread of the costs each iteration
+    step_size_mean: float = 0.9  # α_μ
+    step_size_cov: float = 0.1  # α_Σ (0 keeps σ fixed)
+    init_std: float = 1.5  # [rad/s²] initial σ
+    min_std: float = 0.1  # [rad/s²]
+    max_std: float = 3.0  # [rad/s²]
+    knots: int = 8  # noise knots over the horizon, at most H used (0: independent noise per step)
+    null_fraction: float = 0.01  # share of zero-acceleration particles
+    brake_particle: bool = True  # include a full-braking sequence
+    max_acceleration: float = 5.0  # [rad/s²] sampling bound, capped by the robot's limits
+    velocity_scale: float = 1.0  # fraction of the robot's velocity limits used in rollouts
+    shift: str = "repeat"  # "repeat" | "zero": how the mean is filled past the horizon
+    overlap_query: bool = True  # run the rollout distance query on a worker thread during FK/costs
+    seed: int = 0
+    cost: CostConfig = field(default_factory=CostConfig)
+    heuristic: HeuristicConfig = field(default_factory=HeuristicConfig)
+
+    def __post_init__(self) -> None:
+        if self.particles < 2 or self.horizon < 1:
+            raise ConfigError(
+                f"particles/horizon: {self.particles}/{self.horizon}, expected particles ≥ 2, horizon ≥ 1"
+            )
+        if not (self.dt > 0 and self.control_dt > 0 and (self.base_ratio >= 1 or self.max_dt >= self.dt)):
+            raise ConfigError(
+                f"dt/max_dt/control_dt: {self.dt}/{self.max_dt}/{self.control_dt} s, expected "
+                f"dt > 0, control_dt > 0 and (with base_ratio < 1) max_dt ≥ dt"
+            )
+        if not 0 < self.base_ratio <= 1:
+            raise ConfigError(f"base_ratio: {self.base_ratio}, expected in (0, 1]")
+        if self.temperature <= 0:
+            raise ConfigError(f"temperature: {self.temperature}, expected > 0")
+        for name in ("step_size_mean", "step_size_cov", "null_fraction", "velocity_scale"):
+            v = getattr(self, name)
+            if not 0 <= v <= 1:
+                raise ConfigError(f"{name}: {v}, expected in [0, 1]")
+        if not 0 < self.min_std <= self.init_std <= self.max_std:
+            raise ConfigError(
+                f"min_std/init_std/max_std: {self.min_std}/{self.init_std}/{self.max_std} rad/s², "
+                f"expected 0 < min ≤ init ≤ max"
+            )
+        if self.knots == 1 or self.knots < 0:
+            raise ConfigError(f"knots: {self.knots}, expected 0 (white noise) or ≥ 2")
+        if self.shift not in ("repeat", "zero"):
+            raise ConfigError(f"shift: {self.shift!r}, expected 'repeat' or 'zero'")
+        if self.max_acceleration <= 0:
+            raise ConfigError(f"max_acceleration: {self.max_acceleration}, expected > 0")
+
+    def step_durations(self) -> np.ndarray:
+        """dt_h (H,) in s: ``dt`` for the first round(base_ratio·H) steps, then linear to max_dt."""
+        H = self.horizon
+        nb = max(1, min(H, int(round(self.base_ratio * H))))
+        rest = np.linspace(self.dt, self.max_dt, H - nb + 1)[1:] if H > nb else np.zeros(0)
+        return np.concatenate([np.full(nb, self.dt), rest])
+
+
+@dataclass
+class MppiStep:
+    """What one iteration returns."""
+
+    action: np.ndarray  # (dof,) [rad/s²] first mean acceleration μ_0 after the update
+    q_next: np.ndarray  # (dof,) [rad] state after one control period (control_dt) under ``action``
+    qd_next: np.ndarray  # (dof,) [rad/s]
+    iteration: int
+    cost_min: float  # lowest sampled sequence cost
+    cost_mean: float
+    best_terms: dict[str, float]  # weighted cost terms of the best sequence
+    min_rollout_distance: float  # [m] min Γ − r over all rollout states (inf without obstacles)
+    fc: float  # eq. (4) correction coefficient at the current state (0 when off)
+    closest: ClosestPair | None  # closest link/obstacle pair at the current state
+    timing: dict[str, float]  # [s] per stage (STAGES) and "total"
+    query_s: float = float("nan")  # [s] duration of the rollout distance query itself (overlapped)
+
+
+def resolve_device(device: str) -> torch.device:
+    """"auto" → cuda if available, else cpu; otherwise the named torch device."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ConfigError(f"device: {device!r} is not a torch device; expected 'auto', 'cpu', 'cuda[:i]'") from exc
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device: {device!r} requested but CUDA is not available; use 'cpu' or 'auto'")
+    return dev
+
+
+def rollout(
+    q0: torch.Tensor, qd0: torch.Tensor, u: torch.Tensor, dt: torch.Tensor, v_max: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Double integrator with velocity limits: controls u (N, H, dof) rad/s² from (q0, qd0) (dof,).
+
+    Returns the states after each step, q (N, H, dof) rad and q̇ (N, H, dof) rad/s. Positions use the
+    trapezoid of the (clipped) velocities; the loop runs over H only.
+    """
+    N, H, _ = u.shape
+    q = q0.expand(N, -1)
+    v = qd0.expand(N, -1)
+    qs, vs = [], []
+    for h in range(H):
+        v_new = torch.clamp(v + u[:, h] * dt[h], -v_max, v_max)
+        q = q + (v + v_new) * (0.5 * dt[h])
+        v = v_new
+        qs.append(q)
+        vs.append(v)
+    return torch.stack(qs, 1), torch.stack(vs, 1)
+
+
+def _interpolation_matrix(horizon: int, knots: int) -> np.ndarray:
+    """(H, knots) linear interpolation from equally spaced knots to the H steps."""
+    if knots == 0:
+        return np.eye(horizon)
+    pos = np.linspace(0, knots - 1, horizon)
+    lo = np.minimum(np.floor(pos).astype(int), knots - 2)
+    frac = pos - lo
+    M = np.zeros((horizon, knots))
+    M[np.arange(horizon), lo] = 1 - frac
+    M[np.arange(horizon), lo + 1] = frac
+    return M
+
+
+class _Stopwatch:
+    def __init__(self, device: torch.device):
+        self.sync = device.type == "cuda"
+        self.times: dict[str, float] = {s: 0.0 for s in STAGES}
+        self.t = self.t0 = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        if self.sync:
+            torch.cuda.synchronize()
+        now = time.perf_counter()
+        self.times[stage] += now - self.t
+        self.t = now
+
+    def total(self) -> dict[str, float]:
+        return {**self.times, "total": self.t - self.t0}
+
+
+class Mppi:
+    """The sampling MPC. Allocates its constants once; call :meth:`step` every control period.
+
+    Args:
+        robot: limits and kinematics (``Robot``).
+        provider: where Γ comes from; required only when obstacles are passed to :meth:`step`.
+        config: :class:`MppiConfig`.
+        device: "cpu", "cuda[:i]" or "auto".
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        provider: DistanceProvider | None = None,
+        config: MppiConfig | None = None,
+        device: str = "cpu",
+    ):
+        self.robot = robot
+        self.provider = provider
+        self.cfg = config or MppiConfig()
+        self.device = resolve_device(device)
+        self.dof = robot.dof
+        self.fk = BatchedFK(robot)
+        dev, f32 = self.device, torch.float32
+        t = lambda a: torch.as_tensor(np.asarray(a, np.float64), dtype=f32, device=dev)  # noqa: E731
+        acc = np.full(self.dof, self.cfg.max_acceleration)
+        if robot.acceleration_limits is not None:
+            acc = np.minimum(acc, robot.acceleration_limits)
+        self.a_max = t(acc)
+        self._v_max_np = robot.velocity_limits * self.cfg.velocity_scale
+        self.v_max = t(self._v_max_np)
+        m = self.cfg.cost.joint_limit_margin
+        self.q_lo, self.q_hi = t(robot.lower + m), t(robot.upper - m)
+        dts = self.cfg.step_durations()
+        self.dt = t(dts)
+        self.t_start = t(np.concatenate([[0.0], np.cumsum(dts)[:-1]]))  # start time of each step
+        self.t_left = t(dts.sum() - np.cumsum(dts))  # horizon time left after each state
+        self.discount = t(self.cfg.cost.discount ** np.arange(self.cfg.horizon))
+        knots = min(self.cfg.knots, self.cfg.horizon) if self.cfg.horizon >= 2 else 0
+        self.interp = t(_interpolation_matrix(self.cfg.horizon, knots))
+        self.n_noise = knots if knots else self.cfg.horizon
+        self.n_zero = int(math.floor(self.cfg.null_fraction * self.cfg.particles))
+        self.gen = torch.Generator(device=dev)
+        self._pool: ThreadPoolExecutor | None = None
+        self.last_query_s = float("nan")  # round trip of the last rollout distance query
+        self.last_controls: torch.Tensor | None = None
+        self.reset()
+
+    # ------------------------------------------------------------------------------ policy
+    def reset(self) -> None:
+        """Zero mean, initial σ, iteration counter to 0, sampler re-seeded."""
+        H, n = self.cfg.horizon, self.dof
+        self.mean = torch.zeros(H, n, device=self.device)
+        self.std = torch.full((H, n), self.cfg.init_std, device=self.device)
+        self.iteration = 0
+        self.gen.manual_seed(self.cfg.seed)
+
+    def shift(self, elapsed: float) -> None:
+        """Advance the policy by ``elapsed`` s: μ_h, σ_h become their values at t_h + elapsed,
+        linearly interpolated between step start times t_h (an exact index shift when elapsed is
+        a multiple of uniform steps); past the horizon the last step is repeated (or μ is 0)."""
+        if elapsed <= 0:
+            return
+        H = self.cfg.horizon
+        times = self.t_start + elapsed
+        hi = torch.searchsorted(self.t_start, times, right=True).clamp(1, H - 1) if H > 1 else None
+        if hi is None:
+            mean, std = self.mean, self.std
+        else:
+            lo = hi - 1
+            frac = ((times - self.t_start[lo]) / (self.t_start[hi] - self.t_start[lo])).clamp(0, 1)[:, None]
+            mean = torch.lerp(self.mean[lo], self.mean[hi], frac)
+            std = torch.lerp(self.std[lo], self.std[hi], frac)
+        if self.cfg.shift == "zero":
+            beyond = times >= self.t_start[-1] + self.dt[-1]
+            mean = torch.where(beyond[:, None], torch.zeros_like(mean), mean)
+        self.mean, self.std = mean, std
+
+    def _sample(self, qd0: torch.Tensor) -> torch.Tensor:
+        N, H = self.cfg.particles, self.cfg.horizon
+        eps = torch.randn(N, self.n_noise, self.dof, generator=self.gen, device=self.device)
+        eps = torch.einsum("hk,nkj->nhj", self.interp, eps)
+        u = self.mean + self.std * eps
+        u[0] = self.mean
+        first = 1
+        if self.cfg.brake_particle:
+            # |q̇| decreases at a_max until 0: v(t) = sign(v0) max(|v0| - a t, 0)
+            t_end = self.t_start + self.dt
+            v_a = torch.sign(qd0) * (qd0.abs() - self.a_max * self.t_start[:, None]).clamp_min(0)
+            v_b = torch.sign(qd0) * (qd0.abs() - self.a_max * t_end[:, None]).clamp_min(0)
+            u[1] = (v_b - v_a) / self.dt[:, None]
+            first = 2
+        if self.n_zero:
+            u[first : first + self.n_zero] = 0.0
+        return u
+
+    def _submit(self, flat: np.ndarray, points: np.ndarray, radii: np.ndarray):
+        """Start the rollout distance query; returns a callable giving (MinDistances, seconds)."""
+
+        def query():
+            t0 = time.perf_counter()
+            md = self.provider.min_distances(flat, points, radii, gradients=False)
+            return md, time.perf_counter() - t0
+
+        if not self.cfg.overlap_query:
+            result = query()
+            return lambda: result
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mppi-query")
+        fut = self._pool.submit(query)
+        return fut.result
+
+    def close(self) -> None:
+        """Stop the query worker thread (if one was started)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    # ------------------------------------------------------------------------------ costs
+    def _costs(
+        self,
+        u: torch.Tensor,
+        q: torch.Tensor,
+        qd: torch.Tensor,
+        p_ee: torch.Tensor,
+        R_ee: torch.Tensor,
+        p_goal: torch.Tensor,
+        R_goal: torch.Tensor | None,
+        dist: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Total (N,) and weighted per-term (N,) costs of the rollouts."""
+        c = self.cfg.cost
+        goal = c.position * (p_ee - p_goal).norm(dim=-1)
+        if R_goal is not None:
+            goal = goal + c.orientation * rotation_error(R_ee, R_goal)
+        q_stop = q + qd * qd.abs() / (2.0 * self.a_max)  # where each joint stops braking at a_max
+        limits = c.joint_limit * ((q_stop - self.q_hi).clamp_min(0) + (self.q_lo - q_stop).clamp_min(0)).sum(-1)
+        excess = (qd.abs() - c.stop_deceleration * self.t_left[:, None]).clamp_min(0)
+        stop = c.stop * (excess * excess).sum(-1)
+        terms = {"goal": goal, "joint_limits": limits, "stop": stop}
+        if c.control:
+            terms["control"] = c.control * (u * u).sum(-1)
+        if dist is not None:
+            terms["collision"] = c.collision * ((c.collision_margin - dist).clamp_min(0) / c.collision_margin).sum(-1)
+        out = {k: (v * self.discount).sum(-1) for k, v in terms.items()}
+        out["terminal"] = c.terminal * goal[:, -1] + c.terminal_velocity * (qd[:, -1] ** 2).sum(-1)
+        total = torch.stack(list(out.values())).sum(0)
+        return total, out
+
+    # ------------------------------------------------------------------------------ step
+    def _inputs(self, q, qd, goal, points, radii):
+        q = validate.array(q, "q", (self.dof,))
+        qd = validate.array(qd, "qd", (self.dof,))
+        goal = PoseGoal.parse(goal)
+        if points is not None:
+            points = validate.array(points, "points", (None, 3), np.float32)
+            if len(points) == 0:
+                points = None
+        if points is not None:
+            if self.provider is None:
+                raise ConfigError("obstacles given but the Mppi was built without a distance provider")
+            radii = (
+                np.zeros(len(points), np.float32)
+                if radii is None
+                else validate.array(radii, "radii", (len(points),), np.float32)
+            )
+            if np.any(radii < 0):
+                raise ValidationError(f"radii: expected ≥ 0 m, got {radii.min()}")
+        return q, qd, goal, points, radii
+
+    def step(
+        self,
+        q: np.ndarray,
+        qd: np.ndarray,
+        goal: PoseGoal | np.ndarray,
+        points: np.ndarray | None = None,
+        radii: np.ndarray | None = None,
+        elapsed: float | None = None,
+    ) -> MppiStep:
+        """One MPC iteration from the measured state.
+
+        Args:
+            q, qd: (dof,) joint positions (rad) and velocities (rad/s).
+            goal: end-effector goal in the base frame: a :class:`~idf.control.tasks.PoseGoal`,
+                a (4, 4) pose, or a (3,) position (position-only: no orientation cost).
+            points, radii: obstacle spheres, centres (S, 3) m in the base frame and radii (S,) m.
+            elapsed: time since the previous step (s) to shift the policy by; default
+                ``cfg.control_dt``.
+        """
+        q_np, qd_np, goal, points, radii = self._inputs(q, qd, goal, points, radii)
+        cfg, dev = self.cfg, self.device
+        sw = _Stopwatch(dev)
+        if self.iteration > 0:
+            self.shift(cfg.control_dt if elapsed is None else float(elapsed))
+        sw.lap("shift")
+        q0 = torch.as_tensor(q_np, dtype=torch.float32, device=dev)
+        qd0 = torch.as_tensor(qd_np, dtype=torch.float32, device=dev)
+        u = self._sample(qd0)
+        sw.lap("sampling")
+
+        closest, fc = None, 0.0
+        if points is not None and cfg.heuristic.enabled:
+            md = self.provider.min_distances(q_np[None].astype(np.float32), points, radii, gradients=True)
+            closest = closest_pair(md)
+            sw.lap("state_query")
+            g = torch.as_tensor(closest.gradient, dtype=torch.float32, device=dev)
+            fct = correction_coefficient(torch.tensor(closest.distance, device=dev), qd0, g, cfg.heuristic)
+            fc = float(fct)
+            if fc > 0:
+                u = reproject(u, g, fct, cfg.heuristic)
+            sw.lap("heuristic")
+        u = torch.maximum(torch.minimum(u, self.a_max), -self.a_max)
+        self.last_controls = u  # (N, H, dof) the rolled-out samples, for inspection
+        qs, qds = rollout(q0, qd0, u, self.dt, self.v_max)
+        sw.lap("rollout")
+        pending = None
+        if points is not None:  # the distance query runs while FK and the other costs are computed
+            flat = qs.reshape(-1, self.dof).cpu().numpy()
+            pending = self._submit(flat, points, radii)
+        p_ee, R_ee = self.fk.ee_pose(qs)
+        sw.lap("fk")
+        p_goal = torch.as_tensor(goal.position, dtype=torch.float32, device=dev)
+        R_goal = None if goal.rotation is None else torch.as_tensor(goal.rotation, dtype=torch.float32, device=dev)
+        dist = None
+        if pending is not None:
+            md, self.last_query_s = pending()
+            dist = torch.as_tensor(np.asarray(md.distances, np.float32), device=dev).reshape(*qs.shape[:2], -1)
+        sw.lap("collision")
+        total, terms = self._costs(u, qs, qds, p_ee, R_ee, p_goal, R_goal, dist)
+        sw.lap("cost")
+        cmin = total.min()
+        lam = cfg.temperature
+        if cfg.relative_temperature:
+            lam = lam * (total.median() - cmin).clamp_min(1e-6)
+        w = torch.softmax(-(total - cmin) / lam, dim=0)
+        mean_u = torch.einsum("n,nhj->hj", w, u)
+        self.mean = (1 - cfg.step_size_mean) * self.mean + cfg.step_size_mean * mean_u
+        if cfg.step_size_cov > 0:
+            var = torch.einsum("n,nhj->hj", w, (u - self.mean) ** 2)
+            var = (1 - cfg.step_size_cov) * self.std**2 + cfg.step_size_cov * var
+            self.std = var.sqrt().clamp(cfg.min_std, cfg.max_std)
+        action = torch.maximum(torch.minimum(self.mean[0], self.a_max), -self.a_max)
+        best = int(torch.argmin(total))
+        stats = torch.stack([total.min(), total.mean(), dist.min() if dist is not None else total.new_tensor(math.inf)])
+        best_terms = torch.stack([v[best] for v in terms.values()])
+        action_np = action.cpu().numpy().astype(np.float64)
+        stats_np, best_np = stats.cpu().numpy(), best_terms.cpu().numpy()
+        sw.lap("update")
+        self.iteration += 1
+        dt0 = cfg.control_dt
+        qd_next = np.clip(qd_np + action_np * dt0, -self._v_max_np, self._v_max_np)
+        return MppiStep(
+            action=action_np,
+            q_next=q_np + 0.5 * (qd_np + qd_next) * dt0,
+            qd_next=qd_next,
+            iteration=self.iteration,
+            cost_min=float(stats_np[0]),
+            cost_mean=float(stats_np[1]),
+            best_terms={k: float(v) for k, v in zip(terms, best_np)},
+            min_rollout_distance=float(stats_np[2]),
+            fc=fc,
+            closest=closest,
+            timing=sw.total(),
+            query_s=self.last_query_s if points is not None else float("nan"),
+        )

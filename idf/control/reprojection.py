@@ -1,0 +1,167 @@
+"""The IDF-gradient sampling heuristic of the paper, equation (4).
+
+At the current state (q, q̇) the distance provider gives, per link k and obstacle sphere s,
+Γ_k(q, y_s) − r_s and its gradient ∂Γ_k/∂q. With k̃, s̃ the closest pair, d = Γ_k̃(q, y_s̃) − r_s̃ (m)
+and g = ∂Γ_k̃(q, y_s̃)/∂q (m/rad), ĝ = g / ‖g‖ (Γ grows along +ĝ: +ĝ points away from collision),
+every sampled joint acceleration u (rad/s²) is reprojected as::
+
+    n      = u · ĝ                            normal component (n < 0: accelerates into the obstacle)
+    u_τ    = u − n ĝ                          tangent to the collision boundary (u_τ · ĝ = 0)
+    u_rep  = (max(n, 0) + β) ĝ  mode "project"  (the inward normal is removed, plus a push β)
+           = (|n| + β) ĝ        mode "reflect"  (the inward normal is mirrored, plus a push β)
+    u*     = (1 − f_c) u + f_c (u_τ + u_rep)
+
+so u* keeps its tangent part and its normal becomes n + f_c (max(−n, 0) + β) ("project"; twice the
+inward part with "reflect"): unchanged (plus f_c β) when u already points away, shrunk towards 0
+(or mirrored) when it points in. The correction coefficient f_c ∈ [0, 1] is::
+
+    s      = clip((d_act − d) / (d_act − d_full), 0, 1)
+    ρ(d)   = s² (3 − 2 s)                    smoothstep: 0 for d ≥ d_act, 1 for d ≤ d_full
+    c      = q̇ · g / (‖q̇‖ ‖g‖)               cosine similarity, 0 when ‖q̇‖ < v_min (at rest)
+    δ(c)   = (r₀ + (1 − r₀)(−c))^p  for c ≤ 0   1 moving straight in, r₀ sideways or at rest,
+           = (r₀ (1 − c))^p         for c > 0   0 moving straight away
+    f_c    = f_max ρ(d) δ(c)
+
+Defaults (:class:`HeuristicConfig`): d_act = 0.20 m, d_full = 0.03 m, p = 1, r₀ = 0, f_max = 1,
+β = 0, mode "project", applied to every horizon step (the gradient is only valid at the
+current q, but biasing the whole sequence is what makes the samples explore around the obstacle;
+``steps`` limits it to the first few). r₀ = 0 (δ zero at rest) on purpose: with r₀ = ½ the
+samples kept being pushed near a goal close to an obstacle and the robot never settled there;
+β = 0.5 rad/s² cost ≈ 15 % more iterations around a sphere on the path than β = 0. Everything is torch, batched and device-agnostic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from idf.control.provider import MinDistances
+from idf.errors import ConfigError, ValidationError
+
+MODES = ("reflect", "project")
+
+
+@dataclass(frozen=True)
+class HeuristicConfig:
+    """Switch and shape of the eq. (4) reprojection (see the module docstring for formulas)."""
+
+    enabled: bool = True
+    activation_distance: float = 0.20  # [m] d_act: f_c = 0 for Γ − r at or beyond this
+    full_distance: float = 0.03  # [m] d_full: proximity factor ρ = 1 at or below this
+    direction_exponent: float = 1.0  # p of δ(c)
+    rest_factor: float = 0.0  # δ at c = 0 (sideways or at rest), in [0, 1]
+    max_correction: float = 1.0  # f_max ∈ [0, 1]
+    repulsion: float = 0.0  # [rad/s²] β, push along +ĝ scaled by f_c
+    mode: str = "project"  # "project" | "reflect"
+    steps: int | None = None  # horizon steps reprojected from the first; None = all
+    min_speed: float = 1e-3  # [rad/s] below this ‖q̇‖ the cosine is taken as 0
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"heuristic.mode: {self.mode!r} unknown; expected one of {list(MODES)}")
+        if not self.activation_distance > self.full_distance:
+            raise ConfigError(
+                f"heuristic.activation_distance: {self.activation_distance} m must exceed "
+                f"full_distance {self.full_distance} m"
+            )
+        if not 0.0 <= self.max_correction <= 1.0:
+            raise ConfigError(f"heuristic.max_correction: {self.max_correction}, expected in [0, 1]")
+        if not 0.0 <= self.rest_factor <= 1.0:
+            raise ConfigError(f"heuristic.rest_factor: {self.rest_factor}, expected in [0, 1]")
+        if self.direction_exponent <= 0.0:
+            raise ConfigError(f"heuristic.direction_exponent: {self.direction_exponent}, expected > 0")
+        if self.repulsion < 0.0:
+            raise ConfigError(f"heuristic.repulsion: {self.repulsion} rad/s², expected ≥ 0")
+        if self.steps is not None and self.steps < 1:
+            raise ConfigError(f"heuristic.steps: {self.steps}, expected ≥ 1 or None (all)")
+
+
+@dataclass(frozen=True)
+class ClosestPair:
+    """The closest link/obstacle pair at one configuration."""
+
+    link: int  # k̃, index into the provider's links
+    obstacle: int  # s̃, index into the obstacle points
+    distance: float  # [m] Γ_k̃(q, y_s̃) − r_s̃
+    gradient: np.ndarray  # (dof,) [m/rad] ∂Γ_k̃(q, y_s̃)/∂q
+
+
+def closest_pair(md: MinDistances, index: int = 0) -> ClosestPair:
+    """k̃ = argmin_k of ``md.distances[index]`` and its obstacle and gradient (gradients required)."""
+    if md.gradients is None:
+        raise ValidationError("md.gradients: None; the heuristic needs a query with gradients=True")
+    d = np.asarray(md.distances[index])
+    k = int(np.argmin(d))
+    return ClosestPair(
+        link=k,
+        obstacle=int(md.argmin[index, k]),
+        distance=float(d[k]),
+        gradient=np.asarray(md.gradients[index, k], dtype=np.float64),
+    )
+
+
+def proximity(distance: torch.Tensor, cfg: HeuristicConfig) -> torch.Tensor:
+    """ρ(d) ∈ [0, 1]: smoothstep from 0 at d_act down to 1 at d_full (d in m)."""
+    s = ((cfg.activation_distance - distance) / (cfg.activation_distance - cfg.full_distance)).clamp(0, 1)
+    return s * s * (3.0 - 2.0 * s)
+
+
+def correction_coefficient(
+    distance: torch.Tensor, qd: torch.Tensor, g: torch.Tensor, cfg: HeuristicConfig
+) -> torch.Tensor:
+    """f_c ∈ [0, 1] for distances (...,) m, velocities (..., dof) rad/s, gradients (..., dof).
+
+    Zero when the heuristic is disabled, when d ≥ d_act, when not moving towards the obstacle
+    (q̇ · g ≥ 0, or at rest), or when the gradient vanishes (no direction to correct along).
+    """
+    distance = torch.as_tensor(distance, dtype=qd.dtype, device=qd.device)
+    if not cfg.enabled:
+        return torch.zeros_like(distance)
+    speed = qd.norm(dim=-1)
+    gnorm = g.norm(dim=-1)
+    cos = (qd * g).sum(-1) / (speed * gnorm).clamp_min(1e-12)
+    cos = torch.where(speed < cfg.min_speed, torch.zeros_like(cos), cos).clamp(-1.0, 1.0)
+    r = cfg.rest_factor
+    direction = torch.where(cos <= 0, r + (1.0 - r) * (-cos), r * (1.0 - cos)) ** cfg.direction_exponent
+    fc = cfg.max_correction * proximity(distance, cfg) * direction
+    return torch.where(gnorm > 1e-9, fc, torch.zeros_like(fc)).clamp(0.0, 1.0)
+
+
+def decompose(u: torch.Tensor, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Split controls u (..., dof) along the direction of g (dof,) or (..., dof).
+
+    Returns (n, u_τ, ĝ): the normal component n = u·ĝ (...,), the tangent u_τ = u − n ĝ
+    (orthogonal to g) and the unit direction ĝ.
+    """
+    g_hat = g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    n = (u * g_hat).sum(-1)
+    return n, u - n[..., None] * g_hat, g_hat
+
+
+def repulsion(n: torch.Tensor, g_hat: torch.Tensor, cfg: HeuristicConfig) -> torch.Tensor:
+    """u_rep (..., dof) along +ĝ (so u_rep · g ≥ 0) from the normal components n (...,)."""
+    mag = n.abs() if cfg.mode == "reflect" else n.clamp_min(0.0)
+    return (mag + cfg.repulsion)[..., None] * g_hat
+
+
+def reproject(u: torch.Tensor, g: torch.Tensor, fc: torch.Tensor | float, cfg: HeuristicConfig) -> torch.Tensor:
+    """Equation (4): u* = (1 − f_c) u + f_c (u_τ + u_rep) for controls u (N, H, dof) rad/s².
+
+    ``g`` (dof,) is ∂Γ_k̃/∂q at the current state, ``fc`` a scalar or a tensor broadcastable to (N, H).
+    Only the first ``cfg.steps`` horizon steps are changed (all when None).
+    """
+    if u.ndim != 3 or g.shape != (u.shape[-1],):
+        raise ValidationError(
+            f"reproject: expected u (N, H, dof) and g (dof,), got {tuple(u.shape)} and {tuple(g.shape)}"
+        )
+    fc = torch.as_tensor(fc, dtype=u.dtype, device=u.device)
+    steps = u.shape[1] if cfg.steps is None else min(cfg.steps, u.shape[1])
+    head = u[:, :steps]
+    n, u_tau, g_hat = decompose(head, g)
+    fcb = torch.broadcast_to(fc, u.shape[:2])[:, :steps, None]
+    new = (1.0 - fcb) * head + fcb * (u_tau + repulsion(n, g_hat, cfg))
+    if steps == u.shape[1]:
+        return new
+    return torch.cat([new, u[:, steps:]], dim=1)

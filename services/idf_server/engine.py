@@ -1,0 +1,531 @@
+"""The device-side evaluator the IDF server calls: Γ(q, y) and ∂Γ/∂q with the fused Warp kernels.
+
+Frames and units: q (rad, the model's joint order), y (m, robot base frame), radii (m), Γ (m,
+a point's or sphere's surface distance to each link), ∂Γ/∂q (m/rad).
+
+Three query shapes (the protocol's modes):
+
+``pairs(q (N, dof), y (N, 3), radii (N,))``      → dist (N, K), grad (N, K, dof)
+``grid(q (B, dof), y (P, 3), radii (P,))``        → dist (B, P, K), grad (B, P, K, dof)
+``min(q (B, dof), y (P, 3), radii (P,))``         → dist (B, K), argmin (B, K), grad (B, K, dof)
+
+``min`` is the closest point of y to each link: one forward-only launch over all B·P pairs that
+reduces over the points inside the kernel, a tiny launch that finishes the reduction, and a
+Jacobian launch at the B·K arg-min pairs only. ``links`` selects output columns (K = len(links)).
+
+Device buffers are allocated once and grown geometrically; each distinct call signature gets a
+cached plan (pre-recorded launches over views of those buffers), and on CUDA a plan that repeats
+is captured into a CUDA graph and replayed. :attr:`IdfEngine.last_timing` holds the kernel time of
+the last call (CUDA events on the GPU, wall clock of the synchronous launches on the CPU).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import warp as wp
+
+from idf import validate
+from idf.errors import ConfigError, ValidationError
+from idf.model.weights import IdfWeights
+from services.idf_server.kernels.buffers import FlatBuffer
+from services.idf_server.kernels.layout import KernelLayout, layout_for, pack_weights
+from services.idf_server.kernels.mlp import (
+    MODE_GRID,
+    MODE_MIN_GRAD,
+    MODE_MIN_PARTIAL,
+    MODE_PAIRS,
+    PRECISIONS,
+    STORAGE,
+    compensated,
+    min_finish,
+    mlp_kernel,
+)
+
+# Warp's CPU tile kernels reach their tile memory through one process-wide pointer, so two CPU
+# launches must never overlap: every CPU engine shares this lock (CUDA engines have their own).
+_CPU_LAUNCH_LOCK = threading.Lock()
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    """Tuning knobs of :class:`IdfEngine` (the defaults suit CPU CI and an H100).
+
+    max_pairs: largest number of (configuration, point) pairs one call may evaluate.
+    rows_cpu, n_chunk_cpu: activation rows and weight-tile columns per block on the CPU (tile
+        memory there is 256 KiB).
+    rows_cuda_small / rows_cuda_large: rows per block on CUDA; the small tile is used when the
+        large one would not fill the GPU (latency-bound queries such as 1 × 1k ``min``).
+    n_chunk_cuda: weight-tile columns on CUDA (None: 64 for fp16/bf16, else 32).
+    block_dim_cuda: threads per block on CUDA.
+    cuda_graphs: capture a repeated call signature into a CUDA graph.
+    graph_after: capture on this many-th call of one signature (the first call compiles/loads).
+    plan_cache: most call signatures remembered (least recently used are dropped).
+    timing: record CUDA events around the kernels of every call (see ``last_timing``).
+    """
+
+    max_pairs: int = 1 << 24
+    rows_cpu: int = 64
+    n_chunk_cpu: int = 32
+    rows_cuda_small: int = 16
+    rows_cuda_large: int = 64
+    n_chunk_cuda: int | None = None
+    block_dim_cuda: int = 256
+    cuda_graphs: bool = True
+    graph_after: int = 2
+    plan_cache: int = 64
+    timing: bool = False
+
+    def __post_init__(self) -> None:
+        names = ["max_pairs", "rows_cpu", "n_chunk_cpu", "rows_cuda_small", "rows_cuda_large", "block_dim_cuda",
+                 "graph_after", "plan_cache"] + (["n_chunk_cuda"] if self.n_chunk_cuda is not None else [])  # fmt: skip
+        for name in names:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(f"EngineConfig.{name}: expected a positive integer, got {v!r}")
+        for name in ("rows_cpu", "rows_cuda_small", "rows_cuda_large"):
+            if getattr(self, name) % 8:
+                raise ConfigError(f"EngineConfig.{name}: expected a multiple of 8, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Timing of the last call: kernel_ms (GPU time by CUDA events on CUDA when timing is on,
+    else wall clock of the launches to completion), total_ms (the whole call, wall clock)."""
+
+    kernel_ms: float
+    total_ms: float
+    gpu_events: bool
+
+
+@dataclass
+class _Plan:
+    launches: list
+    n_in: int
+    n_out: int
+    n_outi: int
+    uses: int = 0
+    graph: object = None
+
+
+def _align(n: int) -> int:
+    return -(-n // 16) * 16
+
+
+class IdfEngine:
+    """Γ and ∂Γ/∂q for batches, on ``device`` ("cpu" | "cuda" | "cuda:N") in ``precision``:
+    "fp32"; "tf32" (fp32 storage, TF32 tensor-core matmuls on CUDA, plain fp32 on the CPU);
+    "fp16" | "bf16" (weights and activations stored in that type, fp32 accumulation);
+    "fp16x3" | "bf16x3" (compensated hi + lo halves, three tensor-core products per matmul,
+    close to fp32 accuracy). Thread-safe (calls are serialized; on the CPU across all engines of the process);
+    inputs float32/float64 numpy, outputs float32 (argmin int32).
+    """
+
+    def __init__(
+        self,
+        weights: IdfWeights,
+        device: str = "cpu",
+        precision: str = "fp32",
+        config: EngineConfig | None = None,
+    ):
+        if not isinstance(weights, IdfWeights):
+            raise ConfigError(f"weights: expected an IdfWeights, got {type(weights).__name__}")
+        if precision not in PRECISIONS:
+            raise ConfigError(f"precision: {precision!r} is not one of {list(PRECISIONS)}")
+        self.config = config or EngineConfig()
+        self.weights = weights
+        self.precision = precision
+        self.dof = weights.arch.dof
+        self.n_links = weights.arch.outputs
+        self.model_id = weights.model_id
+        self.device = self._resolve_device(device)
+        self._dev = wp.get_device(self.device)
+        self.is_cuda = self._dev.is_cuda
+        self.device_name = self._dev.name if self.is_cuda else _cpu_name()
+
+        c = self.config
+        if self.is_cuda:
+            rows = (c.rows_cuda_small, c.rows_cuda_large)
+            n_chunk = c.n_chunk_cuda or (64 if precision in ("fp16", "bf16") else 32)
+            self._layouts = {r: layout_for(weights, True, r, n_chunk, c.block_dim_cuda) for r in rows}
+        else:
+            self._layouts = {c.rows_cpu: layout_for(weights, False, c.rows_cpu, c.n_chunk_cpu)}
+        for lay in self._layouts.values():
+            lay.check(self.dof, precision, self.is_cuda)
+            lay.check(0, precision, self.is_cuda)
+        any_layout = next(iter(self._layouts.values()))  # packing is independent of rows
+        packed = pack_weights(weights, any_layout)
+        dt = STORAGE[precision]
+        with wp.ScopedDevice(self._dev):
+            self._w_rows = wp.array(packed.w_rows, dtype=dt, device=self._dev)
+            self._w_out = wp.array(packed.w_out, dtype=dt, device=self._dev)
+            if compensated(precision):  # lo halves: what the storage type dropped
+                self._w_rows_lo = wp.array(packed.w_rows - _rounded(packed.w_rows, dt), dtype=dt, device=self._dev)
+                self._w_out_lo = wp.array(packed.w_out - _rounded(packed.w_out, dt), dtype=dt, device=self._dev)
+            else:
+                self._w_rows_lo = self._w_out_lo = wp.zeros((1, 1), dtype=dt, device=self._dev)
+            self._b_hid = wp.array(packed.b_hid, dtype=wp.float32, device=self._dev)
+            self._b_out = wp.array(packed.b_out, dtype=wp.float32, device=self._dev)
+            self._in = FlatBuffer(self._dev, wp.float32, staged=True)
+            self._out = FlatBuffer(self._dev, wp.float32, staged=True)
+            self._outi = FlatBuffer(self._dev, wp.int32, staged=True)
+            self._part_d = FlatBuffer(self._dev, wp.float32, staged=False)
+            self._part_i = FlatBuffer(self._dev, wp.int32, staged=False)
+            self._dummy_i2 = wp.zeros((1, 1), dtype=wp.int32, device=self._dev)
+            self._dummy_f2 = wp.zeros((1, 1), dtype=wp.float32, device=self._dev)
+            self._dummy_f3 = wp.zeros((1, 1, 1), dtype=wp.float32, device=self._dev)
+            self._events = (
+                (wp.Event(self._dev, enable_timing=True), wp.Event(self._dev, enable_timing=True))
+                if self.is_cuda and self.config.timing
+                else None
+            )
+        self._links_dev: dict[tuple[int, ...], wp.array] = {}
+        self._plans: OrderedDict = OrderedDict()
+        self._lock = threading.Lock() if self.is_cuda else _CPU_LAUNCH_LOCK
+        self.last_timing: Timing | None = None
+        self.graph_replays = 0
+
+    # ------------------------------------------------------------------------------- public API
+    def pairs(self, q, y, radii=None, gradients: bool = False, links=None):
+        """Γ for pairs (q[n], y[n]): dist (N, K) m, grad (N, K, dof) m/rad or None."""
+        q = validate.array(q, "q", (None, self.dof), np.float32)
+        n = len(q)
+        y = validate.array(y, "y", (n, 3), np.float32)
+        r = self._radii(radii, n)
+        lk = self._links(links)
+        gradients = _flag(gradients, "gradients")
+        self._check_pairs(n, "pairs: N")
+        K = len(lk)
+        if n == 0:
+            return np.zeros((0, K), np.float32), (np.zeros((0, K, self.dof), np.float32) if gradients else None)
+        with self._lock:
+            plan = self._plan(("pairs", n, gradients, lk), lambda: self._build_dense(MODE_PAIRS, n, n, gradients, lk))
+            self._stage_inputs(q, y, r)
+            self._execute(plan)
+            return self._read_dense(n, K, gradients)
+
+    def grid(self, q, y, radii=None, gradients: bool = False, links=None):
+        """Γ for every configuration × point: dist (B, P, K) m, grad (B, P, K, dof) m/rad or None."""
+        q = validate.array(q, "q", (None, self.dof), np.float32)
+        y = validate.array(y, "y", (None, 3), np.float32)
+        B, P = len(q), len(y)
+        r = self._radii(radii, P)
+        lk = self._links(links)
+        gradients = _flag(gradients, "gradients")
+        self._check_pairs(B * P, f"grid: B·P = {B}·{P}")
+        K = len(lk)
+        if B * P == 0:
+            d = np.zeros((B, P, K), np.float32)
+            return d, (np.zeros((B, P, K, self.dof), np.float32) if gradients else None)
+        with self._lock:
+            plan = self._plan(("grid", B, P, gradients, lk), lambda: self._build_dense(MODE_GRID, B, P, gradients, lk))
+            self._stage_inputs(q, y, r)
+            self._execute(plan)
+            d, g = self._read_dense(B * P, K, gradients)
+        return d.reshape(B, P, K), (g.reshape(B, P, K, self.dof) if gradients else None)
+
+    def min(self, q, y, radii=None, gradients: bool = False, links=None):
+        """Per configuration and link, the closest point: dist (B, K) m = min_p Γ_k(q_b, y_p) − r_p,
+        argmin (B, K) int32 (lowest index on ties), grad (B, K, dof) m/rad at the arg-min or None."""
+        q = validate.array(q, "q", (None, self.dof), np.float32)
+        y = validate.array(y, "y", (None, 3), np.float32)
+        B, P = len(q), len(y)
+        if P == 0:
+            raise ValidationError("y: min needs at least one point, got shape (0, 3)")
+        r = self._radii(radii, P)
+        lk = self._links(links)
+        gradients = _flag(gradients, "gradients")
+        self._check_pairs(B * P, f"min: B·P = {B}·{P}")
+        K = len(lk)
+        if B == 0:
+            g = np.zeros((0, K, self.dof), np.float32) if gradients else None
+            return np.zeros((0, K), np.float32), np.zeros((0, K), np.int32), g
+        with self._lock:
+            plan = self._plan(("min", B, P, gradients, lk), lambda: self._build_min(B, P, gradients, lk))
+            self._stage_inputs(q, y, r)
+            self._execute(plan)
+            d = np.array(self._out.host_view(0, B * K)).reshape(B, K)
+            g = None
+            if gradients:
+                g = np.array(self._out.host_view(_align(B * K), B * K * self.dof)).reshape(B, K, self.dof)
+            a = np.array(self._outi.host_view(0, B * K)).reshape(B, K)
+        return d, a, g
+
+    def kernel_modules(self) -> list:
+        """The Warp modules of every fused-kernel variant this engine may launch."""
+        return [mlp_kernel(l, t, self.precision).module for l in self._layouts.values() for t in (0, self.dof)]
+
+    def warmup(self, max_workers: int | None = None) -> float:
+        """Compile (in parallel) and load every kernel variant, then run one tiny call per mode;
+        returns the seconds taken. Warp caches the binaries on disk, so later starts are fast; a
+        server calls this before it declares itself ready."""
+        t0 = time.perf_counter()
+        workers = max_workers if max_workers is not None else min(os.cpu_count() or 1, 8)
+        block_dim = next(iter(self._layouts.values())).block_dim
+        wp.force_load(device=self._dev, modules=self.kernel_modules(), block_dim=block_dim, max_workers=workers)
+        q = np.zeros((1, self.dof), np.float32)
+        y = np.zeros((1, 3), np.float32)
+        self.pairs(q, y, gradients=False)
+        self.pairs(q, y, gradients=True)
+        self.min(q, y, gradients=True)
+        return time.perf_counter() - t0
+
+    def describe(self) -> dict:
+        """What a status query reports: model, device, precision, variants, memory, graph use."""
+        return dict(
+            model_id=self.model_id,
+            device=self.device,
+            device_name=self.device_name,
+            precision=self.precision,
+            kernel_variants=self.kernel_variants,
+            allocated_bytes=self.allocated_bytes,
+            cached_plans=len(self._plans),
+            graph_replays=self.graph_replays,
+        )
+
+    @property
+    def allocated_bytes(self) -> int:
+        """Bytes of device memory held by the call buffers (they grow, never shrink)."""
+        bufs = (self._in, self._out, self._outi, self._part_d, self._part_i)
+        return sum(b.capacity * 4 for b in bufs)
+
+    @property
+    def kernel_variants(self) -> list[str]:
+        """Names of the fused-kernel variants (precision, tangents, rows, chunks, threads)."""
+        return [mlp_kernel(l, t, self.precision).key for l in self._layouts.values() for t in (0, self.dof)]
+
+    # ------------------------------------------------------------------------------ validation
+    def _radii(self, radii, n: int) -> np.ndarray | None:
+        if radii is None:
+            return None
+        r = validate.array(radii, "radii", (n,), np.float32)
+        if np.any(r < 0):
+            i = int(np.argmax(r < 0))
+            raise ValidationError(f"radii: expected values ≥ 0 m, got {r[i]} at index {i}")
+        return r
+
+    def _links(self, links) -> tuple[int, ...]:
+        if links is None:
+            return tuple(range(self.n_links))
+        if isinstance(links, (str, bytes)) or not isinstance(links, (Sequence, np.ndarray)):
+            raise ValidationError(f"links: expected a list of output indices, got {links!r}")
+        arr = np.asarray(links)
+        if arr.ndim != 1 or arr.size == 0 or arr.dtype.kind not in "iu":
+            raise ValidationError(
+                f"links: expected a non-empty list of integers in [0, {self.n_links}), got {list(links)!r}"
+            )
+        bad = [int(v) for v in arr if not 0 <= v < self.n_links]
+        if bad:
+            raise ValidationError(f"links: indices {bad} outside [0, {self.n_links})")
+        if len(set(arr.tolist())) != arr.size:
+            raise ValidationError(f"links: duplicate indices in {arr.tolist()}")
+        return tuple(int(v) for v in arr)
+
+    def _check_pairs(self, n: int, what: str) -> None:
+        if n > self.config.max_pairs:
+            raise ValidationError(f"{what} = {n} pairs exceeds the engine's max_pairs {self.config.max_pairs}")
+
+    @staticmethod
+    def _resolve_device(device: str) -> str:
+        if not isinstance(device, str) or not (
+            device == "cpu" or device == "cuda" or (device.startswith("cuda:") and device[5:].isdigit())
+        ):
+            raise ConfigError(f"device: expected 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+        if device.startswith("cuda"):
+            if not wp.is_cuda_available():
+                raise ConfigError(f"device: {device!r} requested but no CUDA device is available")
+            ordinal = 0 if device == "cuda" else int(device[5:])
+            if ordinal >= wp.get_cuda_device_count():
+                raise ConfigError(f"device: {device!r}, but only {wp.get_cuda_device_count()} CUDA device(s)")
+            return f"cuda:{ordinal}"
+        return "cpu"
+
+    # ------------------------------------------------------------------------------ plans
+    def _plan(self, key, build) -> _Plan:
+        plan = self._plans.get(key)
+        if plan is None:
+            plan = build()
+            self._plans[key] = plan
+            while len(self._plans) > self.config.plan_cache:
+                self._plans.popitem(last=False)
+        else:
+            self._plans.move_to_end(key)
+        return plan
+
+    def _layout(self, tangents: int, blocks_of) -> KernelLayout:
+        """The large tile unless it would leave SMs idle (then the small one); CPU: the only one."""
+        if not self.is_cuda:
+            return next(iter(self._layouts.values()))
+        small, large = self._layouts[self.config.rows_cuda_small], self._layouts[self.config.rows_cuda_large]
+        return large if blocks_of(large) >= self._dev.sm_count else small
+
+    def _reserve(self, n_in: int, n_out: int, n_outi: int = 0, n_part: int = 0) -> None:
+        moved = self._in.reserve(n_in) | self._out.reserve(n_out) | self._outi.reserve(n_outi)
+        moved |= self._part_d.reserve(n_part) | self._part_i.reserve(n_part)
+        if moved:  # every recorded launch points at the old storage
+            self._plans.clear()
+
+    def _inputs(self, nq: int, ny: int):
+        """Views of the packed input buffer [q | y | radii] (each 16-element aligned)."""
+        oy, orad = self._in_offsets_for(nq, ny)
+        return self._in.view(0, (nq, self.dof)), self._in.view(oy, (ny, 3)), self._in.view(orad, (ny,))
+
+    def _links_array(self, lk: tuple[int, ...]) -> wp.array:
+        arr = self._links_dev.get(lk)
+        if arr is None:
+            arr = wp.array(np.asarray(lk, np.int32), dtype=wp.int32, device=self._dev)
+            self._links_dev[lk] = arr
+        return arr
+
+    def _launch(self, kernel, layout: KernelLayout, blocks: int, args: list):
+        return wp.launch_tiled(
+            kernel, dim=(blocks,), inputs=args, block_dim=layout.block_dim, device=self._dev, record_cmd=True
+        )
+
+    def _weights_args(self):
+        return [self._w_rows, self._w_out, self._w_rows_lo, self._w_out_lo, self._b_hid, self._b_out]
+
+    def _build_dense(self, mode: int, nq: int, ny: int, gradients: bool, lk: tuple[int, ...]) -> _Plan:
+        """pairs (nq = ny = N) or grid (nq = B, ny = P)."""
+        n = nq if mode == MODE_PAIRS else nq * ny
+        K, T = len(lk), (self.dof if gradients else 0)
+        n_in = _align(nq * self.dof) + _align(ny * 3) + _align(ny)
+        n_out = _align(n * K) + (n * K * self.dof if gradients else 0)
+        self._reserve(n_in, n_out)
+        qv, yv, rv = self._inputs(nq, ny)
+        lay = self._layout(T, lambda l: -(-n // (l.rows // (T + 1))))
+        S = lay.rows // (T + 1)
+        out_d = self._out.view(0, (n, K))
+        out_g = self._out.view(_align(n * K), (n, K, self.dof)) if gradients else self._dummy_f3
+        args = [qv, yv, rv, *self._weights_args(), self._links_array(lk), self._dummy_i2,
+                mode, n, ny, 0, out_d, out_g, self._dummy_f2, self._dummy_i2]  # fmt: skip
+        launch = self._launch(mlp_kernel(lay, T, self.precision), lay, -(-n // S), args)
+        return _Plan([launch], n_in, n_out, 0)
+
+    def _build_min(self, B: int, P: int, gradients: bool, lk: tuple[int, ...]) -> _Plan:
+        K = len(lk)
+        lay_f = self._layout(0, lambda l: B * -(-P // l.rows))
+        C = -(-P // lay_f.rows)
+        n_in = _align(B * self.dof) + _align(P * 3) + _align(P)
+        n_out = _align(B * K) + (B * K * self.dof if gradients else 0)
+        self._reserve(n_in, n_out, B * K, B * C * K)
+        qv, yv, rv = self._inputs(B, P)
+        links = self._links_array(lk)
+        part_d = self._part_d.view(0, (B * C, K))
+        part_i = self._part_i.view(0, (B * C, K))
+        out_d = self._out.view(0, (B, K))
+        out_i = self._outi.view(0, (B, K))
+        fwd = [qv, yv, rv, *self._weights_args(), links, self._dummy_i2,
+               MODE_MIN_PARTIAL, B * C * lay_f.rows, P, C, self._dummy_f2, self._dummy_f3, part_d, part_i]  # fmt: skip
+        launches = [
+            self._launch(mlp_kernel(lay_f, 0, self.precision), lay_f, B * C, fwd),
+            wp.launch(min_finish, dim=(B, K), inputs=[part_d, part_i, C, out_d, out_i], device=self._dev,
+                      record_cmd=True),  # fmt: skip
+        ]
+        if gradients:
+            T = self.dof
+            n = B * K
+            lay_g = self._layout(T, lambda l: -(-n // (l.rows // (T + 1))))
+            S = lay_g.rows // (T + 1)
+            out_g = self._out.view(_align(B * K), (B, K, self.dof))
+            jac = [qv, yv, rv, *self._weights_args(), links, out_i,
+                   MODE_MIN_GRAD, n, P, 0, self._dummy_f2, out_g, self._dummy_f2, self._dummy_i2]  # fmt: skip
+            launches.append(self._launch(mlp_kernel(lay_g, T, self.precision), lay_g, -(-n // S), jac))
+        return _Plan(launches, n_in, n_out, B * K)
+
+    # ------------------------------------------------------------------------------ execution
+    def _stage_inputs(self, q: np.ndarray, y: np.ndarray, r: np.ndarray | None) -> None:
+        oy, orad = self._in_offsets_for(len(q), len(y))
+        h = self._in
+        h.host_view(0, q.size)[:] = q.reshape(-1)
+        h.host_view(oy, y.size)[:] = y.reshape(-1)
+        if r is None:
+            h.host_view(orad, len(y))[:] = 0.0
+        else:
+            h.host_view(orad, len(y))[:] = r
+
+    def _in_offsets_for(self, nq: int, ny: int) -> tuple[int, int]:
+        oy = _align(nq * self.dof)
+        return oy, oy + _align(ny * 3)
+
+    def _execute(self, plan: _Plan) -> None:
+        t0 = time.perf_counter()
+        plan.uses += 1
+        use_graph = self.is_cuda and self.config.cuda_graphs
+        if use_graph and plan.graph is None and plan.uses >= self.config.graph_after:
+            plan.graph = self._capture(plan)
+        with wp.ScopedDevice(self._dev):
+            self._in.upload(plan.n_in)
+            if self._events is not None:
+                wp.record_event(self._events[0])
+            tk = time.perf_counter()
+            if plan.graph is not None:
+                wp.capture_launch(plan.graph)
+                self.graph_replays += 1
+            else:
+                for cmd in plan.launches:
+                    cmd.launch()
+            if self._events is not None:
+                wp.record_event(self._events[1])
+            if not self.is_cuda:
+                wp.synchronize_device(self._dev)
+            tk = time.perf_counter() - tk
+            self._out.download(plan.n_out)
+            if plan.n_outi:
+                self._outi.download(plan.n_outi)
+            wp.synchronize_device(self._dev)
+        if self._events is not None:
+            kernel_ms = wp.get_event_elapsed_time(self._events[0], self._events[1])
+        else:
+            kernel_ms = tk * 1e3
+        self.last_timing = Timing(kernel_ms, (time.perf_counter() - t0) * 1e3, self._events is not None)
+
+    def _capture(self, plan: _Plan):
+        with wp.ScopedDevice(self._dev):
+            wp.capture_begin(device=self._dev)
+            try:
+                for cmd in plan.launches:
+                    cmd.launch()
+            finally:
+                graph = wp.capture_end(device=self._dev)
+        return graph
+
+    def _read_dense(self, n: int, K: int, gradients: bool):
+        d = np.array(self._out.host_view(0, n * K)).reshape(n, K)
+        g = None
+        if gradients:
+            g = np.array(self._out.host_view(_align(n * K), n * K * self.dof)).reshape(n, K, self.dof)
+        return d, g
+
+
+def _flag(v, name: str) -> bool:
+    if not isinstance(v, (bool, np.bool_)):
+        raise ValidationError(f"{name}: expected True or False, got {v!r}")
+    return bool(v)
+
+
+def _rounded(a: np.ndarray, dtype) -> np.ndarray:
+    """``a`` (float32) rounded to ``dtype`` the way Warp stores it (nearest even), as float32."""
+    if dtype == wp.float16:
+        return a.astype(np.float16).astype(np.float32)
+    bits = wp.array(a, dtype=wp.bfloat16, device="cpu").numpy().astype(np.uint32) << 16
+    return bits.view(np.float32).reshape(a.shape)
+
+
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "cpu"

@@ -1,0 +1,29 @@
+"""Fused Warp kernels of the IDF server: MLP inference and forward-mode ∂Γ/∂q in one launch.
+
+``mlp_kernel(layout, tangents, precision)`` builds (and caches) one kernel variant; ``layout_for``
+picks its tile extents for a model and device; ``pack_weights`` lays the weights out for it.
+:class:`services.idf_server.engine.IdfEngine` is the object that allocates buffers and launches.
+"""
+
+from services.idf_server.kernels.layout import KernelLayout, PackedWeights, layout_for, pack_weights
+from services.idf_server.kernels.mlp import (
+    MODE_GRID,
+    MODE_MIN_GRAD,
+    MODE_MIN_PARTIAL,
+    MODE_PAIRS,
+    min_finish,
+    mlp_kernel,
+)
+
+__all__ = [
+    "MODE_GRID",
+    "MODE_MIN_GRAD",
+    "MODE_MIN_PARTIAL",
+    "MODE_PAIRS",
+    "KernelLayout",
+    "PackedWeights",
+    "layout_for",
+    "min_finish",
+    "mlp_kernel",
+    "pack_weights",
+]

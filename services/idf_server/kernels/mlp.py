@@ -1,0 +1,421 @@
+"""The fused IDF kernel: MLP inference and forward-mode ∂Γ/∂q in one tiled Warp launch.
+
+One block evaluates ``layout.rows`` rows: ``S = rows // (1 + tangents)`` (configuration, point)
+pairs, each as one primal row ``h`` and, with ``tangents = dof``, one row per joint holding the
+tangent ``∂h/∂q_j``. Rows are ordered tangent-major (rows ``[0, S)`` primal, rows
+``[(j+1)S, (j+2)S)`` tangent ``j``), so every layer is ONE matmul of the whole activation tile
+(rows × H) against the layer's transposed weights, streamed in (H × n_chunk) column tiles::
+
+    Z      = A @ W_lᵀ                       (fp32 accumulation, shared memory)
+    h'     = relu(Z_h + b_l)                (primal rows)
+    t_j'   = [Z_h + b_l > 0] · Z_tj         (tangent rows: the ReLU mask of the primal row)
+
+Activations stay in shared memory (tile memory on the CPU) for the whole network: ``A = [x | h]``
+(rows × (F + H), storage precision: the input features and the current hidden layer), ``Z``
+(rows × H, fp32 pre-activations) and ``Zo`` (rows × out_pad). Global memory is read for q, y,
+radii and the weights, and written once with the results.
+The input tangent of ``x = [q, cos q, sin q, y]`` for joint j is ``e_j`` at column j,
+``-sin q_j`` at column dof + j and ``cos q_j`` at column 2 dof + j.
+
+Modes (a runtime argument, so one compiled variant serves all of them):
+
+``MODE_PAIRS``        sample n = pair (q[n], y[n]) → out_d (N, K), out_g (N, K, dof)
+``MODE_GRID``         sample n = (q[n // P], y[n % P]) → out_d (B·P, K), out_g (B·P, K, dof)
+``MODE_MIN_PARTIAL``  block (b, c) = configuration b × points [c·S, (c+1)·S): per link, min and
+                      arg-min of Γ_k − r over the block's points → part_d/part_i (B·C, K)
+``MODE_MIN_GRAD``     sample n = (q[b], y[argmin[b, kk]]) with b = n // K, kk = n % K: row kk of
+                      the Jacobian → out_g (B, K, dof)
+
+``links`` (K,) selects and orders the output columns in every mode. ``radii`` is indexed like
+``y`` and subtracted from every output (a sphere's surface distance).
+
+Precisions (storage of weights and activations; accumulation is always fp32):
+
+``fp32``    fp32 CUDA-core matmuls.
+``tf32``    fp32 storage, TF32 tensor-core matmuls on CUDA (fp32 on the CPU).
+``fp16``, ``bf16``      half-precision storage, tensor-core matmuls.
+``fp16x3``, ``bf16x3``  compensated: each operand is split into hi + lo halves (x = hi + lo,
+            hi = half(x), lo = half(x − hi)) and a product is hi·hi + lo·hi + hi·lo, three
+            tensor-core matmuls for close to fp32 accuracy (the ReLU masks then match fp32).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import warp as wp
+
+from services.idf_server.kernels.layout import KernelLayout
+
+MODE_PAIRS = 0
+MODE_GRID = 1
+MODE_MIN_PARTIAL = 2
+MODE_MIN_GRAD = 3
+
+STORAGE = {
+    "fp32": wp.float32,
+    "tf32": wp.float32,
+    "fp16": wp.float16,
+    "bf16": wp.bfloat16,
+    "fp16x3": wp.float16,
+    "bf16x3": wp.bfloat16,
+}
+PRECISIONS = tuple(STORAGE)
+
+
+def compensated(precision: str) -> bool:
+    """Whether ``precision`` splits operands into hi + lo halves (three products per matmul)."""
+    return precision.endswith("x3")
+
+
+@functools.cache
+def mlp_kernel(layout: KernelLayout, tangents: int, precision: str) -> wp.Kernel:
+    """The fused kernel for one tile layout, tangent count (0: forward only, dof: Jacobian) and
+    precision (see :data:`PRECISIONS`). Cached: one compiled module per variant."""
+    if precision not in STORAGE:
+        raise ValueError(f"precision {precision!r}; expected one of {list(STORAGE)}")
+    if tangents not in (0, layout.dof):
+        raise ValueError(f"tangents {tangents}; expected 0 or dof={layout.dof}")
+
+    DT = STORAGE[precision]
+    TF32 = precision == "tf32"
+    COMP = compensated(precision)
+    DOF = layout.dof
+    NT = tangents
+    R = layout.rows
+    S = R // (NT + 1)  # pairs per block
+    RU = S * (NT + 1)  # rows in use; rows [RU, R) stay zero (dof + 1 need not divide R)
+    F = layout.k_chunk  # padded input feature count
+    KC = layout.k_chunk  # K chunk of the output layer
+    NC = layout.n_chunk  # N chunk (output columns) of a hidden-layer matmul
+    H = layout.hidden
+    NNC = H // NC
+    NKH = H // KC
+    EC = layout.e_chunk
+    NEC = H // EC
+    OP = layout.out_pad
+    L = layout.n_hidden
+    SKIP = layout.skip_layer
+    BLOCK = layout.block_dim
+    N_FILL = R * F // BLOCK
+    ROW_SKIP_X = F + (L - 1) * H  # first row of the skip layer's x-part in w_rows
+    FH = F + H  # columns of the activation tile [x | h]
+    LO_ROWS = R if COMP else 1  # the lo-half tile is a 1-row placeholder when unused
+    LO_COLS = FH if COMP else 1
+
+    @wp.func
+    def hi(v: float):
+        return DT(v)
+
+    @wp.func
+    def lo(v: float):
+        return DT(v - float(DT(v)))
+
+    @wp.func
+    def relu_bias(z: float, b: float):
+        return DT(wp.max(z + b, 0.0))
+
+    @wp.func
+    def relu_bias_lo(z: float, b: float):
+        return lo(wp.max(z + b, 0.0))
+
+    @wp.func
+    def relu_tangent(z: float, b: float, t: float):
+        if z + b > 0.0:
+            return DT(t)
+        return DT(0.0)
+
+    @wp.func
+    def relu_tangent_lo(z: float, b: float, t: float):
+        if z + b > 0.0:
+            return lo(t)
+        return DT(0.0)
+
+    @wp.func
+    def sample_index(
+        mode: int,
+        blk: int,
+        s: int,
+        n_samples: int,
+        n_points: int,
+        n_chunks: int,
+        n_links: int,
+        argmin: wp.array2d[wp.int32],
+    ):
+        """(q row, y row, valid) of sample s of block blk."""
+        qi = int(0)
+        yi = int(0)
+        valid = int(0)
+        if mode == MODE_MIN_PARTIAL:
+            qi = blk // n_chunks
+            yi = (blk % n_chunks) * S + s
+            if yi < n_points:
+                valid = 1
+        else:
+            n = blk * S + s
+            if n < n_samples:
+                valid = 1
+                if mode == MODE_PAIRS:
+                    qi = n
+                    yi = n
+                elif mode == MODE_GRID:
+                    qi = n // n_points
+                    yi = n % n_points
+                else:
+                    qi = n // n_links
+                    yi = int(argmin[qi, n % n_links])
+        return wp.vec3i(qi, yi, valid)
+
+    @wp.func
+    def feature(q: wp.array2d[float], y: wp.array2d[float], qi: int, yi: int, j: int, c: int):
+        """Element c of x (j = 0) or of ∂x/∂q_{j-1} (j ≥ 1)."""
+        v = float(0.0)
+        if j == 0:
+            if c < DOF:
+                v = q[qi, c]
+            elif c < 2 * DOF:
+                v = wp.cos(q[qi, c - DOF])
+            elif c < 3 * DOF:
+                v = wp.sin(q[qi, c - 2 * DOF])
+            elif c < 3 * DOF + 3:
+                v = y[yi, c - 3 * DOF]
+        else:
+            jj = j - 1
+            if c == jj:
+                v = 1.0
+            elif c == DOF + jj:
+                v = -wp.sin(q[qi, jj])
+            elif c == 2 * DOF + jj:
+                v = wp.cos(q[qi, jj])
+        return v
+
+    def mlp(
+        q: wp.array2d[float],
+        y: wp.array2d[float],
+        radii: wp.array[float],
+        w_rows: wp.array2d[DT],
+        w_out: wp.array2d[DT],
+        w_rows_lo: wp.array2d[DT],
+        w_out_lo: wp.array2d[DT],
+        b_hid: wp.array2d[float],
+        b_out: wp.array[float],
+        links: wp.array[wp.int32],
+        argmin: wp.array2d[wp.int32],
+        mode: int,
+        n_samples: int,
+        n_points: int,
+        n_chunks: int,
+        out_d: wp.array2d[float],
+        out_g: wp.array3d[float],
+        part_d: wp.array2d[float],
+        part_i: wp.array2d[wp.int32],
+    ):
+        blk, lane = wp.tid()
+        n_links = links.shape[0]
+        # Warp 1.19 phi-merges a closure constant whose first read happens inside both branches
+        # of a runtime `if` into a runtime value (and tile shapes must be compile-time): read
+        # every extent once here, outside any branch, so they stay constants.
+        R + S + RU + F + KC + NC + NNC + H + NKH + EC + NEC + OP + L + SKIP + BLOCK + N_FILL + ROW_SKIP_X + FH
+        DOF + NT + LO_ROWS + LO_COLS
+        TF32
+        COMP
+
+        # One activation tile A = [x | h], (R, F + H): columns [0, F) hold the input features
+        # (and their tangents) for the whole network (layer 0 and the skip layer read them),
+        # columns [F, F + H) the current hidden layer. Z holds a layer's fp32 pre-activations.
+        # (Tiles are passed inline in the loops below: a named tile re-assigned in a dynamic loop
+        # would be a loop-carried variable, which Warp cannot materialize for views.)
+        A = wp.tile_zeros(shape=(R, FH), dtype=DT)
+        A_lo = wp.tile_zeros(shape=(LO_ROWS, LO_COLS), dtype=DT)
+        Z = wp.tile_zeros(shape=(R, H), dtype=float)
+
+        # ---- input features x and their tangents ∂x/∂q_j ----
+        for it in range(N_FILL):
+            e = it * BLOCK + lane
+            r = e // F
+            c = e % F
+            idx = sample_index(mode, blk, r % S, n_samples, n_points, n_chunks, n_links, argmin)
+            v = float(0.0)
+            if idx[2] != 0 and r < RU:
+                v = feature(q, y, idx[0], idx[1], r // S, c)
+            A[r, c] = hi(v)
+            if COMP:
+                A_lo[r, c] = lo(v)
+
+        # ---- hidden layers: Z = A @ W_lᵀ in N chunks (full K per matmul), then bias + ReLU ----
+        for l in range(L):
+            xrow = int(0)
+            xbeta = float(0.0)
+            if l == SKIP:
+                xrow = ROW_SKIP_X
+                xbeta = 1.0
+            for nc in range(NNC):
+                n0 = nc * NC
+                if l > 0:  # h-part: (R, H) @ (H, NC)
+                    hrow = F + (l - 1) * H
+                    Wh = wp.tile_load(w_rows, shape=(H, NC), offset=(hrow, n0))
+                    if TF32:
+                        wp.tile_matmul(
+                            wp.tile_view(A, offset=(0, F), shape=(R, H)), Wh,
+                            wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 0.0, precision="tf32",
+                        )  # fmt: skip
+                    else:
+                        wp.tile_matmul(
+                            wp.tile_view(A, offset=(0, F), shape=(R, H)), Wh,
+                            wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 0.0,
+                        )  # fmt: skip
+                    if COMP:
+                        wp.tile_matmul(
+                            wp.tile_view(A_lo, offset=(0, F), shape=(R, H)), Wh,
+                            wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
+                        )  # fmt: skip
+                        wp.tile_matmul(
+                            wp.tile_view(A, offset=(0, F), shape=(R, H)),
+                            wp.tile_load(w_rows_lo, shape=(H, NC), offset=(hrow, n0)),
+                            wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
+                        )  # fmt: skip
+                if l == 0 or l == SKIP:  # x-part: (R, F) @ (F, NC)
+                    Wx = wp.tile_load(w_rows, shape=(F, NC), offset=(xrow, n0))
+                    if TF32:
+                        wp.tile_matmul(
+                            wp.tile_view(A, offset=(0, 0), shape=(R, F)), Wx,
+                            wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, xbeta, precision="tf32",
+                        )  # fmt: skip
+                    else:
+                        wp.tile_matmul(
+                            wp.tile_view(A, offset=(0, 0), shape=(R, F)), Wx,
+                            wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, xbeta,
+                        )  # fmt: skip
+                    if COMP:
+                        wp.tile_matmul(
+                            wp.tile_view(A_lo, offset=(0, 0), shape=(R, F)), Wx,
+                            wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
+                        )  # fmt: skip
+                        wp.tile_matmul(
+                            wp.tile_view(A, offset=(0, 0), shape=(R, F)),
+                            wp.tile_load(w_rows_lo, shape=(F, NC), offset=(xrow, n0)),
+                            wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
+                        )  # fmt: skip
+            # h' = relu(Z_h + b) on the primal rows, t_j' = [Z_h + b > 0]·Z_tj on the tangents
+            for ch in range(NEC):
+                c0 = ch * EC
+                bb = wp.tile_broadcast(
+                    wp.tile_load(b_hid, shape=(1, EC), offset=(l, c0), storage="shared"), shape=(S, EC)
+                )
+                wp.tile_assign(
+                    A, wp.tile_map(relu_bias, wp.tile_view(Z, offset=(0, c0), shape=(S, EC)), bb), offset=(0, F + c0)
+                )
+                if COMP:
+                    wp.tile_assign(
+                        A_lo,
+                        wp.tile_map(relu_bias_lo, wp.tile_view(Z, offset=(0, c0), shape=(S, EC)), bb),
+                        offset=(0, F + c0),
+                    )
+                for j in range(NT):
+                    wp.tile_assign(
+                        A,
+                        wp.tile_map(
+                            relu_tangent,
+                            wp.tile_view(Z, offset=(0, c0), shape=(S, EC)),
+                            bb,
+                            wp.tile_view(Z, offset=((j + 1) * S, c0), shape=(S, EC)),
+                        ),
+                        offset=((j + 1) * S, F + c0),
+                    )
+                    if COMP:
+                        wp.tile_assign(
+                            A_lo,
+                            wp.tile_map(
+                                relu_tangent_lo,
+                                wp.tile_view(Z, offset=(0, c0), shape=(S, EC)),
+                                bb,
+                                wp.tile_view(Z, offset=((j + 1) * S, c0), shape=(S, EC)),
+                            ),
+                            offset=((j + 1) * S, F + c0),
+                        )
+
+        # ---- output layer (no activation): Zo = h @ W_outᵀ, (R, OP); b_out is added on store ----
+        Zo = wp.tile_zeros(shape=(R, OP), dtype=float)
+        for kc in range(NKH):
+            Wo = wp.tile_load(w_out, shape=(KC, OP), offset=(kc * KC, 0))
+            if TF32:
+                wp.tile_matmul(
+                    wp.tile_view(A, offset=(0, F + kc * KC), shape=(R, KC)), Wo, Zo, 1.0, 1.0, precision="tf32"
+                )
+            else:
+                wp.tile_matmul(wp.tile_view(A, offset=(0, F + kc * KC), shape=(R, KC)), Wo, Zo, 1.0, 1.0)
+            if COMP:
+                wp.tile_matmul(wp.tile_view(A_lo, offset=(0, F + kc * KC), shape=(R, KC)), Wo, Zo, 1.0, 1.0)
+                wp.tile_matmul(
+                    wp.tile_view(A, offset=(0, F + kc * KC), shape=(R, KC)),
+                    wp.tile_load(w_out_lo, shape=(KC, OP), offset=(kc * KC, 0)),
+                    Zo, 1.0, 1.0,
+                )  # fmt: skip
+
+        # ---- results (SIMT over the block's threads) ----
+        if mode == MODE_MIN_PARTIAL:
+            p0 = (blk % n_chunks) * S
+            for kk in range(lane, n_links, BLOCK):
+                k = int(links[kk])
+                best = float(3.4e38)
+                arg = int(-1)
+                for s in range(S):
+                    p = p0 + s
+                    if p < n_points:
+                        d = Zo[s, k] + b_out[k] - radii[p]
+                        if d < best:
+                            best = d
+                            arg = p
+                part_d[blk, kk] = best
+                part_i[blk, kk] = wp.int32(arg)
+        elif mode == MODE_MIN_GRAD:
+            for e in range(lane, S * DOF, BLOCK):
+                s = e // DOF
+                j = e % DOF
+                n = blk * S + s
+                if n < n_samples:
+                    b = n // n_links
+                    kk = n % n_links
+                    out_g[b, kk, j] = Zo[(j + 1) * S + s, int(links[kk])]
+        else:
+            for e in range(lane, S * n_links, BLOCK):
+                s = e // n_links
+                kk = e % n_links
+                n = blk * S + s
+                if n < n_samples:
+                    k = int(links[kk])
+                    yi = n
+                    if mode == MODE_GRID:
+                        yi = n % n_points
+                    out_d[n, kk] = Zo[s, k] + b_out[k] - radii[yi]
+                    for j in range(NT):
+                        out_g[n, kk, j] = Zo[(j + 1) * S + s, k]
+
+    key = f"idf_mlp_{precision}_t{NT}_r{R}_n{NC}_e{EC}_b{BLOCK}"
+    mlp.__name__ = key
+    mlp.__qualname__ = key
+    # max_unroll 1: every loop stays a loop (small code, fast clang/NVRTC builds); no backward
+    # pass (bf16 tile_matmul operands require it, and nothing differentiates through Warp here).
+    return wp.kernel(mlp, module="unique", module_options={"enable_backward": False, "max_unroll": 1})
+
+
+@wp.kernel(enable_backward=False)
+def min_finish(
+    part_d: wp.array2d[float],
+    part_i: wp.array2d[wp.int32],
+    n_chunks: int,
+    out_d: wp.array2d[float],
+    out_i: wp.array2d[wp.int32],
+):
+    """Reduce the per-block minima of MODE_MIN_PARTIAL over the C chunks of each configuration:
+    thread (b, kk) → out_d/out_i[b, kk] (ties: the lowest point index)."""
+    b, kk = wp.tid()
+    best = float(3.4e38)
+    arg = wp.int32(-1)
+    for c in range(n_chunks):
+        d = part_d[b * n_chunks + c, kk]
+        if d < best:
+            best = d
+            arg = part_i[b * n_chunks + c, kk]
+    out_d[b, kk] = best
+    out_i[b, kk] = arg

@@ -1,0 +1,282 @@
+"""The fused Warp kernels (services/idf_server) against the float64 torch reference.
+
+Every test runs once per Warp device (CPU always; CUDA when present), so CPU CI covers the GPU code
+path. Tolerances (fp32):
+
+* distances: |Γ − Γ_ref| ≤ 1e-5 m;
+* gradients: |∂Γ/∂q − ref| ≤ 1e-4 · max(|ref|, 0.05 m/rad), element-wise, over the pairs whose
+  ReLU pattern is numerically determined: a ReLU network's Jacobian jumps where a hidden
+  pre-activation crosses 0, so pairs with any |pre-activation| < 2e-5 (float64) are left out —
+  both one-sided derivatives are right there; the test reports how many (≈1-2 %).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+from idf.errors import ConfigError, IdfError, ModelFormatError, ValidationError
+from idf.model.torch_model import reference
+from idf.model.weights import Architecture, IdfWeights
+from services.idf_server.engine import EngineConfig, IdfEngine
+
+wp.config.log_level = wp.LOG_WARNING
+
+DIST_TOL = 1e-5  # m
+GRAD_RTOL = 1e-4
+GRAD_FLOOR = 0.05  # m/rad
+RELU_MARGIN = 2e-5
+
+DEVICES = ["cpu"] + (["cuda"] if wp.is_cuda_available() else [])
+
+
+@pytest.fixture(scope="module")
+def weights() -> IdfWeights:
+    return IdfWeights.random(seed=3)
+
+
+@pytest.fixture(scope="module", params=DEVICES)
+def engine(request, weights) -> IdfEngine:
+    return IdfEngine(weights, device=request.param)
+
+
+def sample(rng, n: int, dof: int = 7):
+    q = rng.uniform(-2.6, 2.6, (n, dof))
+    y = rng.uniform(-1.0, 1.0, (n, 3))
+    return q, y
+
+
+def relu_margin(w: IdfWeights, q: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Smallest |hidden pre-activation| per pair (float64)."""
+    x = w.features(np.asarray(q, np.float64), np.asarray(y, np.float64))
+    h, margin = x, np.full(len(x), np.inf)
+    for i, (W, b) in enumerate(zip(w.weights[:-1], w.biases[:-1])):
+        inp = np.concatenate([h, x], -1) if i == w.arch.skip_layer else h
+        z = inp @ W.T.astype(np.float64) + b
+        margin = np.minimum(margin, np.abs(z).min(-1))
+        h = np.maximum(z, 0.0)
+    return margin
+
+
+def assert_dist(d, ref):
+    err = np.abs(d - ref).max() if d.size else 0.0
+    assert err <= DIST_TOL, f"distance error {err:.3g} m > {DIST_TOL} m"
+
+
+def assert_grad(g, ref, keep):
+    """Element-wise relative check on the pairs selected by ``keep`` (leading axis)."""
+    g, ref = g[keep], ref[keep]
+    tol = GRAD_RTOL * np.maximum(np.abs(ref), GRAD_FLOOR)
+    worst = np.max(np.abs(g - ref) / tol) if g.size else 0.0
+    assert worst <= 1.0, f"gradient error {worst:.3g}× the tolerance"
+
+
+# ------------------------------------------------------------------------------------- pairs
+@pytest.mark.parametrize("n", [1, 7, 33])
+def test_pairs_match_reference(engine, weights, n):
+    rng = np.random.default_rng(n)
+    q, y = sample(rng, n)
+    r = rng.uniform(0.0, 0.1, n)
+    d, g = engine.pairs(q, y, r, gradients=True)
+    rd, rg = reference(weights, q, y)
+    assert d.dtype == np.float32 and d.shape == (n, 9) and g.shape == (n, 9, 7)
+    assert_dist(d, rd - r[:, None])
+    keep = relu_margin(weights, q, y) > RELU_MARGIN
+    assert keep.sum() >= 0.8 * n
+    assert_grad(g, rg, keep)
+
+
+def test_pairs_links_subset_without_gradients(engine, weights):
+    rng = np.random.default_rng(11)
+    q, y = sample(rng, 13)
+    links = [8, 0, 3]
+    d, g = engine.pairs(q.astype(np.float32), y.astype(np.float32), gradients=False, links=links)
+    assert g is None and d.shape == (13, 3)
+    assert_dist(d, reference(weights, q.astype(np.float32), y.astype(np.float32))[0][:, links])
+
+
+def test_gradients_match_finite_differences(engine, weights):
+    """Independent of torch: central differences of the float64 numpy forward."""
+    rng = np.random.default_rng(5)
+    q, y = sample(rng, 8)
+    keep = relu_margin(weights, q, y) > 1e-4  # the FD step (1e-6 rad) must not cross a ReLU kink
+    _, g = engine.pairs(q, y, gradients=True)
+    eps = 1e-6
+    fd = np.stack(
+        [
+            (weights.forward(q + eps * e, y) - weights.forward(q - eps * e, y)) / (2 * eps)
+            for e in np.eye(7)
+        ],
+        axis=-1,
+    )
+    assert keep.any()
+    np.testing.assert_allclose(g[keep], fd[keep], atol=2e-5)
+
+
+# ------------------------------------------------------------------------------------- grid
+def test_grid_matches_reference(engine, weights):
+    rng = np.random.default_rng(2)
+    B, P, links = 3, 13, [5, 1, 8, 2]
+    q, _ = sample(rng, B)
+    y = rng.uniform(-1, 1, (P, 3))
+    r = rng.uniform(0, 0.05, P)
+    d, g = engine.grid(q, y, r, gradients=True, links=links)
+    assert d.shape == (B, P, 4) and g.shape == (B, P, 4, 7)
+    qq, yy = np.repeat(q, P, 0), np.tile(y, (B, 1))
+    rd, rg = reference(weights, qq, yy)
+    assert_dist(d.reshape(B * P, 4), rd[:, links] - np.tile(r, B)[:, None])
+    assert_grad(g.reshape(B * P, 4, 7), rg[:, links], relu_margin(weights, qq, yy) > RELU_MARGIN)
+
+
+# ------------------------------------------------------------------------------------- min
+@pytest.mark.parametrize("B,P", [(1, 1), (2, 70), (3, 33)])
+def test_min_matches_brute_force(engine, weights, B, P):
+    rng = np.random.default_rng(B * 100 + P)
+    q, _ = sample(rng, B)
+    y = rng.uniform(-1, 1, (P, 3))
+    r = rng.uniform(0, 0.1, P)
+    d, a, g = engine.min(q, y, r, gradients=True)
+    assert d.shape == (B, 9) and a.shape == (B, 9) and a.dtype == np.int32 and g.shape == (B, 9, 7)
+    qq, yy = np.repeat(q, P, 0), np.tile(y, (B, 1))
+    rd, rg = reference(weights, qq, yy)
+    rd = rd.reshape(B, P, 9) - r[None, :, None]
+    assert_dist(d, rd.min(1))
+    # the chosen point is a minimizer (up to the distance tolerance: near-ties may pick either)
+    chosen = np.take_along_axis(rd, a[:, None, :].astype(np.int64), 1)[:, 0]
+    assert np.all(chosen - rd.min(1) <= DIST_TOL) and np.all((0 <= a) & (a < P))
+    # gradient is the reference Jacobian row at (q_b, y_argmin) for each link
+    rg = rg.reshape(B, P, 9, 7)
+    g_ref = np.stack([[rg[b, a[b, k], k] for k in range(9)] for b in range(B)])
+    keep = relu_margin(weights, qq, yy).reshape(B, P)
+    keep = np.stack([[keep[b, a[b, k]] > RELU_MARGIN for k in range(9)] for b in range(B)])
+    tol = GRAD_RTOL * np.maximum(np.abs(g_ref), GRAD_FLOOR)
+    assert np.all((np.abs(g - g_ref) <= tol) | ~keep[..., None])
+
+
+def test_min_links_subset_without_gradients_matches_grid(engine):
+    rng = np.random.default_rng(9)
+    q, _ = sample(rng, 2)
+    y = rng.uniform(-1, 1, (45, 3))
+    r = rng.uniform(0, 0.1, 45)
+    links = [7, 2]
+    d, a, g = engine.min(q, y, r, gradients=False, links=links)
+    dg, _ = engine.grid(q, y, r, links=links)
+    assert g is None
+    np.testing.assert_allclose(d, dg.min(1), atol=DIST_TOL)
+    np.testing.assert_array_equal(a, dg.argmin(1))
+
+
+# ------------------------------------------------------------------------------ edge cases
+def test_empty_batches(engine):
+    d, g = engine.pairs(np.zeros((0, 7)), np.zeros((0, 3)), gradients=True)
+    assert d.shape == (0, 9) and g.shape == (0, 9, 7)
+    d, g = engine.grid(np.zeros((2, 7)), np.zeros((0, 3)), links=[1])
+    assert d.shape == (2, 0, 1) and g is None
+    d, a, g = engine.min(np.zeros((0, 7)), np.zeros((4, 3)), gradients=True)
+    assert d.shape == a.shape == (0, 9) and g.shape == (0, 9, 7)
+
+
+def test_repeated_shapes_allocate_nothing(engine):
+    rng = np.random.default_rng(4)
+    q, y = sample(rng, 20)
+    first = engine.pairs(q, y, gradients=True)
+    held = engine.allocated_bytes
+    again = engine.pairs(q, y, gradients=True)
+    engine.pairs(q[:5], y[:5], gradients=True)  # smaller: fits the same buffers
+    assert engine.allocated_bytes == held
+    np.testing.assert_array_equal(first[0], again[0])
+    np.testing.assert_array_equal(first[1], again[1])
+    assert engine.last_timing is not None and engine.last_timing.kernel_ms > 0
+    if engine.is_cuda:  # the repeated signature was captured into a CUDA graph and replayed
+        assert engine.graph_replays > 0
+
+
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda e: e.pairs(np.zeros((3, 6)), np.zeros((3, 3))), "q: expected shape"),
+        (lambda e: e.pairs(np.zeros((3, 7)), np.zeros((2, 3))), "y: expected shape"),
+        (lambda e: e.pairs(np.zeros((1, 7)), [[0.0, np.nan, 0.0]]), "y: expected finite"),
+        (lambda e: e.pairs(np.full((1, 7), np.inf), np.zeros((1, 3))), "q: expected finite"),
+        (lambda e: e.pairs(np.zeros((2, 7)), np.zeros((2, 3)), radii=[0.1]), "radii: expected shape"),
+        (lambda e: e.grid(np.zeros((2, 7)), np.zeros((2, 3)), radii=[0.1, -0.2]), "radii: expected values ≥ 0"),
+        (lambda e: e.min(np.zeros((1, 7)), np.zeros((0, 3))), "y: min needs at least one point"),
+        (lambda e: e.pairs(np.zeros((1, 7)), np.zeros((1, 3)), links=[9]), r"links: indices \[9\]"),
+        (lambda e: e.pairs(np.zeros((1, 7)), np.zeros((1, 3)), links=[1, 1]), "links: duplicate"),
+        (lambda e: e.pairs(np.zeros((1, 7)), np.zeros((1, 3)), links=[]), "links: expected a non-empty"),
+        (lambda e: e.pairs(np.zeros((1, 7)), np.zeros((1, 3)), links=[0.5]), "links: expected a non-empty"),
+        (lambda e: e.pairs(np.zeros((1, 7)), np.zeros((1, 3)), links="hand"), "links: expected a list"),
+        (lambda e: e.pairs(np.zeros((1, 7)), np.zeros((1, 3)), gradients="yes"), "gradients: expected True"),
+        (lambda e: e.pairs(np.array([["a"] * 7]), np.zeros((1, 3))), "q: expected a numeric array"),
+    ],
+)
+def test_bad_input_is_a_validation_error(engine, call, match):
+    with pytest.raises(ValidationError, match=match):
+        call(engine)
+
+
+def test_oversized_request_is_refused(weights):
+    eng = IdfEngine(weights, config=EngineConfig(max_pairs=100))
+    with pytest.raises(ValidationError, match=r"min: B·P = 11·10 = 110 pairs exceeds the engine's max_pairs 100"):
+        eng.min(np.zeros((11, 7)), np.zeros((10, 3)))
+
+
+def test_bad_configuration_is_a_config_error(weights):
+    with pytest.raises(ConfigError, match="precision: 'fp8' is not one of"):
+        IdfEngine(weights, precision="fp8")
+    with pytest.raises(ConfigError, match="device: expected 'cpu', 'cuda' or 'cuda:N', got 'gpu0'"):
+        IdfEngine(weights, device="gpu0")
+    if not wp.is_cuda_available():
+        with pytest.raises(ConfigError, match="no CUDA device is available"):
+            IdfEngine(weights, device="cuda:0")
+    with pytest.raises(ConfigError, match="needs .* B of tile memory"):
+        IdfEngine(weights, config=EngineConfig(rows_cpu=512))
+    with pytest.raises(ConfigError, match="rows_cpu: expected a multiple of 8"):
+        EngineConfig(rows_cpu=12)
+    unequal = Architecture(hidden=(256, 128, 256, 256, 256))
+    with pytest.raises(ModelFormatError, match="hidden widths"):
+        IdfEngine(IdfWeights.random(unequal, seed=0))
+    assert issubclass(ConfigError, IdfError)
+
+
+# ------------------------------------------------------------------------------ generality
+@pytest.mark.parametrize("device", DEVICES)
+def test_other_architecture(device):
+    """Another joint count, width, depth, skip layer and output count."""
+    arch = Architecture(dof=6, hidden=(64, 64, 64, 64), skip_layer=2, outputs=5)
+    w = IdfWeights.random(arch, seed=1)
+    eng = IdfEngine(w, device=device)
+    rng = np.random.default_rng(0)
+    q, y = sample(rng, 9, dof=6)
+    d, g = eng.pairs(q, y, gradients=True, links=[4, 0])
+    rd, rg = reference(w, q, y)
+    assert g.shape == (9, 2, 6)
+    assert_dist(d, rd[:, [4, 0]])
+    assert_grad(g, rg[:, [4, 0]], relu_margin(w, q, y) > RELU_MARGIN)
+
+
+# ------------------------------------------------------------------------------ reduced precision
+# Loose bounds for the untrained He-initialized model (|Γ| up to ~8, far larger than a trained
+# model's metres); the accuracy cost on the trained model is measured by bench/check_gpu.py.
+REDUCED = {
+    "tf32": (1e-2, 0.05),
+    "fp16": (2e-2, 0.08),
+    "bf16": (0.15, 0.3),
+    "fp16x3": (2e-5, 1e-4),  # compensated: close to fp32
+    "bf16x3": (5e-4, 0.03),
+}
+
+
+@pytest.mark.parametrize("precision", list(REDUCED))
+def test_reduced_precision_accuracy(weights, precision):
+    rng = np.random.default_rng(21)
+    q, y = sample(rng, 33)
+    eng = IdfEngine(weights, device=DEVICES[-1], precision=precision)
+    d, g = eng.pairs(q, y, gradients=True)
+    rd, rg = reference(weights, q, y)
+    dist_bound, grad_bound = REDUCED[precision]
+    dist_err = np.abs(d - rd).max()
+    grad_rel = np.linalg.norm(g - rg) / np.linalg.norm(rg)  # relative Frobenius over the batch
+    assert dist_err <= dist_bound, f"{precision}: distance error {dist_err:.3g}"
+    assert grad_rel <= grad_bound, f"{precision}: gradient relative error {grad_rel:.3g}"

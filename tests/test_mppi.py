@@ -1,0 +1,429 @@
+"""MPPI core and the eq. (4) heuristic: projection maths, rollout, shift, convergence, avoidance.
+
+The distance field is an analytic one: the robot as spheres along its links, placed with
+BatchedFK, exact distances, gradients by autograd (checked against finite differences here).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pinocchio as pin
+import pytest
+import torch
+
+from idf.control.batched_fk import BatchedFK
+from idf.control.mppi import CostConfig, Mppi, MppiConfig, resolve_device, rollout
+from idf.control.provider import MinDistances
+from idf.control.reprojection import (
+    HeuristicConfig,
+    closest_pair,
+    correction_coefficient,
+    decompose,
+    proximity,
+    repulsion,
+    reproject,
+)
+from idf.errors import ConfigError, ValidationError
+from idf.robot import load_robot
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+Q_HOME = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+
+
+class SphereRobotProvider:
+    """Exact distance field of the robot modelled as spheres along each link.
+
+    Link k carries ``per_link`` spheres of ``radius`` from its frame origin to the next link's
+    origin (the last one to the end effector). Γ_k(q, y) = min_j ‖c_kj(q) − y‖ − radius.
+    """
+
+    def __init__(self, robot, radius: float = 0.06, per_link: int = 3):
+        self.fk = BatchedFK(robot)
+        self.frames = [robot.config.links[name][0] for name in robot.link_names]
+        q = pin.neutral(robot.model)
+        poses = [robot.frame_pose(q, f) for f in self.frames] + [robot.ee_pose(q)]
+        local = []
+        for k in range(len(self.frames)):
+            nxt = (np.linalg.inv(poses[k]) @ poses[k + 1][:, 3])[:3]
+            local.append([f * nxt for f in np.linspace(0.0, 1.0, per_link)])
+        self.local = torch.tensor(np.array(local))  # (K, J, 3) in the link frames
+        self.radius = radius
+
+    def field(self, q: torch.Tensor, y: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        """Γ − r for every configuration, link and point: (B, K, P)."""
+        p, R = self.fk.frame_poses(q, self.frames)
+        c = p[:, :, None, :] + (R @ self.local.to(q.dtype).transpose(1, 2)).transpose(2, 3)
+        diff = c[:, :, :, None, :] - y[None, None, None]
+        d = (diff * diff).sum(-1).amin(dim=2).clamp_min(1e-18).sqrt() - self.radius
+        return d - r[None, None, :]
+
+    def min_distances(self, q, points, radii=None, gradients=True) -> MinDistances:
+        q = torch.as_tensor(np.asarray(q), dtype=torch.float64)
+        y = torch.as_tensor(np.asarray(points), dtype=torch.float64)
+        r = torch.zeros(len(y), dtype=torch.float64) if radii is None else torch.as_tensor(np.asarray(radii), dtype=torch.float64)
+        with torch.no_grad():
+            dmin, arg = self.field(q.float(), y.float(), r.float()).min(dim=2)
+        grads = None
+        if gradients:
+            qg = q.clone().requires_grad_(True)
+            d = self.field(qg, y, r)
+            sel = torch.gather(d, 2, arg[:, :, None])[..., 0]
+            dmin = sel.detach()
+            rows = [torch.autograd.grad(sel[:, k].sum(), qg, retain_graph=True)[0] for k in range(sel.shape[1])]
+            grads = torch.stack(rows, 1).numpy()
+        return MinDistances(dmin.double().numpy(), arg.numpy().astype(np.int32), grads)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """Small batched ops on a shared 2-core box: 2 intra-op threads are up to 40× slower when
+    another process holds a core (measured), so these tests run torch single-threaded."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_robot("panda")
+
+
+@pytest.fixture(scope="module")
+def provider(robot):
+    return SphereRobotProvider(robot)
+
+
+def simulate(q, qd, a, dt, v_max):
+    """The test's own double integrator (velocity limits, trapezoidal positions)."""
+    qd_new = np.clip(qd + a * dt, -v_max, v_max)
+    return q + 0.5 * (qd + qd_new) * dt, qd_new
+
+
+# ----------------------------------------------------------------------------- the test field
+def test_sphere_provider_gradients_match_finite_differences(provider):
+    q = Q_HOME[None]
+    pts, rad = np.array([[0.45, 0.1, 0.45], [0.2, -0.3, 0.6]]), np.array([0.05, 0.1])
+    md = provider.min_distances(q, pts, rad)
+    eps = 1e-6
+    fd = np.zeros((md.distances.shape[1], 7))
+    for j in range(7):
+        dq = np.zeros(7)
+        dq[j] = eps
+        hi = provider.min_distances(q + dq, pts, rad).distances
+        lo = provider.min_distances(q - dq, pts, rad).distances
+        fd[:, j] = (hi - lo)[0] / (2 * eps)
+    np.testing.assert_allclose(md.gradients[0], fd, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- eq. (4)
+@pytest.mark.parametrize("mode", ["project", "reflect"])
+def test_projection_is_orthogonal_and_repulsion_points_away(mode):
+    cfg = HeuristicConfig(mode=mode)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        g = torch.randn(7, generator=gen, dtype=torch.float64) * torch.rand(1, generator=gen, dtype=torch.float64) * 3
+        u = torch.randn(50, 7, generator=gen, dtype=torch.float64) * 4
+        n, u_tau, g_hat = decompose(u, g)
+        assert torch.allclose(u_tau @ g, torch.zeros(50, dtype=torch.float64), atol=1e-10)  # u_τ ⟂ g
+        assert torch.allclose(u_tau + n[:, None] * g_hat, u, atol=1e-12)
+        assert torch.all(repulsion(n, g_hat, cfg) @ g >= 0)  # u_rep points to growing Γ
+
+
+def test_correction_coefficient_range_and_far_field():
+    cfg = HeuristicConfig()
+    gen = torch.Generator().manual_seed(1)
+    d = torch.rand(2000, generator=gen) * 0.6 - 0.1  # −0.1 .. 0.5 m
+    qd = torch.randn(2000, 7, generator=gen) * torch.rand(2000, 1, generator=gen) * 2
+    g = torch.randn(2000, 7, generator=gen)
+    qd[:10] = 0.0  # at rest
+    g[10:20] = 0.0  # vanishing gradient
+    fc = correction_coefficient(d, qd, g, cfg)
+    assert torch.all((fc >= 0) & (fc <= 1))
+    assert torch.all(fc[d >= cfg.activation_distance] == 0)  # far from obstacles
+    assert torch.all(fc[:20] == 0)  # at rest / no direction
+    toward = ((qd * g).sum(-1) < 0) & (d < cfg.activation_distance) & (g.norm(dim=-1) > 0)
+    assert torch.all(fc[toward] > 0) and torch.all(fc[(qd * g).sum(-1) > 0] == 0)
+    # closer and more head-on → larger
+    g1, v_in = torch.tensor([1.0, 0, 0, 0, 0, 0, 0]), torch.tensor([-1.0, 0.2, 0, 0, 0, 0, 0])
+    vals = [float(correction_coefficient(torch.tensor(x), v_in, g1, cfg)) for x in (0.15, 0.1, 0.05, 0.0)]
+    assert vals == sorted(vals) and vals[-1] == pytest.approx(0.98058, abs=1e-4)
+    assert float(correction_coefficient(torch.tensor(0.0), -g1, g1, cfg)) == pytest.approx(1.0)
+    assert float(correction_coefficient(torch.tensor(0.0), -g1, g1, replace(cfg, enabled=False))) == 0.0
+    assert float(proximity(torch.tensor(cfg.full_distance), cfg)) == pytest.approx(1.0)
+    rest = replace(cfg, rest_factor=0.5)  # δ = ½ sideways / at rest
+    fc_rest = correction_coefficient(d, qd, g, rest)
+    assert torch.all((fc_rest >= 0) & (fc_rest <= 1)) and torch.all(fc_rest[d >= cfg.activation_distance] == 0)
+    assert float(correction_coefficient(torch.tensor(0.0), torch.zeros(7), g1, rest)) == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("mode", ["project", "reflect"])
+def test_reprojection_reduces_the_inward_component(mode):
+    cfg = HeuristicConfig(mode=mode, repulsion=0.5, steps=10)
+    gen = torch.Generator().manual_seed(2)
+    g = torch.randn(7, generator=gen)
+    u = torch.randn(40, 30, 7, generator=gen) * 3
+    fc = 0.7
+    new = reproject(u, g, fc, cfg)
+    n_old, tau_old, g_hat = decompose(u[:, :10], g)
+    n_new, tau_new, _ = decompose(new[:, :10], g)
+    assert torch.allclose(tau_new, tau_old, atol=1e-5)  # the tangent part is kept
+    inward = n_old < 0
+    assert torch.all(n_new[inward] > n_old[inward])  # normal component into the obstacle reduced
+    assert torch.all(n_new >= n_old)
+    expect = n_old + fc * ((-n_old).clamp_min(0) * (2 if mode == "reflect" else 1) + cfg.repulsion)
+    assert torch.allclose(n_new, expect, atol=1e-5)
+    assert torch.equal(new[:, 10:], u[:, 10:])  # steps beyond cfg.steps untouched
+    assert torch.allclose(reproject(u, g, 0.0, cfg), u)  # f_c = 0 is the identity
+    with pytest.raises(ValidationError, match="reproject"):
+        reproject(u[0], g, fc, cfg)
+
+
+def test_closest_pair_picks_min_link_and_obstacle():
+    md = MinDistances(
+        distances=np.array([[0.3, 0.05, 0.2]]),
+        argmin=np.array([[0, 2, 1]], np.int32),
+        gradients=np.arange(21, dtype=float).reshape(1, 3, 7),
+    )
+    cp = closest_pair(md)
+    assert (cp.link, cp.obstacle, cp.distance) == (1, 2, 0.05)
+    np.testing.assert_array_equal(cp.gradient, np.arange(7, 14))
+    with pytest.raises(ValidationError, match="gradients"):
+        closest_pair(MinDistances(md.distances, md.argmin, None))
+
+
+def test_heuristic_config_is_validated():
+    with pytest.raises(ConfigError, match="mode"):
+        HeuristicConfig(mode="bounce")
+    with pytest.raises(ConfigError, match="activation_distance"):
+        HeuristicConfig(activation_distance=0.01, full_distance=0.03)
+    with pytest.raises(ConfigError, match="max_correction"):
+        HeuristicConfig(max_correction=1.5)
+
+
+# ----------------------------------------------------------------------------- dynamics, policy
+@pytest.mark.parametrize("device", DEVICES)
+def test_rollout_is_a_double_integrator_with_velocity_limits(device):
+    dt = torch.full((20,), 0.05, dtype=torch.float64, device=device)
+    q0 = torch.linspace(-1, 1, 7, dtype=torch.float64, device=device)
+    qd0 = torch.linspace(0.3, -0.3, 7, dtype=torch.float64, device=device)
+    a = torch.linspace(-2, 2, 7, dtype=torch.float64, device=device)
+    u = a.expand(3, 20, 7)
+    big = torch.full((7,), 100.0, dtype=torch.float64, device=device)
+    q, qd = rollout(q0, qd0, u, dt, big)
+    t = torch.cumsum(dt, 0)[:, None]
+    assert torch.allclose(q[1], q0 + qd0 * t + 0.5 * a * t**2, atol=1e-12)  # exact for constant a
+    assert torch.allclose(qd[2], qd0 + a * t, atol=1e-12)
+    vmax = torch.full((7,), 0.5, dtype=torch.float64, device=device)
+    _, qd = rollout(q0, qd0, u, dt, vmax)
+    assert torch.all(qd.abs() <= 0.5 + 1e-12)
+    sat = a.abs() > 1.0  # these reach the limit within the 1 s horizon and stay there
+    assert torch.allclose(qd[0, -1, sat].abs(), vmax[sat])
+
+
+def test_step_durations_and_shift(robot):
+    storm = MppiConfig(horizon=30, dt=0.02, base_ratio=0.5, max_dt=0.2).step_durations()
+    assert storm.shape == (30,) and np.allclose(storm[:15], 0.02) and storm[-1] == pytest.approx(0.2)
+    assert np.all(np.diff(storm) >= -1e-12) and storm.sum() == pytest.approx(2.04)
+    cfg = MppiConfig(particles=8, horizon=5, dt=0.05)
+    m = Mppi(robot, config=cfg)
+    m.mean = torch.arange(5, dtype=torch.float32)[:, None].repeat(1, 7)
+    m.shift(0.05)  # one step exactly
+    assert torch.allclose(m.mean[:, 0], torch.tensor([1.0, 2, 3, 4, 4]))
+    m.shift(0.025)  # half a step: linear interpolation
+    assert torch.allclose(m.mean[:, 0], torch.tensor([1.5, 2.5, 3.5, 4.0, 4.0]))
+    m2 = Mppi(robot, config=replace(cfg, shift="zero"))
+    m2.mean = torch.ones(5, 7)
+    m2.shift(0.1)
+    assert torch.allclose(m2.mean[:, 0], torch.tensor([1.0, 1, 1, 0, 0]))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_mppi_converges_on_an_obstacle_free_reach(robot, device):
+    """EE within 2 cm (and 0.1 rad) of a reachable goal in ≤ 200 iterations of 20 ms."""
+    goal = robot.ee_pose(Q_HOME + np.array([0.6, 0.3, -0.3, 0.5, 0.2, -0.2, 0.3]))
+    m = Mppi(robot, config=MppiConfig(), device=device)
+    q, qd = Q_HOME.copy(), np.zeros(7)
+    start = np.linalg.norm(robot.ee_pose(q)[:3, 3] - goal[:3, 3])
+    reached = None
+    for it in range(200):
+        step = m.step(q, qd, goal, elapsed=0.02)
+        assert np.all(np.abs(step.action) <= m.a_max.cpu().numpy() + 1e-6)
+        q, qd = simulate(q, qd, step.action, 0.02, robot.velocity_limits)
+        T = robot.ee_pose(q)
+        err = np.linalg.norm(T[:3, 3] - goal[:3, 3])
+        ang = np.arccos(np.clip((np.trace(goal[:3, :3].T @ T[:3, :3]) - 1) / 2, -1, 1))
+        if err < 0.02 and ang < 0.1:
+            reached = it + 1
+            break
+    assert start > 0.15 and reached is not None, f"not reached: {err:.3f} m, {ang:.3f} rad"
+    assert set(step.timing) >= {"sampling", "rollout", "fk", "collision", "cost", "update", "total"}
+    assert step.fc == 0.0 and step.closest is None and step.min_rollout_distance == np.inf
+
+
+def test_heuristic_reprojects_the_samples_moving_into_an_obstacle(robot, provider):
+    """Same seed with the heuristic on and off: inward normal components shrink, f_c > 0."""
+    q, qd = Q_HOME.copy(), np.zeros(7)
+    p_ee = robot.ee_pose(q)[:3, 3]
+    obstacle, radius = p_ee + np.array([0.0, 0.12, 0.0]), np.array([0.03])
+    md = provider.min_distances(q[None], obstacle[None], radius)
+    cp = closest_pair(md)
+    qd = -0.5 * cp.gradient / np.linalg.norm(cp.gradient)  # moving straight into it
+    goal = robot.ee_pose(Q_HOME + 0.3)
+    cfg = MppiConfig(particles=64, horizon=10)
+    runs = {}
+    for on in (False, True):
+        m = Mppi(robot, provider, replace(cfg, heuristic=HeuristicConfig(enabled=on)))
+        step = m.step(q, qd, goal, obstacle[None], radius)
+        runs[on] = (step, m.last_controls.double())
+    step_on = runs[True][0]
+    assert 0 < step_on.fc <= 1 and step_on.closest.link == cp.link and runs[False][0].fc == 0.0
+    g = torch.tensor(cp.gradient)
+    n_off, _, _ = decompose(runs[False][1], g)
+    n_on, _, _ = decompose(runs[True][1], g)
+    inward = n_off < -0.1
+    assert inward.sum() > 100
+    assert torch.all(n_on[inward] > n_off[inward])
+
+
+def test_mppi_avoids_an_obstacle_on_the_way(robot, provider):
+    """A sphere across the straight path: reached without touching it (exact field)."""
+    goal = robot.ee_pose(Q_HOME + np.array([1.1, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0]))
+    obstacle = 0.5 * (robot.ee_pose(Q_HOME)[:3, 3] + goal[:3, 3])[None]
+    radius = np.array([0.08])
+    path = np.linspace(Q_HOME, Q_HOME + np.array([1.1, 0, 0, 0.1, 0, 0, 0]), 30)
+    assert provider.min_distances(path, obstacle, radius, gradients=False).distances.min() < 0
+    m = Mppi(robot, provider, MppiConfig(particles=200, horizon=20))
+    q, qd = Q_HOME.copy(), np.zeros(7)
+    clearance, reached = np.inf, None
+    for it in range(250):
+        step = m.step(q, qd, goal, obstacle, radius, elapsed=0.02)
+        q, qd = simulate(q, qd, step.action, 0.02, robot.velocity_limits)
+        clearance = min(clearance, provider.min_distances(q[None], obstacle, radius, False).distances.min())
+        if np.linalg.norm(robot.ee_pose(q)[:3, 3] - goal[:3, 3]) < 0.03:
+            reached = it + 1
+            break
+    assert reached is not None and clearance > 0.0, (reached, clearance)
+
+
+def test_inputs_and_config_are_validated(robot, provider):
+    m = Mppi(robot, config=MppiConfig(particles=8, horizon=4))
+    goal = robot.ee_pose(Q_HOME)
+    with pytest.raises(ValidationError, match=r"qd: expected shape \(7\)"):
+        m.step(Q_HOME, np.zeros(6), goal)
+    with pytest.raises(ValidationError, match="goal.rotation"):
+        m.step(Q_HOME, np.zeros(7), np.diag([2.0, 1, 1, 1]))
+    with pytest.raises(ValidationError, match="q: expected finite"):
+        m.step(np.full(7, np.nan), np.zeros(7), goal)
+    with pytest.raises(ConfigError, match="distance provider"):
+        m.step(Q_HOME, np.zeros(7), goal, np.zeros((1, 3)), np.ones(1))
+    m2 = Mppi(robot, provider, MppiConfig(particles=8, horizon=4))
+    with pytest.raises(ValidationError, match="radii"):
+        m2.step(Q_HOME, np.zeros(7), goal, np.zeros((1, 3)), -np.ones(1))
+    with pytest.raises(ConfigError, match="particles"):
+        MppiConfig(particles=1)
+    with pytest.raises(ConfigError, match="step_size_mean"):
+        MppiConfig(step_size_mean=1.5)
+    with pytest.raises(ConfigError, match="cost.discount"):
+        CostConfig(discount=0.0)
+    with pytest.raises(ConfigError, match="device"):
+        resolve_device("tpu")
+
+
+# ----------------------------------------------------------------------------- the service shell
+class FlakyProvider:
+    """Wraps a provider; raises the protocol's UnavailableError while ``down``."""
+
+    def __init__(self, inner):
+        self.inner, self.down, self.calls = inner, False, 0
+
+    def min_distances(self, q, points, radii=None, gradients=True):
+        from protocol.errors import UnavailableError
+
+        self.calls += 1
+        if self.down:
+            raise UnavailableError("no distance server")
+        return self.inner.min_distances(q, points, radii, gradients)
+
+
+def test_service_message_handling(robot, provider):
+    """MppiController: stale state, idle, goal, obstacles, IDF outage and recovery, stamps."""
+    from protocol import Goal, JointState, ObstacleSet, Spheres
+    from services.controller.mppi import MppiController, MppiServiceConfig
+
+    flaky = FlakyProvider(provider)
+    cfg = MppiServiceConfig(device="cpu", mppi=MppiConfig(particles=32, horizon=8))
+    ctrl = MppiController(robot, cfg, flaky)
+    ctrl.warmup(1)
+    qd = np.full(7, 0.4)
+
+    def state(t_ms, seq):
+        return JointState(positions=Q_HOME, velocities=qd, stamp_ns=int(t_ms * 1e6), sequence=seq)
+
+    cmd = ctrl.tick(None, False, None)  # no state yet
+    assert cmd.mode == "velocity" and not cmd.values.any() and ctrl.safe.active == {"state_stale"}
+    cmd = ctrl.tick(state(0, 1), True, None)  # no goal: brake, not a safe stop
+    assert cmd.mode == "acceleration" and not ctrl.safe.stopped
+    np.testing.assert_allclose(cmd.values, np.clip(-qd / cfg.mppi.control_dt, -ctrl.a_max, ctrl.a_max))
+    assert np.all(cmd.values < 0)
+
+    ee = robot.ee_pose(Q_HOME)[:3, 3]
+    ctrl.set_goal(Goal(position=ee + np.array([0.0, 0.2, -0.1]), position_only=True))
+    assert ctrl.goal is not None and ctrl.goal.rotation is None
+    obstacles = ObstacleSet(spheres=Spheres(centers=[ee + np.array([0.0, 0.1, 0.0])], radii=[0.03]))
+    cmd = ctrl.tick(state(20, 2), True, obstacles)
+    assert cmd.mode == "acceleration" and np.all(np.abs(cmd.values) <= ctrl.a_max + 1e-9)
+    assert ctrl.counts["iterations"] == 1 and ctrl.counts["policy_restarts"] == 1
+    assert flaky.calls == 2  # the current state (heuristic, gradients) and the N·H rollout states
+    ctrl.tick(state(40, 3), True, obstacles)
+    assert ctrl.counts["policy_restarts"] == 1  # consecutive stamps: shifted, not restarted
+
+    flaky.down = True
+    cmd = ctrl.tick(state(60, 4), True, obstacles)
+    assert cmd.mode == "acceleration" and ctrl.safe.active == {"idf_unavailable"}
+    assert "no distance server" in ctrl.last_idf_error and ctrl.counts["idf_errors"] == 1
+    flaky.down = False
+    ctrl.tick(state(80, 5), True, obstacles)
+    assert not ctrl.safe.stopped and ctrl.counts["policy_restarts"] == 2 and ctrl.safe.stops == 2
+    ctrl.tick(state(10, 6), True, obstacles)  # time went back (a reset): policy restarted
+    assert ctrl.counts["policy_restarts"] == 3
+    cmd = ctrl.tick(state(30, 7), True, obstacles, obstacles_fresh=False)
+    assert cmd.mode == "acceleration" and ctrl.safe.active == {"obstacles_stale"}
+    ctrl.set_goal(_bad_goal())
+    assert ctrl.counts["bad_goals"] == 1 and ctrl.goal is not None  # the previous goal is kept
+
+    rep = ctrl.report()
+    assert {"mppi.rollout", "mppi.fk", "mppi.collision", "mppi.update", "idf_query"} <= set(rep["stages"])
+    assert rep["heuristic"]["active_fraction"] >= 0 and rep["safe_stop"]["stops"] == 3
+    json_safe = __import__("json").dumps(rep, default=float)
+    assert "idf_unavailable" in json_safe
+    ctrl.close()
+
+
+def _bad_goal():
+    """A Goal-like message whose quaternion the core refuses (the protocol validates real ones)."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(position=np.zeros(3), quaternion_xyzw=np.zeros(4), position_only=False,
+                           position_tolerance_m=0.0, orientation_tolerance_rad=0.0)
+
+
+def test_service_flags_build_the_config():
+    import argparse
+
+    from protocol.zenoh_config import add_zenoh_args
+    from services.controller.mppi import add_mppi_args, config_from_args
+
+    p = argparse.ArgumentParser()
+    add_mppi_args(p)
+    add_zenoh_args(p)
+    args = p.parse_args(["--particles", "100", "--horizon", "12", "--heuristic", "off", "--device", "cpu",
+                         "--clock", "lockstep", "--repulsion", "0.2"])
+    cfg = config_from_args(args)
+    assert (cfg.mppi.particles, cfg.mppi.horizon, cfg.mppi.heuristic.enabled) == (100, 12, False)
+    assert cfg.clock == "lockstep" and cfg.device == "cpu" and cfg.mppi.heuristic.repulsion == 0.2
+    assert config_from_args(p.parse_args([])).mppi == MppiConfig()
+    with pytest.raises(SystemExit):
+        p.parse_args(["--heuristic", "maybe"])
