@@ -1,0 +1,210 @@
+"""The IDF server: a model on a device (:class:`~services.idf_server.engine.IdfEngine`) answering the
+protocol's distance queries over Zenoh.
+
+Wiring only: decoding, validation of the wire format, error replies, status and liveliness come
+from :mod:`protocol.server`; the numbers come from the engine. What this module adds:
+
+* joint-limit validation at the boundary (the model is only trained within the limits);
+* dynamic batching: up to ``max_batch`` queued queries (waiting at most ``batch_wait_s`` after the
+  first) are grouped into as few engine launches as possible — ``pairs`` queries with the same
+  options are concatenated; ``min`` and ``grid`` queries that share the same points and radii are
+  concatenated along the configurations; the rest run one after another;
+* engine warm-up (kernel compilation) before the server reports ready.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from idf.errors import ConfigError, ValidationError
+from idf.model.weights import IdfWeights, load_weights
+from idf.robot import load_robot
+from protocol.keys import Keys
+from protocol.messages import DistanceQuery, QueryMode
+from protocol.server import DistanceAnswer, DistanceService, ServerInfo, serve_distance
+from services.idf_server.engine import IdfEngine
+
+log = logging.getLogger("idf.server")
+
+DEFAULT_MODEL = Path(__file__).parent / "models" / "panda.npz"
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """Options of one server process."""
+
+    model: str = str(DEFAULT_MODEL)  # weights file (.npz, idf-mlp format)
+    device: str = "auto"  # "auto" (first CUDA device, else CPU) | "cpu" | "cuda" | "cuda:N"
+    precision: str = "fp32"  # engine precision, see IdfEngine
+    namespace: str = "idf"
+    server_id: str = ""  # default: <host>-<pid>
+    max_batch: int = 64  # queries coalesced into one launch at most
+    batch_wait_s: float = 0.0002  # after the first query, wait at most this long for more (s)
+    queue_size: int = 256  # queued queries before new ones get UNAVAILABLE
+    q_tolerance: float = 0.02  # rad beyond the joint limits still accepted (extrapolation)
+    warmup: bool = True  # compile and run every kernel variant before reporting ready
+
+    def __post_init__(self) -> None:
+        if self.max_batch < 1:
+            raise ConfigError(f"max_batch: expected ≥ 1, got {self.max_batch}")
+        if not (0.0 <= self.batch_wait_s <= 1.0):
+            raise ConfigError(f"batch_wait_s: expected in [0, 1] s, got {self.batch_wait_s}")
+        if self.q_tolerance < 0:
+            raise ConfigError(f"q_tolerance: expected ≥ 0 rad, got {self.q_tolerance}")
+
+    def resolved_server_id(self) -> str:
+        return self.server_id or f"{socket.gethostname()}-{os.getpid()}"
+
+
+def resolve_device(device: str) -> str:
+    if device != "auto":
+        return device
+    import warp as wp
+
+    return "cuda:0" if wp.is_cuda_available() else "cpu"
+
+
+class DistanceHandler:
+    """Turns decoded :class:`DistanceQuery` objects into engine launches (transport-free, testable)."""
+
+    def __init__(self, engine: IdfEngine, lower: np.ndarray, upper: np.ndarray, q_tolerance: float = 0.02):
+        self.engine = engine
+        self.lower = np.asarray(lower, np.float64) - q_tolerance
+        self.upper = np.asarray(upper, np.float64) + q_tolerance
+        self.launches = 0
+
+    # ---------------------------------------------------------------- one query
+    def _check(self, dq: DistanceQuery) -> None:
+        q = dq.q
+        bad = (q < self.lower) | (q > self.upper)
+        if np.any(bad):
+            b, j = (int(v) for v in np.argwhere(bad)[0])
+            raise ValidationError(
+                f"q[{b}, {j}] = {q[b, j]:.6g} rad is outside joint {j}'s limits "
+                f"[{self.lower[j]:.6g}, {self.upper[j]:.6g}] rad (limits ± tolerance); the model is only "
+                f"valid within them"
+            )
+        if dq.links and max(dq.links) >= self.engine.n_links:
+            raise ValidationError(f"links: index {max(dq.links)} out of range; the model has {self.engine.n_links} links")
+
+    def __call__(self, dq: DistanceQuery) -> DistanceAnswer:
+        self._check(dq)
+        return self._run(dq.mode, dq.q, dq.points, dq.radii, dq.gradients, dq.links)
+
+    def _run(self, mode, q, points, radii, gradients, links) -> DistanceAnswer:
+        links = list(links) or None
+        self.launches += 1
+        if mode is QueryMode.PAIRS:
+            d, g = self.engine.pairs(q, points, radii, gradients=gradients, links=links)
+            return DistanceAnswer(d, g)
+        if mode is QueryMode.GRID:
+            d, g = self.engine.grid(q, points, radii, gradients=gradients, links=links)
+            return DistanceAnswer(d, g)
+        d, a, g = self.engine.min(q, points, radii, gradients=gradients, links=links)
+        return DistanceAnswer(d, g, a)
+
+    # ---------------------------------------------------------------- a batch
+    @staticmethod
+    def _group_key(dq: DistanceQuery) -> tuple:
+        base = (dq.mode, dq.gradients, tuple(dq.links))
+        if dq.mode is QueryMode.PAIRS:
+            return base
+        radii = b"" if dq.radii is None or not np.any(dq.radii) else dq.radii.tobytes()
+        return base + (dq.points.shape, dq.points.tobytes(), radii)
+
+    def batch(self, queries: Sequence[DistanceQuery]) -> list[DistanceAnswer | BaseException]:
+        """One answer (or the exception) per query, in order, with compatible queries fused."""
+        out: list[DistanceAnswer | BaseException | None] = [None] * len(queries)
+        groups: dict[tuple, list[int]] = {}
+        for i, dq in enumerate(queries):
+            try:
+                self._check(dq)
+            except Exception as exc:  # noqa: BLE001 - this query alone fails
+                out[i] = exc
+                continue
+            groups.setdefault(self._group_key(dq), []).append(i)
+        for members in groups.values():
+            try:
+                answers = self._fused([queries[i] for i in members])
+            except Exception as exc:  # noqa: BLE001 - the fused launch failed: retry one by one
+                log.warning("fused launch of %d queries failed (%s); running them separately", len(members), exc)
+                answers = []
+                for i in members:
+                    try:
+                        answers.append(self(queries[i]))
+                    except Exception as e:  # noqa: BLE001
+                        answers.append(e)
+            for i, a in zip(members, answers):
+                out[i] = a
+        return out  # type: ignore[return-value]
+
+    def _fused(self, qs: list[DistanceQuery]) -> list[DistanceAnswer]:
+        if len(qs) == 1:
+            return [self(qs[0])]
+        first = qs[0]
+        sizes = [len(dq.q) for dq in qs]
+        cut = np.cumsum(sizes)[:-1]
+        q = np.concatenate([dq.q for dq in qs])
+        if first.mode is QueryMode.PAIRS:
+            points = np.concatenate([dq.points for dq in qs])
+            radii = None
+            if any(dq.radii is not None for dq in qs):
+                radii = np.concatenate([dq.radii if dq.radii is not None else np.zeros(len(dq.points)) for dq in qs])
+        else:
+            points, radii = first.points, first.radii
+        ans = self._run(first.mode, q, points, radii, first.gradients, first.links)
+        split = lambda a: [None] * len(qs) if a is None else np.split(a, cut)  # noqa: E731
+        return [DistanceAnswer(d, g, a) for d, g, a in zip(split(ans.distances), split(ans.gradients), split(ans.argmin))]
+
+
+class IdfServer:
+    """Loads the model, builds the engine and serves it on ``session`` until :meth:`close`."""
+
+    def __init__(self, session, config: ServerConfig):
+        self.config = config
+        t0 = time.perf_counter()
+        weights: IdfWeights = load_weights(config.model)
+        robot_name = weights.meta.get("robot", "panda")
+        robot = load_robot(robot_name, shared=True)
+        if list(weights.meta.get("link_names", robot.link_names)) != list(robot.link_names) or list(
+            weights.meta.get("joint_names", robot.joint_names)
+        ) != list(robot.joint_names):
+            raise ConfigError(
+                f"{config.model}: trained for links {weights.meta.get('link_names')} / joints "
+                f"{weights.meta.get('joint_names')}, robot {robot_name!r} has {list(robot.link_names)} / "
+                f"{list(robot.joint_names)}"
+            )
+        device = resolve_device(config.device)
+        self.engine = IdfEngine(weights, device=device, precision=config.precision)
+        self.handler = DistanceHandler(self.engine, robot.lower, robot.upper, config.q_tolerance)
+        self.keys = Keys(robot=robot_name, namespace=config.namespace)
+        info = ServerInfo(
+            server_id=config.resolved_server_id(),
+            model_id=weights.model_id,
+            device=f"{self.engine.device} ({self.engine.device_name}, {config.precision})",
+            dof=weights.arch.dof,
+            joint_names=tuple(robot.joint_names),
+            link_names=tuple(robot.link_names),
+        )
+        self.service: DistanceService = serve_distance(
+            session, self.keys, self.handler, info,
+            batch_handler=self.handler.batch, max_batch=config.max_batch, max_wait_s=config.batch_wait_s,
+            queue_size=config.queue_size, ready=False,
+        )
+        if config.warmup:
+            self.engine.warmup()
+        self.service.set_ready(True)
+        self.startup_s = time.perf_counter() - t0
+        log.info("serving %s on %s as %s (ready in %.1f s)", weights.model_id, self.keys.distance,
+                 info.server_id, self.startup_s)
+
+    def close(self) -> None:
+        self.service.close()

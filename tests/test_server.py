@@ -1,0 +1,231 @@
+"""idf-server: the real server process over real Zenoh on loopback, against the torch reference."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from idf.model.torch_model import reference
+from idf.model.weights import load_weights
+from idf.robot import load_robot
+from protocol import IdfClient
+from protocol.errors import ErrorCode, ProtocolError
+from protocol.keys import Keys
+from protocol.messages import DistanceQuery, QueryMode
+from protocol.zenoh_config import ZenohOptions, open_session
+from services.idf_server.engine import IdfEngine
+from services.idf_server.server import DEFAULT_MODEL, DistanceHandler
+
+ROOT = Path(__file__).resolve().parents[1]
+WEIGHTS = load_weights(DEFAULT_MODEL)
+ROBOT = load_robot(shared=True)
+D_TOL = 1e-5  # m
+G_TOL = 1e-4  # relative, with a floor of 0.05 m/rad (see tests/test_kernels.py)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_server(rdv: str, *extra: str) -> subprocess.Popen:
+    env = dict(os.environ, IDF_ZENOH_RENDEZVOUS=rdv, PYTHONUNBUFFERED="1")
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.idf_server", "--device", "cpu", "--log-level", "WARNING", *extra],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+
+
+def stop(proc: subprocess.Popen) -> str:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.stdout.read() if proc.stdout else ""
+
+
+@pytest.fixture(scope="module")
+def stack():
+    rdv = f"tcp/127.0.0.1:{free_port()}"
+    proc = start_server(rdv, "--server-id", "t0")
+    session = open_session(ZenohOptions(rendezvous=rdv))
+    client = IdfClient(session)
+    try:
+        client.wait_for_server(timeout=120)
+        yield rdv, session, client, proc
+    finally:
+        session.close()
+        stop(proc)
+
+
+def check_close(dist, grad, ref_d, ref_g):
+    assert np.max(np.abs(dist - ref_d)) <= D_TOL
+    if grad is not None:
+        err = np.abs(grad - ref_g)
+        tol = G_TOL * np.maximum(np.abs(ref_g), 0.05)
+        # a pair that sits on a ReLU kink has no defined Jacobian: allow a tiny fraction
+        assert np.mean(err > tol) <= 0.01, f"{np.mean(err > tol):.3%} of gradient entries off"
+
+
+def sample(rng, b, p):
+    return ROBOT.random_configurations(b, rng), rng.uniform([-0.8, -0.8, 0.0], [0.8, 0.8, 1.2], (p, 3))
+
+
+def test_every_mode_matches_torch(stack):
+    _, _, client, _ = stack
+    rng = np.random.default_rng(1)
+    q, y = sample(rng, 5, 33)
+    r = rng.uniform(0, 0.1, 33)
+    # pairs
+    res = client.query(q, y[:5], mode="pairs", gradients=True, radii=r[:5], timeout=30)
+    d, g = reference(WEIGHTS, q, y[:5])
+    check_close(res.distances, res.gradients, d - r[:5, None], g)
+    assert res.model_id == WEIGHTS.model_id
+    # grid, with a link subset
+    res = client.query(q, y, mode="grid", gradients=True, links=[8, 2], timeout=30)
+    d, g = reference(WEIGHTS, np.repeat(q, 33, 0), np.tile(y, (5, 1)))
+    d, g = d.reshape(5, 33, 9)[..., [8, 2]], g.reshape(5, 33, 9, 7)[:, :, [8, 2]]
+    check_close(res.distances, res.gradients, d, g)
+    # min with radii: distance minus radius, arg-min and the gradient at the arg-min point
+    res = client.query(q, y, mode="min", gradients=True, radii=r, timeout=30)
+    d, g = reference(WEIGHTS, np.repeat(q, 33, 0), np.tile(y, (5, 1)))
+    d, g = d.reshape(5, 33, 9) - r[None, :, None], g.reshape(5, 33, 9, 7)
+    assert np.max(np.abs(res.distances - d.min(1))) <= D_TOL
+    b, k = np.meshgrid(np.arange(5), np.arange(9), indexing="ij")
+    picked = d[b, res.argmin, k]
+    assert np.max(np.abs(picked - d.min(1))) <= D_TOL  # ties may pick another index of equal value
+    check_close(res.distances, res.gradients, d.min(1), g[b, res.argmin, k])
+
+
+def test_concurrent_clients_and_garbage(stack):
+    """8 clients with their own sessions query at once; one more sends garbage; all good ones are right."""
+    rdv, session, _, _ = stack
+    errors: list[str] = []
+    done = threading.Event()
+
+    def good(seed: int) -> None:
+        rng = np.random.default_rng(seed)
+        with open_session(ZenohOptions(rendezvous=rdv)) as s:
+            c = IdfClient(s)
+            c.wait_for_server(timeout=60)  # a new session needs a moment to learn the routes
+            for _ in range(4):
+                q, y = sample(rng, 2, 20)
+                res = c.query(q, y, mode="min", gradients=False, timeout=60)
+                d, _ = reference(WEIGHTS, np.repeat(q, 20, 0), np.tile(y, (2, 1)))
+                if np.max(np.abs(res.distances - d.reshape(2, 20, 9).min(1))) > D_TOL:
+                    errors.append(f"client {seed}: wrong answer")
+
+    def garbage() -> None:
+        keys = Keys()
+        rng = np.random.default_rng(99)
+        while not done.is_set():
+            payload = rng.bytes(int(rng.integers(0, 200)))
+            for reply in session.get(keys.distance, payload=payload, timeout=10):
+                if reply.ok is not None:
+                    errors.append("garbage got an ok reply")
+
+    threads = [threading.Thread(target=good, args=(i,)) for i in range(8)]
+    bad = threading.Thread(target=garbage)
+    bad.start()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    done.set()
+    bad.join(30)
+    assert not errors, errors
+    status = IdfClient(session).status()
+    assert status.requests_ok >= 32 and status.requests_invalid >= 1
+
+
+def test_bad_input_gets_typed_errors(stack):
+    _, _, client, _ = stack
+    rng = np.random.default_rng(2)
+    q, y = sample(rng, 2, 4)
+    outside = q.copy()
+    outside[0, 3] = 0.5  # joint 4's upper limit is -0.0698 rad
+    with pytest.raises(ProtocolError) as err:
+        client.query(outside, y, timeout=30)
+    assert err.value.code is ErrorCode.INVALID_ARGUMENT and "joint 3" in str(err.value)
+    with pytest.raises(ProtocolError) as err:
+        client.query(q, y, links=[9], timeout=30)
+    assert err.value.code is ErrorCode.INVALID_ARGUMENT
+    # and it still serves
+    assert client.query(q, y, timeout=30).distances.shape == (2, 9)
+
+
+def test_restart_clients_reconnect(stack):
+    """A second server replaces a dead one; a client session opened before keeps working."""
+    rdv, session, client, _ = stack
+    proc = start_server(rdv, "--server-id", "t1", "--namespace", "restart")
+    c = IdfClient(session, namespace="restart")
+    try:
+        c.wait_for_server(timeout=120)
+        q, y = sample(np.random.default_rng(3), 1, 8)
+        first = c.query(q, y, timeout=30).distances
+        proc.kill()
+        proc.wait()
+        with pytest.raises(ProtocolError):
+            c.query(q, y, timeout=2)
+        proc = start_server(rdv, "--server-id", "t2", "--namespace", "restart")
+        c.wait_for_server(timeout=120)
+        np.testing.assert_array_equal(c.query(q, y, timeout=30).distances, first)
+    finally:
+        stop(proc)
+
+
+def test_sigterm_stops_cleanly():
+    rdv = f"tcp/127.0.0.1:{free_port()}"
+    proc = start_server(rdv, "--no-warmup")
+    with open_session(ZenohOptions(rendezvous=rdv)) as s:
+        IdfClient(s).wait_for_server(timeout=120)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0
+    assert '"event": "stopped"' in proc.stdout.read()
+
+
+def test_bad_model_file_is_a_clear_error(tmp_path):
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a model")
+    out = subprocess.run([sys.executable, "-m", "services.idf_server", "--model", str(bad), "--device", "cpu"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "not a readable .npz" in out.stderr
+
+
+def test_fused_batch_equals_separate_queries():
+    """Dynamic batching: fusing compatible queries gives the same answers as one by one."""
+    engine = IdfEngine(WEIGHTS, device="cpu")
+    handler = DistanceHandler(engine, ROBOT.lower, ROBOT.upper)
+    rng = np.random.default_rng(4)
+    shared = rng.uniform(-0.5, 0.5, (12, 3))
+    radii = rng.uniform(0, 0.05, 12)
+    queries = []
+    for i in range(6):
+        q, y = sample(rng, 1 + i % 3, 1 + i % 3)
+        queries.append(DistanceQuery(q=q, points=y, mode=QueryMode.PAIRS, gradients=True))
+        queries.append(DistanceQuery(q=q, points=shared, radii=radii, mode=QueryMode.MIN, gradients=True))
+    queries.append(DistanceQuery(q=q * 0 + 5.0, points=shared, mode=QueryMode.MIN))  # outside the limits
+    launches = handler.launches
+    fused = handler.batch(queries)
+    assert handler.launches - launches == 2  # one pairs launch, one min launch
+    assert isinstance(fused[-1], Exception)
+    for dq, a in zip(queries[:-1], fused[:-1]):
+        alone = handler(dq)
+        np.testing.assert_allclose(a.distances, alone.distances, atol=1e-6)
+        np.testing.assert_allclose(a.gradients, alone.gradients, atol=1e-5)
+        if alone.argmin is not None:
+            np.testing.assert_array_equal(a.argmin, alone.argmin)
