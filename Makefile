@@ -4,11 +4,11 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-DATA ?= data/panda-3M.npz
-TEST_DATA ?= data/panda-test-200k.npz
+DATA ?= data/panda-6M.npz
+TEST_DATA ?= data/panda-test-300k.npz
 MODEL ?= services/idf_server/models/panda.npz
 
-.PHONY: install test data test-data train eval demo bench proto exp-qpik exp-mppi clean
+.PHONY: install test data test-data train eval demo bench bench-kernels proto exp-qpik exp-mppi clean
 
 install: $(STAMP)
 
@@ -25,14 +25,16 @@ $(STAMP): pyproject.toml
 test: install
 	$(PY) -m pytest -q tests
 
+# The shipped model's recipe (trained on an H200 with tools/device/train.sh; see README).
 data: install
-	$(VENV)/bin/idf-data --samples 3000000 --seed 0 --out $(DATA)
+	$(VENV)/bin/idf-data --samples 6000000 --seed 0 --out $(DATA)
 
 test-data: install
-	$(VENV)/bin/idf-data --samples 200000 --seed 1 --out $(TEST_DATA)
+	$(VENV)/bin/idf-data --samples 300000 --seed 1 --out $(TEST_DATA)
 
 train: install
-	$(VENV)/bin/idf-train --data $(DATA) --out $(MODEL)
+	$(VENV)/bin/idf-train --data $(DATA) --test-data $(TEST_DATA) --out $(MODEL) \
+	  --checkpoint data/panda.ckpt.pt --resume auto --epochs 200 --batch-size 8192 --lr 2e-3 --near-weight 9
 
 eval: install
 	$(VENV)/bin/idf-eval --model $(MODEL) --data $(TEST_DATA)
@@ -41,7 +43,10 @@ demo: install
 	$(PY) -m services.demo
 
 bench: install
-	$(PY) -m bench.server
+	$(PY) -m bench.server --device $(or $(DEVICE),cpu)
+
+bench-kernels: install
+	$(PY) -m bench.kernels --device $(or $(DEVICE),cpu)
 
 proto: install
 	$(PY) -m protocol.generate

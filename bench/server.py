@@ -1,0 +1,144 @@
+"""``make bench``: the server benchmark — kernels against torch, and end to end over Zenoh.
+
+One run writes JSON lines to ``bench/results/server-<cpu|gpu>.jsonl`` and prints a table:
+
+* every case of :mod:`bench.kernels` (Warp against torch eager autograd / torch.func for pairs with
+  gradients, ``min`` against torch eager), measured in this run;
+* end to end: a real ``idf-server`` process on the same device, an :class:`protocol.IdfClient` on
+  loopback, a 1 configuration × 1k points ``min`` query with gradients, p50/p99 of the round trip;
+  the baseline in the same run is the same call on an in-process engine (``impl`` = ``warp-inprocess``),
+  so ``× baseline`` is what Zenoh, the codec and the server loop add.
+
+    python -m bench.server                 # CPU here (sizes shrink on CPU)
+    python -m bench.server --device cuda   # on the GPU machine
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.kernels import RESULTS, print_table, run_kernel_benchmarks
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _percentiles(samples: list[float]) -> dict:
+    a = np.asarray(samples) * 1e3
+    return dict(p50_ms=float(np.percentile(a, 50)), p99_ms=float(np.percentile(a, 99)), mean_ms=float(a.mean()))
+
+
+def end_to_end(weights_path: str, device: str, device_name: str, queries: int, configs: int = 1,
+               points: int = 1000) -> list[dict]:
+    """Round trips of a min+gradients query through a real server process, and the in-process baseline."""
+    from idf.model.weights import load_weights
+    from idf.robot import load_robot
+    from protocol import IdfClient
+    from protocol.zenoh_config import ZenohOptions, open_session
+    from services.idf_server.engine import IdfEngine
+
+    rng = np.random.default_rng(0)
+    robot = load_robot(shared=True)
+    q = robot.random_configurations(configs, rng)
+    y = rng.uniform(-0.8, 0.8, (points, 3))
+    base = dict(bench="server-e2e", device=device_name, precision="fp32", mode="min", configs=configs,
+                points=points, pairs=configs * points, gradients=True)
+
+    engine = IdfEngine(load_weights(weights_path), device=device)
+    for _ in range(5):
+        engine.min(q, y, gradients=True)
+    local = []
+    for _ in range(queries):
+        t0 = time.perf_counter()
+        engine.min(q, y, gradients=True)
+        local.append(time.perf_counter() - t0)
+    del engine
+
+    rdv = f"tcp/127.0.0.1:{_free_port()}"
+    env = dict(os.environ, IDF_ZENOH_RENDEZVOUS=rdv)
+    proc = subprocess.Popen([sys.executable, "-m", "services.idf_server", "--model", weights_path,
+                             "--device", device, "--log-level", "WARNING"], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL)
+    try:
+        with open_session(ZenohOptions(rendezvous=rdv)) as session:
+            client = IdfClient(session)
+            client.wait_for_server(timeout=600)
+            for _ in range(10):
+                client.query(q, y, mode="min", gradients=True, timeout=30)
+            remote, compute = [], []
+            for _ in range(queries):
+                t0 = time.perf_counter()
+                res = client.query(q, y, mode="min", gradients=True, timeout=30)
+                remote.append(time.perf_counter() - t0)
+                compute.append(res.compute_time_s)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    lp, rp = _percentiles(local), _percentiles(remote)
+    return [
+        {**base, "impl": "warp-inprocess", **lp, "pairs_per_s": configs * points / np.median(local), "x_baseline": 1.0},
+        {**base, "impl": "warp-zenoh", **rp, "pairs_per_s": configs * points / np.median(remote),
+         "server_compute_p50_ms": float(np.median(compute) * 1e3), "x_baseline": rp["p50_ms"] / lp["p50_ms"]},
+    ]
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
+    p.add_argument("--model", default=str(ROOT / "services/idf_server/models/panda.npz"))
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--precisions", default=None, help="comma list (default: fp32 on CPU, all on CUDA)")
+    p.add_argument("--queries", type=int, default=300, help="end-to-end round trips")
+    p.add_argument("--out", type=Path, default=None)
+    args = p.parse_args()
+
+    import torch
+    import warp as wp
+
+    from idf.model.weights import load_weights
+
+    wp.config.quiet = True
+    if not args.device.startswith("cuda"):
+        torch.set_num_threads(1)  # Warp's CPU kernels run on one thread: compare like with like
+    weights = load_weights(args.model)
+    precisions = tuple(args.precisions.split(",")) if args.precisions else None
+    rows = run_kernel_benchmarks(weights, args.device, args.quick, precisions)
+    device_name = rows[0]["device"] if rows else args.device
+    rows += end_to_end(args.model, args.device, device_name, 50 if args.quick else args.queries)
+    out = args.out or RESULTS / f"server-{'gpu' if args.device.startswith('cuda') else 'cpu'}.jsonl"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stamp = dict(model=weights.model_id, host=platform.node(), date=time.strftime("%Y-%m-%d"),
+                 torch_threads=torch.get_num_threads(), quick=args.quick)
+    with open(out, "w") as f:
+        for r in rows:
+            f.write(json.dumps({**r, **stamp}) + "\n")
+    print_table([r for r in rows if r["bench"] != "server-e2e"])
+    print("\nend to end (1 × 1k min + gradients):")
+    for r in rows:
+        if r["bench"] == "server-e2e":
+            print(f"  {r['impl']:16s} p50 {r['p50_ms']:8.3f} ms  p99 {r['p99_ms']:8.3f} ms  × baseline {r['x_baseline']:.2f}")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
