@@ -2,8 +2,9 @@
 
 The contract is protocol/SPEC.md. Pure parts (no transport): :mod:`protocol.messages`,
 :mod:`protocol.codec`, :mod:`protocol.errors`, :mod:`protocol.keys`, :mod:`protocol.limits`.
-Zenoh parts: :mod:`protocol.zenoh_config`, :mod:`protocol.client`, :mod:`protocol.topics`,
-:mod:`protocol.sim`, :mod:`protocol.server`, :mod:`protocol.liveliness`.
+Zenoh parts: :mod:`protocol.zenoh_config`, :mod:`protocol.client`, :mod:`protocol.fleet` (several
+servers), :mod:`protocol.topics`, :mod:`protocol.sim`, :mod:`protocol.server`, :mod:`protocol.liveliness`,
+:mod:`protocol.router` (``python -m protocol.router``).
 """
 
 from protocol.client import DistanceResult, IdfClient
@@ -29,6 +30,7 @@ from protocol.errors import (
     UnimplementedError,
     UnsupportedVersionError,
 )
+from protocol.fleet import FleetClient, FleetConfig
 from protocol.keys import Keys
 from protocol.limits import DEFAULT_LIMITS, Limits
 from protocol.liveliness import declare_alive, live, watch_alive
@@ -72,6 +74,8 @@ __all__ = [
     "EpisodeMetrics",
     "ErrorCode",
     "ErrorInfo",
+    "FleetClient",
+    "FleetConfig",
     "Goal",
     "IdfClient",
     "InternalError",

@@ -15,9 +15,10 @@ from __future__ import annotations
 import asyncio
 import itertools
 import random
+import threading
 import time
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import zenoh
@@ -73,23 +74,27 @@ class IdfClient:
         radii: np.ndarray | None = None,
         links: Sequence[int | str] | None = None,
         timeout: float = 1.0,
+        server_id: str | None = None,
     ) -> DistanceResult:
         """Γ(q, y) − r for q (B, dof) rad and points (P, 3) m in the base frame.
 
         ``mode``: "min" → (B, K) + argmin, "pairs" (B == P) → (B, K), "grid" → (B, P, K).
         ``links``: indices or names (names are looked up in the server status once).
         ``timeout`` s bounds the whole round trip.
+        ``server_id``: None sends on the shared key (one of the servers answers); an id sends on
+        that server's own key ``<ns>/<robot>/distance/<server_id>``.
         """
         dq = self._build(q, points, mode, gradients, radii, links, timeout)
+        key = self._key(server_id)
         t0 = time.perf_counter()
         first = None
         for reply in self.session.get(
-            self.keys.distance, payload=encode(dq), encoding=_QUERY_ENCODING, timeout=timeout,
+            key, payload=encode(dq), encoding=_QUERY_ENCODING, timeout=timeout,
             target=zenoh.QueryTarget.BEST_MATCHING, consolidation=zenoh.ConsolidationMode.NONE,
         ):
             first = ReplyData.of(reply)
             break
-        return self._finish(dq, first, t0, timeout)
+        return self._finish(dq, first, t0, timeout, key)
 
     async def query_async(
         self,
@@ -100,9 +105,11 @@ class IdfClient:
         radii: np.ndarray | None = None,
         links: Sequence[int | str] | None = None,
         timeout: float = 1.0,
+        server_id: str | None = None,
     ) -> DistanceResult:
         """:meth:`query` for asyncio: no thread is blocked while waiting for the reply."""
         dq = self._build(q, points, mode, gradients, radii, links, timeout)
+        key = self._key(server_id)
         loop = asyncio.get_running_loop()
         fut: asyncio.Future[ReplyData | None] = loop.create_future()
 
@@ -118,23 +125,34 @@ class IdfClient:
             except RuntimeError:  # the loop closed meanwhile: nobody waits any more
                 pass
 
-        def on_reply(reply: zenoh.Reply) -> None:
-            post(ReplyData.of(reply))
-
-        def on_done() -> None:
-            post(None)
-
         t0 = time.perf_counter()
-        self.session.get(
-            self.keys.distance, zenoh.handlers.Callback(on_reply, on_done), payload=encode(dq),
-            encoding=_QUERY_ENCODING, timeout=timeout,
-            target=zenoh.QueryTarget.BEST_MATCHING, consolidation=zenoh.ConsolidationMode.NONE,
-        )
+        self._send(dq, key, timeout, post)
         try:
             first = await asyncio.wait_for(fut, timeout + 1.0)
         except asyncio.TimeoutError:
             first = None
-        return self._finish(dq, first, t0, timeout)
+        return self._finish(dq, first, t0, timeout, key)
+
+    def _key(self, server_id: str | None) -> str:
+        return self.keys.distance if server_id is None else self.keys.distance_of(server_id)
+
+    def _send(self, dq: DistanceQuery, key: str, timeout: float, on_first: Callable[[ReplyData | None], None]) -> None:
+        """Send ``dq`` on ``key`` without blocking; ``on_first`` is called once, from a Zenoh thread,
+        with the first reply or with None when the get ends without one."""
+        lock, called = threading.Lock(), [False]
+
+        def once(value: ReplyData | None) -> None:
+            with lock:
+                if called[0]:
+                    return
+                called[0] = True
+            on_first(value)
+
+        self.session.get(
+            key, zenoh.handlers.Callback(lambda reply: once(ReplyData.of(reply)), lambda: once(None), indirect=False),
+            payload=encode(dq), encoding=_QUERY_ENCODING, timeout=timeout,
+            target=zenoh.QueryTarget.BEST_MATCHING, consolidation=zenoh.ConsolidationMode.NONE,
+        )
 
     def _build(self, q, points, mode, gradients, radii, links, timeout) -> DistanceQuery:
         if not isinstance(timeout, (int, float)) or not timeout > 0:
@@ -142,9 +160,10 @@ class IdfClient:
         return DistanceQuery(q=q, points=points, mode=mode, radii=radii, gradients=gradients,
                              links=self._resolve_links(links, timeout), request_id=next(self._ids) & ((1 << 64) - 1))
 
-    def _finish(self, dq: DistanceQuery, first: ReplyData | None, t0: float, timeout: float) -> DistanceResult:
-        """Decode the first reply (or its absence) of a query sent at ``t0`` (perf_counter)."""
-        key = self.keys.distance
+    def _finish(self, dq: DistanceQuery, first: ReplyData | None, t0: float, timeout: float,
+                key: str | None = None) -> DistanceResult:
+        """Decode the first reply (or its absence) of a query sent on ``key`` at ``t0`` (perf_counter)."""
+        key = key or self.keys.distance
         first = check_first_reply(first, time.perf_counter() - t0, timeout, key, dq.request_id)
         reply = decode_reply(first.payload, None if not first.ok else dq, n_links=None)
         if reply.error is not None:

@@ -3,7 +3,8 @@
 Layout, with ``<ns>`` the namespace (default ``idf``, may have several chunks: ``lab1/idf``) and
 ``<robot>`` the robot name (default ``panda``)::
 
-    <ns>/<robot>/distance                  queryable  DistanceQuery -> DistanceReply
+    <ns>/<robot>/distance                  queryable  DistanceQuery -> DistanceReply (any server)
+    <ns>/<robot>/distance/<server_id>      queryable  DistanceQuery -> DistanceReply (that server)
     <ns>/<robot>/status/<server_id>        queryable  (no payload)  -> ServerStatus
     <ns>/<robot>/alive/<role>/<id>         liveliness token, role in server | sim | controller
     <ns>/<robot>/state                     pub/sub    JointState
@@ -62,7 +63,12 @@ class Keys:
     # queryables
     @property
     def distance(self) -> str:
+        """The shared distance key every server of this robot declares (one of them answers)."""
         return f"{self.prefix}/distance"
+
+    def distance_of(self, server_id: str) -> str:
+        """The distance key of one server only (load spreading, pinning a query to a server)."""
+        return f"{self.prefix}/distance/{check_chunk(server_id, 'server_id')}"
 
     def status(self, server_id: str) -> str:
         return f"{self.prefix}/status/{check_chunk(server_id, 'server_id')}"

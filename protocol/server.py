@@ -2,9 +2,11 @@
 
 ``serve_distance(session, keys, handler, info)`` declares
 
-* ``<ns>/<robot>/distance``: each query is decoded and validated (:func:`~protocol.codec.decode_query`),
-  ``handler(DistanceQuery)`` computes the answer on a worker thread, the reply is checked
-  against the query and sent; any failure becomes an error reply with its code (invalid input →
+* ``<ns>/<robot>/distance`` (shared by every server) and ``<ns>/<robot>/distance/<server_id>``
+  (this server only, for clients that spread load themselves: :mod:`protocol.fleet`): each query
+  is decoded and validated (:func:`~protocol.codec.decode_query`), ``handler(DistanceQuery)``
+  computes the answer on a worker thread, the reply is checked against the query and sent on the
+  key the query came in on; any failure becomes an error reply with its code (invalid input →
   INVALID_ARGUMENT / NON_FINITE / TOO_LARGE …, a handler crash → INTERNAL) and the server keeps
   serving;
 * ``<ns>/<robot>/status/<server_id>``: the :class:`ServerStatus` (counts, latency percentiles);
@@ -123,8 +125,9 @@ class DistanceService:
         self.latency = LatencyWindow()
         self._worker = QueryWorker(session, keys.distance, self._handle, self._reject,
                                    max_batch=max_batch if batch_handler else 1, max_wait_s=max_wait_s,
-                                   queue_size=queue_size,
+                                   queue_size=queue_size, extra_keys=(keys.distance_of(info.server_id),),
                                    name=f"idf-distance-{info.server_id}")
+        self._shared_key = zenoh.KeyExpr(keys.distance)
         self._status = session.declare_queryable(keys.status(info.server_id), self._on_status, complete=True)
         self._token = declare_alive(session, keys, "server", info.server_id)
 
@@ -160,6 +163,10 @@ class DistanceService:
         self._count(code)
         payload = encode_error(code, message, request_id, server_id=self.info.server_id, model_id=self.info.model_id)
         query.reply_err(payload, encoding=_REPLY_ENCODING)
+
+    def _reply_key(self, query: zenoh.Query) -> str:
+        """The queryable key a query reached: the shared one if it intersects, else this server's."""
+        return self.keys.distance if self._shared_key.intersects(query.key_expr) else self.keys.distance_of(self.info.server_id)
 
     def _reject(self, query: zenoh.Query, reason: str) -> None:
         log.warning("%s: rejected a query: %s", self.keys.distance, reason)
@@ -224,7 +231,7 @@ class DistanceService:
             return
         self.latency.add(dt)
         self._count(ErrorCode.OK)
-        zq.reply(self.keys.distance, payload, encoding=_REPLY_ENCODING)
+        zq.reply(self._reply_key(zq), payload, encoding=_REPLY_ENCODING)
 
     def _on_status(self, query: zenoh.Query) -> None:
         try:

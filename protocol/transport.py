@@ -78,7 +78,8 @@ class QueryWorker:
     Zenoh's callback only enqueues; the worker takes up to ``max_batch`` queued queries at a time
     and calls ``handle(queries)``, which must reply to each one. Every query is dropped
     (finalized) after ``handle`` returns, even if it raised. When the queue is full, ``reject``
-    replies immediately (e.g. UNAVAILABLE) so the client is not left waiting.
+    replies immediately (e.g. UNAVAILABLE) so the client is not left waiting. ``extra_keys``
+    declare more queryables feeding the same queue (a server's own distance key).
     """
 
     def __init__(
@@ -92,6 +93,7 @@ class QueryWorker:
         max_wait_s: float = 0.0,
         queue_size: int = 64,
         name: str = "idf-query-worker",
+        extra_keys: tuple[str, ...] = (),
     ):
         self.key = key
         self._max_wait_s = max(0.0, float(max_wait_s))
@@ -102,7 +104,7 @@ class QueryWorker:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
-        self._queryable = session.declare_queryable(key, self._on_query, complete=True)
+        self._queryables = [session.declare_queryable(k, self._on_query, complete=True) for k in (key, *extra_keys)]
 
     def _on_query(self, query: zenoh.Query) -> None:
         if self._stop.is_set():
@@ -148,7 +150,8 @@ class QueryWorker:
         if self._stop.is_set():
             return
         self._stop.set()
-        self._queryable.undeclare()
+        for queryable in self._queryables:
+            queryable.undeclare()
         self._thread.join(timeout=5.0)
         while True:
             try:
