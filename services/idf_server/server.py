@@ -131,7 +131,18 @@ class DistanceHandler:
                 out[i] = exc
                 continue
             groups.setdefault(self._group_key(dq), []).append(i)
-        for members in groups.values():
+        chunks = []
+        for members in groups.values():  # fused launches stay within the engine's max_pairs
+            chunk, pairs = [], 0
+            for i in members:
+                n = queries[i].evaluations
+                if chunk and pairs + n > self.engine.config.max_pairs:
+                    chunks.append(chunk)
+                    chunk, pairs = [], 0
+                chunk.append(i)
+                pairs += n
+            chunks.append(chunk)
+        for members in chunks:
             try:
                 answers = self._fused([queries[i] for i in members])
             except Exception as exc:  # noqa: BLE001 - the fused launch failed: retry one by one
