@@ -8,7 +8,7 @@ DATA ?= data/panda-6M.npz
 TEST_DATA ?= data/panda-test-300k.npz
 MODEL ?= services/idf_server/models/panda.npz
 
-.PHONY: install test data test-data train eval demo bench bench-kernels proto exp-qpik exp-mppi clean
+.PHONY: install test data test-data train eval demo bench bench-kernels bench-scaleout proto exp-qpik exp-mppi clean
 
 install: $(STAMP)
 
@@ -44,6 +44,9 @@ demo: install
 
 bench: install
 	$(PY) -m bench.server --device $(or $(DEVICE),cpu)
+
+bench-scaleout: install
+	$(PY) -m bench.scaleout
 
 bench-kernels: install
 	$(PY) -m bench.kernels --device $(or $(DEVICE),cpu)
