@@ -298,6 +298,15 @@ class ClientProvider:
         grads = None if r.gradients is None else np.asarray(r.gradients, np.float64)
         return MinDistances(np.asarray(r.distances, np.float64), np.asarray(r.argmin), grads)
 
+    def grid_distances(self, q, points, radii=None, gradients=True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Every (configuration, point) pair, one ``grid`` query: distances (B, P, K) m (Γ − r)
+        and gradients (B, P, K, dof) m/rad (None when not requested)."""
+        r = self.client.query(np.atleast_2d(q), points, mode="grid", gradients=gradients, radii=radii,
+                              timeout=self.timeout_s)
+        self.last_latency_s, self.last_compute_s, self.model_id = r.latency_s, r.compute_time_s, r.model_id
+        grads = None if r.gradients is None else np.asarray(r.gradients, np.float64)
+        return np.asarray(r.distances, np.float64), grads
+
 
 class PipelinedProvider:
     """A :class:`~idf.control.provider.DistanceProvider` that hides the query round trip.

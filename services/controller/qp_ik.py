@@ -51,6 +51,7 @@ from services.controller.common import (
 )
 
 CLOCKS = ("realtime", "lockstep")
+OBSTACLE_PAIRS = ("closest", "per-sphere")
 DEFAULT_POSITION_TOLERANCE_M = 0.01
 DEFAULT_ORIENTATION_TOLERANCE_RAD = 0.1
 
@@ -72,12 +73,21 @@ class QpIkServiceConfig:
     spin_s: float = 0.0  # [s] busy-wait before each deadline (accuracy vs a core)
     idf_pipeline: bool = False  # overlap each tick's query with its solve (PipelinedProvider)
     idf_max_age_s: float | None = None  # [s] oldest pipelined answer used; default 3 periods
+    collision_avoidance: bool = True  # False: the ablation — obstacles ignored, no IDF query, no constraint
+    # "closest": per link its closest obstacle point (one MIN query); "per-sphere": per link and
+    # per sphere, eq. (2) verbatim (one GRID query), plus per link the closest cloud point
+    obstacle_pairs: str = "closest"
     controller_id: str = field(default_factory=lambda: f"qp-ik-{os.getpid()}")
     qp: QpIkConfig = QpIkConfig()
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
             raise ConfigError(f"clock: {self.clock!r} unknown; expected one of {CLOCKS}")
+        if self.obstacle_pairs not in OBSTACLE_PAIRS:
+            raise ConfigError(f"obstacle_pairs: {self.obstacle_pairs!r} unknown; expected one of {OBSTACLE_PAIRS}")
+        if self.obstacle_pairs == "per-sphere" and self.idf_pipeline:
+            raise ConfigError("idf_pipeline: the pipelined provider answers MIN queries only; "
+                              "use obstacle_pairs='closest' with it")
         if not (np.isfinite(self.rate_hz) and self.rate_hz >= MIN_RATE_HZ):
             raise ConfigError(f"rate_hz: expected ≥ {MIN_RATE_HZ:g} Hz (the paper's rate), got {self.rate_hz!r}")
         for name in ("state_timeout_s", "idf_timeout_s"):
@@ -197,15 +207,19 @@ class QpIkController:
         q = np.asarray(state.positions, np.float64)
         pts, radii, speeds = self._obstacle_arrays(obstacles)
         pairs = None
-        if len(pts):
+        if len(pts) and self.cfg.collision_avoidance:
             self.counts["idf_queries"] += 1
             try:
-                with self.timer.stage("idf"):
-                    md = self.provider.min_distances(q[None], pts, radii, True)
-                age = getattr(self.provider, "last_age_s", 0.0)  # pipelined: obstacles moved since
-                if age > 0:
-                    md = MinDistances(md.distances - speeds[md.argmin] * age, md.argmin, md.gradients)
-                pairs = CollisionPairs.from_min_distances(md, speeds)
+                if self.cfg.obstacle_pairs == "per-sphere":
+                    with self.timer.stage("idf"):
+                        pairs = self._per_sphere_pairs(q, obstacles, pts, radii, speeds)
+                else:
+                    with self.timer.stage("idf"):
+                        md = self.provider.min_distances(q[None], pts, radii, True)
+                    age = getattr(self.provider, "last_age_s", 0.0)  # pipelined: obstacles moved since
+                    if age > 0:
+                        md = MinDistances(md.distances - speeds[md.argmin] * age, md.argmin, md.gradients)
+                    pairs = CollisionPairs.from_min_distances(md, speeds)
                 self.idf_min_clearance_m = min(self.idf_min_clearance_m, float(pairs.distances.min()))
             except (IdfError, TimeoutError) as exc:
                 self.counts["idf_errors"] += 1
@@ -230,6 +244,23 @@ class QpIkController:
         self.safe.update(reasons)
         return self.zero if reasons else res.velocity
 
+    def _per_sphere_pairs(self, q, obstacles, pts, radii, speeds) -> CollisionPairs:
+        """One pair per (sphere, link) from a GRID query (``provider.grid_distances``), and the
+        cloud points (after the spheres in ``pts``) as one obstacle: per link its closest point."""
+        n_s = len(obstacles.spheres) if obstacles.spheres is not None else 0
+        parts = []
+        if n_s:
+            d, g = self.provider.grid_distances(q[None], pts[:n_s], radii[:n_s], True)
+            parts.append(CollisionPairs.from_grid(d[0], g[0], speeds[:n_s]))
+        if len(pts) > n_s:
+            md = self.provider.min_distances(q[None], pts[n_s:], radii[n_s:], True)
+            cp = CollisionPairs.from_min_distances(md, speeds[n_s:])
+            parts.append(CollisionPairs(cp.distances, cp.gradients, cp.links, cp.obstacles + n_s, cp.speeds))
+        if len(parts) == 1:
+            return parts[0]
+        return CollisionPairs(*(np.concatenate([getattr(p, f) for p in parts])
+                                for f in ("distances", "gradients", "links", "obstacles", "speeds")))
+
     def report(self) -> dict:
         c = self.counts
         solves = max(c["qp_solves"], 1)
@@ -240,7 +271,8 @@ class QpIkController:
             "safe_stop": self.safe.summary(),
             "qp": {"mean_iterations": self.qp_iterations / solves, "collision_rows": self.collision_rows,
                    "solver_rebuilds": self.workspace.rebuilds},
-            "idf": {"last_error": self.last_idf_error,
+            "idf": {"collision_avoidance": self.cfg.collision_avoidance, "obstacle_pairs": self.cfg.obstacle_pairs,
+                    "last_error": self.last_idf_error,
                     "min_clearance_m": None if not np.isfinite(self.idf_min_clearance_m) else self.idf_min_clearance_m},
             "goal": {"set": self.goal is not None, "position_error_m": pos, "orientation_error_rad": rot,
                      "reached": bool(pos <= self.tolerances[0] and rot <= self.tolerances[1])},
@@ -356,6 +388,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="overlap each distance query with the QP (answers one tick old, corrected to first order)")
     p.add_argument("--idf-max-age", type=float, default=None, help="oldest pipelined answer used, s (default 3 periods)")
     p.add_argument("--id", default=None, help="controller id (liveliness token)")
+    p.add_argument("--no-collision-avoidance", dest="collision_avoidance", action="store_false",
+                   help="ablation: ignore the obstacles (no distance queries, no IDF constraints)")
+    p.add_argument("--obstacle-pairs", choices=OBSTACLE_PAIRS, default=d.obstacle_pairs,
+                   help="closest: per link its closest obstacle (one min query); per-sphere: per link and "
+                        "sphere, eq. (2) verbatim (one grid query), plus per link the closest cloud point")
     g = p.add_argument_group("QP (idf.control.qp_ik.QpIkConfig)")
     g.add_argument("--margin", type=float, default=q.collision_margin, help="clearance kept from obstacles, m")
     g.add_argument("--influence-distance", type=float, default=q.influence_distance, help="pairs closer than this get a constraint, m")
@@ -386,7 +423,8 @@ def config_from_args(args: argparse.Namespace) -> QpIkServiceConfig:
         state_timeout_s=args.state_timeout, idf_timeout_s=args.idf_timeout,
         obstacle_timeout_s=args.obstacle_timeout, report_interval_s=args.report_interval,
         duration_s=args.duration, spin_s=args.spin, idf_pipeline=args.idf_pipeline,
-        idf_max_age_s=args.idf_max_age, qp=qp, **extra,
+        idf_max_age_s=args.idf_max_age, collision_avoidance=args.collision_avoidance,
+        obstacle_pairs=args.obstacle_pairs, qp=qp, **extra,
     )
 
 

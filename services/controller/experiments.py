@@ -1,0 +1,603 @@
+"""Randomized Fig. 2 reaching trials over the real services: ``make exp-qpik``, ``make exp-mppi``.
+
+    python -m services.controller.experiments qp-ik --trials 100 --out bench/results/exp-qpik.json
+    python -m services.controller.experiments mppi  --trials 100 --out bench/results/exp-mppi.json
+    python -m services.controller.experiments mppi  --trials 2 --particles 32 --horizon 8 --out /tmp/m.json
+
+One stack per run (:mod:`services.orchestrate`: an isolated loopback Zenoh, ``idf-server``,
+``idf-sim --clock lockstep``), and per *arm* one controller process that stays up for all its
+trials. Trial ``i`` of every arm uses the same seed ``--seed + i``: the simulator re-randomizes
+the scene from it (goal position, sphere phases and frequencies, ``[randomize]`` of the scenario
+file) via episode control (set_seed + reset), then the controller drives it in lockstep until
+the goal has been held ``--hold`` s of sim time or the scenario's duration (15 s for fig2) is up.
+
+Arms:
+
+* ``qp-ik``: ``with_idf`` (the IDF constraints of eq. (2)) and ``without_idf`` (the ablation,
+  ``--no-collision-avoidance``: the same QP with its collision rows removed);
+* ``mppi``: ``original`` (``--heuristic off``, STORM-style MPPI) and ``modified`` (``--heuristic
+  on``, the eq. (4) reprojection).
+
+Per trial, from the simulator's exact (coal) ground truth: reached, time to goal (sim s),
+minimum true clearance (m), collision events; a trial succeeds when it reached the goal with
+no collision. Written next to ``--out``: the JSON, a PNG and (mppi) a Markdown table.
+
+MPPI columns, as in the paper's Table I: ``iterations`` = controller iterations until the goal
+(lockstep: one per control period, time to goal / ``--control-period``), ``freq_hz`` = the
+controller's own iteration rate (1 / mean iteration time, without the wait for the simulator's
+next state: the rate it sustains free-running), ``time_s`` = iterations / freq_hz, the wall
+time the reach takes at that rate. ``loop_hz`` is the measured lockstep cycle rate (controller +
+simulator + transport). Averages are over successful trials.
+
+Long runs (MPPI at N = 500 on a machine that caps a command at 10 minutes): every finished
+trial is appended to ``<out>.trials.jsonl``; ``--time-budget S`` stops starting new trials after
+S wall seconds (the JSON is then written with ``"complete": false`` and the exit code is 3), and
+``--resume`` continues from that file, skipping the trials already done (the settings must
+match). The file is removed once a run is complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from idf.errors import ConfigError, IdfError
+from services.orchestrate import (
+    DEFAULT_MODEL,
+    SINGLE_THREAD_ENV,
+    EpisodeResult,
+    EpisodeRunner,
+    Stack,
+    StackConfig,
+    controller_argv,
+    idf_server_argv,
+    signals_as_interrupt,
+    sim_argv,
+)
+
+KINDS = ("qp-ik", "mppi")
+# QP-IK in lockstep, tuned on fig2 with the shipped model (see bench/results/exp-qpik.json).
+QP_IK_LOCKSTEP_FLAGS = (
+    "--clock", "lockstep",
+    "--obstacle-pairs", "per-sphere",  # a constraint per (link, sphere), eq. (2) verbatim
+    "--margin", "0.03",              # m kept from every sphere; covers the model's error
+    "--influence-distance", "0.20",  # m: pairs closer than this get a constraint
+    "--collision-gain", "20",        # 1/s velocity damper
+    "--state-timeout", "0.5",        # lockstep: sim time stands still while we wait,
+    "--idf-timeout", "1.0",          # so a slow answer on a loaded box is no reason to stop
+)
+MPPI_LOCKSTEP_FLAGS = ("--clock", "lockstep", "--state-timeout", "0.5", "--idf-timeout", "2.0")
+PAPER_TABLE_I = {  # RTX 2080 Ti, N = 500, H = 30 (paper, Table I)
+    "original": {"success_rate": 0.96, "iterations": 663, "time_s": 5.43, "freq_hz": 121},
+    "modified": {"success_rate": 1.00, "iterations": 296, "time_s": 2.78, "freq_hz": 106},
+}
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """One harness run. Times in s (sim time where marked), distances in m."""
+
+    kind: str  # "qp-ik" | "mppi"
+    trials: int = 100
+    seed: int = 0  # trial i uses seed + i
+    out: str = "bench/results/exp.json"
+    scenario: str = "fig2"
+    device: str = "auto"  # idf-server (and MPPI) device
+    model: str = str(DEFAULT_MODEL)
+    control_period_s: float | None = None  # sim s per lockstep command; default 0.005 (qp-ik) / 0.01 (mppi)
+    hold_s: float = 0.5  # sim s the goal is held before a trial ends
+    max_sim_s: float | None = None  # sim s bound per trial (default: the scenario's duration)
+    trial_timeout_s: float = 300.0  # wall bound per trial
+    server_timeout_s: float = 400.0
+    particles: int = 500  # mppi N
+    horizon: int = 30  # mppi H
+    controller_flags: tuple[str, ...] = ()  # extra flags for every arm's controller
+    arms: tuple[str, ...] = ()  # subset of the kind's arms (default both)
+    log_dir: str | None = None
+    echo: bool = False
+    plot: bool = True
+    time_budget_s: float = 0.0  # wall s after which no new trial starts (0: none)
+    resume: bool = False  # continue from the checkpoint next to ``out``
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ConfigError(f"kind: {self.kind!r} unknown; expected one of {KINDS}")
+        if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
+            raise ConfigError(f"trials: expected a positive integer, got {self.trials!r}")
+        if self.seed < 0:
+            raise ConfigError(f"seed: expected a non-negative integer, got {self.seed!r}")
+        if self.particles < 2 or self.horizon < 1:
+            raise ConfigError(f"particles/horizon: expected ≥ 2 / ≥ 1, got {self.particles}/{self.horizon}")
+        for name in ("hold_s", "trial_timeout_s", "server_timeout_s", "time_budget_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"{name}: expected a time ≥ 0 s, got {v!r}")
+        for name in ("control_period_s", "max_sim_s"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name}: expected a positive time in s, got {v!r}")
+        known = [a.name for a in arms_for(self)]
+        bad = [a for a in self.arms if a not in known]
+        if bad:
+            raise ConfigError(f"arms: unknown {bad} for {self.kind}; expected some of {known}")
+        if not Path(self.model).is_file():
+            raise ConfigError(f"model: {self.model!r} is not a file")
+
+    @property
+    def period_s(self) -> float:
+        if self.control_period_s is not None:
+            return self.control_period_s
+        return 0.005 if self.kind == "qp-ik" else 0.01
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return Path(self.out).with_suffix(".trials.jsonl")
+
+    def identity(self) -> dict:
+        """What a checkpoint must have been made with to be resumed by this run."""
+        return {"kind": self.kind, "seed": self.seed, "scenario": self.scenario, "model": Path(self.model).name,
+                "control_period_s": self.period_s, "hold_s": self.hold_s, "max_sim_s": self.max_sim_s,
+                "arms": {a.name: list(a.flags) for a in arms_for(self)}}
+
+
+@dataclass(frozen=True)
+class Arm:
+    """One variant: its name in the results and the controller command line."""
+
+    name: str
+    controller: str  # "qp-ik" | "mppi"
+    flags: tuple[str, ...]
+
+
+def arms_for(cfg: ExperimentConfig) -> list[Arm]:
+    """The two variants of ``cfg.kind``, in the order they run."""
+    if cfg.kind == "qp-ik":
+        base = QP_IK_LOCKSTEP_FLAGS + ("--dt", str(cfg.period_s)) + cfg.controller_flags
+        return [Arm("with_idf", "qp-ik", base), Arm("without_idf", "qp-ik", base + ("--no-collision-avoidance",))]
+    base = MPPI_LOCKSTEP_FLAGS + ("--particles", str(cfg.particles), "--horizon", str(cfg.horizon),
+                                  "--control-dt", str(cfg.period_s), "--device", cfg.device) + cfg.controller_flags
+    return [Arm("original", "mppi", base + ("--heuristic", "off")),
+            Arm("modified", "mppi", base + ("--heuristic", "on"))]
+
+
+@dataclass
+class ArmResult:
+    """The trials of one arm and its controller's final reports (one per run of the harness)."""
+
+    arm: Arm
+    trials: list[EpisodeResult] = field(default_factory=list)
+    reports: list[dict] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    @property
+    def report(self) -> dict:
+        return merge_reports(self.reports)
+
+
+def merge_reports(reports: Sequence[dict]) -> dict:
+    """Controller reports of several runs as one: stage counts and means pooled (weighted by
+    count), percentiles and everything else from the run with the most ticks."""
+    reports = [r for r in reports if r]
+    if len(reports) <= 1:
+        return dict(reports[0]) if reports else {}
+    main = max(reports, key=lambda r: r.get("counts", {}).get("ticks", 0))
+    out = dict(main)
+    stages: dict[str, dict] = {}
+    for name in {n for r in reports for n in r.get("stages", {})}:
+        parts = [r["stages"][name] for r in reports if name in r.get("stages", {})]
+        count = sum(p["count"] for p in parts)
+        merged = dict(main.get("stages", {}).get(name, parts[0]))
+        merged["count"] = count
+        merged["mean_ms"] = sum(p["mean_ms"] * p["count"] for p in parts) / max(count, 1)
+        stages[name] = merged
+    out["stages"] = stages
+    uptime = sum(r.get("uptime_s", 0.0) for r in reports)
+    ticks = sum(r.get("counts", {}).get("ticks", 0) for r in reports)
+    if uptime > 0:
+        out["control_rate_hz"] = ticks / uptime
+    return out
+
+
+class Checkpoint:
+    """Finished trials and controller reports, one JSON line each, next to the results."""
+
+    def __init__(self, cfg: ExperimentConfig):
+        self.path, self.identity = cfg.checkpoint_path, cfg.identity()
+        self.trials: dict[str, list[EpisodeResult]] = {}
+        self.reports: dict[str, list[dict]] = {}
+        if cfg.resume and self.path.exists():
+            self._load()
+        else:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._write({"type": "header", "identity": self.identity}, mode="w")
+
+    def _load(self) -> None:
+        lines = [json.loads(ln) for ln in self.path.read_text().splitlines() if ln.strip()]
+        if not lines or lines[0].get("type") != "header":
+            raise ConfigError(f"resume: {self.path} is not a harness checkpoint (no header line)")
+        if lines[0]["identity"] != self.identity:
+            raise ConfigError(f"resume: {self.path} was made with {lines[0]['identity']}, "
+                              f"this run has {self.identity}; use the same settings or drop --resume")
+        names = {f.name for f in dataclasses.fields(EpisodeResult)}
+        for rec in lines[1:]:
+            if rec["type"] == "trial":
+                self.trials.setdefault(rec["arm"], []).append(
+                    EpisodeResult(**{k: v for k, v in rec["trial"].items() if k in names}))
+            elif rec["type"] == "report":
+                self.reports.setdefault(rec["arm"], []).append(rec["report"])
+
+    def _write(self, record: dict, mode: str = "a") -> None:
+        with open(self.path, mode) as f:
+            f.write(json.dumps(record, default=float) + "\n")
+
+    def add_trial(self, arm: str, trial: EpisodeResult) -> None:
+        self.trials.setdefault(arm, []).append(trial)
+        self._write({"type": "trial", "arm": arm, "trial": trial.to_dict()})
+
+    def add_report(self, arm: str, report: dict) -> None:
+        self.reports.setdefault(arm, []).append(report)
+        self._write({"type": "report", "arm": arm, "report": report})
+
+    def remove(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+
+# ------------------------------------------------------------------------------- statistics
+def _mean(xs: Sequence[float]) -> float | None:
+    xs = [x for x in xs if x is not None and math.isfinite(x)]
+    return float(np.mean(xs)) if xs else None
+
+
+def summarize_trials(trials: Sequence[EpisodeResult]) -> dict:
+    """Success rate, collisions (events, and trials with one), mean time to goal (sim s, reached
+    trials), minimum true clearance (m, over all trials), and the per-trial records."""
+    n = len(trials)
+    clearances = [t.min_clearance_m for t in trials if t.min_clearance_m is not None]
+    return {
+        "success_rate": sum(t.success for t in trials) / n if n else 0.0,
+        "reached_rate": sum(t.reached for t in trials) / n if n else 0.0,
+        "collisions": int(sum(t.collisions for t in trials)),
+        "collided_trials": int(sum(t.collisions > 0 for t in trials)),
+        "mean_time_to_goal_s": _mean([t.time_to_goal_s for t in trials if t.reached]),
+        "min_clearance_m": float(min(clearances)) if clearances else None,
+        "median_min_clearance_m": float(np.median(clearances)) if clearances else None,
+        "wall_timeouts": int(sum(t.end == "wall_timeout" for t in trials)),
+        "per_trial": [t.to_dict() for t in trials],
+    }
+
+
+def controller_timing(report: dict) -> dict[str, float]:
+    """Mean ms per controller stage (since it started) from its final report."""
+    return {name: float(s["mean_ms"]) for name, s in sorted(report.get("stages", {}).items())}
+
+
+def iteration_time_ms(report: dict) -> float | None:
+    """Mean compute time of one controller iteration (ms): tick minus the wait for the state."""
+    t = controller_timing(report)
+    if "tick" not in t:
+        return None
+    return max(t["tick"] - t.get("state", 0.0), 1e-9)
+
+
+def summarize_mppi_arm(res: ArmResult, period_s: float) -> dict:
+    """The Table I columns of one MPPI arm (see the module docstring for the definitions)."""
+    base = summarize_trials(res.trials)
+    ok = [t for t in res.trials if t.success]
+    iters = [t.time_to_goal_s / period_s for t in ok if t.time_to_goal_s is not None]
+    it_ms = iteration_time_ms(res.report)
+    freq = 1e3 / it_ms if it_ms else None
+    loop = [t.periods / t.wall_s for t in res.trials if t.wall_s > 0 and t.periods > 0]
+    out = {
+        "success_rate": base["success_rate"],
+        "iterations": _mean(iters),
+        "time_s": _mean(iters) / freq if iters and freq else None,
+        "freq_hz": freq,
+        "collisions": base["collisions"],
+        "collided_trials": base["collided_trials"],
+        "loop_hz": _mean(loop),
+        "mean_time_to_goal_sim_s": base["mean_time_to_goal_s"],
+        "min_clearance_m": base["min_clearance_m"],
+        "timing_ms": controller_timing(res.report),
+        "heuristic": res.report.get("heuristic"),
+        "wall_s": res.wall_s,
+    }
+    out["per_trial"] = base["per_trial"]
+    return out
+
+
+def summarize_qpik_arm(res: ArmResult) -> dict:
+    s = summarize_trials(res.trials)
+    per_trial = s.pop("per_trial")
+    stages = res.report.get("stages", {})
+    return s | {
+        "control_rate_hz": res.report.get("control_rate_hz"),
+        "idf_query_p50_ms": stages.get("idf", {}).get("p50_ms"),
+        "idf_query_p99_ms": stages.get("idf", {}).get("p99_ms"),
+        "timing_ms": controller_timing(res.report),
+        "wall_s": res.wall_s,
+        "per_trial": per_trial,
+    }
+
+
+# ------------------------------------------------------------------------------- running
+def run_arm(stack: Stack, runner: EpisodeRunner, arm: Arm, seeds: Sequence[int], cfg: ExperimentConfig,
+            progress: Callable[[str], None], checkpoint: Checkpoint, deadline: float = float("inf")) -> ArmResult:
+    """Run the seeds the checkpoint lacks under one controller process (started and stopped
+    here, not at all when nothing is left); every trial of the arm and its reports."""
+    from tqdm import tqdm
+
+    done = {t.seed: t for t in checkpoint.trials.get(arm.name, [])}
+    todo = [s for s in seeds if s not in done]
+    res = ArmResult(arm)
+    if todo and time.monotonic() < deadline:
+        cid = f"exp-{arm.name.replace('_', '-')}-{os.getpid()}"
+        name = f"{arm.controller}-{arm.name}".replace("_", "-")
+        t0 = time.monotonic()
+        stack.start(name, controller_argv(arm.controller, *arm.flags, "--id", cid, "--report-interval", "0"),
+                    env=SINGLE_THREAD_ENV)
+        try:
+            stack.wait_controller(cid, timeout=300.0)
+            bar = tqdm(total=len(seeds), initial=len(seeds) - len(todo), desc=f"{cfg.kind} {arm.name}",
+                       unit="trial", file=sys.stderr, dynamic_ncols=True)
+            for seed in todo:
+                if time.monotonic() >= deadline:
+                    progress(f"{arm.name}: time budget used up, {len(done)}/{len(seeds)} trials done")
+                    break
+                trial = runner.run(seed, hold_s=cfg.hold_s, max_sim_s=cfg.max_sim_s, timeout_s=cfg.trial_timeout_s)
+                done[seed] = trial
+                checkpoint.add_trial(arm.name, trial)
+                bar.update(1)
+                finished = list(done.values())
+                minc = min((t.min_clearance_m for t in finished if t.min_clearance_m is not None), default=float("nan"))
+                bar.set_postfix(success=f"{sum(t.success for t in finished)}/{len(finished)}",
+                                collided=sum(t.collisions > 0 for t in finished), minc=f"{minc:+.3f}")
+            bar.close()
+        finally:
+            stack.stop(name)
+            checkpoint.add_report(arm.name, stack.services[name].last_json() or {})
+            res.wall_s = time.monotonic() - t0
+    res.trials = [done[s] for s in seeds if s in done]
+    res.reports = list(checkpoint.reports.get(arm.name, []))
+    progress(f"{arm.name}: {sum(t.success for t in res.trials)}/{len(res.trials)} succeeded, "
+             f"{sum(t.collisions > 0 for t in res.trials)} collided ({res.wall_s:.0f} s wall this run)")
+    return res
+
+
+def run_experiment(cfg: ExperimentConfig, progress: Callable[[str], None]) -> dict:
+    """Start the stack, run every arm, build the results document (not yet written)."""
+    from idf.sim import load_scenario
+
+    duration = load_scenario(cfg.scenario).duration
+    arms = [a for a in arms_for(cfg) if not cfg.arms or a.name in cfg.arms]
+    seeds = [cfg.seed + i for i in range(cfg.trials)]
+    checkpoint = Checkpoint(cfg)
+    t0 = time.monotonic()
+    deadline = t0 + cfg.time_budget_s if cfg.time_budget_s > 0 else float("inf")
+    sim_flags = ["--scenario", cfg.scenario, "--clock", "lockstep", "--control-period", str(cfg.period_s),
+                 "--log-level", "WARNING"]
+    with Stack(StackConfig(namespace=f"exp{os.getpid()}", log_dir=cfg.log_dir, echo=cfg.echo),
+               progress=progress) as stack:
+        progress(f"zenoh rendezvous {stack.endpoint}, logs in {stack.log_dir}")
+        stack.start("idf-server", idf_server_argv(model=cfg.model, device=cfg.device))
+        stack.start("idf-sim", sim_argv(*sim_flags), env=SINGLE_THREAD_ENV)
+        stack.wait_sim(timeout=120.0)
+        status = stack.wait_server(timeout=cfg.server_timeout_s)
+        runner = EpisodeRunner(stack, duration)
+        try:
+            results = [run_arm(stack, runner, arm, seeds, cfg, progress, checkpoint, deadline) for arm in arms]
+        finally:
+            runner.close()
+    doc: dict = {"trials": cfg.trials, "seed": cfg.seed}
+    complete = all(len(r.trials) == cfg.trials for r in results)
+    if complete:
+        checkpoint.remove()
+    common = {
+        "complete": complete, "completed_trials": {r.arm.name: len(r.trials) for r in results},
+        "scenario": cfg.scenario, "clock": "lockstep", "control_period_s": cfg.period_s, "hold_s": cfg.hold_s,
+        "server": {"device": status.device, "model_id": status.model_id, "server_id": status.server_id},
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
+        "wall_s": time.monotonic() - t0,
+        "arms": {r.arm.name: list(r.arm.flags) for r in results},
+    }
+    if cfg.kind == "qp-ik":
+        for r in results:
+            doc[r.arm.name] = summarize_qpik_arm(r)
+    else:
+        devices = {r.report.get("mppi", {}).get("device") for r in results} - {None}
+        doc |= {"device": ", ".join(sorted(devices)) or cfg.device, "particles": cfg.particles, "horizon": cfg.horizon}
+        for r in results:
+            doc[r.arm.name] = summarize_mppi_arm(r, cfg.period_s)
+        doc["paper_table_i"] = PAPER_TABLE_I
+    return doc | common
+
+
+# ------------------------------------------------------------------------------- outputs
+def _fmt(v, spec: str) -> str:
+    return "–" if v is None else format(v, spec)
+
+
+def mppi_markdown(doc: dict) -> str:
+    """Table I with our rows and the paper's."""
+    lines = [f"MPPI on {doc['scenario']}: {doc['trials']} trials (seed {doc['seed']}), N = {doc['particles']}, "
+             f"H = {doc['horizon']}, device {doc['device']}, server on {doc['server']['device']}, lockstep "
+             f"{doc['control_period_s'] * 1e3:g} ms per iteration.", "",
+             "| Method | Success rate | Iterations | Time, s | Freq., Hz | Collisions | Loop, Hz |",
+             "|---|---|---|---|---|---|---|"]
+    for name, label in (("original", "Original (heuristic off)"), ("modified", "Modified (heuristic on)")):
+        if name in doc:
+            r = doc[name]
+            lines.append(f"| {label} | {r['success_rate']:.2f} | {_fmt(r['iterations'], '.0f')} | "
+                         f"{_fmt(r['time_s'], '.2f')} | {_fmt(r['freq_hz'], '.0f')} | {r['collisions']} | "
+                         f"{_fmt(r['loop_hz'], '.0f')} |")
+    for name, r in PAPER_TABLE_I.items():
+        lines.append(f"| Paper, {name} (2080 Ti) | {r['success_rate']:.2f} | {r['iterations']} | {r['time_s']:.2f} | "
+                     f"{r['freq_hz']} | – | – |")
+    timing = {n: doc[n].get("timing_ms", {}) for n in ("original", "modified") if n in doc}
+    if timing:
+        stages = sorted({s for t in timing.values() for s in t})
+        lines += ["", "Where the time goes (mean ms per iteration, controller process):", "",
+                  "| Stage | " + " | ".join(timing) + " |", "|---|" + "---|" * len(timing)]
+        for s in stages:
+            lines.append(f"| {s} | " + " | ".join(_fmt(t.get(s), ".3f") for t in timing.values()) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_results(doc: dict, kind: str, path: Path) -> None:
+    """Per-trial minimum true clearance and time to goal for each arm (+ MPPI's table columns)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    arms = [n for n in (("with_idf", "without_idf") if kind == "qp-ik" else ("original", "modified")) if n in doc]
+    colors = {"with_idf": "tab:green", "without_idf": "tab:red", "original": "tab:orange", "modified": "tab:blue"}
+    ncols = 3 if kind == "qp-ik" else 4
+    fig, ax = plt.subplots(1, ncols, figsize=(4.2 * ncols, 3.8))
+    for name in arms:
+        per = doc[name]["per_trial"]
+        idx = np.arange(len(per))
+        c = np.array([np.nan if t["min_clearance_m"] is None else t["min_clearance_m"] for t in per])
+        ttg = np.array([np.nan if t["time_to_goal_s"] is None else t["time_to_goal_s"] for t in per])
+        ax[0].scatter(idx, c * 100, s=10, color=colors[name], label=name)
+        ax[1].scatter(idx, ttg, s=10, color=colors[name], label=name)
+    ax[0].axhline(0.0, color="k", lw=0.8)
+    flags = doc.get("arms", {}).get("with_idf", [])
+    if "--margin" in flags:
+        margin = float(flags[flags.index("--margin") + 1])
+        ax[0].axhline(margin * 100, color="tab:green", lw=0.8, ls="--", label=f"margin {margin * 100:g} cm")
+    ax[0].set(xlabel="trial", ylabel="min true clearance [cm]", title="clearance (coal ground truth)")
+    ax[1].set(xlabel="trial", ylabel="time to goal [s, sim]", title="time to goal (reached trials)")
+    for a in ax[:2]:
+        a.legend(fontsize=8)
+        a.grid(alpha=0.3)
+    if kind == "qp-ik":
+        rates = [doc[n]["success_rate"] for n in arms]
+        coll = [doc[n]["collided_trials"] / doc["trials"] for n in arms]
+        x = np.arange(len(arms))
+        ax[2].bar(x - 0.2, rates, 0.4, label="success rate", color="tab:green")
+        ax[2].bar(x + 0.2, coll, 0.4, label="trials with collision", color="tab:red")
+        ax[2].set_xticks(x, arms)
+        ax[2].set(ylim=(0, 1.05), title=f"{doc['trials']} trials")
+        ax[2].legend(fontsize=8)
+    else:
+        x = np.arange(len(arms))
+        for a, key, title in ((ax[2], "iterations", "iterations to goal"), (ax[3], "freq_hz", "controller freq. [Hz]")):
+            ours = [doc[n][key] or 0.0 for n in arms]
+            paper = [PAPER_TABLE_I[n][key] for n in arms]
+            a.bar(x - 0.2, ours, 0.4, label=f"ours ({doc['device']})", color=[colors[n] for n in arms])
+            a.bar(x + 0.2, paper, 0.4, label="paper (2080 Ti)", color="lightgray")
+            a.set_xticks(x, arms)
+            a.set(title=title)
+            a.legend(fontsize=8)
+    fig.suptitle(f"{kind} on {doc['scenario']}, {doc['trials']} randomized trials (seed {doc['seed']}), lockstep")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_outputs(doc: dict, cfg: ExperimentConfig) -> list[Path]:
+    """The JSON at ``cfg.out``, the PNG (and mppi's Markdown) beside it; the paths written."""
+    out = Path(cfg.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(doc, indent=2, default=float) + "\n")
+    paths = [out]
+    if cfg.kind == "mppi":
+        md = out.with_suffix(".md")
+        md.write_text(mppi_markdown(doc))
+        paths.append(md)
+    if cfg.plot:
+        png = out.with_suffix(".png")
+        plot_results(doc, cfg.kind, png)
+        paths.append(png)
+    return paths
+
+
+# ------------------------------------------------------------------------------- CLI
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m services.controller.experiments", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("kind", choices=KINDS, help="which controller's experiment")
+    p.add_argument("--trials", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0, help="trial i uses seed + i")
+    p.add_argument("--out", default=None, help="results JSON (default bench/results/exp-<kind>.json)")
+    p.add_argument("--scenario", default="fig2")
+    p.add_argument("--device", default="auto", help="idf-server (and MPPI) device: auto | cpu | cuda | cuda:N")
+    p.add_argument("--model", default=str(DEFAULT_MODEL))
+    p.add_argument("--control-period", type=float, default=None, dest="control_period_s",
+                   help="sim s per lockstep iteration (default 0.005 qp-ik, 0.01 mppi)")
+    p.add_argument("--hold", type=float, default=0.5, dest="hold_s", help="sim s the goal is held to end a trial")
+    p.add_argument("--max-sim-time", type=float, default=None, dest="max_sim_s",
+                   help="sim s bound per trial (default: the scenario's duration)")
+    p.add_argument("--trial-timeout", type=float, default=300.0, dest="trial_timeout_s", help="wall s per trial")
+    p.add_argument("--server-timeout", type=float, default=400.0, dest="server_timeout_s")
+    p.add_argument("--particles", type=int, default=500, help="mppi: N")
+    p.add_argument("--horizon", type=int, default=30, help="mppi: H")
+    p.add_argument("--arm", action="append", default=None, dest="arms",
+                   help="run only this arm (repeat): with_idf, without_idf | original, modified")
+    p.add_argument("--controller-flag", action="append", default=None, dest="controller_flags", metavar="FLAG",
+                   help="extra controller flag for every arm (repeat; e.g. --controller-flag=--margin --controller-flag=0.04)")
+    p.add_argument("--log-dir", default=None, help="service logs (default: a new temporary folder)")
+    p.add_argument("--echo", action="store_true", help="copy the services' stderr to ours")
+    p.add_argument("--no-plot", action="store_false", dest="plot")
+    p.add_argument("--time-budget", type=float, default=0.0, dest="time_budget_s",
+                   help="wall s after which no new trial starts (0: none); see --resume")
+    p.add_argument("--resume", action="store_true", help="continue from <out>.trials.jsonl, skipping finished trials")
+    return p
+
+
+def log(msg: str) -> None:
+    print(f"[experiments] {msg}", file=sys.stderr, flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        cfg = ExperimentConfig(
+            kind=args.kind, trials=args.trials, seed=args.seed,
+            out=args.out or f"bench/results/exp-{args.kind.replace('-', '')}.json", scenario=args.scenario,
+            device=args.device, model=args.model, control_period_s=args.control_period_s, hold_s=args.hold_s,
+            max_sim_s=args.max_sim_s, trial_timeout_s=args.trial_timeout_s, server_timeout_s=args.server_timeout_s,
+            particles=args.particles, horizon=args.horizon, controller_flags=tuple(args.controller_flags or ()),
+            arms=tuple(args.arms or ()), log_dir=args.log_dir, echo=args.echo, plot=args.plot,
+            time_budget_s=args.time_budget_s, resume=args.resume,
+        )
+    except IdfError as exc:
+        log(f"bad arguments: {exc}")
+        return 2
+    try:
+        with signals_as_interrupt():
+            doc = run_experiment(cfg, log)
+    except KeyboardInterrupt:
+        log(f"interrupted: every service stopped; finished trials are in {cfg.checkpoint_path} (--resume)")
+        return 130
+    except IdfError as exc:
+        log(f"failed: {type(exc).__name__}: {exc}")
+        return 2
+    for path in write_outputs(doc, cfg):
+        log(f"wrote {path}")
+    if cfg.kind == "mppi":
+        print(mppi_markdown(doc), file=sys.stderr)
+    summary = {k: v for k, v in doc.items() if not isinstance(v, dict)}
+    for arm in (a.name for a in arms_for(cfg)):
+        if arm in doc:
+            summary[arm] = {k: v for k, v in doc[arm].items() if k not in ("per_trial", "timing_ms")}
+    print(json.dumps(summary, default=float), flush=True)
+    if not doc["complete"]:
+        log(f"incomplete ({doc['completed_trials']} of {cfg.trials}): rerun the same command with --resume")
+        return 3
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,202 @@
+"""The experiment harness (``make exp-qpik`` / ``make exp-mppi``).
+
+End to end over the real services with tiny settings: two trials per arm, a fraction of a
+second of sim time each, MPPI with a handful of particles on the CPU. Checked: the documented
+JSON layout, one record per trial with the seeds ``seed + i``, the simulator advanced in lockstep
+under each arm's controller, the ablation really runs without distance queries, the Markdown
+and PNG next to the JSON. The statistics (success, iterations, time, frequency) are checked on
+hand-made trials against their definitions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from idf.errors import ConfigError
+from services.controller.experiments import (
+    PAPER_TABLE_I,
+    Arm,
+    ArmResult,
+    Checkpoint,
+    ExperimentConfig,
+    arms_for,
+    merge_reports,
+    iteration_time_ms,
+    mppi_markdown,
+    plot_results,
+    summarize_mppi_arm,
+    summarize_qpik_arm,
+    summarize_trials,
+)
+from services.orchestrate import EpisodeResult
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.timeout(240)
+ARM_KEYS_QPIK = {"success_rate", "collisions", "mean_time_to_goal_s", "min_clearance_m"}
+ARM_KEYS_MPPI = {"success_rate", "iterations", "time_s", "freq_hz", "collisions"}
+
+
+def _harness(*args: str) -> tuple[dict, str]:
+    out = subprocess.run([sys.executable, "-m", "services.controller.experiments", *args],
+                         cwd=ROOT, capture_output=True, text=True, timeout=230)
+    assert out.returncode == 0, out.stderr[-4000:]
+    return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
+
+
+def _check_trials(arm: dict, seeds: list[int], max_sim_s: float, period_s: float) -> None:
+    per = arm["per_trial"]
+    assert [t["seed"] for t in per] == seeds
+    for t in per:
+        # lockstep: sim time only advances on controller commands, one period per command
+        assert t["periods"] >= 0.8 * max_sim_s / period_s and t["end"] == "duration"
+        assert max_sim_s - 1e-9 <= t["sim_time_s"] <= max_sim_s + 0.25  # polled: may overshoot a little
+        assert t["min_clearance_m"] is not None and t["wall_s"] > 0
+
+
+def test_qpik_harness_runs_both_arms_over_the_real_services_and_resumes(tmp_path):
+    out = tmp_path / "exp-qpik.json"
+    common = ("qp-ik", "--seed", "5", "--device", "cpu", "--max-sim-time", "0.3", "--hold", "0", "--out", str(out))
+    # one trial per arm, then the second trial only: --resume skips what the checkpoint holds
+    _harness(*common, "--trials", "1", "--log-dir", str(tmp_path / "logs1"))
+    assert not out.with_suffix(".trials.jsonl").exists()  # complete: removed
+    first = json.loads(out.read_text())
+    ckpt = out.with_suffix(".trials.jsonl")
+    ckpt.write_text("\n".join(json.dumps(r) for r in _as_checkpoint(first)) + "\n")
+    summary, err = _harness(*common, "--trials", "2", "--resume", "--log-dir", str(tmp_path / "logs2"))
+    doc = json.loads(out.read_text())
+    assert doc["trials"] == 2 and doc["seed"] == 5 and summary["trials"] == 2 and doc["complete"]
+    for name in ("with_idf", "without_idf"):
+        assert ARM_KEYS_QPIK <= set(doc[name])
+        _check_trials(doc[name], [5, 6], 0.3, 0.005)
+        assert doc[name]["per_trial"][0] == first[name]["per_trial"][0]  # kept, not rerun
+        assert doc[name]["success_rate"] == 0.0  # 0.3 s is too short to reach the goal
+    assert doc["with_idf"]["idf_query_p50_ms"] > 0
+    assert doc["without_idf"]["idf_query_p50_ms"] is None  # the ablation asks the server nothing
+    assert "--no-collision-avoidance" in doc["arms"]["without_idf"]
+    assert out.with_suffix(".png").stat().st_size > 10_000
+    assert "qp-ik with_idf" in err and "100%" in err  # the progress bars
+    assert not ckpt.exists()
+
+
+def _as_checkpoint(doc: dict) -> list[dict]:
+    """The checkpoint a run that stopped after ``doc``'s trials would have left."""
+    cfg = ExperimentConfig("qp-ik", seed=5, device="cpu", max_sim_s=0.3, hold_s=0.0)
+    names = {f.name for f in dataclasses.fields(EpisodeResult)}
+    recs = [{"type": "header", "identity": cfg.identity()}]
+    for arm in ("with_idf", "without_idf"):
+        recs += [{"type": "trial", "arm": arm, "trial": {k: v for k, v in t.items() if k in names}}
+                 for t in doc[arm]["per_trial"]]
+    return recs
+
+
+def test_mppi_harness_tiny_on_cpu(tmp_path):
+    out = tmp_path / "exp-mppi.json"
+    _harness("mppi", "--trials", "2", "--particles", "8", "--horizon", "3", "--device", "cpu",
+             "--max-sim-time", "0.05", "--hold", "0", "--out", str(out), "--log-dir", str(tmp_path / "logs"))
+    doc = json.loads(out.read_text())
+    assert (doc["trials"], doc["particles"], doc["horizon"], doc["device"]) == (2, 8, 3, "cpu")
+    for name in ("original", "modified"):
+        arm = doc[name]
+        assert ARM_KEYS_MPPI <= set(arm)
+        _check_trials(arm, [0, 1], 0.05, 0.01)
+        assert arm["freq_hz"] > 0 and "mppi.total" in arm["timing_ms"] and "idf_query" in arm["timing_ms"]
+    assert "--heuristic" in doc["arms"]["modified"] and doc["arms"]["modified"][-1] == "on"
+    md = out.with_suffix(".md").read_text()
+    assert "| Modified (heuristic on) |" in md and "| Paper, original (2080 Ti) | 0.96 | 663 |" in md
+    assert out.with_suffix(".png").stat().st_size > 10_000
+
+
+# ------------------------------------------------------------------------------- statistics
+def _trial(seed, reached, ttg, clearance, collisions, periods=400, wall_s=4.0):
+    return EpisodeResult(seed=seed, reached=reached, time_to_goal_s=ttg, min_clearance_m=clearance,
+                         collisions=collisions, sim_time_s=periods * 0.005, periods=periods, wall_s=wall_s,
+                         final_position_error_m=0.0 if reached else 0.3, final_orientation_error_rad=0.0,
+                         end="reached" if reached else "duration")
+
+
+TRIALS = [_trial(0, True, 2.0, 0.010, 0), _trial(1, True, 3.0, -0.02, 2), _trial(2, False, None, 0.05, 0),
+          _trial(3, True, 1.0, 0.004, 0)]
+
+
+def test_summary_statistics_follow_their_definitions():
+    s = summarize_trials(TRIALS)
+    assert s["success_rate"] == 0.5 and s["reached_rate"] == 0.75  # trial 1 reached but collided
+    assert s["collisions"] == 2 and s["collided_trials"] == 1
+    assert s["mean_time_to_goal_s"] == pytest.approx(2.0)  # over the reached trials
+    assert s["min_clearance_m"] == -0.02 and len(s["per_trial"]) == 4
+    assert s["per_trial"][1]["success"] is False
+    empty = summarize_trials([_trial(0, False, None, None, 0)])
+    assert empty["mean_time_to_goal_s"] is None and empty["min_clearance_m"] is None
+    q = summarize_qpik_arm(ArmResult(Arm("with_idf", "qp-ik", ()), TRIALS,
+                                     [{"control_rate_hz": 80.0, "stages": {"idf": {"p50_ms": 5, "p99_ms": 9, "mean_ms": 5.5}}}]))
+    assert q["idf_query_p99_ms"] == 9 and q["timing_ms"] == {"idf": 5.5}
+
+
+def test_mppi_columns_iterations_time_and_frequency():
+    # 10 ms per iteration of compute (tick 14 ms − 4 ms waiting for the state) → 100 Hz
+    report = {"stages": {"tick": {"mean_ms": 14.0}, "state": {"mean_ms": 4.0}, "mppi.total": {"mean_ms": 9.0}}}
+    assert iteration_time_ms(report) == pytest.approx(10.0)
+    s = summarize_mppi_arm(ArmResult(Arm("modified", "mppi", ()), TRIALS, [report]), period_s=0.01)
+    assert s["success_rate"] == 0.5
+    assert s["iterations"] == pytest.approx((200 + 100) / 2)  # successful trials: 2.0 s and 1.0 s at 10 ms
+    assert s["freq_hz"] == pytest.approx(100.0) and s["time_s"] == pytest.approx(1.5)
+    assert s["loop_hz"] == pytest.approx(100.0)  # 400 periods in 4 s
+    assert summarize_mppi_arm(ArmResult(Arm("original", "mppi", ()), TRIALS, []), 0.01)["freq_hz"] is None
+
+
+def test_markdown_and_plot(tmp_path):
+    report = {"stages": {"tick": {"mean_ms": 12.0}, "state": {"mean_ms": 2.0}}}
+    doc = {"trials": 4, "seed": 0, "device": "cpu", "particles": 8, "horizon": 3, "scenario": "fig2",
+           "control_period_s": 0.01, "server": {"device": "cpu"}}
+    for name in ("original", "modified"):
+        doc[name] = summarize_mppi_arm(ArmResult(Arm(name, "mppi", ()), TRIALS, [report]), 0.01)
+    md = mppi_markdown(doc)
+    assert "| Original (heuristic off) | 0.50 | 150 | 1.50 | 100 | 2 | 100 |" in md
+    assert md.count("| Paper,") == len(PAPER_TABLE_I) and "| tick |" in md
+    plot_results(doc, "mppi", tmp_path / "m.png")
+    qdoc = {"trials": 4, "seed": 0, "scenario": "fig2"} | {n: summarize_trials(TRIALS) for n in ("with_idf", "without_idf")}
+    plot_results(qdoc, "qp-ik", tmp_path / "q.png")
+    assert (tmp_path / "m.png").stat().st_size > 10_000 and (tmp_path / "q.png").stat().st_size > 10_000
+
+
+def test_arms_and_config_validation():
+    qp = arms_for(ExperimentConfig("qp-ik"))
+    assert [a.name for a in qp] == ["with_idf", "without_idf"]
+    assert "--no-collision-avoidance" not in qp[0].flags and qp[1].flags[-1] == "--no-collision-avoidance"
+    assert qp[0].flags[qp[0].flags.index("--dt") + 1] == "0.005"
+    mp = arms_for(ExperimentConfig("mppi", particles=64, horizon=10, device="cpu"))
+    assert [a.flags[-1] for a in mp] == ["off", "on"] and "64" in mp[0].flags
+    assert ExperimentConfig("mppi").period_s == 0.01
+    for kwargs, match in (({"kind": "lqr"}, "kind: 'lqr' unknown"),
+                          ({"kind": "mppi", "trials": 0}, "trials: expected a positive integer, got 0"),
+                          ({"kind": "qp-ik", "arms": ("modified",)}, r"arms: unknown \['modified'\]"),
+                          ({"kind": "mppi", "particles": 1}, "particles/horizon"),
+                          ({"kind": "qp-ik", "max_sim_s": 0.0}, "max_sim_s: expected a positive time")):
+        with pytest.raises(ConfigError, match=match):
+            ExperimentConfig(**kwargs)
+
+
+def test_checkpoint_resume_and_report_merge(tmp_path):
+    cfg = ExperimentConfig("qp-ik", out=str(tmp_path / "r.json"))
+    ck = Checkpoint(cfg)
+    ck.add_trial("with_idf", TRIALS[0])
+    ck.add_report("with_idf", {"counts": {"ticks": 10}, "uptime_s": 1.0,
+                               "stages": {"tick": {"count": 10, "mean_ms": 2.0, "p50_ms": 2.0}}})
+    again = Checkpoint(dataclasses.replace(cfg, resume=True))
+    assert again.trials == {"with_idf": [TRIALS[0]]} and len(again.reports["with_idf"]) == 1
+    with pytest.raises(ConfigError, match="resume: .* was made with"):
+        Checkpoint(dataclasses.replace(cfg, resume=True, seed=1))
+    fresh = Checkpoint(cfg)  # without --resume: starts over
+    assert fresh.trials == {} and len(cfg.checkpoint_path.read_text().splitlines()) == 1
+    merged = merge_reports([
+        {"counts": {"ticks": 10}, "uptime_s": 1.0, "stages": {"tick": {"count": 10, "mean_ms": 2.0, "p50_ms": 2.0}}},
+        {"counts": {"ticks": 30}, "uptime_s": 1.0, "stages": {"tick": {"count": 30, "mean_ms": 4.0, "p50_ms": 3.5}}},
+    ])
+    assert merged["stages"]["tick"] == {"count": 40, "mean_ms": 3.5, "p50_ms": 3.5}
+    assert merged["control_rate_hz"] == 20.0
