@@ -229,3 +229,21 @@ def test_fused_batch_equals_separate_queries():
         np.testing.assert_allclose(a.gradients, alone.gradients, atol=1e-5)
         if alone.argmin is not None:
             np.testing.assert_array_equal(a.argmin, alone.argmin)
+
+
+@pytest.mark.parametrize("gradients", [False, True])
+def test_min_with_few_points_uses_grid_and_agrees(gradients):
+    """With a handful of spheres the handler reduces a dense grid on the host: same answer as the
+    fused min kernel (distances, arg-min, gradients at the arg-min point)."""
+    engine = IdfEngine(WEIGHTS, device="cpu")
+    handler = DistanceHandler(engine, ROBOT.lower, ROBOT.upper)
+    rng = np.random.default_rng(5)
+    q, y = sample(rng, 9, 3)
+    r = rng.uniform(0, 0.1, 3)
+    assert handler._min_via_grid(3, gradients)
+    a = handler(DistanceQuery(q=q, points=y, radii=r, mode=QueryMode.MIN, gradients=gradients, links=(8, 1)))
+    d, am, g = engine.min(q, y, r, gradients=gradients, links=[8, 1])
+    np.testing.assert_array_equal(a.argmin, am)
+    np.testing.assert_allclose(a.distances, d, atol=1e-6)
+    if gradients:
+        np.testing.assert_allclose(a.gradients, g, atol=1e-5)

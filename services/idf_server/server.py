@@ -108,8 +108,22 @@ class DistanceHandler:
         if mode is QueryMode.GRID:
             d, g = self.engine.grid(q, points, radii, gradients=gradients, links=links)
             return DistanceAnswer(d, g)
+        if self._min_via_grid(len(points), gradients):
+            d, g = self.engine.grid(q, points, radii, gradients=gradients, links=links)
+            a = np.argmin(d, axis=1).astype(np.int32)  # (B, K); lowest index on ties, like the engine
+            b, k = np.meshgrid(np.arange(d.shape[0]), np.arange(d.shape[2]), indexing="ij")
+            return DistanceAnswer(d[b, a, k], None if g is None else g[b, a, k], a)
         d, a, g = self.engine.min(q, points, radii, gradients=gradients, links=links)
         return DistanceAnswer(d, g, a)
+
+    def _min_via_grid(self, n_points: int, gradients: bool) -> bool:
+        """Few points (a handful of obstacle spheres): the fused ``min`` kernel gives each
+        configuration at least one tile of points, so a dense ``grid`` plus a host reduction does
+        less work. Compares tile rows: grid = P·(1 + 7 tangents), min = ⌈P/T⌉·T (+ K·8 Jacobian rows)."""
+        tile = 64
+        grid_rows = n_points * (8 if gradients else 1)
+        min_rows = -(-n_points // tile) * tile + (self.engine.n_links * 8 if gradients else 0)
+        return grid_rows < min_rows
 
     # ---------------------------------------------------------------- a batch
     @staticmethod
