@@ -1,4 +1,5 @@
-"""Loop utilities shared by the controller services (QP-IK, MPPI); nothing here imports Zenoh.
+"""Loop utilities shared by the controller services (QP-IK, MPPI); only :func:`run_control_loop`
+imports Zenoh (:mod:`protocol`), when called.
 
 * :class:`RateLoop` — a fixed-rate tick on absolute deadlines (no drift), counting overruns.
 * :class:`StageTimer` — per-stage wall times (waiting for state, IDF query, solve, publish…)
@@ -13,6 +14,11 @@
 * :class:`PipelinedProvider` — overlaps tick t's distance query with tick t's solve, answering
   with the previous query corrected to first order.
 * :func:`obstacle_points` — an ``ObstacleSet`` as query points, radii and speed bounds.
+* :class:`Latest`, :func:`goal_from_message` — the latest message of a topic; a goal message as
+  a :class:`~idf.control.tasks.PoseGoal` with its tolerances.
+* :func:`run_control_loop` — the services' loop: inputs from the topics, one controller tick,
+  one command out, reports, and the stand-still command at exit (Zenoh via :mod:`protocol`,
+  imported there).
 
 Clocks are ``time.monotonic`` seconds everywhere (``time.perf_counter`` for durations).
 """
@@ -33,6 +39,7 @@ from typing import IO, Callable, Iterator
 import numpy as np
 
 from idf.control.provider import MinDistances
+from idf.control.tasks import PoseGoal, rotation_from_quaternion_xyzw
 from idf.errors import ConfigError, IdfError
 
 MIN_RATE_HZ = 200.0  # the paper's rate: a controller may not be configured slower
@@ -397,3 +404,128 @@ def obstacle_points(obstacles) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             rad.append(np.zeros(len(cloud)))
             spd.append(np.zeros(len(cloud)))
     return np.concatenate(pts), np.concatenate(rad), np.concatenate(spd)
+
+
+def goal_from_message(msg, default_position_tolerance: float = 0.01,
+                      default_orientation_tolerance: float = 0.1) -> tuple[PoseGoal, float, float]:
+    """A ``protocol.Goal`` (base frame) as a :class:`PoseGoal` and its tolerances (m, rad); the
+    defaults stand in for tolerances the message leaves at 0."""
+    rot = None if msg.position_only else rotation_from_quaternion_xyzw(msg.quaternion_xyzw)
+    return (PoseGoal(np.asarray(msg.position, np.float64), rot),
+            msg.position_tolerance_m or default_position_tolerance,
+            msg.orientation_tolerance_rad or default_orientation_tolerance)
+
+
+class Latest:
+    """Latest message of a topic and its arrival time (``time.monotonic`` s); thread safe."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self.msg = None
+        self.t: float | None = None
+        self.count = 0
+
+    def put(self, msg) -> None:
+        with self._cond:
+            self.msg, self.t = msg, time.monotonic()
+            self.count += 1
+            self._cond.notify_all()
+
+    def get(self) -> tuple[object, float | None, int]:
+        with self._cond:
+            return self.msg, self.t, self.count
+
+    def wait_newer(self, count: int, timeout: float) -> bool:
+        """Wait until more than ``count`` messages arrived (True) or ``timeout`` s passed."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self.count > count, timeout)
+
+    def age(self, now: float) -> float:
+        return float("inf") if self.t is None else now - self.t
+
+
+def run_control_loop(cfg, session, keys, ctrl, client: ClientProvider, *, name: str,
+                     loop: RateLoop | None, to_command: Callable, report_extra: Callable[[], dict],
+                     log: Callable[[str], None], running: str, stop: threading.Event) -> dict:
+    """Serve ``ctrl`` until ``stop`` is set or ``cfg.duration_s`` passed; the final report.
+
+    ``cfg`` has the fields the services share (``clock``, ``state_timeout_s``,
+    ``obstacle_timeout_s``, ``report_interval_s``, ``duration_s``, ``controller_id``); ``ctrl``
+    has ``robot``, ``timer``, ``counts``, ``set_goal(msg)``, ``tick(state, state_fresh,
+    obstacles, obstacles_fresh)`` and ``report()``. ``to_command(result, state)`` turns a tick's
+    result into ``(values, mode, stamp_ns)``. ``loop`` paces realtime ticks (None: free-running,
+    or lockstep, where every new state gets one command). ``report_extra()`` adds the
+    controller's keys to each report; ``running`` is logged once the topics are up.
+    """
+    from protocol import JointCommand, Topics, declare_alive
+
+    lockstep = cfg.clock == "lockstep"
+    dof = ctrl.robot.dof
+    topics = Topics(session, keys=keys, dof=dof)
+    state_in, obstacles_in, goal_in = Latest(), Latest(), Latest()
+    subs = [topics.state_subscriber(state_in.put, queue_size=1),
+            topics.obstacles_subscriber(obstacles_in.put, queue_size=1),
+            topics.goal_subscriber(goal_in.put, queue_size=1)]
+    commands = topics.command_publisher()
+    token = declare_alive(session, keys, "controller", cfg.controller_id)
+    t_start = time.monotonic()
+    window = {"t": t_start, "ticks": 0, "hz": 0.0}
+    seq = 0
+
+    def report() -> dict:
+        now = time.monotonic()
+        ticks = ctrl.counts["ticks"]
+        if now - window["t"] >= 0.5 * max(cfg.report_interval_s, 0.2):
+            window["hz"] = (ticks - window["ticks"]) / (now - window["t"])
+            window["t"], window["ticks"] = now, ticks
+        elapsed = now - t_start
+        return ({"controller": name, "id": cfg.controller_id, "clock": cfg.clock, "uptime_s": elapsed,
+                 "control_rate_hz": ticks / elapsed if elapsed > 0 else 0.0,
+                 "control_rate_hz_recent": window["hz"], "overruns": loop.overruns if loop else 0}
+                | report_extra()
+                | {"idf_latency_ms": client.last_latency_s * 1e3, "idf_compute_ms": client.last_compute_s * 1e3,
+                   "model_id": client.model_id, "commands": seq}
+                | ctrl.report())
+
+    reporter = Reporter(report, cfg.report_interval_s, sys.stderr)
+    log(running)
+    seen_state, seen_goal = 0, 0
+    deadline = t_start + cfg.duration_s if cfg.duration_s > 0 else float("inf")
+    try:
+        while not stop.is_set() and time.monotonic() < deadline:
+            t0 = time.perf_counter()
+            with ctrl.timer.stage("state"):
+                if lockstep:
+                    state_in.wait_newer(seen_state, cfg.state_timeout_s)
+                state, _, count = state_in.get()
+            now = time.monotonic()
+            fresh = count > seen_state if lockstep else state_in.age(now) <= cfg.state_timeout_s
+            seen_state = count
+            goal_msg, _, goal_count = goal_in.get()
+            if goal_count != seen_goal:
+                seen_goal = goal_count
+                ctrl.set_goal(goal_msg)
+            obstacles, _, _ = obstacles_in.get()
+            obstacles_fresh = cfg.obstacle_timeout_s <= 0 or obstacles_in.age(now) <= cfg.obstacle_timeout_s
+            values, mode, stamp_ns = to_command(ctrl.tick(state, fresh, obstacles, obstacles_fresh), state)
+            with ctrl.timer.stage("publish"):
+                seq += 1
+                commands.put(JointCommand(values=values, mode=mode, stamp_ns=stamp_ns, sequence=seq,
+                                          state_sequence=state.sequence if state is not None else 0))
+            ctrl.timer.record("tick", time.perf_counter() - t0)
+            reporter.maybe()
+            if loop is not None:
+                loop.sleep()
+    finally:
+        if not lockstep:  # leave the robot commanded to stand still (lockstep: sim time stops)
+            try:
+                commands.put(JointCommand(values=np.zeros(dof), mode="velocity",
+                                          stamp_ns=time.time_ns(), sequence=seq + 1))
+            except Exception as exc:  # noqa: BLE001 - the session may be closing
+                log(f"final zero command not sent: {exc}")
+        final = reporter.emit({"event": "final"}, stream=sys.stdout)
+        token.undeclare()
+        for s in subs:
+            s.close()
+        commands.close()
+    return final

@@ -36,7 +36,6 @@ import argparse
 import dataclasses
 import json
 import os
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -48,18 +47,19 @@ from idf.control.mppi import CostConfig, Mppi, MppiConfig, MppiStep, resolve_dev
 from idf.control.provider import DistanceProvider
 from idf.control.reprojection import MODES as HEURISTIC_MODES
 from idf.control.reprojection import HeuristicConfig
-from idf.control.tasks import PoseGoal, rotation_from_quaternion_xyzw
+from idf.control.tasks import PoseGoal
 from idf.errors import ConfigError, IdfError, ValidationError
 from idf.robot import Robot, load_robot
 from services.controller.common import (
     ClientProvider,
     RateLoop,
-    Reporter,
     SafeStop,
     StageTimer,
+    goal_from_message,
     install_stop_signals,
     log_line,
     obstacle_points,
+    run_control_loop,
 )
 
 CLOCKS = ("realtime", "lockstep")
@@ -102,14 +102,6 @@ class MppiServiceConfig:
                 raise ConfigError(f"{name}: expected a time ≥ 0 s, got {v!r}")
         if self.threads < 1 or self.warmup_iterations < 0:
             raise ConfigError(f"threads/warmup_iterations: {self.threads}/{self.warmup_iterations}, expected ≥ 1/≥ 0")
-
-
-def goal_from_message(msg) -> tuple[PoseGoal, float, float]:
-    """A ``protocol.Goal`` (base frame) as a :class:`PoseGoal` and its tolerances (m, rad)."""
-    rot = None if msg.position_only else rotation_from_quaternion_xyzw(msg.quaternion_xyzw)
-    return (PoseGoal(np.asarray(msg.position, np.float64), rot),
-            msg.position_tolerance_m or DEFAULT_POSITION_TOLERANCE_M,
-            msg.orientation_tolerance_rad or DEFAULT_ORIENTATION_TOLERANCE_RAD)
 
 
 @dataclass(frozen=True)
@@ -163,7 +155,7 @@ class MppiController:
 
     def set_goal(self, msg) -> None:
         try:
-            self.goal, *tol = goal_from_message(msg)
+            self.goal, *tol = goal_from_message(msg, DEFAULT_POSITION_TOLERANCE_M)
             self.tolerances = tuple(tol)
         except IdfError as exc:
             self.counts["bad_goals"] += 1
@@ -292,91 +284,28 @@ def serve(cfg: MppiServiceConfig, zenoh_args=None, stop: threading.Event | None 
     """Run the service until ``stop`` is set or ``cfg.duration_s`` passed; the final report."""
     import torch
 
-    from protocol import IdfClient, JointCommand, Keys, Topics, declare_alive, open_session
-    from services.controller.qp_ik import Latest
+    from protocol import IdfClient, Keys, open_session
 
     log = log_line(f"idf-controller mppi {cfg.controller_id}")
-    stop = stop or threading.Event()
     if resolve_device(cfg.device).type == "cpu":
         torch.set_num_threads(cfg.threads)
     robot = load_robot(cfg.robot)
     keys = Keys(cfg.robot, cfg.namespace)
-    lockstep = cfg.clock == "lockstep"
     with open_session(zenoh_args) as session:
-        topics = Topics(session, keys=keys, dof=robot.dof)
         provider = ClientProvider(IdfClient(session, keys=keys), cfg.idf_timeout_s)
         ctrl = MppiController(robot, cfg, provider, log, iteration_log)
         ctrl.warmup(cfg.warmup_iterations)
-        state_in, obstacles_in, goal_in = Latest(), Latest(), Latest()
-        subs = [topics.state_subscriber(state_in.put, queue_size=1),
-                topics.obstacles_subscriber(obstacles_in.put, queue_size=1),
-                topics.goal_subscriber(goal_in.put, queue_size=1)]
-        commands = topics.command_publisher()
-        token = declare_alive(session, keys, "controller", cfg.controller_id)
-        loop = RateLoop(cfg.rate_hz) if cfg.rate_hz > 0 and not lockstep else None
-        t_start = time.monotonic()
-        window = {"t": t_start, "ticks": 0, "hz": 0.0}
-        seq = 0
-
-        def report() -> dict:
-            now = time.monotonic()
-            if now - window["t"] >= 0.5 * max(cfg.report_interval_s, 0.2):
-                window["hz"] = (ctrl.counts["ticks"] - window["ticks"]) / (now - window["t"])
-                window["t"], window["ticks"] = now, ctrl.counts["ticks"]
-            elapsed = now - t_start
-            return {"controller": "mppi", "id": cfg.controller_id, "clock": cfg.clock,
-                    "rate_hz_target": cfg.rate_hz or None, "uptime_s": elapsed,
-                    "control_rate_hz": ctrl.counts["ticks"] / elapsed if elapsed > 0 else 0.0,
-                    "control_rate_hz_recent": window["hz"],
-                    "overruns": loop.overruns if loop else 0,
-                    "idf_latency_ms": provider.last_latency_s * 1e3,
-                    "idf_compute_ms": provider.last_compute_s * 1e3, "model_id": provider.model_id,
-                    "commands": seq} | ctrl.report()
-
-        reporter = Reporter(report, cfg.report_interval_s, sys.stderr)
         m = cfg.mppi
-        log(f"running: clock={cfg.clock} N={m.particles} H={m.horizon} dt={m.dt:g} s "
-            f"heuristic={'on' if m.heuristic.enabled else 'off'} device={ctrl.mppi.device} on {keys.prefix}")
-        seen_state, seen_goal = 0, 0
-        deadline = t_start + cfg.duration_s if cfg.duration_s > 0 else float("inf")
         try:
-            while not stop.is_set() and time.monotonic() < deadline:
-                t0 = time.perf_counter()
-                with ctrl.timer.stage("state"):
-                    if lockstep:
-                        state_in.wait_newer(seen_state, cfg.state_timeout_s)
-                    state, _, count = state_in.get()
-                now = time.monotonic()
-                fresh = count > seen_state if lockstep else state_in.age(now) <= cfg.state_timeout_s
-                seen_state = count
-                goal_msg, _, goal_count = goal_in.get()
-                if goal_count != seen_goal:
-                    seen_goal = goal_count
-                    ctrl.set_goal(goal_msg)
-                obstacles, _, _ = obstacles_in.get()
-                obstacles_fresh = cfg.obstacle_timeout_s <= 0 or obstacles_in.age(now) <= cfg.obstacle_timeout_s
-                cmd = ctrl.tick(state, fresh, obstacles, obstacles_fresh)
-                with ctrl.timer.stage("publish"):
-                    seq += 1
-                    commands.put(JointCommand(values=cmd.values, mode=cmd.mode,
-                                              stamp_ns=state.stamp_ns if state is not None else time.time_ns(),
-                                              sequence=seq, state_sequence=state.sequence if state is not None else 0))
-                ctrl.timer.record("tick", time.perf_counter() - t0)
-                reporter.maybe()
-                if loop is not None:
-                    loop.sleep()
+            final = run_control_loop(
+                cfg, session, keys, ctrl, provider, name="mppi", log=log, stop=stop or threading.Event(),
+                loop=RateLoop(cfg.rate_hz) if cfg.rate_hz > 0 and cfg.clock != "lockstep" else None,
+                to_command=lambda cmd, state: (cmd.values, cmd.mode,
+                                               state.stamp_ns if state is not None else time.time_ns()),
+                report_extra=lambda: {"rate_hz_target": cfg.rate_hz or None},
+                running=f"running: clock={cfg.clock} N={m.particles} H={m.horizon} dt={m.dt:g} s "
+                        f"heuristic={'on' if m.heuristic.enabled else 'off'} device={ctrl.mppi.device} on {keys.prefix}")
         finally:
-            if not lockstep:  # leave the robot commanded to stand still (lockstep: sim time stops)
-                try:
-                    commands.put(JointCommand(values=np.zeros(robot.dof), mode="velocity",
-                                              stamp_ns=time.time_ns(), sequence=seq + 1))
-                except Exception as exc:  # noqa: BLE001 - the session may be closing
-                    log(f"final zero command not sent: {exc}")
-            final = reporter.emit({"event": "final"}, stream=sys.stdout)
-            token.undeclare()
-            for s in subs:
-                s.close()
-            commands.close()
             ctrl.close()
     log("stopped")
     return final

@@ -25,7 +25,6 @@ import argparse
 import dataclasses
 import json
 import os
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -34,7 +33,7 @@ import numpy as np
 
 from idf.control.provider import DistanceProvider, MinDistances
 from idf.control.qp_ik import COLLISION_MODES, CollisionPairs, QpIkConfig, QpWorkspace, solve_qp_ik
-from idf.control.tasks import PoseGoal, pose_error, rotation_from_quaternion_xyzw
+from idf.control.tasks import PoseGoal, pose_error
 from idf.errors import ConfigError, IdfError
 from idf.robot import Robot, load_robot
 from services.controller.common import (
@@ -42,12 +41,13 @@ from services.controller.common import (
     ClientProvider,
     PipelinedProvider,
     RateLoop,
-    Reporter,
     SafeStop,
     StageTimer,
+    goal_from_message,
     install_stop_signals,
     log_line,
     obstacle_points,
+    run_control_loop,
 )
 
 CLOCKS = ("realtime", "lockstep")
@@ -109,42 +109,6 @@ class QpIkServiceConfig:
             raise ConfigError(f"idf_max_age_s: expected a positive time in s, got {self.idf_max_age_s!r}")
 
 
-def goal_from_message(msg) -> tuple[PoseGoal, float, float]:
-    """A ``protocol.Goal`` (base frame) as a :class:`PoseGoal` and its tolerances (m, rad)."""
-    rot = None if msg.position_only else rotation_from_quaternion_xyzw(msg.quaternion_xyzw)
-    goal = PoseGoal(np.asarray(msg.position, np.float64), rot)
-    return (goal, msg.position_tolerance_m or DEFAULT_POSITION_TOLERANCE_M,
-            msg.orientation_tolerance_rad or DEFAULT_ORIENTATION_TOLERANCE_RAD)
-
-
-class Latest:
-    """Latest message of a topic and its arrival time (``time.monotonic`` s); thread safe."""
-
-    def __init__(self) -> None:
-        self._cond = threading.Condition()
-        self.msg = None
-        self.t: float | None = None
-        self.count = 0
-
-    def put(self, msg) -> None:
-        with self._cond:
-            self.msg, self.t = msg, time.monotonic()
-            self.count += 1
-            self._cond.notify_all()
-
-    def get(self) -> tuple[object, float | None, int]:
-        with self._cond:
-            return self.msg, self.t, self.count
-
-    def wait_newer(self, count: int, timeout: float) -> bool:
-        """Wait until more than ``count`` messages arrived (True) or ``timeout`` s passed."""
-        with self._cond:
-            return self._cond.wait_for(lambda: self.count > count, timeout)
-
-    def age(self, now: float) -> float:
-        return float("inf") if self.t is None else now - self.t
-
-
 class QpIkController:
     """One control tick, inputs to velocity command, without transport (testable in-process).
 
@@ -174,7 +138,7 @@ class QpIkController:
 
     def set_goal(self, msg) -> None:
         try:
-            self.goal, *tol = goal_from_message(msg)
+            self.goal, *tol = goal_from_message(msg, DEFAULT_POSITION_TOLERANCE_M)
             self.tolerances = tuple(tol)
         except IdfError as exc:
             self.counts["bad_goals"] += 1
@@ -281,86 +245,27 @@ class QpIkController:
 
 def serve(cfg: QpIkServiceConfig, zenoh_args=None, stop: threading.Event | None = None) -> dict:
     """Run the service until ``stop`` is set or ``cfg.duration_s`` passed; the final report."""
-    from protocol import IdfClient, JointCommand, Keys, Topics, declare_alive, open_session
+    from protocol import IdfClient, Keys, open_session
 
     log = log_line(f"idf-controller qp-ik {cfg.controller_id}")
-    stop = stop or threading.Event()
     robot = load_robot(cfg.robot)
     keys = Keys(cfg.robot, cfg.namespace)
     lockstep = cfg.clock == "lockstep"
     with open_session(zenoh_args) as session:
-        topics = Topics(session, keys=keys, dof=robot.dof)
-        client_provider = ClientProvider(IdfClient(session, keys=keys), cfg.idf_timeout_s)
-        provider = client_provider
-        if cfg.idf_pipeline:
-            provider = PipelinedProvider(client_provider, cfg.idf_max_age_s, cfg.idf_timeout_s)
+        client = ClientProvider(IdfClient(session, keys=keys), cfg.idf_timeout_s)
+        provider = PipelinedProvider(client, cfg.idf_max_age_s, cfg.idf_timeout_s) if cfg.idf_pipeline else client
         ctrl = QpIkController(robot, cfg, provider, log)
-        state_in, obstacles_in, goal_in = Latest(), Latest(), Latest()
-        subs = [topics.state_subscriber(state_in.put, queue_size=1),
-                topics.obstacles_subscriber(obstacles_in.put, queue_size=1),
-                topics.goal_subscriber(goal_in.put, queue_size=1)]
-        commands = topics.command_publisher()
-        token = declare_alive(session, keys, "controller", cfg.controller_id)
-        loop = RateLoop(cfg.rate_hz, cfg.spin_s)
-        t_start = time.monotonic()
-        window = {"t": t_start, "ticks": 0, "hz": 0.0}
-
-        def report() -> dict:
-            now = time.monotonic()
-            if now - window["t"] >= 0.5 * max(cfg.report_interval_s, 0.2):
-                window["hz"] = (ctrl.counts["ticks"] - window["ticks"]) / (now - window["t"])
-                window["t"], window["ticks"] = now, ctrl.counts["ticks"]
-            elapsed = now - t_start
-            return {"controller": "qp-ik", "id": cfg.controller_id, "clock": cfg.clock,
-                    "rate_hz_target": None if lockstep else cfg.rate_hz, "dt_s": cfg.qp.dt,
-                    "uptime_s": elapsed, "control_rate_hz": ctrl.counts["ticks"] / elapsed if elapsed > 0 else 0.0,
-                    "control_rate_hz_recent": window["hz"], "overruns": loop.overruns,
-                    "skipped_ticks": loop.skipped, "idf_latency_ms": client_provider.last_latency_s * 1e3,
-                    "idf_compute_ms": client_provider.last_compute_s * 1e3, "model_id": client_provider.model_id,
-                    "idf_pipeline": cfg.idf_pipeline, "commands": seq} | ctrl.report()
-
-        reporter = Reporter(report, cfg.report_interval_s, sys.stderr)
-        log(f"running: clock={cfg.clock} rate={cfg.rate_hz:g} Hz dt={cfg.qp.dt:g} s on {keys.prefix}")
-        seq, seen_state, seen_goal = 0, 0, 0
-        deadline = t_start + cfg.duration_s if cfg.duration_s > 0 else float("inf")
+        loop = None if lockstep else RateLoop(cfg.rate_hz, cfg.spin_s)
         try:
-            while not stop.is_set() and time.monotonic() < deadline:
-                t0 = time.perf_counter()
-                with ctrl.timer.stage("state"):
-                    if lockstep:
-                        state_in.wait_newer(seen_state, cfg.state_timeout_s)
-                    state, _, count = state_in.get()
-                now = time.monotonic()
-                fresh = count > seen_state if lockstep else state_in.age(now) <= cfg.state_timeout_s
-                seen_state = count
-                goal_msg, _, goal_count = goal_in.get()
-                if goal_count != seen_goal:
-                    seen_goal = goal_count
-                    ctrl.set_goal(goal_msg)
-                obstacles, _, _ = obstacles_in.get()
-                obstacles_fresh = cfg.obstacle_timeout_s <= 0 or obstacles_in.age(now) <= cfg.obstacle_timeout_s
-                velocity = ctrl.tick(state, fresh, obstacles, obstacles_fresh)
-                with ctrl.timer.stage("publish"):
-                    seq += 1
-                    commands.put(JointCommand(values=velocity, mode="velocity", stamp_ns=time.time_ns(),
-                                              sequence=seq, state_sequence=state.sequence if state is not None else 0))
-                ctrl.timer.record("tick", time.perf_counter() - t0)
-                reporter.maybe()
-                if not lockstep:
-                    loop.sleep()
+            final = run_control_loop(
+                cfg, session, keys, ctrl, client, name="qp-ik", loop=loop, log=log, stop=stop or threading.Event(),
+                to_command=lambda velocity, state: (velocity, "velocity", time.time_ns()),
+                report_extra=lambda: {"rate_hz_target": None if lockstep else cfg.rate_hz, "dt_s": cfg.qp.dt,
+                                      "skipped_ticks": loop.skipped if loop else 0,
+                                      "idf_pipeline": cfg.idf_pipeline},
+                running=f"running: clock={cfg.clock} rate={cfg.rate_hz:g} Hz dt={cfg.qp.dt:g} s on {keys.prefix}")
         finally:
-            if not lockstep:  # leave the robot commanded to stand still (lockstep: sim time stops)
-                try:
-                    commands.put(JointCommand(values=np.zeros(robot.dof), mode="velocity",
-                                              stamp_ns=time.time_ns(), sequence=seq + 1))
-                except Exception as exc:  # noqa: BLE001 - the session may be closing
-                    log(f"final zero command not sent: {exc}")
-            final = reporter.emit({"event": "final"}, stream=sys.stdout)
-            token.undeclare()
-            for s in subs:
-                s.close()
-            commands.close()
-            if isinstance(provider, PipelinedProvider):
+            if provider is not client:
                 provider.close()
     log("stopped")
     return final
