@@ -303,5 +303,16 @@ def test_per_sphere_pairs_constrain_every_link_and_sphere():
     from idf.errors import ConfigError
     with pytest.raises(ConfigError, match="obstacle_pairs: 'all' unknown"):
         QpIkServiceConfig(obstacle_pairs="all")
-    with pytest.raises(ConfigError, match="idf_pipeline: the pipelined provider answers MIN queries only"):
-        QpIkServiceConfig(obstacle_pairs="per-sphere", idf_pipeline=True)
+    # per-sphere pairs through the pipelined provider (grid queries overlapped with the solve)
+    from services.controller.common import PipelinedProvider
+
+    pipe = PipelinedProvider(GridField(), max_age_s=1.0, timeout_s=1.0)
+    piped = QpIkController(robot, QpIkServiceConfig(obstacle_pairs="per-sphere", idf_pipeline=True), pipe)
+    first = piped._per_sphere_pairs(READY, obs, pts, radii, speeds)  # waits for its own answers
+    np.testing.assert_allclose(first.distances, pairs.distances)
+    moved = READY + 0.002
+    second = piped._per_sphere_pairs(moved, obs, pts, radii, speeds)  # previous answers, to first order
+    exact = ctrl._per_sphere_pairs(moved, obs, pts, radii, speeds)
+    err = np.abs(second.distances - exact.distances).max()
+    assert err < 1e-4 and err < 0.2 * np.abs(exact.distances - pairs.distances).max()
+    pipe.close()

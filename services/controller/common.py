@@ -316,18 +316,18 @@ class ClientProvider:
 
 
 class PipelinedProvider:
-    """A :class:`~idf.control.provider.DistanceProvider` that hides the query round trip.
+    """A distance provider that hides the query round trip (``min`` and ``grid`` queries).
 
-    ``min_distances(q, points, …)`` sends the query for ``q`` on a worker thread and returns the
-    latest completed answer, for an earlier configuration q', moved to first order to ``q``:
-    Γ(q) ≈ Γ(q') + ∂Γ/∂q(q') · (q − q'), gradients kept. That answer is used while it is at most
-    ``max_age_s`` old (from when it was asked) and was asked for as many points (the arg-min
-    indices must match); otherwise the call waits for the query in flight and uses it if it is
-    at most ``timeout_s`` old, like a plain query: the first call, the first after a failure and
-    every call while round trips exceed ``max_age_s`` are synchronous. Obstacle motion since q' is
-    not corrected here: the QP's speed term covers it up to speed × age (1 mm at 0.5 m/s and
-    2 ms). Raises the underlying provider's error, or ``RequestTimeoutError``, when no usable
-    answer comes.
+    ``min_distances(q, points, …)`` / ``grid_distances(q, points, …)`` send the query for ``q`` on
+    a worker thread and return the latest completed answer of the same kind, for an earlier
+    configuration q', moved to first order to ``q``: Γ(q) ≈ Γ(q') + ∂Γ/∂q(q') · (q − q'),
+    gradients kept. That answer is used while it is at most ``max_age_s`` old (from when it was
+    asked) and was asked for as many points (the arg-min / point indices must match); otherwise the
+    call waits for the query in flight and uses it if it is at most ``timeout_s`` old, like a plain
+    query: the first call, the first after a failure and every call while round trips exceed
+    ``max_age_s`` are synchronous. Obstacle motion since q' is not corrected here: the QP's speed
+    term covers it up to speed × age (1 mm at 0.5 m/s and 2 ms). Raises the underlying provider's
+    error, or ``RequestTimeoutError``, when no usable answer comes.
     """
 
     def __init__(self, provider, max_age_s: float, timeout_s: float, now: Callable[[], float] = time.monotonic):
@@ -336,49 +336,57 @@ class PipelinedProvider:
                 raise ConfigError(f"{name}: expected a positive time in s, got {v!r}")
         self.provider, self.max_age_s, self.timeout_s, self._now = provider, max_age_s, timeout_s, now
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="idf-pipeline")
-        self._inflight: tuple[Future, np.ndarray, int, float] | None = None
-        self._answer: tuple[MinDistances, np.ndarray, int, float] | None = None
+        self._inflight: dict[str, tuple[Future, np.ndarray, int, float]] = {}  # per kind: "min", "grid"
+        self._answer: dict[str, tuple[object, np.ndarray, int, float]] = {}
         self.blocked = 0  # calls that waited for their own answer
         self.last_age_s = float("nan")
 
-    def _take(self, wait_s: float) -> BaseException | None:
-        """Collect the query in flight if it finishes within ``wait_s``; its error, if any."""
-        fut, q, n, t = self._inflight
+    def _take(self, kind: str, wait_s: float) -> BaseException | None:
+        """Collect the ``kind`` query in flight if it finishes within ``wait_s``; its error, if any."""
+        fut, q, n, t = self._inflight[kind]
         if not wait([fut], timeout=wait_s).done:
             return None
-        self._inflight = None
+        del self._inflight[kind]
         try:
-            md = fut.result()
+            answer = fut.result()
         except Exception as exc:  # noqa: BLE001 - handed to the caller
             return exc
-        self._answer = (md, q, n, t)
+        self._answer[kind] = (answer, q, n, t)
         return None
 
-    def _usable(self, n_points: int, max_age_s: float) -> bool:
-        a = self._answer
+    def _usable(self, kind: str, n_points: int, max_age_s: float) -> bool:
+        a = self._answer.get(kind)
         return a is not None and a[2] == n_points and self._now() - a[3] <= max_age_s
 
-    def min_distances(self, q, points, radii=None, gradients=True) -> MinDistances:
+    def _pipelined(self, kind: str, call: Callable, q, points, radii, gradients: bool):
+        """(answer, q') of the freshest usable ``kind`` answer, after starting the next query."""
         if not gradients:
             raise IdfError("PipelinedProvider: gradients are required for its first-order correction")
         q = np.atleast_2d(np.asarray(q, np.float64))
-        error = self._take(0.0) if self._inflight is not None and self._inflight[0].done() else None
-        if self._inflight is None:
-            fut = self._pool.submit(self.provider.min_distances, q, points, radii, True)
-            self._inflight = (fut, q, len(points), self._now())
-        if not self._usable(len(points), self.max_age_s):
+        inflight = self._inflight.get(kind)
+        error = self._take(kind, 0.0) if inflight is not None and inflight[0].done() else None
+        if kind not in self._inflight:
+            self._inflight[kind] = (self._pool.submit(call, q, points, radii, True), q, len(points), self._now())
+        if not self._usable(kind, len(points), self.max_age_s):
             self.blocked += 1
-            error = self._take(max(self.timeout_s - (self._now() - self._inflight[3]), 0.0)) or error
-            if not self._usable(len(points), self.timeout_s):  # what we waited for: as a plain query
+            error = self._take(kind, max(self.timeout_s - (self._now() - self._inflight[kind][3]), 0.0)) or error
+            if not self._usable(kind, len(points), self.timeout_s):  # what we waited for: as a plain query
                 if error is not None:
                     raise error
                 from protocol.errors import RequestTimeoutError
 
                 raise RequestTimeoutError(f"pipelined distance query: no usable answer within {self.timeout_s} s")
-        md, q_asked, _, t_asked = self._answer
+        answer, q_asked, _, t_asked = self._answer[kind]
         self.last_age_s = self._now() - t_asked
-        dist = md.distances + np.einsum("bkj,bj->bk", md.gradients, q - q_asked)
-        return MinDistances(dist, md.argmin, md.gradients)
+        return answer, q - q_asked
+
+    def min_distances(self, q, points, radii=None, gradients=True) -> MinDistances:
+        md, dq = self._pipelined("min", self.provider.min_distances, q, points, radii, gradients)
+        return MinDistances(md.distances + np.einsum("bkj,bj->bk", md.gradients, dq), md.argmin, md.gradients)
+
+    def grid_distances(self, q, points, radii=None, gradients=True) -> tuple[np.ndarray, np.ndarray]:
+        (d, g), dq = self._pipelined("grid", self.provider.grid_distances, q, points, radii, gradients)
+        return d + np.einsum("bpkj,bj->bpk", g, dq), g
 
     def close(self) -> None:
         self._pool.shutdown(wait=False, cancel_futures=True)

@@ -85,9 +85,6 @@ class QpIkServiceConfig:
             raise ConfigError(f"clock: {self.clock!r} unknown; expected one of {CLOCKS}")
         if self.obstacle_pairs not in OBSTACLE_PAIRS:
             raise ConfigError(f"obstacle_pairs: {self.obstacle_pairs!r} unknown; expected one of {OBSTACLE_PAIRS}")
-        if self.obstacle_pairs == "per-sphere" and self.idf_pipeline:
-            raise ConfigError("idf_pipeline: the pipelined provider answers MIN queries only; "
-                              "use obstacle_pairs='closest' with it")
         if not (np.isfinite(self.rate_hz) and self.rate_hz >= MIN_RATE_HZ):
             raise ConfigError(f"rate_hz: expected ≥ {MIN_RATE_HZ:g} Hz (the paper's rate), got {self.rate_hz!r}")
         for name in ("state_timeout_s", "idf_timeout_s"):
