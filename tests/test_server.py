@@ -247,3 +247,26 @@ def test_min_with_few_points_uses_grid_and_agrees(gradients):
     np.testing.assert_allclose(a.distances, d, atol=1e-6)
     if gradients:
         np.testing.assert_allclose(a.gradients, g, atol=1e-5)
+
+
+def test_small_queries_with_different_points_fuse_into_one_launch():
+    """Controllers each send their own few spheres: min and grid queries with different points
+    (and radii, link subsets alike) run as one pairs launch and equal the separate answers."""
+    engine = IdfEngine(WEIGHTS, device="cpu")
+    handler = DistanceHandler(engine, ROBOT.lower, ROBOT.upper)
+    rng = np.random.default_rng(6)
+    queries = []
+    for i in range(5):
+        q, y = sample(rng, 1 + i % 2, 2 + i % 3)
+        mode = QueryMode.GRID if i == 2 else QueryMode.MIN
+        queries.append(DistanceQuery(q=q, points=y, radii=rng.uniform(0, 0.1, len(y)), mode=mode, gradients=True,
+                                     links=(0, 8, 4)))
+    launches = handler.launches
+    fused = handler.batch(queries)
+    assert handler.launches - launches == 1
+    for dq, a in zip(queries, fused):
+        alone = handler(dq)
+        np.testing.assert_allclose(a.distances, alone.distances, atol=1e-6)
+        np.testing.assert_allclose(a.gradients, alone.gradients, atol=1e-5)
+        if dq.mode is QueryMode.MIN:
+            np.testing.assert_array_equal(a.argmin, alone.argmin)

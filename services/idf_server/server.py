@@ -109,10 +109,7 @@ class DistanceHandler:
             d, g = self.engine.grid(q, points, radii, gradients=gradients, links=links)
             return DistanceAnswer(d, g)
         if self._min_via_grid(len(points), gradients):
-            d, g = self.engine.grid(q, points, radii, gradients=gradients, links=links)
-            a = np.argmin(d, axis=1).astype(np.int32)  # (B, K); lowest index on ties, like the engine
-            b, k = np.meshgrid(np.arange(d.shape[0]), np.arange(d.shape[2]), indexing="ij")
-            return DistanceAnswer(d[b, a, k], None if g is None else g[b, a, k], a)
+            return _reduce_min(*self.engine.grid(q, points, radii, gradients=gradients, links=links))
         d, a, g = self.engine.min(q, points, radii, gradients=gradients, links=links)
         return DistanceAnswer(d, g, a)
 
@@ -126,13 +123,19 @@ class DistanceHandler:
         return grid_rows < min_rows
 
     # ---------------------------------------------------------------- a batch
-    @staticmethod
-    def _group_key(dq: DistanceQuery) -> tuple:
-        base = (dq.mode, dq.gradients, tuple(dq.links))
+    def _group_key(self, dq: DistanceQuery) -> tuple:
+        """Queries with the same key run in one launch: ``pairs`` queries concatenated; small
+        ``grid`` queries and small-P ``min`` queries (the usual controller query: a few spheres)
+        expanded to pairs whatever their points ("dense"); other ``min``/``grid`` queries when they
+        share the same points and radii."""
+        base = (dq.gradients, tuple(dq.links))
         if dq.mode is QueryMode.PAIRS:
-            return base
+            return ("pairs",) + base
+        small = dq.evaluations <= DENSE_FUSION_MAX_PAIRS
+        if small and (dq.mode is QueryMode.GRID or self._min_via_grid(dq.n_points, dq.gradients)):
+            return ("dense",) + base
         radii = b"" if dq.radii is None or not np.any(dq.radii) else dq.radii.tobytes()
-        return base + (dq.points.shape, dq.points.tobytes(), radii)
+        return (dq.mode,) + base + (dq.points.shape, dq.points.tobytes(), radii)
 
     def batch(self, queries: Sequence[DistanceQuery]) -> list[DistanceAnswer | BaseException]:
         """One answer (or the exception) per query, in order, with compatible queries fused."""
@@ -175,6 +178,8 @@ class DistanceHandler:
         if len(qs) == 1:
             return [self(qs[0])]
         first = qs[0]
+        if self._group_key(first)[0] == "dense":
+            return self._fused_dense(qs)
         sizes = [len(dq.q) for dq in qs]
         cut = np.cumsum(sizes)[:-1]
         q = np.concatenate([dq.q for dq in qs])
@@ -188,6 +193,33 @@ class DistanceHandler:
         ans = self._run(first.mode, q, points, radii, first.gradients, first.links)
         split = lambda a: [None] * len(qs) if a is None else np.split(a, cut)  # noqa: E731
         return [DistanceAnswer(d, g, a) for d, g, a in zip(split(ans.distances), split(ans.gradients), split(ans.argmin))]
+
+    def _fused_dense(self, qs: list[DistanceQuery]) -> list[DistanceAnswer]:
+        """Grid / small min queries with different points: every (configuration, point) pair of
+        every query in one ``pairs`` launch, then each query's block reshaped (and reduced for min)."""
+        first = qs[0]
+        q = np.concatenate([np.repeat(dq.q, dq.n_points, axis=0) for dq in qs])
+        y = np.concatenate([np.tile(dq.points, (dq.batch, 1)) for dq in qs])
+        r = np.concatenate([np.tile(dq.radii if dq.radii is not None else np.zeros(dq.n_points), dq.batch) for dq in qs])
+        ans = self._run(QueryMode.PAIRS, q, y, r, first.gradients, first.links)
+        cut = np.cumsum([dq.evaluations for dq in qs])[:-1]
+        gs = [None] * len(qs) if ans.gradients is None else np.split(ans.gradients, cut)
+        out = []
+        for dq, d, g in zip(qs, np.split(ans.distances, cut), gs):
+            d = d.reshape(dq.batch, dq.n_points, -1)
+            g = None if g is None else g.reshape(dq.batch, dq.n_points, *g.shape[1:])
+            out.append(DistanceAnswer(d, g) if dq.mode is QueryMode.GRID else _reduce_min(d, g))
+        return out
+
+
+DENSE_FUSION_MAX_PAIRS = 1 << 16  # larger grid/min queries are not expanded to pairs for fusing
+
+
+def _reduce_min(d: np.ndarray, g: np.ndarray | None) -> DistanceAnswer:
+    """min over the points of a grid answer d (B, P, K), g (B, P, K, dof): the min-mode answer."""
+    a = np.argmin(d, axis=1).astype(np.int32)  # (B, K); lowest index on ties, like the engine
+    b, k = np.meshgrid(np.arange(d.shape[0]), np.arange(d.shape[2]), indexing="ij")
+    return DistanceAnswer(d[b, a, k], None if g is None else g[b, a, k], a)
 
 
 class IdfServer:
