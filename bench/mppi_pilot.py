@@ -1,0 +1,268 @@
+"""In-process CPU pilot: MPPI with and without the eq. (4) gradient-reprojection heuristic on fig2.
+
+No Zenoh: the controller core (:class:`idf.control.mppi.Mppi`) runs in lockstep with the simulator
+(:class:`idf.sim.Simulator`) in one process, like ``services/controller/experiments.py`` does over
+the bus: one MPPI step per control period, its first mean acceleration held as an ``acceleration``
+command for that period, the policy shifted by the period between steps. Distances come from the
+real learned model (``TorchProvider`` on ``services/idf_server/models/panda.npz``); collisions and
+clearance from the simulator's exact (coal) ground truth. ``iterations`` = sim time to goal ÷
+control period (as in experiments.py).
+
+Variants (``--variants``): ``off``, ``on``, or ``on:field=value,...`` with HeuristicConfig fields,
+e.g. ``on:activation_distance=0.3,max_correction=0.5``. Trials run on seeds 0..T-1 of the
+scenario's randomization, the same seeds for every variant.
+
+    .venv/bin/python bench/mppi_pilot.py --trials 8 --particles 100 --horizon 20 --jobs 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+MODEL = ROOT / "services/idf_server/models/panda.npz"
+
+
+def parse_variant(spec: str) -> tuple[str, dict]:
+    """'off' | 'on' | 'on:k=v,...' → (label, HeuristicConfig kwargs)."""
+    head, _, rest = spec.partition(":")
+    if head not in ("on", "off"):
+        raise SystemExit(f"variant {spec!r}: expected on|off[:field=value,...]")
+    kw: dict = {"enabled": head == "on"}
+    for item in filter(None, rest.split(",")):
+        k, _, v = item.partition("=")
+        try:
+            val: object = float(v) if k != "mode" else v
+        except ValueError:
+            val = v
+        if k == "steps":
+            val = None if v in ("none", "None", "") else int(float(v))
+        kw[k] = val
+    return spec, kw
+
+
+def _obstacle_arrays(obs) -> tuple[np.ndarray, np.ndarray]:
+    pts = [np.asarray(obs.sphere_centers, np.float64).reshape(-1, 3)]
+    rad = [np.asarray(obs.sphere_radii, np.float64).reshape(-1)]
+    for c in obs.clouds:
+        p = np.asarray(c.points, np.float64).reshape(-1, 3)
+        pts.append(p)
+        rad.append(np.zeros(len(p)))
+    return np.concatenate(pts), np.concatenate(rad)
+
+
+_CACHE: dict = {}
+
+
+def _setup():
+    if not _CACHE:
+        import torch
+
+        torch.set_num_threads(1)
+        from idf.control.provider import TorchProvider
+        from idf.model.weights import load_weights
+        from idf.robot import load_robot
+        from idf.sim.scenario import load_scenario
+
+        _CACHE["robot"] = load_robot()
+        _CACHE["provider"] = TorchProvider(load_weights(MODEL))
+        _CACHE["scenario"] = load_scenario("fig2")
+    return _CACHE
+
+
+def run_trial(args: dict) -> dict:
+    """One (variant, seed) episode; returns its record."""
+    from idf.control.mppi import Mppi, MppiConfig
+    from idf.control.reprojection import HeuristicConfig
+    from idf.control.tasks import PoseGoal
+    from idf.sim.simulator import SimConfig, Simulator
+
+    c = _setup()
+    robot, provider = c["robot"], c["provider"]
+    period = args["period"]
+    heur = HeuristicConfig(**args["heuristic"])
+    cfg = MppiConfig(particles=args["particles"], horizon=args["horizon"], control_dt=period,
+                     overlap_query=False, seed=args["seed"], heuristic=heur)
+    mppi = Mppi(robot, provider, cfg, device="cpu")
+    sim = Simulator(robot, c["scenario"], SimConfig(control_period=period), seed=args["seed"])
+    g = sim.scenario.goal
+    goal = PoseGoal(np.asarray(g.position, np.float64), g.rotation())
+    state = sim.reset()
+    max_periods = int(round(args["max_sim_s"] / period))
+    step_s, fc_active, min_pred = [], 0, float("inf")
+    elapsed = None
+    t0 = time.perf_counter()
+    k = 0
+    for k in range(1, max_periods + 1):
+        pts, radii = _obstacle_arrays(sim.obstacles())
+        ts = time.perf_counter()
+        step = mppi.step(state.q, state.qd, goal, pts, radii, elapsed=elapsed)
+        step_s.append(time.perf_counter() - ts)
+        if step.fc > 0:
+            fc_active += 1
+        if step.closest is not None:
+            min_pred = min(min_pred, float(step.closest.distance))
+        sim.command("acceleration", step.action)
+        state = sim.advance_period(1)
+        elapsed = period
+        m = sim.metrics()
+        if m.reached:
+            break
+    wall = time.perf_counter() - t0
+    mppi.close()
+    m = sim.metrics()
+    return {
+        "variant": args["variant"], "seed": args["seed"], "reached": bool(m.reached),
+        "time_to_goal_s": m.time_to_goal,
+        "iterations": (m.time_to_goal / period) if m.time_to_goal is not None else None,
+        "periods_run": k, "sim_time_s": m.sim_time,
+        "collisions": int(m.collisions), "collision_time_s": float(m.collision_time),
+        "min_clearance_m": float(m.min_clearance),
+        "min_predicted_clearance_m": min_pred,
+        "final_position_error_m": float(m.position_error),
+        "final_orientation_error_rad": float(m.orientation_error),
+        "heuristic_active_fraction": fc_active / max(k, 1),
+        "mean_step_ms": 1e3 * float(np.mean(step_s[1:] if len(step_s) > 1 else step_s)),
+        "wall_s": wall,
+    }
+
+
+def summarize(trials: list[dict]) -> dict:
+    n = len(trials)
+    ok = [t for t in trials if t["reached"]]
+    succ = [t for t in ok if t["collisions"] == 0]
+    mean = lambda xs: float(np.mean(xs)) if xs else None  # noqa: E731
+    return {
+        "trials": n,
+        "reached_rate": len(ok) / n if n else 0.0,
+        "success_rate": len(succ) / n if n else 0.0,  # reached and collision-free
+        "mean_iterations_reached": mean([t["iterations"] for t in ok]),
+        "median_iterations_reached": float(np.median([t["iterations"] for t in ok])) if ok else None,
+        "collision_events": sum(t["collisions"] for t in trials),
+        "trials_with_collision": sum(t["collisions"] > 0 for t in trials),
+        "mean_min_clearance_m": mean([t["min_clearance_m"] for t in trials]),
+        "min_min_clearance_m": min(t["min_clearance_m"] for t in trials) if trials else None,
+        "mean_step_ms": mean([t["mean_step_ms"] for t in trials]),
+        "mean_heuristic_active_fraction": mean([t["heuristic_active_fraction"] for t in trials]),
+    }
+
+
+def plot(doc: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    variants = list(doc["summary"])
+    seeds = sorted({t["seed"] for t in doc["trials"]})
+    cap = doc["config"]["max_sim_s"] / doc["config"]["control_period_s"]
+    fig, ax = plt.subplots(1, 2, figsize=(12, 4.2))
+    w = 0.8 / max(len(variants), 1)
+    for i, v in enumerate(variants):
+        by = {t["seed"]: t for t in doc["trials"] if t["variant"] == v}
+        its = [by[s]["iterations"] if by[s]["reached"] else cap for s in seeds]
+        x = np.arange(len(seeds)) + (i - (len(variants) - 1) / 2) * w
+        bars = ax[0].bar(x, its, w, label=v)
+        for xi, s in zip(x, seeds):
+            if not by[s]["reached"]:
+                ax[0].text(xi, cap, "×", ha="center", va="bottom", fontsize=9)
+            if by[s]["collisions"]:
+                ax[0].text(xi, its[seeds.index(s)] * 0.5, "C", ha="center", color="white", fontsize=8)
+        ax[1].bar(x, [by[s]["min_clearance_m"] for s in seeds], w, label=v, color=bars.patches[0].get_facecolor())
+    ax[0].axhline(cap, color="k", lw=0.6, ls="--")
+    ax[0].set(xlabel="seed", ylabel="iterations to goal", xticks=range(len(seeds)), xticklabels=seeds,
+              title=f"iterations to goal (× = not reached by {doc['config']['max_sim_s']:g} s, C = collision)")
+    ax[1].axhline(0, color="k", lw=0.6)
+    ax[1].set(xlabel="seed", ylabel="min true clearance [m]", xticks=range(len(seeds)), xticklabels=seeds,
+              title="minimum ground-truth clearance")
+    ax[0].legend(fontsize=8)
+    c = doc["config"]
+    fig.suptitle(f"MPPI pilot on fig2, CPU, N={c['particles']} H={c['horizon']}, period {c['control_period_s']*1e3:g} ms")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--trials", type=int, default=8)
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--particles", type=int, default=100)
+    p.add_argument("--horizon", type=int, default=20)
+    p.add_argument("--control-period", type=float, default=0.01, help="sim s per MPPI step (experiments.py: 0.01)")
+    p.add_argument("--max-sim", type=float, default=8.0, help="sim-time cap per trial, s")
+    p.add_argument("--variants", nargs="+", default=["off", "on"])
+    p.add_argument("--jobs", type=int, default=2, help="worker processes (each torch single-threaded)")
+    p.add_argument("--out", default=str(ROOT / "bench/results/mppi-pilot-cpu.json"))
+    p.add_argument("--png", default=None, help="default: --out with .png")
+    a = p.parse_args()
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from tqdm import tqdm
+
+    variants = [parse_variant(v) for v in a.variants]
+    jobs = [{"variant": label, "heuristic": kw, "seed": s, "particles": a.particles, "horizon": a.horizon,
+             "period": a.control_period, "max_sim_s": a.max_sim}
+            for s in range(a.first_seed, a.first_seed + a.trials) for label, kw in variants]
+    t0 = time.perf_counter()
+    results = []
+    bar = tqdm(total=len(jobs), desc="trials", unit="trial")
+    if a.jobs <= 1:
+        for j in jobs:
+            results.append(run_trial(j))
+            bar.update()
+            bar.set_postfix_str(f"{j['variant']} s{j['seed']}")
+    else:
+        with ProcessPoolExecutor(a.jobs) as ex:
+            futs = [ex.submit(run_trial, j) for j in jobs]
+            for f in as_completed(futs):
+                r = f.result()
+                results.append(r)
+                bar.update()
+                bar.set_postfix_str(f"{r['variant']} s{r['seed']} it={r['iterations']}")
+    bar.close()
+    wall = time.perf_counter() - t0
+    order = {label: i for i, (label, _) in enumerate(variants)}
+    results.sort(key=lambda r: (order[r["variant"]], r["seed"]))
+    doc = {
+        "config": {"scenario": "fig2", "particles": a.particles, "horizon": a.horizon,
+                   "control_period_s": a.control_period, "max_sim_s": a.max_sim,
+                   "seeds": list(range(a.first_seed, a.first_seed + a.trials)),
+                   "variants": {label: kw for label, kw in variants}, "device": "cpu", "torch_threads": 1,
+                   "jobs": a.jobs, "model": str(MODEL.relative_to(ROOT)), "overlap_query": False},
+        "wall_s": wall,
+        "summary": {label: summarize([r for r in results if r["variant"] == label]) for label, _ in variants},
+        "trials": results,
+    }
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(doc, indent=2, default=float) + "\n")
+    png = Path(a.png) if a.png else out.with_suffix(".png")
+    plot(doc, png)
+    print(f"wall {wall:.1f} s → {out}, {png}")
+    hdr = f"{'variant':<44} {'reach':>5} {'succ':>5} {'iters(mean)':>11} {'coll':>4} {'minclr':>7} {'ms/step':>7}"
+    print(hdr)
+    for label, s in doc["summary"].items():
+        it = "-" if s["mean_iterations_reached"] is None else f"{s['mean_iterations_reached']:.0f}"
+        print(f"{label:<44} {s['reached_rate']:5.2f} {s['success_rate']:5.2f} {it:>11} "
+              f"{s['collision_events']:4d} {s['min_min_clearance_m']:7.3f} {s['mean_step_ms']:7.1f}")
+    print("per seed iterations (— = not reached):")
+    for label, _ in variants:
+        row = [("—" if r["iterations"] is None else f"{r['iterations']:.0f}") + ("C" if r["collisions"] else "")
+               for r in results if r["variant"] == label]
+        print(f"  {label:<42} " + " ".join(f"{x:>5}" for x in row))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
