@@ -28,7 +28,6 @@ import multiprocessing as mp
 import os
 import platform
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -40,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
+from services.orchestrate import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
@@ -64,11 +64,6 @@ CPU = Workload(256, 64, 5, 1, 64, 2, 4, 3.0)
 
 # ---------------------------------------------------------------- servers
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_server(sid: str, device: str, ns: str, port: int, precision: str, log_dir: Path) -> subprocess.Popen:

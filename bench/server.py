@@ -20,7 +20,6 @@ import json
 import os
 import platform
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -29,14 +28,10 @@ from pathlib import Path
 import numpy as np
 
 from bench.kernels import RESULTS, print_table, run_kernel_benchmarks
+from services.orchestrate import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _percentiles(samples: list[float]) -> dict:
@@ -70,7 +65,7 @@ def end_to_end(weights_path: str, device: str, device_name: str, queries: int, c
         local.append(time.perf_counter() - t0)
     del engine
 
-    rdv = f"tcp/127.0.0.1:{_free_port()}"
+    rdv = f"tcp/127.0.0.1:{free_port()}"
     env = dict(os.environ, IDF_ZENOH_RENDEZVOUS=rdv)
     proc = subprocess.Popen([sys.executable, "-m", "services.idf_server", "--model", weights_path,
                              "--device", device, "--log-level", "WARNING"], cwd=ROOT, env=env,

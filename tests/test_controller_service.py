@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -37,15 +36,11 @@ from protocol import (
 )
 from services.controller.common import RateLoop, SafeStop, StageTimer, obstacle_points
 from tests.test_qp_ik import READY, SphereField
+from services.orchestrate import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 DT = 0.005
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Stack:
@@ -53,7 +48,7 @@ class Stack:
 
     def __init__(self, robot, lockstep: bool = False):
         self.robot, self.lockstep = robot, lockstep
-        self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.namespace = f"test-{uuid.uuid4().hex[:8]}"
         self.keys = Keys("panda", self.namespace)
         self.session = open_session(ZenohOptions(rendezvous=self.endpoint))

@@ -13,7 +13,6 @@ from __future__ import annotations
 import asyncio
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -40,6 +39,7 @@ from protocol import (
 )
 from protocol.fleet import FleetClient, FleetConfig, max_rows
 from protocol.messages import DistanceQuery, QueryMode, ServerStatus
+from services.orchestrate import free_port
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -47,11 +47,6 @@ ROOT = Path(__file__).resolve().parents[1]
 NS = f"fleet{os.getpid()}"
 SPLIT = FleetConfig(split_evaluations=256)   # tiny threshold: CPU-sized queries get split
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_server(server_id: str, namespace: str, zenoh_args: list[str], log_dir: Path,

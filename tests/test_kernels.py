@@ -225,8 +225,9 @@ def test_oversized_request_is_refused(weights):
 def test_bad_configuration_is_a_config_error(weights):
     with pytest.raises(ConfigError, match="precision: 'fp8' is not one of"):
         IdfEngine(weights, precision="fp8")
-    with pytest.raises(ConfigError, match="device: expected 'cpu', 'cuda' or 'cuda:N', got 'gpu0'"):
+    with pytest.raises(ConfigError, match="device: expected 'auto', 'cpu', 'cuda' or 'cuda:N', got 'gpu0'"):
         IdfEngine(weights, device="gpu0")
+    assert IdfEngine(weights, device="auto").device == ("cuda:0" if wp.is_cuda_available() else "cpu")
     if not wp.is_cuda_available():
         with pytest.raises(ConfigError, match="no CUDA device is available"):
             IdfEngine(weights, device="cuda:0")

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -57,6 +56,7 @@ from protocol import (
 )
 from protocol.messages import DistanceReply
 from protocol.zenoh_config import RENDEZVOUS_ENV
+from services.orchestrate import free_port
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -66,11 +66,6 @@ A = np.random.default_rng(0).normal(scale=0.1, size=(K, 3, 7))
 LINKS = ("base", "elbow", "hand")
 NS = f"test{os.getpid()}"
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def euclid(q: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -25,6 +24,7 @@ from protocol.messages import DistanceQuery, QueryMode
 from protocol.zenoh_config import ZenohOptions, open_session
 from services.idf_server.engine import IdfEngine
 from services.idf_server.server import DEFAULT_MODEL, DistanceHandler
+from services.orchestrate import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 WEIGHTS = load_weights(DEFAULT_MODEL)
@@ -32,11 +32,6 @@ ROBOT = load_robot(shared=True)
 D_TOL = 1e-5  # m
 G_TOL = 1e-4  # relative, with a floor of 0.05 m/rad (see tests/test_kernels.py)
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_server(rdv: str, *extra: str) -> subprocess.Popen:

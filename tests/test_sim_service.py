@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -26,24 +25,20 @@ from protocol import (
     live,
     open_session,
 )
+from services.orchestrate import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 DT_PERIOD = 0.005  # s, the default lockstep control period
 SEED = 3
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 class SimProcess:
     """``python -m services.sim`` on an explicit loopback endpoint, no rendezvous."""
 
     def __init__(self, *args: str):
-        self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
-        self.namespace = f"test{os.getpid()}x{_free_port()}"
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.namespace = f"test{os.getpid()}x{free_port()}"
         cmd = [sys.executable, "-m", "services.sim", "--no-rendezvous", "--listen", self.endpoint,
                "--namespace", self.namespace, "--log-level", "WARNING", *args]
         self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -45,6 +45,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from idf.model.torch_model import resolve_device  # noqa: F401 - re-exported: device names for MPPI
+
 from idf import validate
 from idf.control.batched_fk import BatchedFK, rotation_error
 from idf.control.provider import DistanceProvider
@@ -173,19 +175,6 @@ class MppiStep:
     closest: ClosestPair | None  # closest link/obstacle pair at the current state
     timing: dict[str, float]  # [s] per stage (STAGES) and "total"
     query_s: float = float("nan")  # [s] duration of the rollout distance query itself (overlapped)
-
-
-def resolve_device(device: str) -> torch.device:
-    """"auto" → cuda if available, else cpu; otherwise the named torch device."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError) as exc:
-        raise ConfigError(f"device: {device!r} is not a torch device; expected 'auto', 'cpu', 'cuda[:i]'") from exc
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"device: {device!r} requested but CUDA is not available; use 'cpu' or 'auto'")
-    return dev
 
 
 def rollout(

@@ -333,10 +333,13 @@ class IdfEngine:
 
     @staticmethod
     def _resolve_device(device: str) -> str:
+        """``"auto"`` → ``cuda:0`` when Warp sees a GPU, else ``cpu``; ``"cuda"`` → ``cuda:0``."""
+        if device == "auto":
+            return "cuda:0" if wp.is_cuda_available() else "cpu"
         if not isinstance(device, str) or not (
             device == "cpu" or device == "cuda" or (device.startswith("cuda:") and device[5:].isdigit())
         ):
-            raise ConfigError(f"device: expected 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+            raise ConfigError(f"device: expected 'auto', 'cpu', 'cuda' or 'cuda:N', got {device!r}")
         if device.startswith("cuda"):
             if not wp.is_cuda_available():
                 raise ConfigError(f"device: {device!r} requested but no CUDA device is available")

@@ -64,14 +64,6 @@ class ServerConfig:
         return self.server_id or f"{socket.gethostname()}-{os.getpid()}"
 
 
-def resolve_device(device: str) -> str:
-    if device != "auto":
-        return device
-    import warp as wp
-
-    return "cuda:0" if wp.is_cuda_available() else "cpu"
-
-
 class DistanceHandler:
     """Turns decoded :class:`DistanceQuery` objects into engine launches (transport-free, testable)."""
 
@@ -239,8 +231,7 @@ class IdfServer:
                 f"{weights.meta.get('joint_names')}, robot {robot_name!r} has {list(robot.link_names)} / "
                 f"{list(robot.joint_names)}"
             )
-        device = resolve_device(config.device)
-        self.engine = IdfEngine(weights, device=device, precision=config.precision)
+        self.engine = IdfEngine(weights, device=config.device, precision=config.precision)
         self.handler = DistanceHandler(self.engine, robot.lower, robot.upper, config.q_tolerance)
         self.keys = Keys(robot=robot_name, namespace=config.namespace)
         info = ServerInfo(
