@@ -44,7 +44,7 @@ def parse_variant(spec: str) -> tuple[str, dict]:
     for item in filter(None, rest.split(",")):
         k, _, v = item.partition("=")
         try:
-            val: object = float(v) if k != "mode" else v
+            val: object = float(v) if k not in ("mode", "evaluation") else v
         except ValueError:
             val = v
         if k == "steps":
@@ -78,7 +78,7 @@ def _setup():
 
         _CACHE["robot"] = load_robot()
         _CACHE["provider"] = TorchProvider(load_weights(MODEL))
-        _CACHE["scenario"] = load_scenario("fig2")
+        _CACHE["scenario"] = load_scenario(os.environ.get("IDF_PILOT_SCENARIO", "fig2"))
     return _CACHE
 
 
@@ -103,6 +103,9 @@ def run_trial(args: dict) -> dict:
     max_periods = int(round(args["max_sim_s"] / period))
     step_s, fc_active, min_pred = [], 0, float("inf")
     elapsed = None
+    slow_far = near_s = 0.0
+    first_close = None
+    prev_ee = robot.ee_pose(state.q)[:3, 3]
     t0 = time.perf_counter()
     k = 0
     for k in range(1, max_periods + 1):
@@ -110,10 +113,21 @@ def run_trial(args: dict) -> dict:
         ts = time.perf_counter()
         step = mppi.step(state.q, state.qd, goal, pts, radii, elapsed=elapsed)
         step_s.append(time.perf_counter() - ts)
-        if step.fc > 0:
+        if step.fc_mean > 0.01:
             fc_active += 1
         if step.closest is not None:
             min_pred = min(min_pred, float(step.closest.distance))
+        p_ee = robot.ee_pose(state.q)[:3, 3]
+        gd = float(np.linalg.norm(p_ee - g.position))
+        near = float(provider.min_distances(state.q[None].astype(np.float32), pts, radii,
+                                            gradients=False).distances.min())
+        if gd > 0.05 and np.linalg.norm(p_ee - prev_ee) / period < 0.05:
+            slow_far += period  # hesitating: far from the goal, end effector < 5 cm/s
+        if near < 0.10:
+            near_s += period  # some link within 10 cm of a sphere
+        if gd < 0.03 and first_close is None:
+            first_close = sim.t
+        prev_ee = p_ee
         sim.command("acceleration", step.action)
         state = sim.advance_period(1)
         elapsed = period
@@ -134,6 +148,9 @@ def run_trial(args: dict) -> dict:
         "final_position_error_m": float(m.position_error),
         "final_orientation_error_rad": float(m.orientation_error),
         "heuristic_active_fraction": fc_active / max(k, 1),
+        "hesitation_s": slow_far,  # far (> 5 cm) from the goal and the end effector slower than 5 cm/s
+        "near_obstacle_s": near_s,  # min Γ − r < 10 cm (model)
+        "settle_s": (m.time_to_goal - first_close) if (m.reached and first_close is not None) else None,
         "mean_step_ms": 1e3 * float(np.mean(step_s[1:] if len(step_s) > 1 else step_s)),
         "wall_s": wall,
     }
@@ -156,6 +173,35 @@ def summarize(trials: list[dict]) -> dict:
         "min_min_clearance_m": min(t["min_clearance_m"] for t in trials) if trials else None,
         "mean_step_ms": mean([t["mean_step_ms"] for t in trials]),
         "mean_heuristic_active_fraction": mean([t["heuristic_active_fraction"] for t in trials]),
+        "mean_hesitation_s": mean([t["hesitation_s"] for t in trials]),
+        "mean_near_obstacle_s": mean([t["near_obstacle_s"] for t in trials]),
+        "mean_settle_s": mean([t["settle_s"] for t in ok if t["settle_s"] is not None]),
+    }
+
+
+def paired(base: list[dict], other: list[dict], cap: float, seed: int = 0) -> dict:
+    """Paired comparison over the seeds both ran: iterations (unreached counted at the cap),
+    mean difference other − base with a 95 % t interval, the ratio of mean iterations base / other
+    with a 95 % bootstrap interval (10 000 resamples of the seeds), and wins/losses."""
+    from scipy import stats
+
+    b = {t["seed"]: (t["iterations"] if t["reached"] else cap) for t in base}
+    o = {t["seed"]: (t["iterations"] if t["reached"] else cap) for t in other}
+    seeds = sorted(set(b) & set(o))
+    x, y = np.array([b[s] for s in seeds]), np.array([o[s] for s in seeds])
+    diff = y - x
+    n = len(seeds)
+    half = float(stats.t.ppf(0.975, n - 1) * diff.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, n, size=(10000, n))
+    ratios = x[idx].mean(1) / y[idx].mean(1)
+    return {
+        "seeds": n,
+        "mean_diff_iterations": float(diff.mean()),
+        "diff_ci95": [float(diff.mean() - half), float(diff.mean() + half)],
+        "speedup": float(x.mean() / y.mean()),  # base mean iterations / other's
+        "speedup_ci95": [float(np.percentile(ratios, 2.5)), float(np.percentile(ratios, 97.5))],
+        "wins": int((diff < 0).sum()), "losses": int((diff > 0).sum()),
     }
 
 
@@ -202,12 +248,14 @@ def main() -> int:
     p.add_argument("--horizon", type=int, default=20)
     p.add_argument("--control-period", type=float, default=0.01, help="sim s per MPPI step (experiments.py: 0.01)")
     p.add_argument("--max-sim", type=float, default=8.0, help="sim-time cap per trial, s")
-    p.add_argument("--variants", nargs="+", default=["off", "on"])
+    p.add_argument("--variants", nargs="+", default=["off", "on"], help="the first is the paired baseline")
+    p.add_argument("--scenario", default="fig2", help="scenario name or TOML path")
     p.add_argument("--jobs", type=int, default=2, help="worker processes (each torch single-threaded)")
     p.add_argument("--out", default=str(ROOT / "bench/results/mppi-pilot-cpu.json"))
     p.add_argument("--png", default=None, help="default: --out with .png")
     a = p.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ["IDF_PILOT_SCENARIO"] = a.scenario  # read by the worker processes
     from tqdm import tqdm
 
     variants = [parse_variant(v) for v in a.variants]
@@ -235,15 +283,20 @@ def main() -> int:
     order = {label: i for i, (label, _) in enumerate(variants)}
     results.sort(key=lambda r: (order[r["variant"]], r["seed"]))
     doc = {
-        "config": {"scenario": "fig2", "particles": a.particles, "horizon": a.horizon,
+        "config": {"scenario": a.scenario, "particles": a.particles, "horizon": a.horizon,
                    "control_period_s": a.control_period, "max_sim_s": a.max_sim,
                    "seeds": list(range(a.first_seed, a.first_seed + a.trials)),
                    "variants": {label: kw for label, kw in variants}, "device": "cpu", "torch_threads": 1,
                    "jobs": a.jobs, "model": str(MODEL.relative_to(ROOT)), "overlap_query": False},
         "wall_s": wall,
         "summary": {label: summarize([r for r in results if r["variant"] == label]) for label, _ in variants},
-        "trials": results,
     }
+    base = variants[0][0]
+    doc["paired_vs"] = base
+    doc["paired"] = {label: paired([r for r in results if r["variant"] == base],
+                                   [r for r in results if r["variant"] == label], a.max_sim / a.control_period)
+                     for label, _ in variants[1:]}
+    doc["trials"] = results
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, indent=2, default=float) + "\n")
@@ -256,6 +309,13 @@ def main() -> int:
         it = "-" if s["mean_iterations_reached"] is None else f"{s['mean_iterations_reached']:.0f}"
         print(f"{label:<44} {s['reached_rate']:5.2f} {s['success_rate']:5.2f} {it:>11} "
               f"{s['collision_events']:4d} {s['min_min_clearance_m']:7.3f} {s['mean_step_ms']:7.1f}")
+    for label, st in doc["paired"].items():
+        print(f"paired {label} vs {base}: speedup {st['speedup']:.2f} [{st['speedup_ci95'][0]:.2f}, "
+              f"{st['speedup_ci95'][1]:.2f}], diff {st['mean_diff_iterations']:+.0f} "
+              f"[{st['diff_ci95'][0]:+.0f}, {st['diff_ci95'][1]:+.0f}] it, wins/losses {st['wins']}/{st['losses']}")
+    for label, st in doc["summary"].items():
+        print(f"  {label:<42} hesitation {st['mean_hesitation_s']:.2f} s, near obstacle "
+              f"{st['mean_near_obstacle_s']:.2f} s, settle {st['mean_settle_s'] or float('nan'):.2f} s")
     print("per seed iterations (— = not reached):")
     for label, _ in variants:
         row = [("—" if r["iterations"] is None else f"{r['iterations']:.0f}") + ("C" if r["collisions"] else "")

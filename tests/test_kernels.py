@@ -20,6 +20,7 @@ from idf.errors import ConfigError, IdfError, ModelFormatError, ValidationError
 from idf.model.torch_model import reference
 from idf.model.weights import Architecture, IdfWeights
 from services.idf_server.engine import EngineConfig, IdfEngine
+from services.idf_server.kernels import EPILOGUES
 
 wp.config.log_level = wp.LOG_WARNING
 
@@ -36,9 +37,10 @@ def weights() -> IdfWeights:
     return IdfWeights.random(seed=3)
 
 
-@pytest.fixture(scope="module", params=DEVICES)
+@pytest.fixture(scope="module", params=[(d, e) for d in DEVICES for e in EPILOGUES], ids=lambda p: f"{p[0]}-{p[1]}")
 def engine(request, weights) -> IdfEngine:
-    return IdfEngine(weights, device=request.param)
+    device, epilogue = request.param
+    return IdfEngine(weights, device=device, config=EngineConfig(epilogue_cpu=epilogue, epilogue_cuda=epilogue))
 
 
 def sample(rng, n: int, dof: int = 7):
@@ -130,7 +132,7 @@ def test_grid_matches_reference(engine, weights):
 
 
 # ------------------------------------------------------------------------------------- min
-@pytest.mark.parametrize("B,P", [(1, 1), (2, 70), (3, 33)])
+@pytest.mark.parametrize("B,P", [(1, 1), (2, 70), (3, 33), (70, 2), (9, 20)])
 def test_min_matches_brute_force(engine, weights, B, P):
     rng = np.random.default_rng(B * 100 + P)
     q, _ = sample(rng, B)
@@ -281,3 +283,16 @@ def test_reduced_precision_accuracy(weights, precision):
     grad_rel = np.linalg.norm(g - rg) / np.linalg.norm(rg)  # relative Frobenius over the batch
     assert dist_err <= dist_bound, f"{precision}: distance error {dist_err:.3g}"
     assert grad_rel <= grad_bound, f"{precision}: gradient relative error {grad_rel:.3g}"
+
+
+def test_engine_kernels_are_what_the_engine_launches(weights):
+    """The ahead-of-time build (tools/device/aot.py) compiles engine_kernels(...): the same
+    variants the engine uses, on CPU here (CUDA layouts need no device to be listed)."""
+    from services.idf_server.engine import engine_kernels
+
+    cfg = EngineConfig(epilogue_cpu="chunk")
+    eng = IdfEngine(weights, config=cfg)
+    assert [k.key for k in engine_kernels(weights, "fp32", cfg, cuda=False)] == eng.kernel_variants
+    cuda = engine_kernels(weights, "fp16", EngineConfig(rows_cuda_small=16, rows_cuda_large=128,
+                                                        epilogue_cuda="chunk"), cuda=True)  # fmt: skip
+    assert len(cuda) == 4 and all("_cep" in k.key and k.module.options["block_dim"] == 256 for k in cuda)

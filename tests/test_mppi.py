@@ -24,6 +24,7 @@ from idf.control.reprojection import (
     proximity,
     repulsion,
     reproject,
+    reproject_step,
 )
 from idf.errors import ConfigError, ValidationError
 from idf.robot import load_robot
@@ -181,6 +182,56 @@ def test_reprojection_reduces_the_inward_component(mode):
         reproject(u[0], g, fc, cfg)
 
 
+def test_reproject_step_at_predicted_states():
+    """Per-sample f_c from the predicted q̇ and the linearized Γ: inward samples corrected, the
+    tangent kept, samples moving away or predicted beyond d_act untouched."""
+    cfg = HeuristicConfig(repulsion=0.3)
+    gen = torch.Generator().manual_seed(3)
+    g = torch.randn(7, generator=gen, dtype=torch.float64)
+    g_hat = g / g.norm()
+    q0 = torch.zeros(7, dtype=torch.float64)
+    u = torch.randn(300, 7, generator=gen, dtype=torch.float64) * 3
+    qd = torch.randn(300, 7, generator=gen, dtype=torch.float64)
+    q = torch.randn(300, 7, generator=gen, dtype=torch.float64) * 0.05
+    d0 = 0.05
+    new, fc = reproject_step(u, q, qd, q0, d0, g, cfg)
+    assert fc.shape == (300,) and torch.all((fc >= 0) & (fc <= 1))
+    d = d0 + q @ g  # the linear prediction of Γ − r at the predicted states
+    expect = correction_coefficient(d, qd, g.expand_as(qd), cfg)
+    assert torch.allclose(fc, expect)
+    n_old, tau_old, _ = decompose(u, g)
+    n_new, tau_new, _ = decompose(new, g)
+    assert torch.allclose(tau_new, tau_old, atol=1e-10)  # u_τ kept: the change is along g only
+    assert torch.allclose(n_new, n_old + fc * ((-n_old).clamp_min(0) + cfg.repulsion), atol=1e-10)
+    away = (qd @ g) > 0
+    assert away.any() and torch.equal(new[away], u[away])  # moving away: f_c = 0
+    far_new, far_fc = reproject_step(u, q, qd, q0, cfg.activation_distance + 1.0, g, cfg)
+    assert torch.all(far_fc == 0) and torch.equal(far_new, u)
+    head_on = -g_hat.expand(300, 7)  # all moving straight in, at d ≤ d_full: f_c = f_max = 1
+    _, fc1 = reproject_step(u, q0.expand(300, 7), head_on, q0, 0.0, g, cfg)
+    assert torch.allclose(fc1, torch.ones(300, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_rollout_correction_hook_applies_and_records_controls(device):
+    dt = torch.full((6,), 0.05, device=device)
+    q0, qd0 = torch.zeros(7, device=device), torch.zeros(7, device=device)
+    u = torch.randn(4, 6, 7, generator=torch.Generator().manual_seed(0)).to(device)
+    vmax = torch.full((7,), 2.0, device=device)
+    seen = []
+
+    def halve(h, q, v, u_h):
+        seen.append((h, q.shape, v.shape))
+        return 0.5 * u_h
+
+    u_hooked = u.clone()
+    q1, qd1 = rollout(q0, qd0, u_hooked, dt, vmax, halve)
+    assert [s[0] for s in seen] == list(range(6)) and seen[0][1] == (4, 7)
+    assert torch.allclose(u_hooked, 0.5 * u)  # the applied controls are written back
+    q2, qd2 = rollout(q0, qd0, 0.5 * u, dt, vmax)
+    assert torch.allclose(q1, q2) and torch.allclose(qd1, qd2)
+
+
 def test_closest_pair_picks_min_link_and_obstacle():
     md = MinDistances(
         distances=np.array([[0.3, 0.05, 0.2]]),
@@ -201,6 +252,10 @@ def test_heuristic_config_is_validated():
         HeuristicConfig(activation_distance=0.01, full_distance=0.03)
     with pytest.raises(ConfigError, match="max_correction"):
         HeuristicConfig(max_correction=1.5)
+    with pytest.raises(ConfigError, match="evaluation"):
+        HeuristicConfig(evaluation="future")
+    with pytest.raises(ConfigError, match="fraction"):
+        HeuristicConfig(fraction=1.2)
 
 
 # ----------------------------------------------------------------------------- dynamics, policy
@@ -263,8 +318,10 @@ def test_mppi_converges_on_an_obstacle_free_reach(robot, device):
     assert step.fc == 0.0 and step.closest is None and step.min_rollout_distance == np.inf
 
 
-def test_heuristic_reprojects_the_samples_moving_into_an_obstacle(robot, provider):
-    """Same seed with the heuristic on and off: inward normal components shrink, f_c > 0."""
+@pytest.mark.parametrize("evaluation", ["current", "rollout"])
+def test_heuristic_reprojects_the_samples_moving_into_an_obstacle(robot, provider, evaluation):
+    """Same seed with the heuristic on and off: inward normal components shrink, f_c > 0; with
+    ``fraction`` < 1 the remaining samples (and particle 0, the mean) are left as sampled."""
     q, qd = Q_HOME.copy(), np.zeros(7)
     p_ee = robot.ee_pose(q)[:3, 3]
     obstacle, radius = p_ee + np.array([0.0, 0.12, 0.0]), np.array([0.03])
@@ -275,16 +332,26 @@ def test_heuristic_reprojects_the_samples_moving_into_an_obstacle(robot, provide
     cfg = MppiConfig(particles=64, horizon=10)
     runs = {}
     for on in (False, True):
-        m = Mppi(robot, provider, replace(cfg, heuristic=HeuristicConfig(enabled=on)))
+        heur = HeuristicConfig(enabled=on, evaluation=evaluation, fraction=0.5 if evaluation == "rollout" else 1.0)
+        m = Mppi(robot, provider, replace(cfg, heuristic=heur))
         step = m.step(q, qd, goal, obstacle[None], radius)
         runs[on] = (step, m.last_controls.double())
     step_on = runs[True][0]
     assert 0 < step_on.fc <= 1 and step_on.closest.link == cp.link and runs[False][0].fc == 0.0
+    assert 0 < step_on.fc_mean <= 1
     g = torch.tensor(cp.gradient)
-    n_off, _, _ = decompose(runs[False][1], g)
-    n_on, _, _ = decompose(runs[True][1], g)
+    u_off, u_on = runs[False][1], runs[True][1]
+    if evaluation == "rollout":
+        kept = 64 - round(0.5 * (64 - 2))  # mean, brake, then the unmodified half
+        assert torch.equal(u_on[:kept], u_off[:kept])
+        u_off, u_on = u_off[kept:], u_on[kept:]
+        n_off, _, _ = decompose(u_off[:, 0], g)  # step 0: every sample moves straight in
+        n_on, _, _ = decompose(u_on[:, 0], g)
+    else:
+        n_off, _, _ = decompose(u_off, g)
+        n_on, _, _ = decompose(u_on, g)
     inward = n_off < -0.1
-    assert inward.sum() > 100
+    assert inward.sum() > 10
     assert torch.all(n_on[inward] > n_off[inward])
 
 
@@ -425,5 +492,7 @@ def test_service_flags_build_the_config():
     assert (cfg.mppi.particles, cfg.mppi.horizon, cfg.mppi.heuristic.enabled) == (100, 12, False)
     assert cfg.clock == "lockstep" and cfg.device == "cpu" and cfg.mppi.heuristic.repulsion == 0.2
     assert config_from_args(p.parse_args([])).mppi == MppiConfig()
+    rolled = config_from_args(p.parse_args(["--heuristic-evaluation", "rollout", "--heuristic-fraction", "0.5"]))
+    assert (rolled.mppi.heuristic.evaluation, rolled.mppi.heuristic.fraction) == ("rollout", 0.5)
     with pytest.raises(SystemExit):
         p.parse_args(["--heuristic", "maybe"])

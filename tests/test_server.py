@@ -228,16 +228,19 @@ def test_fused_batch_equals_separate_queries():
 
 @pytest.mark.parametrize("gradients", [False, True])
 def test_min_with_few_points_uses_grid_and_agrees(gradients):
-    """With a handful of spheres the handler reduces a dense grid on the host: same answer as the
-    fused min kernel (distances, arg-min, gradients at the arg-min point)."""
+    """With fewer spheres than links and gradients, the handler reduces a dense grid on the host
+    (fewer rows: P·8 < P + K·8): same answer as the fused min kernel (distances, arg-min,
+    gradients at the arg-min point). Without gradients it runs the min kernel."""
     engine = IdfEngine(WEIGHTS, device="cpu")
     handler = DistanceHandler(engine, ROBOT.lower, ROBOT.upper)
     rng = np.random.default_rng(5)
     q, y = sample(rng, 9, 3)
     r = rng.uniform(0, 0.1, 3)
-    assert handler._min_via_grid(3, gradients)
-    a = handler(DistanceQuery(q=q, points=y, radii=r, mode=QueryMode.MIN, gradients=gradients, links=(8, 1)))
-    d, am, g = engine.min(q, y, r, gradients=gradients, links=[8, 1])
+    links = (8, 1, 0, 2, 3)
+    assert handler._min_via_grid(3, gradients, len(links)) == gradients
+    assert not handler._min_via_grid(3, gradients, 1)
+    a = handler(DistanceQuery(q=q, points=y, radii=r, mode=QueryMode.MIN, gradients=gradients, links=links))
+    d, am, g = engine.min(q, y, r, gradients=gradients, links=list(links))
     np.testing.assert_array_equal(a.argmin, am)
     np.testing.assert_allclose(a.distances, d, atol=1e-6)
     if gradients:

@@ -13,7 +13,9 @@ horizon step, mean μ_h and standard deviation σ_h (H, dof). One :meth:`Mppi.st
    linearly over the horizon (smooth samples, STORM's knot sampling); particle 0 is the mean itself,
    particle 1 a full brake, a ``null_fraction`` of particles are zero accelerations (coasting);
 3. **heuristic** (if enabled and obstacles exist): Γ and ∂Γ/∂q at the current state, closest pair,
-   reprojection of every sample with eq. (4) (:mod:`idf.control.reprojection`);
+   reprojection of the samples with eq. (4) (:mod:`idf.control.reprojection`): with one f_c from
+   the measured state (``evaluation="current"``), or per sample and step inside the rollout from
+   the predicted velocities (``"rollout"``, for a ``fraction`` of the samples);
 4. clamp u to the acceleration limits and **roll out** the double integrator with velocity limits
    over the step durations dt_h: q̇_{h+1} = clip(q̇_h + u_h dt_h), q_{h+1} = q_h + ½(q̇_h + q̇_{h+1}) dt_h;
 5. **FK** of the end effector for all N·H states (:class:`~idf.control.batched_fk.BatchedFK`);
@@ -41,6 +43,7 @@ import math
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import torch
@@ -57,6 +60,7 @@ from idf.control.reprojection import (
     closest_pair,
     correction_coefficient,
     reproject,
+    reproject_step,
 )
 from idf.errors import ConfigError, ValidationError
 from idf.robot import Robot
@@ -172,24 +176,34 @@ class MppiStep:
     best_terms: dict[str, float]  # weighted cost terms of the best sequence
     min_rollout_distance: float  # [m] min Γ − r over all rollout states (inf without obstacles)
     fc: float  # eq. (4) correction coefficient at the current state (0 when off)
+    fc_mean: float  # mean f_c over the reprojected samples and steps ("rollout"); = fc for "current"
     closest: ClosestPair | None  # closest link/obstacle pair at the current state
     timing: dict[str, float]  # [s] per stage (STAGES) and "total"
     query_s: float = float("nan")  # [s] duration of the rollout distance query itself (overlapped)
 
 
 def rollout(
-    q0: torch.Tensor, qd0: torch.Tensor, u: torch.Tensor, dt: torch.Tensor, v_max: torch.Tensor
+    q0: torch.Tensor,
+    qd0: torch.Tensor,
+    u: torch.Tensor,
+    dt: torch.Tensor,
+    v_max: torch.Tensor,
+    correct: Callable[[int, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Double integrator with velocity limits: controls u (N, H, dof) rad/s² from (q0, qd0) (dof,).
 
     Returns the states after each step, q (N, H, dof) rad and q̇ (N, H, dof) rad/s. Positions use the
-    trapezoid of the (clipped) velocities; the loop runs over H only.
+    trapezoid of the (clipped) velocities; the loop runs over H only. ``correct(h, q_h, q̇_h, u_h)``,
+    if given, replaces the controls of step h (N, dof) from the predicted state before that step
+    (the eq. (4) heuristic at predicted states); ``u[:, h]`` is overwritten with what was applied.
     """
     N, H, _ = u.shape
     q = q0.expand(N, -1)
     v = qd0.expand(N, -1)
     qs, vs = [], []
     for h in range(H):
+        if correct is not None:
+            u[:, h] = correct(h, q, v, u[:, h])
         v_new = torch.clamp(v + u[:, h] * dt[h], -v_max, v_max)
         q = q + (v + v_new) * (0.5 * dt[h])
         v = v_new
@@ -324,6 +338,32 @@ class Mppi:
             u[first : first + self.n_zero] = 0.0
         return u
 
+    def _corrector(self, q0: torch.Tensor, d0: torch.Tensor, g: torch.Tensor):
+        """Per-step eq. (4) at predicted states for :func:`rollout`: the samples chosen by
+        ``heuristic.fraction`` (never the mean, brake and coasting particles) within the first
+        ``heuristic.steps`` steps; clamps the result to the acceleration limits."""
+        hc, N = self.cfg.heuristic, self.cfg.particles
+        first = 1 + int(self.cfg.brake_particle) + self.n_zero
+        n_mod = int(round(hc.fraction * (N - first)))
+        rows = slice(N - n_mod, N)  # the sampled particles are exchangeable: take the last n_mod
+        steps = self.cfg.horizon if hc.steps is None else hc.steps
+        self._fc_sum, self._fc_count = 0.0, 0
+        sums = []
+
+        def correct(h, q, v, u_h):
+            if h >= steps or n_mod == 0:
+                return u_h
+            new, fc = reproject_step(u_h[rows], q[rows], v[rows], q0, d0, g, hc)
+            sums.append(fc.sum())
+            out = u_h.clone()
+            out[rows] = torch.maximum(torch.minimum(new, self.a_max), -self.a_max)
+            if h == steps - 1 or h == self.cfg.horizon - 1:
+                self._fc_sum = float(torch.stack(sums).sum())
+                self._fc_count = n_mod * len(sums)
+            return out
+
+        return correct
+
     def _submit(self, flat: np.ndarray, points: np.ndarray, radii: np.ndarray):
         """Start the rollout distance query; returns a callable giving (MinDistances, seconds)."""
 
@@ -428,20 +468,25 @@ class Mppi:
         u = self._sample(qd0)
         sw.lap("sampling")
 
-        closest, fc = None, 0.0
-        if points is not None and cfg.heuristic.enabled:
+        closest, fc, correct = None, 0.0, None
+        hc = cfg.heuristic
+        if points is not None and hc.enabled:
             md = self.provider.min_distances(q_np[None].astype(np.float32), points, radii, gradients=True)
             closest = closest_pair(md)
             sw.lap("state_query")
             g = torch.as_tensor(closest.gradient, dtype=torch.float32, device=dev)
-            fct = correction_coefficient(torch.tensor(closest.distance, device=dev), qd0, g, cfg.heuristic)
-            fc = float(fct)
-            if fc > 0:
-                u = reproject(u, g, fct, cfg.heuristic)
+            d0 = torch.tensor(closest.distance, dtype=torch.float32, device=dev)
+            fc = float(correction_coefficient(d0, qd0, g, hc))
+            if hc.evaluation == "current":
+                if fc > 0:
+                    u = reproject(u, g, fc, hc)
+            else:
+                correct = self._corrector(q0, d0, g)
             sw.lap("heuristic")
         u = torch.maximum(torch.minimum(u, self.a_max), -self.a_max)
-        self.last_controls = u  # (N, H, dof) the rolled-out samples, for inspection
-        qs, qds = rollout(q0, qd0, u, self.dt, self.v_max)
+        qs, qds = rollout(q0, qd0, u, self.dt, self.v_max, correct)
+        self.last_controls = u  # (N, H, dof) the rolled-out samples (as corrected), for inspection
+        fc_mean = self._fc_sum / max(self._fc_count, 1) if correct is not None else fc
         sw.lap("rollout")
         pending = None
         if points is not None:  # the distance query runs while FK and the other costs are computed
@@ -489,6 +534,7 @@ class Mppi:
             best_terms={k: float(v) for k, v in zip(terms, best_np)},
             min_rollout_distance=float(stats_np[2]),
             fc=fc,
+            fc_mean=fc_mean,
             closest=closest,
             timing=sw.total(),
             query_s=self.last_query_s if points is not None else float("nan"),

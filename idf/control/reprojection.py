@@ -22,12 +22,32 @@ inward part with "reflect"): unchanged (plus f_c β) when u already points away,
            = (r₀ (1 − c))^p         for c > 0   0 moving straight away
     f_c    = f_max ρ(d) δ(c)
 
+Where f_c is evaluated (``evaluation``):
+
+* ``"current"`` (default, the paper's reading): one f_c from the measured (q, q̇), applied to
+  every sample and horizon step (``steps`` limits it to the first few);
+* ``"rollout"``: per sample and step, inside the rollout (:func:`reproject_step`), from the
+  *predicted* q̇_{n,h} and Γ linearized at the current state, d ≈ d + g·(q_{n,h} − q); no extra
+  distance query. ``fraction`` < 1 leaves a share of the samples as sampled (the mean, brake and
+  coasting particles are never changed).
+
 Defaults (:class:`HeuristicConfig`): d_act = 0.20 m, d_full = 0.03 m, p = 1, r₀ = 0, f_max = 1,
-β = 0, mode "project", applied to every horizon step (the gradient is only valid at the
-current q, but biasing the whole sequence is what makes the samples explore around the obstacle;
-``steps`` limits it to the first few). r₀ = 0 (δ zero at rest) on purpose: with r₀ = ½ the
-samples kept being pushed near a goal close to an obstacle and the robot never settled there;
-β = 0.5 rad/s² cost ≈ 15 % more iterations around a sphere on the path than β = 0. Everything is torch, batched and device-agnostic.
+β = 0, mode "project", evaluation "current", fraction 1. r₀ = 0 (δ zero at rest) on purpose: with
+r₀ = ½ the samples kept being pushed near a goal close to an obstacle and the robot never
+settled there (475 vs 370 iterations, fig2, 8 seeds).
+
+Why the heuristic is neutral on fig2 (CPU pilot, bench/mppi_pilot.py, N = 100, H = 20, real
+model, 24 seeds; bench/results/mppi-pilot-cpu.json): off 357 / on 363 mean iterations, paired
+speed-up 0.99 [0.93, 1.04] (95 % bootstrap), success 0.96 both (one shared collision, seed 12).
+The free reach takes ≈ 150–250 iterations; the extra time with the spheres is spent slow near
+them (≈ 2.0 s per trial with a link within 10 cm; in seeds 0 and 4 ≈ 1.5 s nearly at rest while
+a sphere sweeps past the arm — the "current" gate gives f_c ≈ 0 there, q̇ ≈ 0 or pointing away)
+and in a slow final settle (≈ 0.7–0.8 s), common to both arms. Per-sample f_c at predicted
+states (which does act while waiting), β ∈ {0.5, 1} rad/s², "reflect", d_act = 0.3 m, fraction
+½ and f_max = ½ were all within the seed noise (355–416 vs 391 iterations, 8 seeds). The
+samples are not the bottleneck: with a collision cost on every rollout state the baseline does
+not drive into the spheres; it waits, because the rollouts see them static at their current
+positions. Everything is torch, batched and device-agnostic.
 """
 
 from __future__ import annotations
@@ -41,6 +61,7 @@ from idf.control.provider import MinDistances
 from idf.errors import ConfigError, ValidationError
 
 MODES = ("reflect", "project")
+EVALUATIONS = ("rollout", "current")
 
 
 @dataclass(frozen=True)
@@ -57,8 +78,16 @@ class HeuristicConfig:
     mode: str = "project"  # "project" | "reflect"
     steps: int | None = None  # horizon steps reprojected from the first; None = all
     min_speed: float = 1e-3  # [rad/s] below this ‖q̇‖ the cosine is taken as 0
+    evaluation: str = "current"  # "current": one f_c at the measured state; "rollout": per sample and step at predicted states
+    fraction: float = 1.0  # share of the sampled sequences reprojected (the rest kept as sampled)
 
     def __post_init__(self) -> None:
+        if self.evaluation not in EVALUATIONS:
+            raise ConfigError(
+                f"heuristic.evaluation: {self.evaluation!r} unknown; expected one of {list(EVALUATIONS)}"
+            )
+        if not 0.0 <= self.fraction <= 1.0:
+            raise ConfigError(f"heuristic.fraction: {self.fraction}, expected in [0, 1]")
         if self.mode not in MODES:
             raise ConfigError(f"heuristic.mode: {self.mode!r} unknown; expected one of {list(MODES)}")
         if not self.activation_distance > self.full_distance:
@@ -165,3 +194,27 @@ def reproject(u: torch.Tensor, g: torch.Tensor, fc: torch.Tensor | float, cfg: H
     if steps == u.shape[1]:
         return new
     return torch.cat([new, u[:, steps:]], dim=1)
+
+
+def reproject_step(
+    u: torch.Tensor,
+    q: torch.Tensor,
+    qd: torch.Tensor,
+    q0: torch.Tensor,
+    distance0: torch.Tensor | float,
+    g: torch.Tensor,
+    cfg: HeuristicConfig,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Equation (4) at predicted states, for one horizon step of a rollout.
+
+    ``u`` (N, dof) rad/s² are the controls applied from the predicted states ``q`` (N, dof) rad,
+    ``qd`` (N, dof) rad/s. Γ_k̃ is linearized at the current state q0 (dof,) of the closest pair:
+    d ≈ distance0 + g · (q − q0) (m), g = ∂Γ_k̃(q0, y_s̃)/∂q (dof,). f_c is evaluated per sample
+    from that d and cos(q̇, g), so a sample is corrected where its own motion heads into the
+    obstacle. Returns (u* (N, dof), f_c (N,)).
+    """
+    d = torch.as_tensor(distance0, dtype=u.dtype, device=u.device) + (q - q0) @ g
+    fc = correction_coefficient(d, qd, g.expand_as(qd), cfg)
+    n, u_tau, g_hat = decompose(u, g)
+    f = fc[:, None]
+    return (1.0 - f) * u + f * (u_tau + repulsion(n, g_hat, cfg)), fc

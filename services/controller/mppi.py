@@ -45,6 +45,7 @@ import numpy as np
 
 from idf.control.mppi import CostConfig, Mppi, MppiConfig, MppiStep, resolve_device
 from idf.control.provider import DistanceProvider
+from idf.control.reprojection import EVALUATIONS as HEURISTIC_EVALUATIONS
 from idf.control.reprojection import MODES as HEURISTIC_MODES
 from idf.control.reprojection import HeuristicConfig
 from idf.control.tasks import PoseGoal
@@ -360,13 +361,17 @@ def add_mppi_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--full-distance", type=float, default=h.full_distance, help="m, proximity factor 1 below")
     g.add_argument("--repulsion", type=float, default=h.repulsion, help="β, rad/s²")
     g.add_argument("--heuristic-steps", type=int, default=None, help="horizon steps reprojected (default all)")
+    g.add_argument("--heuristic-evaluation", choices=HEURISTIC_EVALUATIONS, default=h.evaluation,
+                   help="current: one f_c at the measured state; rollout: per sample and step at predicted states")
+    g.add_argument("--heuristic-fraction", type=float, default=h.fraction, help="share of the samples reprojected")
 
 
 def config_from_args(args: argparse.Namespace) -> MppiServiceConfig:
     heuristic = HeuristicConfig(enabled=args.heuristic, mode=args.heuristic_mode,
                                 activation_distance=args.activation_distance,
                                 full_distance=args.full_distance, repulsion=args.repulsion,
-                                steps=args.heuristic_steps)
+                                steps=args.heuristic_steps, evaluation=args.heuristic_evaluation,
+                                fraction=args.heuristic_fraction)
     cost = dataclasses.replace(CostConfig(), collision=args.collision_weight,
                                collision_margin=args.collision_margin, orientation=args.orientation_weight)
     mppi = MppiConfig(particles=args.particles, horizon=args.horizon, dt=args.dt, control_dt=args.control_dt,

@@ -44,9 +44,16 @@ from services.idf_server.kernels.mlp import (
     PRECISIONS,
     STORAGE,
     compensated,
+    ABLATIONS,
+    EPILOGUES,
     min_finish,
     mlp_kernel,
 )
+
+# Deployment knob: force Warp's CUDA output format ("cubin" | "ptx"), e.g. to use kernels compiled
+# ahead of time for one format (tools/device/aot.py); unset, Warp decides from driver and toolkit.
+if os.environ.get("IDF_WARP_CUDA_OUTPUT") in ("cubin", "ptx"):
+    wp.config.cuda_output = os.environ["IDF_WARP_CUDA_OUTPUT"]
 
 # Warp's CPU tile kernels reach their tile memory through one process-wide pointer, so two CPU
 # launches must never overlap: every CPU engine shares this lock (CUDA engines have their own).
@@ -64,6 +71,9 @@ class EngineConfig:
         large one would not fill the GPU (latency-bound queries such as 1 × 1k ``min``).
     n_chunk_cuda: weight-tile columns on CUDA (None: 64 for fp16/bf16, else 32).
     block_dim_cuda: threads per block on CUDA.
+    epilogue_cuda, epilogue_cpu: the kernels' bias/ReLU stage, "layer" or "chunk" (see
+        :class:`~services.idf_server.kernels.layout.KernelLayout`).
+    ablate: profiling only (wrong results): kernel stages to skip (see ``mlp_kernel``).
     cuda_graphs: capture a repeated call signature into a CUDA graph.
     graph_after: capture on this many-th call of one signature (the first call compiles/loads).
     plan_cache: most call signatures remembered (least recently used are dropped).
@@ -77,6 +87,9 @@ class EngineConfig:
     rows_cuda_large: int = 64
     n_chunk_cuda: int | None = None
     block_dim_cuda: int = 256
+    epilogue_cuda: str = "layer"
+    epilogue_cpu: str = "layer"
+    ablate: tuple[str, ...] = ()
     cuda_graphs: bool = True
     graph_after: int = 2
     plan_cache: int = 64
@@ -92,6 +105,11 @@ class EngineConfig:
         for name in ("rows_cpu", "rows_cuda_small", "rows_cuda_large"):
             if getattr(self, name) % 8:
                 raise ConfigError(f"EngineConfig.{name}: expected a multiple of 8, got {getattr(self, name)}")
+        for name in ("epilogue_cuda", "epilogue_cpu"):
+            if getattr(self, name) not in EPILOGUES:
+                raise ConfigError(f"EngineConfig.{name}: {getattr(self, name)!r}, expected one of {list(EPILOGUES)}")
+        if not set(self.ablate) <= set(ABLATIONS):
+            raise ConfigError(f"EngineConfig.ablate: {self.ablate!r}, expected a subset of {list(ABLATIONS)}")
 
 
 @dataclass(frozen=True)
@@ -149,16 +167,7 @@ class IdfEngine:
         self.is_cuda = self._dev.is_cuda
         self.device_name = self._dev.name if self.is_cuda else _cpu_name()
 
-        c = self.config
-        if self.is_cuda:
-            rows = (c.rows_cuda_small, c.rows_cuda_large)
-            n_chunk = c.n_chunk_cuda or (64 if precision in ("fp16", "bf16") else 32)
-            self._layouts = {r: layout_for(weights, True, r, n_chunk, c.block_dim_cuda) for r in rows}
-        else:
-            self._layouts = {c.rows_cpu: layout_for(weights, False, c.rows_cpu, c.n_chunk_cpu)}
-        for lay in self._layouts.values():
-            lay.check(self.dof, precision, self.is_cuda)
-            lay.check(0, precision, self.is_cuda)
+        self._layouts = engine_layouts(weights, precision, self.config, self.is_cuda)
         any_layout = next(iter(self._layouts.values()))  # packing is independent of rows
         packed = pack_weights(weights, any_layout)
         dt = STORAGE[precision]
@@ -259,7 +268,7 @@ class IdfEngine:
 
     def kernel_modules(self) -> list:
         """The Warp modules of every fused-kernel variant this engine may launch."""
-        return [mlp_kernel(l, t, self.precision).module for l in self._layouts.values() for t in (0, self.dof)]
+        return [self._kernel(l, t).module for l in self._layouts.values() for t in (0, self.dof)]
 
     def warmup(self, max_workers: int | None = None) -> float:
         """Compile (in parallel) and load every kernel variant, then run one tiny call per mode;
@@ -298,7 +307,10 @@ class IdfEngine:
     @property
     def kernel_variants(self) -> list[str]:
         """Names of the fused-kernel variants (precision, tangents, rows, chunks, threads)."""
-        return [mlp_kernel(l, t, self.precision).key for l in self._layouts.values() for t in (0, self.dof)]
+        return [self._kernel(l, t).key for l in self._layouts.values() for t in (0, self.dof)]
+
+    def _kernel(self, layout: KernelLayout, tangents: int):
+        return mlp_kernel(layout, tangents, self.precision, tuple(self.config.ablate))
 
     # ------------------------------------------------------------------------------ validation
     def _radii(self, radii, n: int) -> np.ndarray | None:
@@ -407,14 +419,14 @@ class IdfEngine:
         out_d = self._out.view(0, (n, K))
         out_g = self._out.view(_align(n * K), (n, K, self.dof)) if gradients else self._dummy_f3
         args = [qv, yv, rv, *self._weights_args(), self._links_array(lk), self._dummy_i2,
-                mode, n, ny, 0, out_d, out_g, self._dummy_f2, self._dummy_i2]  # fmt: skip
-        launch = self._launch(mlp_kernel(lay, T, self.precision), lay, -(-n // S), args)
+                mode, n, ny, 0, 0, out_d, out_g, self._dummy_f2, self._dummy_i2]  # fmt: skip
+        launch = self._launch(self._kernel(lay, T), lay, -(-n // S), args)
         return _Plan([launch], n_in, n_out, 0)
 
     def _build_min(self, B: int, P: int, gradients: bool, lk: tuple[int, ...]) -> _Plan:
         K = len(lk)
-        lay_f = self._layout(0, lambda l: B * -(-P // l.rows))
-        C = -(-P // lay_f.rows)
+        lay_f = self._layout(0, lambda l: _min_blocks(B, P, l.rows)[0])
+        blocks, C, G = _min_blocks(B, P, lay_f.rows)
         n_in = _align(B * self.dof) + _align(P * 3) + _align(P)
         n_out = _align(B * K) + (B * K * self.dof if gradients else 0)
         self._reserve(n_in, n_out, B * K, B * C * K)
@@ -425,9 +437,9 @@ class IdfEngine:
         out_d = self._out.view(0, (B, K))
         out_i = self._outi.view(0, (B, K))
         fwd = [qv, yv, rv, *self._weights_args(), links, self._dummy_i2,
-               MODE_MIN_PARTIAL, B * C * lay_f.rows, P, C, self._dummy_f2, self._dummy_f3, part_d, part_i]  # fmt: skip
+               MODE_MIN_PARTIAL, B, P, C, G, self._dummy_f2, self._dummy_f3, part_d, part_i]  # fmt: skip
         launches = [
-            self._launch(mlp_kernel(lay_f, 0, self.precision), lay_f, B * C, fwd),
+            self._launch(self._kernel(lay_f, 0), lay_f, blocks, fwd),
             wp.launch(min_finish, dim=(B, K), inputs=[part_d, part_i, C, out_d, out_i], device=self._dev,
                       record_cmd=True),  # fmt: skip
         ]
@@ -438,8 +450,8 @@ class IdfEngine:
             S = lay_g.rows // (T + 1)
             out_g = self._out.view(_align(B * K), (B, K, self.dof))
             jac = [qv, yv, rv, *self._weights_args(), links, out_i,
-                   MODE_MIN_GRAD, n, P, 0, self._dummy_f2, out_g, self._dummy_f2, self._dummy_i2]  # fmt: skip
-            launches.append(self._launch(mlp_kernel(lay_g, T, self.precision), lay_g, -(-n // S), jac))
+                   MODE_MIN_GRAD, n, P, 0, 0, self._dummy_f2, out_g, self._dummy_f2, self._dummy_i2]  # fmt: skip
+            launches.append(self._launch(self._kernel(lay_g, T), lay_g, -(-n // S), jac))
         return _Plan(launches, n_in, n_out, B * K)
 
     # ------------------------------------------------------------------------------ execution
@@ -505,6 +517,39 @@ class IdfEngine:
         if gradients:
             g = np.array(self._out.host_view(_align(n * K), n * K * self.dof)).reshape(n, K, self.dof)
         return d, g
+
+
+def engine_layouts(weights: IdfWeights, precision: str, config: EngineConfig, cuda: bool) -> dict[int, KernelLayout]:
+    """The kernel layouts (by rows) an engine with ``config`` uses on a CUDA device or the CPU,
+    checked to fit; no device needed (ahead-of-time compilation uses it too)."""
+    c = config
+    if cuda:
+        n_chunk = c.n_chunk_cuda or (64 if precision in ("fp16", "bf16") else 32)
+        rows = (c.rows_cuda_small, c.rows_cuda_large)
+        layouts = {r: layout_for(weights, True, r, n_chunk, c.block_dim_cuda, c.epilogue_cuda) for r in rows}
+    else:
+        layouts = {c.rows_cpu: layout_for(weights, False, c.rows_cpu, c.n_chunk_cpu, epilogue=c.epilogue_cpu)}
+    for lay in layouts.values():
+        lay.check(weights.arch.dof, precision, cuda)
+        lay.check(0, precision, cuda)
+    return layouts
+
+
+def engine_kernels(weights: IdfWeights, precision: str, config: EngineConfig, cuda: bool) -> list:
+    """Every fused-kernel variant an engine with ``config`` may launch (for ahead-of-time builds)."""
+    lays = engine_layouts(weights, precision, config, cuda).values()
+    return [mlp_kernel(l, t, precision, tuple(config.ablate)) for l in lays for t in (0, weights.arch.dof)]
+
+
+def _min_blocks(B: int, P: int, rows: int) -> tuple[int, int, int]:
+    """(blocks, chunks per configuration C, configurations per block G) of the ``min`` forward
+    pass with ``rows`` pairs per block: P ≥ rows/2 splits each configuration's points into C
+    chunks (G = 1); smaller point sets pack G = rows // P configurations into one block (C = 1)."""
+    if 2 * P <= rows:
+        G = rows // P
+        return -(-B // G), 1, G
+    C = -(-P // rows)
+    return B * C, C, 1
 
 
 def _flag(v, name: str) -> bool:

@@ -5,8 +5,8 @@ Wiring only: decoding, validation of the wire format, error replies, status and 
 from :mod:`protocol.server`; the numbers come from the engine. What this module adds:
 
 * joint-limit validation at the boundary (the model is only trained within the limits);
-* dynamic batching: up to ``max_batch`` queued queries (waiting at most ``batch_wait_s`` after the
-  first) are grouped into as few engine launches as possible — ``pairs`` queries with the same
+* dynamic batching: up to ``max_batch`` queued queries (by default those that queued up while the
+  previous launch ran; ``batch_wait_s`` > 0 also waits that long after the first) are grouped into as few engine launches as possible — ``pairs`` queries with the same
   options are concatenated; ``min`` and ``grid`` queries that share the same points and radii are
   concatenated along the configurations; the rest run one after another;
 * engine warm-up (kernel compilation) before the server reports ready.
@@ -47,7 +47,9 @@ class ServerConfig:
     namespace: str = "idf"
     server_id: str = ""  # default: <host>-<pid>
     max_batch: int = 64  # queries coalesced into one launch at most
-    batch_wait_s: float = 0.0002  # after the first query, wait at most this long for more (s)
+    # After the first query, wait at most this long for more (s). 0: no added latency; queries that
+    # arrive while a launch runs still form the next batch (batching grows with the load).
+    batch_wait_s: float = 0.0
     queue_size: int = 256  # queued queries before new ones get UNAVAILABLE
     q_tolerance: float = 0.02  # rad beyond the joint limits still accepted (extrapolation)
     warmup: bool = True  # compile and run every kernel variant before reporting ready
@@ -100,19 +102,21 @@ class DistanceHandler:
         if mode is QueryMode.GRID:
             d, g = self.engine.grid(q, points, radii, gradients=gradients, links=links)
             return DistanceAnswer(d, g)
-        if self._min_via_grid(len(points), gradients):
+        if self._min_via_grid(len(points), gradients, len(links or ()) or self.engine.n_links):
             return _reduce_min(*self.engine.grid(q, points, radii, gradients=gradients, links=links))
         d, a, g = self.engine.min(q, points, radii, gradients=gradients, links=links)
         return DistanceAnswer(d, g, a)
 
-    def _min_via_grid(self, n_points: int, gradients: bool) -> bool:
-        """Few points (a handful of obstacle spheres): the fused ``min`` kernel gives each
-        configuration at least one tile of points, so a dense ``grid`` plus a host reduction does
-        less work. Compares tile rows: grid = P·(1 + 7 tangents), min = ⌈P/T⌉·T (+ K·8 Jacobian rows)."""
-        tile = 64
-        grid_rows = n_points * (8 if gradients else 1)
-        min_rows = -(-n_points // tile) * tile + (self.engine.n_links * 8 if gradients else 0)
-        return grid_rows < min_rows
+    def _min_via_grid(self, n_points: int, gradients: bool, n_links: int) -> bool:
+        """Fewer points than links, with gradients (a handful of obstacle spheres): a dense
+        ``grid`` (every pair's 1 + 7 rows give the Jacobian rows of all K links) plus a host
+        reduction evaluates fewer rows than ``min``, which runs the P points forward and then
+        1 + 7 rows per link at its arg-min: grid P·8 rows, min P + K·8 (the kernel packs the
+        points of several configurations into one tile, so there is no per-tile padding)."""
+        if not gradients:
+            return False
+        t1 = 1 + self.engine.dof
+        return n_points * t1 < n_points + n_links * t1
 
     # ---------------------------------------------------------------- a batch
     def _group_key(self, dq: DistanceQuery) -> tuple:
@@ -124,7 +128,7 @@ class DistanceHandler:
         if dq.mode is QueryMode.PAIRS:
             return ("pairs",) + base
         small = dq.evaluations <= DENSE_FUSION_MAX_PAIRS
-        if small and (dq.mode is QueryMode.GRID or self._min_via_grid(dq.n_points, dq.gradients)):
+        if small and (dq.mode is QueryMode.GRID or self._min_via_grid(dq.n_points, dq.gradients, len(dq.links) or self.engine.n_links)):
             return ("dense",) + base
         radii = b"" if dq.radii is None or not np.any(dq.radii) else dq.radii.tobytes()
         return (dq.mode,) + base + (dq.points.shape, dq.points.tobytes(), radii)

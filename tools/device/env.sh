@@ -6,4 +6,9 @@ bash .device/stage.sh >/dev/null
 source /tmp/idf-device/env.sh
 export PYTHONPATH=$PWD:$PYTHONPATH
 export IDF_ROBOT_SHARE=$PWD/.device/share
+# Kernels compiled ahead of time here (tools/device/aot.py): Warp loads them instead of compiling.
+export WARP_CACHE_PATH=/tmp/idf-warp-cache IDF_WARP_CUDA_OUTPUT=cubin
+if [ -f .device/warp-cache.tar.xz ] && [ ! -f "$WARP_CACHE_PATH/.unpacked" ]; then
+    mkdir -p "$WARP_CACHE_PATH" && tar xJf .device/warp-cache.tar.xz -C "$WARP_CACHE_PATH" && touch "$WARP_CACHE_PATH/.unpacked"
+fi
 set +e

@@ -7,6 +7,8 @@ picks its tile extents for a model and device; ``pack_weights`` lays the weights
 
 from services.idf_server.kernels.layout import KernelLayout, PackedWeights, layout_for, pack_weights
 from services.idf_server.kernels.mlp import (
+    ABLATIONS,
+    EPILOGUES,
     MODE_GRID,
     MODE_MIN_GRAD,
     MODE_MIN_PARTIAL,
@@ -16,6 +18,8 @@ from services.idf_server.kernels.mlp import (
 )
 
 __all__ = [
+    "ABLATIONS",
+    "EPILOGUES",
     "MODE_GRID",
     "MODE_MIN_GRAD",
     "MODE_MIN_PARTIAL",

@@ -33,6 +33,10 @@ class KernelLayout:
     block_dim: threads per block (1 on CPU, where Warp runs blocks on one lane).
     hidden, n_hidden, skip_layer, dof, out_pad: the network (hidden width, hidden layer count,
     the layer re-injecting the input, joints, outputs padded to a multiple of 16).
+    epilogue: "layer" — a layer's pre-activations Z (rows × hidden, fp32) are complete before
+    bias/ReLU (tile maps) write the hidden layer back in place; "chunk" — bias/ReLU run (SIMT)
+    on each (rows × n_chunk) product as soon as it is done and write into the other of two
+    hidden buffers (ping-pong): no full Z tile, so half-precision layouts fit twice the rows.
     """
 
     rows: int
@@ -45,18 +49,24 @@ class KernelLayout:
     skip_layer: int
     dof: int
     out_pad: int
+    epilogue: str = "layer"
 
     def shared_bytes(self, precision: str) -> int:
         sb = STORAGE_BYTES[precision]
         halves = 2 if precision.endswith("x3") else 1  # compensated: hi and lo tiles
         r, f, h, nc, op = self.rows, self.k_chunk, self.hidden, self.n_chunk, self.out_pad
-        activations = halves * r * (f + h) * sb + r * h * 4
+        if self.epilogue == "chunk":
+            activations = halves * r * (f + 2 * h) * sb + r * nc * 4
+        else:
+            activations = halves * r * (f + h) * sb + r * h * 4
         weight_tiles = halves * ((h + f) * nc * sb + f * op * sb)
         return activations + weight_tiles + r * op * 4 + self.e_chunk * 4
 
     def check(self, tangents: int, precision: str, device_is_cuda: bool) -> None:
         """Raise ConfigError if this layout cannot hold ``tangents`` or does not fit the device."""
         t1 = tangents + 1
+        if self.epilogue not in ("layer", "chunk"):
+            raise ConfigError(f"layout epilogue {self.epilogue!r}; expected 'layer' or 'chunk'")
         if self.rows < t1:
             raise ConfigError(f"layout rows {self.rows} cannot hold one pair and its {tangents} tangents")
         if (self.rows * self.k_chunk) % self.block_dim:
@@ -77,10 +87,15 @@ class KernelLayout:
 
 
 def layout_for(
-    weights: IdfWeights, device_is_cuda: bool, rows: int, n_chunk: int = 32, block_dim: int = 256
+    weights: IdfWeights,
+    device_is_cuda: bool,
+    rows: int,
+    n_chunk: int = 32,
+    block_dim: int = 256,
+    epilogue: str = "layer",
 ) -> KernelLayout:
     """The layout for ``weights`` with ``rows`` activation rows and ``n_chunk``-column weight tiles
-    per block; ``block_dim`` threads on CUDA (always 1 on the CPU)."""
+    per block; ``block_dim`` threads on CUDA (always 1 on the CPU); ``epilogue`` "layer" | "chunk"."""
     arch = weights.arch
     widths = set(arch.hidden)
     if len(widths) != 1:
@@ -104,6 +119,7 @@ def layout_for(
         skip_layer=arch.skip_layer,
         dof=arch.dof,
         out_pad=-(-arch.outputs // 16) * 16,
+        epilogue=epilogue,
     )
 
 

@@ -61,6 +61,8 @@ STORAGE = {
     "bf16x3": wp.bfloat16,
 }
 PRECISIONS = tuple(STORAGE)
+ABLATIONS = ("load", "matmul", "epilogue")
+EPILOGUES = ("layer", "chunk")
 
 
 def compensated(precision: str) -> bool:
@@ -69,13 +71,19 @@ def compensated(precision: str) -> bool:
 
 
 @functools.cache
-def mlp_kernel(layout: KernelLayout, tangents: int, precision: str) -> wp.Kernel:
+def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tuple[str, ...] = ()) -> wp.Kernel:
     """The fused kernel for one tile layout, tangent count (0: forward only, dof: Jacobian) and
-    precision (see :data:`PRECISIONS`). Cached: one compiled module per variant."""
+    precision (see :data:`PRECISIONS`). Cached: one compiled module per variant.
+
+    ``ablate`` (profiling only: the results are wrong) removes stages to see where the time goes:
+    "load" streams no weight tiles (one tile is loaded once and reused), "matmul" skips the
+    hidden-layer products, "epilogue" skips bias, ReLU and the tangent masks."""
     if precision not in STORAGE:
         raise ValueError(f"precision {precision!r}; expected one of {list(STORAGE)}")
     if tangents not in (0, layout.dof):
         raise ValueError(f"tangents {tangents}; expected 0 or dof={layout.dof}")
+    if not set(ablate) <= set(ABLATIONS):
+        raise ValueError(f"ablate {ablate!r}; expected a subset of {list(ABLATIONS)}")
 
     DT = STORAGE[precision]
     TF32 = precision == "tf32"
@@ -100,8 +108,20 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str) -> wp.Kernel
     N_FILL = R * F // BLOCK
     ROW_SKIP_X = F + (L - 1) * H  # first row of the skip layer's x-part in w_rows
     FH = F + H  # columns of the activation tile [x | h]
+    CHUNK = layout.epilogue == "chunk"
+    if CHUNK:  # two hidden buffers (ping-pong) and one chunk of pre-activations
+        FH = F + 2 * H
+        ZR, ZC = R, NC
+    else:
+        ZR, ZC = R, H
     LO_ROWS = R if COMP else 1  # the lo-half tile is a 1-row placeholder when unused
     LO_COLS = FH if COMP else 1
+    NO_LOAD = "load" in ablate
+    NO_MATMUL = "matmul" in ablate
+    NO_EPI = "epilogue" in ablate
+    WF_R, WF_C = (H, NC) if NO_LOAD else (1, 1)
+    N_EPI = -(-(R * NC) // BLOCK)  # SIMT epilogue iterations per chunk (chunk mode)
+    HOUT = F + ((L - 1) % 2) * H if CHUNK else F  # first column of the last hidden layer in A
 
     @wp.func
     def hi(v: float):
@@ -139,6 +159,7 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str) -> wp.Kernel
         n_samples: int,
         n_points: int,
         n_chunks: int,
+        n_group: int,
         n_links: int,
         argmin: wp.array2d[wp.int32],
     ):
@@ -147,10 +168,17 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str) -> wp.Kernel
         yi = int(0)
         valid = int(0)
         if mode == MODE_MIN_PARTIAL:
-            qi = blk // n_chunks
-            yi = (blk % n_chunks) * S + s
-            if yi < n_points:
-                valid = 1
+            if n_group > 1:  # several configurations per block, all P points of each
+                g = s // n_points
+                qi = blk * n_group + g
+                yi = s % n_points
+                if g < n_group and qi < n_samples:
+                    valid = 1
+            else:
+                qi = blk // n_chunks
+                yi = (blk % n_chunks) * S + s
+                if yi < n_points:
+                    valid = 1
         else:
             n = blk * S + s
             if n < n_samples:
@@ -205,6 +233,7 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str) -> wp.Kernel
         n_samples: int,
         n_points: int,
         n_chunks: int,
+        n_group: int,
         out_d: wp.array2d[float],
         out_g: wp.array3d[float],
         part_d: wp.array2d[float],
@@ -216,9 +245,10 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str) -> wp.Kernel
         # of a runtime `if` into a runtime value (and tile shapes must be compile-time): read
         # every extent once here, outside any branch, so they stay constants.
         R + S + RU + F + KC + NC + NNC + H + NKH + EC + NEC + OP + L + SKIP + BLOCK + N_FILL + ROW_SKIP_X + FH
-        DOF + NT + LO_ROWS + LO_COLS
+        DOF + NT + LO_ROWS + LO_COLS + ZR + ZC + WF_R + WF_C + N_EPI + HOUT
         TF32
         COMP
+        CHUNK
 
         # One activation tile A = [x | h], (R, F + H): columns [0, F) hold the input features
         # (and their tangents) for the whole network (layer 0 and the skip layer read them),
@@ -227,14 +257,17 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str) -> wp.Kernel
         # would be a loop-carried variable, which Warp cannot materialize for views.)
         A = wp.tile_zeros(shape=(R, FH), dtype=DT)
         A_lo = wp.tile_zeros(shape=(LO_ROWS, LO_COLS), dtype=DT)
-        Z = wp.tile_zeros(shape=(R, H), dtype=float)
+        Z = wp.tile_zeros(shape=(ZR, ZC), dtype=float)
+        W_fixed = wp.tile_zeros(shape=(WF_R, WF_C), dtype=DT)  # ablation "load" only
+        if wp.static(NO_LOAD):
+            W_fixed = wp.tile_load(w_rows, shape=(WF_R, WF_C), offset=(F, 0))
 
         # ---- input features x and their tangents ∂x/∂q_j ----
         for it in range(N_FILL):
             e = it * BLOCK + lane
             r = e // F
             c = e % F
-            idx = sample_index(mode, blk, r % S, n_samples, n_points, n_chunks, n_links, argmin)
+            idx = sample_index(mode, blk, r % S, n_samples, n_points, n_chunks, n_group, n_links, argmin)
             v = float(0.0)
             if idx[2] != 0 and r < RU:
                 v = feature(q, y, idx[0], idx[1], r // S, c)
@@ -242,97 +275,173 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str) -> wp.Kernel
             if COMP:
                 A_lo[r, c] = lo(v)
 
-        # ---- hidden layers: Z = A @ W_lᵀ in N chunks (full K per matmul), then bias + ReLU ----
-        for l in range(L):
-            xrow = int(0)
-            xbeta = float(0.0)
-            if l == SKIP:
-                xrow = ROW_SKIP_X
-                xbeta = 1.0
-            for nc in range(NNC):
-                n0 = nc * NC
-                if l > 0:  # h-part: (R, H) @ (H, NC)
-                    hrow = F + (l - 1) * H
-                    Wh = wp.tile_load(w_rows, shape=(H, NC), offset=(hrow, n0))
-                    if TF32:
-                        wp.tile_matmul(
-                            wp.tile_view(A, offset=(0, F), shape=(R, H)), Wh,
-                            wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 0.0, precision="tf32",
-                        )  # fmt: skip
-                    else:
-                        wp.tile_matmul(
-                            wp.tile_view(A, offset=(0, F), shape=(R, H)), Wh,
-                            wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 0.0,
-                        )  # fmt: skip
-                    if COMP:
-                        wp.tile_matmul(
-                            wp.tile_view(A_lo, offset=(0, F), shape=(R, H)), Wh,
-                            wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
-                        )  # fmt: skip
-                        wp.tile_matmul(
-                            wp.tile_view(A, offset=(0, F), shape=(R, H)),
-                            wp.tile_load(w_rows_lo, shape=(H, NC), offset=(hrow, n0)),
-                            wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
-                        )  # fmt: skip
-                if l == 0 or l == SKIP:  # x-part: (R, F) @ (F, NC)
-                    Wx = wp.tile_load(w_rows, shape=(F, NC), offset=(xrow, n0))
-                    if TF32:
-                        wp.tile_matmul(
-                            wp.tile_view(A, offset=(0, 0), shape=(R, F)), Wx,
-                            wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, xbeta, precision="tf32",
-                        )  # fmt: skip
-                    else:
-                        wp.tile_matmul(
-                            wp.tile_view(A, offset=(0, 0), shape=(R, F)), Wx,
-                            wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, xbeta,
-                        )  # fmt: skip
-                    if COMP:
-                        wp.tile_matmul(
-                            wp.tile_view(A_lo, offset=(0, 0), shape=(R, F)), Wx,
-                            wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
-                        )  # fmt: skip
-                        wp.tile_matmul(
-                            wp.tile_view(A, offset=(0, 0), shape=(R, F)),
-                            wp.tile_load(w_rows_lo, shape=(F, NC), offset=(xrow, n0)),
-                            wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
-                        )  # fmt: skip
-            # h' = relu(Z_h + b) on the primal rows, t_j' = [Z_h + b > 0]·Z_tj on the tangents
-            for ch in range(NEC):
-                c0 = ch * EC
-                bb = wp.tile_broadcast(
-                    wp.tile_load(b_hid, shape=(1, EC), offset=(l, c0), storage="shared"), shape=(S, EC)
-                )
-                wp.tile_assign(
-                    A, wp.tile_map(relu_bias, wp.tile_view(Z, offset=(0, c0), shape=(S, EC)), bb), offset=(0, F + c0)
-                )
-                if COMP:
-                    wp.tile_assign(
-                        A_lo,
-                        wp.tile_map(relu_bias_lo, wp.tile_view(Z, offset=(0, c0), shape=(S, EC)), bb),
-                        offset=(0, F + c0),
+        # ---- hidden layers, "chunk" epilogue: per N chunk, Z = A_src @ W_lᵀ[:, chunk], then bias +
+        # ReLU straight into the other hidden buffer (A holds [x | h_even | h_odd]) ----
+        if wp.static(CHUNK):
+            for l in range(L):
+                src = F + ((l + 1) % 2) * H  # layer l - 1's output (l ≥ 1)
+                dst = F + (l % 2) * H
+                xrow = int(0)
+                xbeta = float(0.0)
+                if l == SKIP:
+                    xrow = ROW_SKIP_X
+                    xbeta = 1.0
+                for nc in range(NNC):
+                    n0 = nc * NC
+                    if wp.static(not NO_MATMUL):
+                        if l > 0:
+                            hrow = F + (l - 1) * H
+                            if wp.static(NO_LOAD):
+                                wp.tile_matmul(wp.tile_view(A, offset=(0, src), shape=(R, H)), W_fixed, Z, 1.0, 0.0)
+                            elif wp.static(TF32):
+                                wp.tile_matmul(
+                                    wp.tile_view(A, offset=(0, src), shape=(R, H)),
+                                    wp.tile_load(w_rows, shape=(H, NC), offset=(hrow, n0)), Z, 1.0, 0.0, precision="tf32",
+                                )  # fmt: skip
+                            else:
+                                wp.tile_matmul(
+                                    wp.tile_view(A, offset=(0, src), shape=(R, H)),
+                                    wp.tile_load(w_rows, shape=(H, NC), offset=(hrow, n0)), Z, 1.0, 0.0,
+                                )  # fmt: skip
+                            if wp.static(COMP):
+                                wp.tile_matmul(
+                                    wp.tile_view(A_lo, offset=(0, src), shape=(R, H)),
+                                    wp.tile_load(w_rows, shape=(H, NC), offset=(hrow, n0)), Z, 1.0, 1.0,
+                                )  # fmt: skip
+                                wp.tile_matmul(
+                                    wp.tile_view(A, offset=(0, src), shape=(R, H)),
+                                    wp.tile_load(w_rows_lo, shape=(H, NC), offset=(hrow, n0)), Z, 1.0, 1.0,
+                                )  # fmt: skip
+                    if l == 0 or l == SKIP:  # x-part: (R, F) @ (F, NC)
+                        Wx = wp.tile_load(w_rows, shape=(F, NC), offset=(xrow, n0))
+                        if wp.static(TF32):
+                            wp.tile_matmul(
+                                wp.tile_view(A, offset=(0, 0), shape=(R, F)), Wx, Z, 1.0, xbeta, precision="tf32"
+                            )
+                        else:
+                            wp.tile_matmul(wp.tile_view(A, offset=(0, 0), shape=(R, F)), Wx, Z, 1.0, xbeta)
+                        if wp.static(COMP):
+                            wp.tile_matmul(wp.tile_view(A_lo, offset=(0, 0), shape=(R, F)), Wx, Z, 1.0, 1.0)
+                            wp.tile_matmul(
+                                wp.tile_view(A, offset=(0, 0), shape=(R, F)),
+                                wp.tile_load(w_rows_lo, shape=(F, NC), offset=(xrow, n0)), Z, 1.0, 1.0,
+                            )  # fmt: skip
+                    # SIMT epilogue: row r = j·S + s (j = 0 primal, j ≥ 1 tangent j − 1)
+                    if wp.static(not NO_EPI):
+                        for it in range(N_EPI):
+                            e = it * BLOCK + lane
+                            if e < R * NC:
+                                r = e // NC
+                                c = e % NC
+                                v = float(0.0)
+                                if r < RU:
+                                    z = Z[r % S, c] + b_hid[l, n0 + c]
+                                    if z > 0.0:
+                                        if r < S:
+                                            v = z
+                                        else:
+                                            v = Z[r, c]
+                                A[r, dst + n0 + c] = hi(v)
+                                if wp.static(COMP):
+                                    A_lo[r, dst + n0 + c] = lo(v)
+        else:
+            # ---- hidden layers: Z = A @ W_lᵀ in N chunks (full K per matmul), then bias + ReLU ----
+            for l in range(L):
+                xrow = int(0)
+                xbeta = float(0.0)
+                if l == SKIP:
+                    xrow = ROW_SKIP_X
+                    xbeta = 1.0
+                for nc in range(NNC):
+                    n0 = nc * NC
+                    if wp.static(NO_LOAD and not NO_MATMUL):
+                        if l > 0:
+                            wp.tile_matmul(
+                                wp.tile_view(A, offset=(0, F), shape=(R, H)), W_fixed,
+                                wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 0.0,
+                            )  # fmt: skip
+                    if l > 0 and not wp.static(NO_LOAD or NO_MATMUL):  # h-part: (R, H) @ (H, NC)
+                        hrow = F + (l - 1) * H
+                        Wh = wp.tile_load(w_rows, shape=(H, NC), offset=(hrow, n0))
+                        if TF32:
+                            wp.tile_matmul(
+                                wp.tile_view(A, offset=(0, F), shape=(R, H)), Wh,
+                                wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 0.0, precision="tf32",
+                            )  # fmt: skip
+                        else:
+                            wp.tile_matmul(
+                                wp.tile_view(A, offset=(0, F), shape=(R, H)), Wh,
+                                wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 0.0,
+                            )  # fmt: skip
+                        if COMP:
+                            wp.tile_matmul(
+                                wp.tile_view(A_lo, offset=(0, F), shape=(R, H)), Wh,
+                                wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
+                            )  # fmt: skip
+                            wp.tile_matmul(
+                                wp.tile_view(A, offset=(0, F), shape=(R, H)),
+                                wp.tile_load(w_rows_lo, shape=(H, NC), offset=(hrow, n0)),
+                                wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
+                            )  # fmt: skip
+                    if l == 0 or l == SKIP:  # x-part: (R, F) @ (F, NC)
+                        Wx = wp.tile_load(w_rows, shape=(F, NC), offset=(xrow, n0))
+                        if TF32:
+                            wp.tile_matmul(
+                                wp.tile_view(A, offset=(0, 0), shape=(R, F)), Wx,
+                                wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, xbeta, precision="tf32",
+                            )  # fmt: skip
+                        else:
+                            wp.tile_matmul(
+                                wp.tile_view(A, offset=(0, 0), shape=(R, F)), Wx,
+                                wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, xbeta,
+                            )  # fmt: skip
+                        if COMP:
+                            wp.tile_matmul(
+                                wp.tile_view(A_lo, offset=(0, 0), shape=(R, F)), Wx,
+                                wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
+                            )  # fmt: skip
+                            wp.tile_matmul(
+                                wp.tile_view(A, offset=(0, 0), shape=(R, F)),
+                                wp.tile_load(w_rows_lo, shape=(F, NC), offset=(xrow, n0)),
+                                wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
+                            )  # fmt: skip
+                # h' = relu(Z_h + b) on the primal rows, t_j' = [Z_h + b > 0]·Z_tj on the tangents
+                for ch in range(NEC if wp.static(not NO_EPI) else 0):
+                    c0 = ch * EC
+                    bb = wp.tile_broadcast(
+                        wp.tile_load(b_hid, shape=(1, EC), offset=(l, c0), storage="shared"), shape=(S, EC)
                     )
-                for j in range(NT):
                     wp.tile_assign(
-                        A,
-                        wp.tile_map(
-                            relu_tangent,
-                            wp.tile_view(Z, offset=(0, c0), shape=(S, EC)),
-                            bb,
-                            wp.tile_view(Z, offset=((j + 1) * S, c0), shape=(S, EC)),
-                        ),
-                        offset=((j + 1) * S, F + c0),
+                        A, wp.tile_map(relu_bias, wp.tile_view(Z, offset=(0, c0), shape=(S, EC)), bb), offset=(0, F + c0)
                     )
                     if COMP:
                         wp.tile_assign(
                             A_lo,
+                            wp.tile_map(relu_bias_lo, wp.tile_view(Z, offset=(0, c0), shape=(S, EC)), bb),
+                            offset=(0, F + c0),
+                        )
+                    for j in range(NT):
+                        wp.tile_assign(
+                            A,
                             wp.tile_map(
-                                relu_tangent_lo,
+                                relu_tangent,
                                 wp.tile_view(Z, offset=(0, c0), shape=(S, EC)),
                                 bb,
                                 wp.tile_view(Z, offset=((j + 1) * S, c0), shape=(S, EC)),
                             ),
                             offset=((j + 1) * S, F + c0),
                         )
+                        if COMP:
+                            wp.tile_assign(
+                                A_lo,
+                                wp.tile_map(
+                                    relu_tangent_lo,
+                                    wp.tile_view(Z, offset=(0, c0), shape=(S, EC)),
+                                    bb,
+                                    wp.tile_view(Z, offset=((j + 1) * S, c0), shape=(S, EC)),
+                                ),
+                                offset=((j + 1) * S, F + c0),
+                            )
 
         # ---- output layer (no activation): Zo = h @ W_outᵀ, (R, OP); b_out is added on store ----
         Zo = wp.tile_zeros(shape=(R, OP), dtype=float)
@@ -340,34 +449,51 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str) -> wp.Kernel
             Wo = wp.tile_load(w_out, shape=(KC, OP), offset=(kc * KC, 0))
             if TF32:
                 wp.tile_matmul(
-                    wp.tile_view(A, offset=(0, F + kc * KC), shape=(R, KC)), Wo, Zo, 1.0, 1.0, precision="tf32"
+                    wp.tile_view(A, offset=(0, HOUT + kc * KC), shape=(R, KC)), Wo, Zo, 1.0, 1.0, precision="tf32"
                 )
             else:
-                wp.tile_matmul(wp.tile_view(A, offset=(0, F + kc * KC), shape=(R, KC)), Wo, Zo, 1.0, 1.0)
+                wp.tile_matmul(wp.tile_view(A, offset=(0, HOUT + kc * KC), shape=(R, KC)), Wo, Zo, 1.0, 1.0)
             if COMP:
-                wp.tile_matmul(wp.tile_view(A_lo, offset=(0, F + kc * KC), shape=(R, KC)), Wo, Zo, 1.0, 1.0)
+                wp.tile_matmul(wp.tile_view(A_lo, offset=(0, HOUT + kc * KC), shape=(R, KC)), Wo, Zo, 1.0, 1.0)
                 wp.tile_matmul(
-                    wp.tile_view(A, offset=(0, F + kc * KC), shape=(R, KC)),
+                    wp.tile_view(A, offset=(0, HOUT + kc * KC), shape=(R, KC)),
                     wp.tile_load(w_out_lo, shape=(KC, OP), offset=(kc * KC, 0)),
                     Zo, 1.0, 1.0,
                 )  # fmt: skip
 
         # ---- results (SIMT over the block's threads) ----
         if mode == MODE_MIN_PARTIAL:
-            p0 = (blk % n_chunks) * S
-            for kk in range(lane, n_links, BLOCK):
-                k = int(links[kk])
-                best = float(3.4e38)
-                arg = int(-1)
-                for s in range(S):
-                    p = p0 + s
-                    if p < n_points:
-                        d = Zo[s, k] + b_out[k] - radii[p]
-                        if d < best:
-                            best = d
-                            arg = p
-                part_d[blk, kk] = best
-                part_i[blk, kk] = wp.int32(arg)
+            if n_group > 1:  # configuration blk·G + g: rows [g·P, (g + 1)·P), one partial each
+                for e in range(lane, n_group * n_links, BLOCK):
+                    g = e // n_links
+                    kk = e % n_links
+                    b = blk * n_group + g
+                    if b < n_samples:
+                        k = int(links[kk])
+                        best = float(3.4e38)
+                        arg = int(-1)
+                        for p in range(n_points):
+                            d = Zo[g * n_points + p, k] + b_out[k] - radii[p]
+                            if d < best:
+                                best = d
+                                arg = p
+                        part_d[b, kk] = best
+                        part_i[b, kk] = wp.int32(arg)
+            else:
+                p0 = (blk % n_chunks) * S
+                for kk in range(lane, n_links, BLOCK):
+                    k = int(links[kk])
+                    best = float(3.4e38)
+                    arg = int(-1)
+                    for s in range(S):
+                        p = p0 + s
+                        if p < n_points:
+                            d = Zo[s, k] + b_out[k] - radii[p]
+                            if d < best:
+                                best = d
+                                arg = p
+                    part_d[blk, kk] = best
+                    part_i[blk, kk] = wp.int32(arg)
         elif mode == MODE_MIN_GRAD:
             for e in range(lane, S * DOF, BLOCK):
                 s = e // DOF
@@ -391,12 +517,16 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str) -> wp.Kernel
                     for j in range(NT):
                         out_g[n, kk, j] = Zo[(j + 1) * S + s, k]
 
-    key = f"idf_mlp_{precision}_t{NT}_r{R}_n{NC}_e{EC}_b{BLOCK}"
+    key = f"idf_mlp_{precision}_t{NT}_r{R}_n{NC}_e{EC}_b{BLOCK}" + ("_cep" if CHUNK else "")
+    key += "".join(f"_no{a}" for a in sorted(ablate))
     mlp.__name__ = key
     mlp.__qualname__ = key
     # max_unroll 1: every loop stays a loop (small code, fast clang/NVRTC builds); no backward
     # pass (bf16 tile_matmul operands require it, and nothing differentiates through Warp here).
-    return wp.kernel(mlp, module="unique", module_options={"enable_backward": False, "max_unroll": 1})
+    # block_dim in the module options: an ahead-of-time build (tools/device/aot.py) then compiles
+    # the variant the engine launches.
+    options = {"enable_backward": False, "max_unroll": 1, "block_dim": BLOCK}
+    return wp.kernel(mlp, module="unique", module_options=options)
 
 
 @wp.kernel(enable_backward=False)
