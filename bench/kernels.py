@@ -22,6 +22,7 @@ is one, the wall clock otherwise. ``min`` compares wall clock, numpy in and out,
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import statistics
@@ -132,7 +133,8 @@ def run_kernel_benchmarks(
         precisions = ("fp32", "tf32", "fp16", "bf16", "fp16x3", "bf16x3") if is_cuda else ("fp32",)
     sizes = sizes_for(device, quick)
     rng = np.random.default_rng(0)
-    engines = {p: IdfEngine(weights, device, p, EngineConfig(timing=True)) for p in precisions}
+    cfg = dataclasses.replace(EngineConfig.from_env(), timing=True)  # $IDF_ENGINE overrides
+    engines = {p: IdfEngine(weights, device, p, cfg) for p in precisions}
     name = next(iter(engines.values())).device_name
     tdev = "cuda" if device == "cuda" else device
     net = IdfMLP.from_weights(weights).to(tdev).eval()

@@ -106,6 +106,7 @@ def run_trial(args: dict) -> dict:
     slow_far = near_s = 0.0
     first_close = None
     prev_ee = robot.ee_pose(state.q)[:3, 3]
+    path = [prev_ee.copy()]
     t0 = time.perf_counter()
     k = 0
     for k in range(1, max_periods + 1):
@@ -128,6 +129,7 @@ def run_trial(args: dict) -> dict:
         if gd < 0.03 and first_close is None:
             first_close = sim.t
         prev_ee = p_ee
+        path.append(p_ee.copy())
         sim.command("acceleration", step.action)
         state = sim.advance_period(1)
         elapsed = period
@@ -137,6 +139,8 @@ def run_trial(args: dict) -> dict:
     wall = time.perf_counter() - t0
     mppi.close()
     m = sim.metrics()
+    path = np.array(path)
+    dev = path - path[0]
     return {
         "variant": args["variant"], "seed": args["seed"], "reached": bool(m.reached),
         "time_to_goal_s": m.time_to_goal,
@@ -151,6 +155,11 @@ def run_trial(args: dict) -> dict:
         "hesitation_s": slow_far,  # far (> 5 cm) from the goal and the end effector slower than 5 cm/s
         "near_obstacle_s": near_s,  # min Γ − r < 10 cm (model)
         "settle_s": (m.time_to_goal - first_close) if (m.reached and first_close is not None) else None,
+        # the end effector's detour from the straight reach (base frame, m, relative to the start)
+        "ee_max_dz_m": float(dev[:, 2].max()), "ee_min_dz_m": float(dev[:, 2].min()),
+        "ee_max_dx_m": float(dev[:, 0].max()), "ee_min_dx_m": float(dev[:, 0].min()),
+        "ee_path_length_m": float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()),
+        "ee_path": path[::5].round(4).tolist(),  # every 5th control period
         "mean_step_ms": 1e3 * float(np.mean(step_s[1:] if len(step_s) > 1 else step_s)),
         "wall_s": wall,
     }
@@ -235,7 +244,7 @@ def plot(doc: dict, path: Path) -> None:
               title="minimum ground-truth clearance")
     ax[0].legend(fontsize=8)
     c = doc["config"]
-    fig.suptitle(f"MPPI pilot on fig2, CPU, N={c['particles']} H={c['horizon']}, period {c['control_period_s']*1e3:g} ms")
+    fig.suptitle(f"MPPI pilot on {c['scenario']}, CPU, N={c['particles']} H={c['horizon']}, period {c['control_period_s']*1e3:g} ms")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
@@ -251,7 +260,8 @@ def main() -> int:
     p.add_argument("--variants", nargs="+", default=["off", "on"], help="the first is the paired baseline")
     p.add_argument("--scenario", default="fig2", help="scenario name or TOML path")
     p.add_argument("--jobs", type=int, default=2, help="worker processes (each torch single-threaded)")
-    p.add_argument("--out", default=str(ROOT / "bench/results/mppi-pilot-cpu.json"))
+    p.add_argument("--out", default=None,
+                   help="default bench/results/mppi-pilot-cpu.json (fig2), else mppi-pilot-cpu-<scenario>.json")
     p.add_argument("--png", default=None, help="default: --out with .png")
     a = p.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -297,7 +307,8 @@ def main() -> int:
                                    [r for r in results if r["variant"] == label], a.max_sim / a.control_period)
                      for label, _ in variants[1:]}
     doc["trials"] = results
-    out = Path(a.out)
+    stem = "mppi-pilot-cpu" if a.scenario == "fig2" else f"mppi-pilot-cpu-{Path(a.scenario).stem}"
+    out = Path(a.out or ROOT / f"bench/results/{stem}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, indent=2, default=float) + "\n")
     png = Path(a.png) if a.png else out.with_suffix(".png")

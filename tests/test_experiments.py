@@ -25,6 +25,7 @@ from services.controller.experiments import (
     ArmResult,
     Checkpoint,
     ExperimentConfig,
+    TrialQueue,
     arms_for,
     merge_reports,
     iteration_time_ms,
@@ -95,21 +96,40 @@ def _as_checkpoint(doc: dict) -> list[dict]:
     return recs
 
 
-def test_mppi_harness_tiny_on_cpu(tmp_path):
+def test_mppi_harness_tiny_on_cpu_with_two_parallel_stacks(tmp_path):
     out = tmp_path / "exp-mppi.json"
-    _harness("mppi", "--trials", "2", "--particles", "8", "--horizon", "3", "--device", "cpu",
-             "--max-sim-time", "0.05", "--hold", "0", "--out", str(out), "--log-dir", str(tmp_path / "logs"))
+    _, err = _harness("mppi", "--jobs", "2", "--trials", "2", "--particles", "16", "--horizon", "6",
+                      "--device", "cpu", "--max-sim-time", "0.05", "--hold", "0", "--out", str(out),
+                      "--log-dir", str(tmp_path / "logs"))
     doc = json.loads(out.read_text())
-    assert (doc["trials"], doc["particles"], doc["horizon"], doc["device"]) == (2, 8, 3, "cpu")
+    assert (doc["trials"], doc["particles"], doc["horizon"], doc["device"], doc["jobs"]) == (2, 16, 6, "cpu", 2)
+    assert doc["complete"] and not out.with_suffix(".trials.jsonl").exists()
     for name in ("original", "modified"):
         arm = doc[name]
         assert ARM_KEYS_MPPI <= set(arm)
-        _check_trials(arm, [0, 1], 0.05, 0.01)
+        _check_trials(arm, [0, 1], 0.05, 0.01)  # merged from both stacks, in seed order
         assert arm["freq_hz"] > 0 and "mppi.total" in arm["timing_ms"] and "idf_query" in arm["timing_ms"]
     assert "--heuristic" in doc["arms"]["modified"] and doc["arms"]["modified"][-1] == "on"
+    # two stacks, each on its own rendezvous with its own services and logs
+    endpoints = {ln.split("zenoh rendezvous ")[1].split(",")[0] for ln in err.splitlines() if "zenoh rendezvous" in ln}
+    assert len(endpoints) == 2
+    assert (tmp_path / "logs/job0/idf-server.err").exists() and (tmp_path / "logs/job1/idf-sim.err").exists()
     md = out.with_suffix(".md").read_text()
     assert "| Modified (heuristic on) |" in md and "| Paper, original (2080 Ti) | 0.96 | 663 |" in md
+    assert "2 concurrent stacks" in md
     assert out.with_suffix(".png").stat().st_size > 10_000
+
+
+def test_trial_queue_hands_out_each_missing_trial_once_keeping_a_stack_on_its_arm():
+    arms = [Arm("original", "mppi", ()), Arm("modified", "mppi", ())]
+    q = TrialQueue(arms, [0, 1, 2], {"original": [TRIALS[1]]})  # original seed 1 already done (resume)
+    assert q.remaining() == 5 and q.remaining("original") == 2
+    assert q.next("modified") == (arms[1], 0)  # lowest seed first, the stack's own arm
+    assert q.next("original") == (arms[0], 0)
+    assert q.next("original") == (arms[0], 2)
+    assert q.next("original") == (arms[1], 1)  # its arm is done: helps with the other
+    assert q.next(None) == (arms[1], 2)
+    assert q.next("modified") is None and q.remaining() == 0
 
 
 # ------------------------------------------------------------------------------- statistics
@@ -177,6 +197,7 @@ def test_arms_and_config_validation():
                           ({"kind": "mppi", "trials": 0}, "trials: expected a positive integer, got 0"),
                           ({"kind": "qp-ik", "arms": ("modified",)}, r"arms: unknown \['modified'\]"),
                           ({"kind": "mppi", "particles": 1}, "particles/horizon"),
+                          ({"kind": "mppi", "jobs": 0}, "jobs: expected a positive integer"),
                           ({"kind": "qp-ik", "max_sim_s": 0.0}, "max_sim_s: expected a positive time")):
         with pytest.raises(ConfigError, match=match):
             ExperimentConfig(**kwargs)

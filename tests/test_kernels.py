@@ -296,3 +296,14 @@ def test_engine_kernels_are_what_the_engine_launches(weights):
     cuda = engine_kernels(weights, "fp16", EngineConfig(rows_cuda_small=16, rows_cuda_large=128,
                                                         epilogue_cuda="chunk"), cuda=True)  # fmt: skip
     assert len(cuda) == 4 and all("_cep" in k.key and k.module.options["block_dim"] == 256 for k in cuda)
+
+
+def test_engine_overrides_parse_and_reject_bad_input(monkeypatch):
+    cfg = EngineConfig.parse("rows_cuda_large=128, epilogue_cuda=chunk, ablate=load+matmul, cuda_graphs=false")
+    assert (cfg.rows_cuda_large, cfg.epilogue_cuda, cfg.ablate, cfg.cuda_graphs) == (128, "chunk", ("load", "matmul"), False)
+    monkeypatch.setenv("IDF_ENGINE", "rows_cpu=32")
+    assert EngineConfig.from_env().rows_cpu == 32
+    for bad, match in [("nope=1", "expected name=value"), ("rows_cpu=x", "integer"), ("rows_cpu=12", "multiple of 8"),
+                       ("epilogue_cuda=tiles", "epilogue"), ("ablate=fast", "ablate"), ("cuda_graphs=maybe", "true or false")]:
+        with pytest.raises(ConfigError, match=match):
+            EngineConfig.parse(bad)

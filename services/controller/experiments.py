@@ -34,6 +34,19 @@ trial is appended to ``<out>.trials.jsonl``; ``--time-budget S`` stops starting 
 S wall seconds (the JSON is then written with ``"complete": false`` and the exit code is 3), and
 ``--resume`` continues from that file, skipping the trials already done (the settings must
 match). The file is removed once a run is complete.
+
+Parallel runs (``--jobs K``): K independent stacks at once, each with its own loopback Zenoh
+rendezvous (a free port), ``idf-server``, ``idf-sim --clock lockstep`` and controller, driven by
+one thread of this process each. They take trials from one queue (:class:`TrialQueue`: lowest
+seed first per arm; stack j starts on arm j mod 2 and keeps it while that arm has trials left,
+then helps the other), so the arms run side by side and a time-budgeted run ends with a prefix
+of the seeds in both. Stack 0 starts its server first, the others once it is ready (one kernel
+compilation). Trials, checkpoint and ``--resume`` work as above (the checkpoint does not depend
+on K); the JSON gets ``"jobs": K``. Iterations and success are independent of K (lockstep), but
+``freq_hz``/``time_s`` are measured with K controllers and servers sharing the machine; the
+Markdown says so. ``wall_s`` of an arm is then its controllers' time summed over stacks.
+
+    python -m services.controller.experiments mppi --trials 100 --jobs 8 --time-budget 540 --device cuda
 """
 
 from __future__ import annotations
@@ -45,6 +58,7 @@ import math
 import os
 import platform
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -109,12 +123,15 @@ class ExperimentConfig:
     plot: bool = True
     time_budget_s: float = 0.0  # wall s after which no new trial starts (0: none)
     resume: bool = False  # continue from the checkpoint next to ``out``
+    jobs: int = 1  # independent stacks running trials concurrently
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise ConfigError(f"kind: {self.kind!r} unknown; expected one of {KINDS}")
         if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
             raise ConfigError(f"trials: expected a positive integer, got {self.trials!r}")
+        if isinstance(self.jobs, bool) or not isinstance(self.jobs, int) or self.jobs < 1:
+            raise ConfigError(f"jobs: expected a positive integer (concurrent stacks), got {self.jobs!r}")
         if self.seed < 0:
             raise ConfigError(f"seed: expected a non-negative integer, got {self.seed!r}")
         if self.particles < 2 or self.horizon < 1:
@@ -214,6 +231,7 @@ class Checkpoint:
 
     def __init__(self, cfg: ExperimentConfig):
         self.path, self.identity = cfg.checkpoint_path, cfg.identity()
+        self._lock = threading.Lock()  # the stacks of a --jobs run add trials from their threads
         self.trials: dict[str, list[EpisodeResult]] = {}
         self.reports: dict[str, list[dict]] = {}
         if cfg.resume and self.path.exists():
@@ -242,12 +260,14 @@ class Checkpoint:
             f.write(json.dumps(record, default=float) + "\n")
 
     def add_trial(self, arm: str, trial: EpisodeResult) -> None:
-        self.trials.setdefault(arm, []).append(trial)
-        self._write({"type": "trial", "arm": arm, "trial": trial.to_dict()})
+        with self._lock:
+            self.trials.setdefault(arm, []).append(trial)
+            self._write({"type": "trial", "arm": arm, "trial": trial.to_dict()})
 
     def add_report(self, arm: str, report: dict) -> None:
-        self.reports.setdefault(arm, []).append(report)
-        self._write({"type": "report", "arm": arm, "report": report})
+        with self._lock:
+            self.reports.setdefault(arm, []).append(report)
+            self._write({"type": "report", "arm": arm, "report": report})
 
     def remove(self) -> None:
         self.path.unlink(missing_ok=True)
@@ -331,81 +351,211 @@ def summarize_qpik_arm(res: ArmResult) -> dict:
 
 
 # ------------------------------------------------------------------------------- running
-def run_arm(stack: Stack, runner: EpisodeRunner, arm: Arm, seeds: Sequence[int], cfg: ExperimentConfig,
-            progress: Callable[[str], None], checkpoint: Checkpoint, deadline: float = float("inf")) -> ArmResult:
-    """Run the seeds the checkpoint lacks under one controller process (started and stopped
-    here, not at all when nothing is left); every trial of the arm and its reports."""
-    from tqdm import tqdm
+class TrialQueue:
+    """The (arm, seed) trials still to run, handed out to whichever stack asks (thread-safe).
 
-    done = {t.seed: t for t in checkpoint.trials.get(arm.name, [])}
-    todo = [s for s in seeds if s not in done]
-    res = ArmResult(arm)
-    if todo and time.monotonic() < deadline:
-        cid = f"exp-{arm.name.replace('_', '-')}-{os.getpid()}"
-        name = f"{arm.controller}-{arm.name}".replace("_", "-")
-        t0 = time.monotonic()
-        stack.start(name, controller_argv(arm.controller, *arm.flags, "--id", cid, "--report-interval", "0"),
-                    env=SINGLE_THREAD_ENV)
+    Seeds go out lowest first per arm, so a run cut short by ``--time-budget`` leaves a prefix of
+    the seeds done in each arm (paired across arms). A stack keeps its arm while that arm has
+    trials left (one controller process per arm and stack) and then moves to the arm with the most.
+    """
+
+    def __init__(self, arms: Sequence[Arm], seeds: Sequence[int], done: dict[str, list[EpisodeResult]]):
+        self._lock = threading.Lock()
+        self.arms = {a.name: a for a in arms}
+        self._todo = {a.name: [s for s in seeds if s not in {t.seed for t in done.get(a.name, [])}] for a in arms}
+
+    def remaining(self, arm: str | None = None) -> int:
+        with self._lock:
+            return sum(len(v) for k, v in self._todo.items() if arm is None or k == arm)
+
+    def next(self, arm: str | None) -> tuple[Arm, int] | None:
+        """The next trial, of ``arm`` if it has one left, else of the arm with the most left."""
+        with self._lock:
+            name = arm if arm in self._todo and self._todo[arm] else max(self._todo, key=lambda k: len(self._todo[k]))
+            if not self._todo[name]:
+                return None
+            return self.arms[name], self._todo[name].pop(0)
+
+
+@dataclass
+class _Shared:
+    """What the stacks of one run share: config, work, checkpoint, progress bars, stop flag."""
+
+    cfg: ExperimentConfig
+    queue: TrialQueue
+    checkpoint: Checkpoint
+    progress: Callable[[str], None]
+    deadline: float
+    bars: dict
+    stop: threading.Event = field(default_factory=threading.Event)
+    first_server_ready: threading.Event = field(default_factory=threading.Event)
+    controller_s: dict[str, float] = field(default_factory=dict)  # arm → controller wall s, summed over stacks
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    status: object = None  # the first stack's ServerStatus
+    stacks: list = field(default_factory=list)
+
+    def finished(self, arm: str, trial: EpisodeResult) -> None:
+        self.checkpoint.add_trial(arm, trial)
+        with self.lock:
+            done = self.checkpoint.trials.get(arm, [])
+            minc = min((t.min_clearance_m for t in done if t.min_clearance_m is not None), default=float("nan"))
+            bar = self.bars[arm]
+            bar.update(1)
+            bar.set_postfix(success=f"{sum(t.success for t in done)}/{len(done)}",
+                            collided=sum(t.collisions > 0 for t in done), minc=f"{minc:+.3f}")
+
+
+def run_stack(job: int, shared: _Shared) -> None:
+    """One stack (its own loopback rendezvous, idf-server, idf-sim lockstep, controller) taking
+    trials from the shared queue until it is empty, the time budget is used up or ``stop`` is set.
+    Stack 0 starts its server first; the others wait for it (one kernel compilation/cache fill)."""
+    from idf.sim import load_scenario
+
+    cfg, say = shared.cfg, shared.progress
+    jobs = max(cfg.jobs, 1)
+    tag = f"j{job}" if jobs > 1 else ""
+    prefix = f"[job {job}] " if jobs > 1 else ""
+    progress = (lambda msg: say(prefix + msg))
+    log_dir = cfg.log_dir if cfg.log_dir is None or jobs == 1 else str(Path(cfg.log_dir) / f"job{job}")
+    sim_flags = ["--scenario", cfg.scenario, "--clock", "lockstep", "--control-period", str(cfg.period_s),
+                 "--log-level", "WARNING"]
+    with Stack(StackConfig(namespace=f"exp{os.getpid()}{tag}", log_dir=log_dir, echo=cfg.echo),
+               progress=progress) as stack:
+        with shared.lock:
+            shared.stacks.append(stack)
+        progress(f"zenoh rendezvous {stack.endpoint}, logs in {stack.log_dir}")
+        stack.start("idf-sim", sim_argv(*sim_flags), env=SINGLE_THREAD_ENV)
+        while job > 0 and not shared.first_server_ready.wait(0.5):
+            if shared.stop.is_set():
+                return
+        stack.start("idf-server", idf_server_argv(model=cfg.model, device=cfg.device))
         try:
-            stack.wait_controller(cid, timeout=300.0)
-            bar = tqdm(total=len(seeds), initial=len(seeds) - len(todo), desc=f"{cfg.kind} {arm.name}",
-                       unit="trial", file=sys.stderr, dynamic_ncols=True)
-            for seed in todo:
-                if time.monotonic() >= deadline:
-                    progress(f"{arm.name}: time budget used up, {len(done)}/{len(seeds)} trials done")
-                    break
-                trial = runner.run(seed, hold_s=cfg.hold_s, max_sim_s=cfg.max_sim_s, timeout_s=cfg.trial_timeout_s)
-                done[seed] = trial
-                checkpoint.add_trial(arm.name, trial)
-                bar.update(1)
-                finished = list(done.values())
-                minc = min((t.min_clearance_m for t in finished if t.min_clearance_m is not None), default=float("nan"))
-                bar.set_postfix(success=f"{sum(t.success for t in finished)}/{len(finished)}",
-                                collided=sum(t.collisions > 0 for t in finished), minc=f"{minc:+.3f}")
-            bar.close()
+            status = stack.wait_server(timeout=cfg.server_timeout_s)
         finally:
+            shared.first_server_ready.set()  # on failure too: the others try on their own
+        if shared.status is None:
+            shared.status = status
+        stack.wait_sim(timeout=120.0)
+        runner = EpisodeRunner(stack, load_scenario(cfg.scenario).duration)
+        arms = list(shared.queue.arms)
+        current: Arm | None = None
+        name = cid = ""
+        t0 = 0.0
+
+        def stop_controller() -> None:
             stack.stop(name)
-            checkpoint.add_report(arm.name, stack.services[name].last_json() or {})
-            res.wall_s = time.monotonic() - t0
-    res.trials = [done[s] for s in seeds if s in done]
-    res.reports = list(checkpoint.reports.get(arm.name, []))
-    progress(f"{arm.name}: {sum(t.success for t in res.trials)}/{len(res.trials)} succeeded, "
-             f"{sum(t.collisions > 0 for t in res.trials)} collided ({res.wall_s:.0f} s wall this run)")
-    return res
+            shared.checkpoint.add_report(current.name, stack.services[name].last_json() or {})
+            with shared.lock:
+                shared.controller_s[current.name] = shared.controller_s.get(current.name, 0.0) + time.monotonic() - t0
+
+        try:
+            prefer = arms[job % len(arms)]
+            while not shared.stop.is_set():
+                if time.monotonic() >= shared.deadline:
+                    progress("time budget used up: no new trial")
+                    break
+                item = shared.queue.next(current.name if current else prefer)
+                if item is None:
+                    break
+                arm, seed = item
+                if current is None or arm.name != current.name:
+                    if current is not None:
+                        stop_controller()
+                        current = None
+                    cid = f"exp-{arm.name.replace('_', '-')}-{os.getpid()}{tag}"
+                    name = f"{arm.controller}-{arm.name}".replace("_", "-")
+                    t0 = time.monotonic()
+                    stack.start(name, controller_argv(arm.controller, *arm.flags, "--id", cid,
+                                                      "--report-interval", "0"), env=SINGLE_THREAD_ENV)
+                    current = arm
+                    stack.wait_controller(cid, timeout=300.0)
+                trial = runner.run(seed, hold_s=cfg.hold_s, max_sim_s=cfg.max_sim_s, timeout_s=cfg.trial_timeout_s)
+                shared.finished(arm.name, trial)
+        finally:
+            try:
+                if current is not None:
+                    stop_controller()
+            finally:
+                runner.close()
+
+
+def run_stacks(shared: _Shared) -> None:
+    """``cfg.jobs`` stacks concurrently (one thread each, every service its own process). The
+    first failure stops the others from starting new trials and is raised once all have ended;
+    an interrupt stops every stack's services at once."""
+    jobs = max(shared.cfg.jobs, 1)
+    if jobs == 1:
+        run_stack(0, shared)
+        return
+    errors: list[BaseException] = []
+
+    def work(j: int) -> None:
+        try:
+            run_stack(j, shared)
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
+            if not shared.stop.is_set():
+                errors.append(exc)
+            shared.stop.set()
+            shared.first_server_ready.set()
+
+    threads = [threading.Thread(target=work, args=(j,), name=f"exp-stack-{j}", daemon=True) for j in range(jobs)]
+    for t in threads:
+        t.start()
+    try:
+        while any(t.is_alive() for t in threads):
+            for t in threads:
+                t.join(timeout=0.2)
+    except KeyboardInterrupt:
+        shared.stop.set()
+        shared.first_server_ready.set()
+        with shared.lock:
+            stacks = list(shared.stacks)
+        for s in stacks:  # the workers see their services exit and end
+            s.close()
+        for t in threads:
+            t.join(timeout=30.0)
+        raise
+    if errors:
+        raise errors[0]
 
 
 def run_experiment(cfg: ExperimentConfig, progress: Callable[[str], None]) -> dict:
-    """Start the stack, run every arm, build the results document (not yet written)."""
-    from idf.sim import load_scenario
+    """Start ``cfg.jobs`` stacks, run every arm's trials across them, build the results document
+    (not yet written)."""
+    from tqdm import tqdm
 
-    duration = load_scenario(cfg.scenario).duration
     arms = [a for a in arms_for(cfg) if not cfg.arms or a.name in cfg.arms]
     seeds = [cfg.seed + i for i in range(cfg.trials)]
     checkpoint = Checkpoint(cfg)
     t0 = time.monotonic()
     deadline = t0 + cfg.time_budget_s if cfg.time_budget_s > 0 else float("inf")
-    sim_flags = ["--scenario", cfg.scenario, "--clock", "lockstep", "--control-period", str(cfg.period_s),
-                 "--log-level", "WARNING"]
-    with Stack(StackConfig(namespace=f"exp{os.getpid()}", log_dir=cfg.log_dir, echo=cfg.echo),
-               progress=progress) as stack:
-        progress(f"zenoh rendezvous {stack.endpoint}, logs in {stack.log_dir}")
-        stack.start("idf-server", idf_server_argv(model=cfg.model, device=cfg.device))
-        stack.start("idf-sim", sim_argv(*sim_flags), env=SINGLE_THREAD_ENV)
-        stack.wait_sim(timeout=120.0)
-        status = stack.wait_server(timeout=cfg.server_timeout_s)
-        runner = EpisodeRunner(stack, duration)
-        try:
-            results = [run_arm(stack, runner, arm, seeds, cfg, progress, checkpoint, deadline) for arm in arms]
-        finally:
-            runner.close()
-    doc: dict = {"trials": cfg.trials, "seed": cfg.seed}
+    queue = TrialQueue(arms, seeds, checkpoint.trials)
+    bars = {a.name: tqdm(total=len(seeds), initial=len(seeds) - queue.remaining(a.name), desc=f"{cfg.kind} {a.name}",
+                         unit="trial", file=sys.stderr, dynamic_ncols=True) for a in arms}
+    shared = _Shared(cfg, queue, checkpoint, progress, deadline, bars)
+    try:
+        run_stacks(shared)
+    finally:
+        for bar in bars.values():
+            bar.close()
+    results = []
+    for arm in arms:
+        done = {t.seed: t for t in checkpoint.trials.get(arm.name, [])}
+        res = ArmResult(arm, [done[s] for s in seeds if s in done], list(checkpoint.reports.get(arm.name, [])),
+                        shared.controller_s.get(arm.name, 0.0))
+        progress(f"{arm.name}: {sum(t.success for t in res.trials)}/{len(res.trials)} succeeded, "
+                 f"{sum(t.collisions > 0 for t in res.trials)} collided ({res.wall_s:.0f} s of controller time this run)")
+        results.append(res)
+    status = shared.status
+    doc: dict = {"trials": cfg.trials, "seed": cfg.seed, "jobs": cfg.jobs}
     complete = all(len(r.trials) == cfg.trials for r in results)
     if complete:
         checkpoint.remove()
     common = {
         "complete": complete, "completed_trials": {r.arm.name: len(r.trials) for r in results},
         "scenario": cfg.scenario, "clock": "lockstep", "control_period_s": cfg.period_s, "hold_s": cfg.hold_s,
-        "server": {"device": status.device, "model_id": status.model_id, "server_id": status.server_id},
+        "server": ({"device": status.device, "model_id": status.model_id, "server_id": status.server_id}
+                   if status is not None else {"device": None, "model_id": None, "server_id": None}),
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
         "wall_s": time.monotonic() - t0,
         "arms": {r.arm.name: list(r.arm.flags) for r in results},
@@ -432,6 +582,10 @@ def mppi_markdown(doc: dict) -> str:
     lines = [f"MPPI on {doc['scenario']}: {doc['trials']} trials (seed {doc['seed']}), N = {doc['particles']}, "
              f"H = {doc['horizon']}, device {doc['device']}, server on {doc['server']['device']}, lockstep "
              f"{doc['control_period_s'] * 1e3:g} ms per iteration.", "",
+             *([f"Run as {doc['jobs']} concurrent stacks (--jobs; each its own idf-server, idf-sim and "
+                "controller) on one machine: iterations and success are those of the lockstep clock, "
+                "unaffected; Freq. and Time were measured under that contention (a lower bound on one "
+                "stack's rate).", ""] if doc.get("jobs", 1) > 1 else []),
              "| Method | Success rate | Iterations | Time, s | Freq., Hz | Collisions | Loop, Hz |",
              "|---|---|---|---|---|---|---|"]
     for name, label in (("original", "Original (heuristic off)"), ("modified", "Modified (heuristic on)")):
@@ -553,6 +707,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--time-budget", type=float, default=0.0, dest="time_budget_s",
                    help="wall s after which no new trial starts (0: none); see --resume")
     p.add_argument("--resume", action="store_true", help="continue from <out>.trials.jsonl, skipping finished trials")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="independent stacks (own rendezvous, idf-server, idf-sim, controller) running trials "
+                        "concurrently; iterations are unaffected (lockstep), freq_hz is measured under contention")
     return p
 
 
@@ -570,7 +727,7 @@ def main(argv: list[str] | None = None) -> int:
             max_sim_s=args.max_sim_s, trial_timeout_s=args.trial_timeout_s, server_timeout_s=args.server_timeout_s,
             particles=args.particles, horizon=args.horizon, controller_flags=tuple(args.controller_flags or ()),
             arms=tuple(args.arms or ()), log_dir=args.log_dir, echo=args.echo, plot=args.plot,
-            time_budget_s=args.time_budget_s, resume=args.resume,
+            time_budget_s=args.time_budget_s, resume=args.resume, jobs=args.jobs,
         )
     except IdfError as exc:
         log(f"bad arguments: {exc}")

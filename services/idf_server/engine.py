@@ -21,6 +21,7 @@ the last call (CUDA events on the GPU, wall clock of the synchronous launches on
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 import time
@@ -112,6 +113,43 @@ class EngineConfig:
             raise ConfigError(f"EngineConfig.ablate: {self.ablate!r}, expected a subset of {list(ABLATIONS)}")
 
 
+    @classmethod
+    def parse(cls, text: str, base: "EngineConfig | None" = None) -> "EngineConfig":
+        """``base`` (default: the defaults) with overrides "name=value,name=value", e.g.
+        "rows_cuda_large=128,epilogue_cuda=chunk" (ints, booleans true/false, strings; ``ablate``
+        as "load+matmul")."""
+        base = base or cls()
+        kw: dict = {}
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        for item in filter(None, (t.strip() for t in text.split(","))):
+            name, sep, value = item.partition("=")
+            name = name.strip()
+            if not sep or name not in fields:
+                raise ConfigError(f"engine override {item!r}: expected name=value with name one of {sorted(fields)}")
+            current = getattr(base, name)
+            value = value.strip()
+            if name == "ablate":
+                kw[name] = tuple(v for v in value.split("+") if v)
+            elif isinstance(current, bool):
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise ConfigError(f"engine override {item!r}: expected true or false")
+                kw[name] = value.lower() in ("true", "1")
+            elif name == "n_chunk_cuda" or isinstance(current, int):
+                try:
+                    kw[name] = int(value)
+                except ValueError:
+                    raise ConfigError(f"engine override {item!r}: expected an integer") from None
+            else:
+                kw[name] = value
+        return dataclasses.replace(base, **kw)
+
+    @classmethod
+    def from_env(cls) -> "EngineConfig":
+        """The defaults with the overrides in $IDF_ENGINE (see :meth:`parse`): how a deployment
+        tunes every engine of a process (server, benchmarks) without code changes."""
+        return cls.parse(os.environ.get("IDF_ENGINE", ""))
+
+
 @dataclass(frozen=True)
 class Timing:
     """Timing of the last call: kernel_ms (GPU time by CUDA events on CUDA when timing is on,
@@ -156,7 +194,7 @@ class IdfEngine:
             raise ConfigError(f"weights: expected an IdfWeights, got {type(weights).__name__}")
         if precision not in PRECISIONS:
             raise ConfigError(f"precision: {precision!r} is not one of {list(PRECISIONS)}")
-        self.config = config or EngineConfig()
+        self.config = config or EngineConfig.from_env()
         self.weights = weights
         self.precision = precision
         self.dof = weights.arch.dof
