@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-PRECISIONS = ("fp32", "tf32", "fp16", "bf16", "fp16x3", "bf16x3")
+PRECISIONS = ("fp32", "tf32", "fp16", "bf16", "fp16x2", "fp16x3", "bf16x3")
 TENSOR_CORE = PRECISIONS[1:]
 
 

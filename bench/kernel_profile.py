@@ -47,9 +47,13 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "fp16-layer-r64-n64-nomatmul": _v("fp16", 64, 64, ablate=("matmul",)),
     "fp16-chunk-r64-n64": _v("fp16", 64, 64, epi="chunk"),
     "fp16-chunk-r128-n32": _v("fp16", 128, 32, epi="chunk"),
-    "fp16-chunk-r128-n64": _v("fp16", 128, 64, epi="chunk"),
+    "fp16-chunk-r128-n32-noload": _v("fp16", 128, 32, epi="chunk", ablate=("load",)),
+    "bf16-chunk-r128-n32": _v("bf16", 128, 32, epi="chunk"),
+    "tf32-chunk-r64-n32": _v("tf32", 64, 32, epi="chunk"),
     "fp16-chunk-r16-n256": _v("fp16", 16, 256, epi="chunk"),
     "fp16x3-chunk-r64-n32": _v("fp16x3", 64, 32, epi="chunk"),
+    "fp16x2-chunk-r64-n32": _v("fp16x2", 64, 32, epi="chunk"),
+    "fp16x2-chunk-r64-n64": _v("fp16x2", 64, 64, epi="chunk"),
 }
 
 

@@ -3,7 +3,7 @@
 Cases (one run):
 
 * ``pairs`` with gradients (Γ and the full 9×7 Jacobian) at 1k, 64k and 1M pairs: Warp in every
-  precision (fp32, tf32, fp16, bf16, fp16x3, bf16x3 on CUDA; fp32 on the CPU unless
+  precision (fp32, tf32, fp16, bf16, fp16x2, fp16x3 on CUDA; bf16x3 with --precisions; fp32 on the CPU unless
   ``--precisions``) against torch eager autograd and torch.func (vmap of jacfwd), both fp32;
 * ``min`` with gradients for 1 configuration × 1k and × 10k points and 1k configurations × 1k
   points: Warp against torch eager (:class:`idf.control.provider.TorchProvider`).
@@ -130,7 +130,7 @@ def run_kernel_benchmarks(
 
     is_cuda = device.startswith("cuda")
     if precisions is None:
-        precisions = ("fp32", "tf32", "fp16", "bf16", "fp16x3", "bf16x3") if is_cuda else ("fp32",)
+        precisions = ("fp32", "tf32", "fp16", "bf16", "fp16x2", "fp16x3") if is_cuda else ("fp32",)
     sizes = sizes_for(device, quick)
     rng = np.random.default_rng(0)
     cfg = dataclasses.replace(EngineConfig.from_env(), timing=True)  # $IDF_ENGINE overrides

@@ -10,9 +10,15 @@ control period (as in experiments.py).
 
 Variants (``--variants``): ``off``, ``on``, or ``on:field=value,...`` with HeuristicConfig fields,
 e.g. ``on:activation_distance=0.3,max_correction=0.5``. Trials run on seeds 0..T-1 of the
-scenario's randomization, the same seeds for every variant.
+scenario's randomization, the same seeds for every variant. Per trial the end effector's path
+(every 5th period) and its detour from the start (max/min Δx, Δz) are kept, and the PNG shows
+the paths from the side (y–z) next to the iterations and clearances.
+
+Results: bench/results/mppi-pilot-cpu.json (fig2), mppi-pilot-cpu-<scenario>.json otherwise
+(fig2-slow: spheres that block the path and barely move; see idf/control/reprojection.py).
 
     .venv/bin/python bench/mppi_pilot.py --trials 8 --particles 100 --horizon 20 --jobs 2
+    .venv/bin/python bench/mppi_pilot.py --scenario fig2-slow --trials 24 --max-sim 10 --jobs 2
 """
 
 from __future__ import annotations
@@ -223,7 +229,7 @@ def plot(doc: dict, path: Path) -> None:
     variants = list(doc["summary"])
     seeds = sorted({t["seed"] for t in doc["trials"]})
     cap = doc["config"]["max_sim_s"] / doc["config"]["control_period_s"]
-    fig, ax = plt.subplots(1, 2, figsize=(12, 4.2))
+    fig, ax = plt.subplots(1, 3, figsize=(17, 4.4))
     w = 0.8 / max(len(variants), 1)
     for i, v in enumerate(variants):
         by = {t["seed"]: t for t in doc["trials"] if t["variant"] == v}
@@ -243,6 +249,16 @@ def plot(doc: dict, path: Path) -> None:
     ax[1].set(xlabel="seed", ylabel="min true clearance [m]", xticks=range(len(seeds)), xticklabels=seeds,
               title="minimum ground-truth clearance")
     ax[0].legend(fontsize=8)
+    for i, v in enumerate(variants):  # end-effector paths, side view (y–z, base frame)
+        color = f"C{i}"
+        for t in doc["trials"]:
+            if t["variant"] == v and t.get("ee_path"):
+                pth = np.asarray(t["ee_path"])
+                ax[2].plot(pth[:, 1], pth[:, 2], color=color, lw=0.7, alpha=0.6,
+                           label=v if t["seed"] == seeds[0] else None)
+    ax[2].set(xlabel="y [m]", ylabel="z [m]", aspect="equal",
+              title="end-effector paths, side view (y–z)")
+    ax[2].legend(fontsize=8)
     c = doc["config"]
     fig.suptitle(f"MPPI pilot on {c['scenario']}, CPU, N={c['particles']} H={c['horizon']}, period {c['control_period_s']*1e3:g} ms")
     fig.tight_layout()

@@ -12,6 +12,9 @@ path. Tolerances (fp32):
 
 from __future__ import annotations
 
+import dataclasses
+from pathlib import Path
+
 import numpy as np
 import pytest
 import warp as wp
@@ -133,7 +136,10 @@ def test_grid_matches_reference(engine, weights):
 
 # ------------------------------------------------------------------------------------- min
 @pytest.mark.parametrize("B,P", [(1, 1), (2, 70), (3, 33), (70, 2), (9, 20)])
-def test_min_matches_brute_force(engine, weights, B, P):
+@pytest.mark.parametrize("dense", [False, True], ids=["min", "dense"])
+def test_min_matches_brute_force(engine, weights, B, P, dense):
+    if dense:  # the same engine, min with gradients as one dense launch + on-device reduction
+        engine = IdfEngine(weights, device=engine.device, config=dataclasses.replace(engine.config, min_dense_max_pairs=10**6))
     rng = np.random.default_rng(B * 100 + P)
     q, _ = sample(rng, B)
     y = rng.uniform(-1, 1, (P, 3))
@@ -266,6 +272,7 @@ REDUCED = {
     "tf32": (1e-2, 0.05),
     "fp16": (2e-2, 0.08),
     "bf16": (0.15, 0.3),
+    "fp16x2": (5e-3, 0.06),  # activations compensated, weights rounded
     "fp16x3": (2e-5, 1e-4),  # compensated: close to fp32
     "bf16x3": (5e-4, 0.03),
 }
@@ -293,7 +300,7 @@ def test_engine_kernels_are_what_the_engine_launches(weights):
     cfg = EngineConfig(epilogue_cpu="chunk")
     eng = IdfEngine(weights, config=cfg)
     assert [k.key for k in engine_kernels(weights, "fp32", cfg, cuda=False)] == eng.kernel_variants
-    cuda = engine_kernels(weights, "fp16", EngineConfig(rows_cuda_small=16, rows_cuda_large=128,
+    cuda = engine_kernels(weights, "fp16", EngineConfig(rows_cuda_small=16, rows_cuda_large=128, n_chunk_cuda=32,
                                                         epilogue_cuda="chunk"), cuda=True)  # fmt: skip
     assert len(cuda) == 4 and all("_cep" in k.key and k.module.options["block_dim"] == 256 for k in cuda)
 
@@ -307,3 +314,20 @@ def test_engine_overrides_parse_and_reject_bad_input(monkeypatch):
                        ("epilogue_cuda=tiles", "epilogue"), ("ablate=fast", "ablate"), ("cuda_graphs=maybe", "true or false")]:
         with pytest.raises(ConfigError, match=match):
             EngineConfig.parse(bad)
+
+
+def test_fp16x2_meets_the_accuracy_target_on_the_shipped_model():
+    """Issue #5's reduced-precision bar on the trained model: distances within 0.5 mm and
+    gradients within 1 % (relative, Frobenius) of fp32, on 2000 random pairs in the workspace."""
+    from idf.model.weights import load_weights
+    from idf.robot import load_robot
+
+    w = load_weights(Path(__file__).resolve().parents[1] / "services/idf_server/models/panda.npz")
+    rng = np.random.default_rng(4)
+    q = load_robot().random_configurations(2000, rng)
+    y = rng.uniform(-0.8, 0.8, (2000, 3))
+    d0, g0 = IdfEngine(w).pairs(q, y, gradients=True)
+    cfg = EngineConfig(epilogue_cpu="chunk")
+    d, g = IdfEngine(w, precision="fp16x2", config=cfg).pairs(q, y, gradients=True)
+    assert np.abs(d - d0).max() <= 5e-4
+    assert np.linalg.norm(g - g0) / np.linalg.norm(g0) <= 0.01

@@ -37,6 +37,7 @@ from idf.errors import ConfigError, ValidationError
 from idf.model.weights import IdfWeights
 from services.idf_server.kernels.buffers import FlatBuffer
 from services.idf_server.kernels.layout import KernelLayout, layout_for, pack_weights
+from services.idf_server.kernels.reduce import REDUCE_BLOCK, dense_min
 from services.idf_server.kernels.mlp import (
     MODE_GRID,
     MODE_MIN_GRAD,
@@ -69,12 +70,16 @@ class EngineConfig:
     rows_cpu, n_chunk_cpu: activation rows and weight-tile columns per block on the CPU (tile
         memory there is 256 KiB).
     rows_cuda_small / rows_cuda_large: rows per block on CUDA; the small tile is used when the
-        large one would not fill the GPU (latency-bound queries such as 1 × 1k ``min``).
-    n_chunk_cuda: weight-tile columns on CUDA (None: 64 for fp16/bf16, else 32).
+        large one would not fill the GPU (latency-bound queries such as 1 × 1k ``min``); large
+        None: 128 for fp16/bf16 with the "chunk" epilogue (it fits), else 64.
+    n_chunk_cuda: weight-tile columns on CUDA (None: 32; 64 for fp16/bf16 with "layer").
     block_dim_cuda: threads per block on CUDA.
     epilogue_cuda, epilogue_cpu: the kernels' bias/ReLU stage, "layer" or "chunk" (see
         :class:`~services.idf_server.kernels.layout.KernelLayout`).
     ablate: profiling only (wrong results): kernel stages to skip (see ``mlp_kernel``).
+    min_dense_max_pairs: ``min`` with gradients for at most this many pairs (B·P) runs as one
+        dense launch (every pair with its Jacobian) plus an on-device reduction, instead of the
+        two dependent waves of min mode (latency-bound small queries); 0 turns it off.
     cuda_graphs: capture a repeated call signature into a CUDA graph.
     graph_after: capture on this many-th call of one signature (the first call compiles/loads).
     plan_cache: most call signatures remembered (least recently used are dropped).
@@ -85,26 +90,30 @@ class EngineConfig:
     rows_cpu: int = 64
     n_chunk_cpu: int = 32
     rows_cuda_small: int = 16
-    rows_cuda_large: int = 64
+    rows_cuda_large: int | None = None
     n_chunk_cuda: int | None = None
     block_dim_cuda: int = 256
-    epilogue_cuda: str = "layer"
+    epilogue_cuda: str = "chunk"
     epilogue_cpu: str = "layer"
     ablate: tuple[str, ...] = ()
+    min_dense_max_pairs: int = 0
     cuda_graphs: bool = True
     graph_after: int = 2
     plan_cache: int = 64
     timing: bool = False
 
     def __post_init__(self) -> None:
-        names = ["max_pairs", "rows_cpu", "n_chunk_cpu", "rows_cuda_small", "rows_cuda_large", "block_dim_cuda",
-                 "graph_after", "plan_cache"] + (["n_chunk_cuda"] if self.n_chunk_cuda is not None else [])  # fmt: skip
+        if isinstance(self.min_dense_max_pairs, bool) or not isinstance(self.min_dense_max_pairs, int) \
+                or self.min_dense_max_pairs < 0:
+            raise ConfigError(f"EngineConfig.min_dense_max_pairs: expected an integer ≥ 0, got {self.min_dense_max_pairs!r}")
+        names = ["max_pairs", "rows_cpu", "n_chunk_cpu", "rows_cuda_small", "block_dim_cuda", "graph_after",
+                 "plan_cache"] + [n for n in ("n_chunk_cuda", "rows_cuda_large") if getattr(self, n) is not None]  # fmt: skip
         for name in names:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"EngineConfig.{name}: expected a positive integer, got {v!r}")
         for name in ("rows_cpu", "rows_cuda_small", "rows_cuda_large"):
-            if getattr(self, name) % 8:
+            if getattr(self, name) is not None and getattr(self, name) % 8:
                 raise ConfigError(f"EngineConfig.{name}: expected a multiple of 8, got {getattr(self, name)}")
         for name in ("epilogue_cuda", "epilogue_cpu"):
             if getattr(self, name) not in EPILOGUES:
@@ -134,7 +143,7 @@ class EngineConfig:
                 if value.lower() not in ("true", "false", "1", "0"):
                     raise ConfigError(f"engine override {item!r}: expected true or false")
                 kw[name] = value.lower() in ("true", "1")
-            elif name == "n_chunk_cuda" or isinstance(current, int):
+            elif name in ("n_chunk_cuda", "rows_cuda_large") or isinstance(current, int):
                 try:
                     kw[name] = int(value)
                 except ValueError:
@@ -178,6 +187,7 @@ class IdfEngine:
     """Γ and ∂Γ/∂q for batches, on ``device`` ("cpu" | "cuda" | "cuda:N") in ``precision``:
     "fp32"; "tf32" (fp32 storage, TF32 tensor-core matmuls on CUDA, plain fp32 on the CPU);
     "fp16" | "bf16" (weights and activations stored in that type, fp32 accumulation);
+    "fp16x2" (activations split into hi + lo halves, two tensor-core products per matmul);
     "fp16x3" | "bf16x3" (compensated hi + lo halves, three tensor-core products per matmul,
     close to fp32 accuracy). Thread-safe (calls are serialized; on the CPU across all engines of the process);
     inputs float32/float64 numpy, outputs float32 (argmin int32).
@@ -211,8 +221,9 @@ class IdfEngine:
         dt = STORAGE[precision]
         with wp.ScopedDevice(self._dev):
             self._w_rows = wp.array(packed.w_rows, dtype=dt, device=self._dev)
+            self._w_x = wp.array(packed.w_x, dtype=wp.float32, device=self._dev)
             self._w_out = wp.array(packed.w_out, dtype=dt, device=self._dev)
-            if compensated(precision):  # lo halves: what the storage type dropped
+            if precision.endswith("x3"):  # lo halves of the weights: what the storage type dropped
                 self._w_rows_lo = wp.array(packed.w_rows - _rounded(packed.w_rows, dt), dtype=dt, device=self._dev)
                 self._w_out_lo = wp.array(packed.w_out - _rounded(packed.w_out, dt), dtype=dt, device=self._dev)
             else:
@@ -415,7 +426,7 @@ class IdfEngine:
         """The large tile unless it would leave SMs idle (then the small one); CPU: the only one."""
         if not self.is_cuda:
             return next(iter(self._layouts.values()))
-        small, large = self._layouts[self.config.rows_cuda_small], self._layouts[self.config.rows_cuda_large]
+        small, large = self._layouts[min(self._layouts)], self._layouts[max(self._layouts)]
         return large if blocks_of(large) >= self._dev.sm_count else small
 
     def _reserve(self, n_in: int, n_out: int, n_outi: int = 0, n_part: int = 0) -> None:
@@ -442,7 +453,7 @@ class IdfEngine:
         )
 
     def _weights_args(self):
-        return [self._w_rows, self._w_out, self._w_rows_lo, self._w_out_lo, self._b_hid, self._b_out]
+        return [self._w_rows, self._w_x, self._w_out, self._w_rows_lo, self._w_out_lo, self._b_hid, self._b_out]
 
     def _build_dense(self, mode: int, nq: int, ny: int, gradients: bool, lk: tuple[int, ...]) -> _Plan:
         """pairs (nq = ny = N) or grid (nq = B, ny = P)."""
@@ -463,6 +474,8 @@ class IdfEngine:
 
     def _build_min(self, B: int, P: int, gradients: bool, lk: tuple[int, ...]) -> _Plan:
         K = len(lk)
+        if gradients and B * P <= self.config.min_dense_max_pairs:
+            return self._build_min_dense(B, P, lk)
         lay_f = self._layout(0, lambda l: _min_blocks(B, P, l.rows)[0])
         blocks, C, G = _min_blocks(B, P, lay_f.rows)
         n_in = _align(B * self.dof) + _align(P * 3) + _align(P)
@@ -490,6 +503,31 @@ class IdfEngine:
             jac = [qv, yv, rv, *self._weights_args(), links, out_i,
                    MODE_MIN_GRAD, n, P, 0, 0, self._dummy_f2, out_g, self._dummy_f2, self._dummy_i2]  # fmt: skip
             launches.append(self._launch(self._kernel(lay_g, T), lay_g, -(-n // S), jac))
+        return _Plan(launches, n_in, n_out, B * K)
+
+    def _build_min_dense(self, B: int, P: int, lk: tuple[int, ...]) -> _Plan:
+        """min with gradients as grid (all B·P pairs, Jacobians included) + :func:`dense_min`."""
+        K, T, n = len(lk), self.dof, B * P
+        n_in = _align(B * self.dof) + _align(P * 3) + _align(P)
+        n_out = _align(B * K) + B * K * self.dof
+        scratch = _align(n * K) + n * K * self.dof
+        self._reserve(n_in, n_out, B * K, scratch)
+        qv, yv, rv = self._inputs(B, P)
+        links = self._links_array(lk)
+        dense_d = self._part_d.view(0, (n, K))
+        dense_g = self._part_d.view(_align(n * K), (n, K, self.dof))
+        lay = self._layout(T, lambda l: -(-n // (l.rows // (T + 1))))
+        S = lay.rows // (T + 1)
+        args = [qv, yv, rv, *self._weights_args(), links, self._dummy_i2,
+                MODE_GRID, n, P, 0, 0, dense_d, dense_g, self._dummy_f2, self._dummy_i2]  # fmt: skip
+        out_d = self._out.view(0, (B, K))
+        out_g = self._out.view(_align(B * K), (B, K, self.dof))
+        out_i = self._outi.view(0, (B, K))
+        launches = [
+            self._launch(self._kernel(lay, T), lay, -(-n // S), args),
+            wp.launch_tiled(dense_min, dim=(B, K), inputs=[dense_d, dense_g, P, 1, out_d, out_i, out_g],
+                            block_dim=REDUCE_BLOCK if self.is_cuda else 1, device=self._dev, record_cmd=True),  # fmt: skip
+        ]
         return _Plan(launches, n_in, n_out, B * K)
 
     # ------------------------------------------------------------------------------ execution
@@ -562,8 +600,10 @@ def engine_layouts(weights: IdfWeights, precision: str, config: EngineConfig, cu
     checked to fit; no device needed (ahead-of-time compilation uses it too)."""
     c = config
     if cuda:
-        n_chunk = c.n_chunk_cuda or (64 if precision in ("fp16", "bf16") else 32)
-        rows = (c.rows_cuda_small, c.rows_cuda_large)
+        half = precision in ("fp16", "bf16")
+        n_chunk = c.n_chunk_cuda or (64 if half and c.epilogue_cuda == "layer" else 32)
+        large = c.rows_cuda_large or (128 if half and c.epilogue_cuda == "chunk" else 64)
+        rows = (c.rows_cuda_small, large)
         layouts = {r: layout_for(weights, True, r, n_chunk, c.block_dim_cuda, c.epilogue_cuda) for r in rows}
     else:
         layouts = {c.rows_cpu: layout_for(weights, False, c.rows_cpu, c.n_chunk_cpu, epilogue=c.epilogue_cpu)}

@@ -32,7 +32,7 @@ def main() -> None:
     p.add_argument("--arch", type=int, default=90)
     p.add_argument("--out", type=Path, default=ROOT / ".device/warp-cache.tar.xz")
     p.add_argument("--no-profile", action="store_true", help="only the engine's default variants")
-    p.add_argument("--precisions", default="fp32,tf32,fp16,bf16,fp16x3,bf16x3")
+    p.add_argument("--precisions", default="fp32,tf32,fp16,bf16,fp16x2,fp16x3")
     p.add_argument("--ptx", action="store_true", help="also PTX (for drivers ≥ the toolkit without the env)")
     p.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 4))
     a = p.parse_args()
@@ -47,6 +47,7 @@ def main() -> None:
     from idf.model.weights import load_weights
     from services.idf_server.engine import EngineConfig, engine_kernels
     from services.idf_server.kernels import mlp as mlp_module
+    from services.idf_server.kernels import reduce as reduce_module
 
     weights = load_weights(ROOT / "services/idf_server/models/panda.npz")
     kernels = []
@@ -58,6 +59,7 @@ def main() -> None:
         kernels += variant_kernels(weights)
     modules = {id(k.module): k.module for k in kernels}
     modules[id(mlp_module)] = mlp_module.__name__  # min_finish
+    modules[id(reduce_module)] = reduce_module.__name__  # dense_min
     print(f"compiling {len(modules)} modules for sm_{a.arch} with {a.workers} workers into {cache}")
 
     def build(mod):

@@ -17,7 +17,7 @@ import numpy as np
 from idf.errors import ConfigError, ModelFormatError
 from idf.model.weights import IdfWeights
 
-STORAGE_BYTES = {"fp32": 4, "tf32": 4, "fp16": 2, "bf16": 2, "fp16x3": 2, "bf16x3": 2}
+STORAGE_BYTES = {"fp32": 4, "tf32": 4, "fp16": 2, "bf16": 2, "fp16x2": 2, "fp16x3": 2, "bf16x3": 2}
 CPU_SHARED_BYTES = 256 * 1024
 CUDA_SHARED_BYTES = 227 * 1024
 
@@ -36,7 +36,8 @@ class KernelLayout:
     epilogue: "layer" — a layer's pre-activations Z (rows × hidden, fp32) are complete before
     bias/ReLU (tile maps) write the hidden layer back in place; "chunk" — bias/ReLU run (SIMT)
     on each (rows × n_chunk) product as soon as it is done and write into the other of two
-    hidden buffers (ping-pong): no full Z tile, so half-precision layouts fit twice the rows.
+    hidden buffers (ping-pong): no full Z tile, so half-precision layouts fit twice the rows; the
+    input features x (and the input-layer products) stay fp32 in every precision.
     """
 
     rows: int
@@ -53,13 +54,15 @@ class KernelLayout:
 
     def shared_bytes(self, precision: str) -> int:
         sb = STORAGE_BYTES[precision]
-        halves = 2 if precision.endswith("x3") else 1  # compensated: hi and lo tiles
+        halves = 2 if precision.endswith(("x2", "x3")) else 1  # compensated: hi and lo activations
+        w_halves = 2 if precision.endswith("x3") else 1  # and weights
         r, f, h, nc, op = self.rows, self.k_chunk, self.hidden, self.n_chunk, self.out_pad
-        if self.epilogue == "chunk":
-            activations = halves * r * (f + 2 * h) * sb + r * nc * 4
+        if self.epilogue == "chunk":  # [h_even | h_odd], Z chunk, fp32 x and its fp32 weights
+            activations = halves * r * 2 * h * sb + r * nc * 4 + r * f * 4
+            weight_tiles = w_halves * (h * nc * sb + f * op * sb) + f * nc * 4
         else:
             activations = halves * r * (f + h) * sb + r * h * 4
-        weight_tiles = halves * ((h + f) * nc * sb + f * op * sb)
+            weight_tiles = w_halves * ((h + f) * nc * sb + f * op * sb)
         return activations + weight_tiles + r * op * 4 + self.e_chunk * 4
 
     def check(self, tangents: int, precision: str, device_is_cuda: bool) -> None:
@@ -129,11 +132,14 @@ class PackedWeights:
 
     w_rows: (F + (L-1)·H + F, H) float32: W0ᵀ (features padded to F rows), then W_lᵀ for
         l = 1 .. L-1 (the h-part of the skip layer), then the skip layer's x-part ᵀ (padded).
+    w_x: (2F, H) float32: the input-feature rows of w_rows (W0ᵀ, then the skip layer's x-part ᵀ),
+        kept in fp32 for the "chunk" kernels in every precision.
     w_out: (H, out_pad) float32, W_Lᵀ padded with zero columns.
     b_hid: (L, H) float32; b_out: (out_pad,) float32.
     """
 
     w_rows: np.ndarray
+    w_x: np.ndarray
     w_out: np.ndarray
     b_hid: np.ndarray
     b_out: np.ndarray
@@ -154,4 +160,5 @@ def pack_weights(weights: IdfWeights, layout: KernelLayout) -> PackedWeights:
     b_hid = np.stack([weights.biases[l] for l in range(L)]).astype(np.float32)
     b_out = np.zeros(layout.out_pad, np.float32)
     b_out[: arch.outputs] = weights.biases[L]
-    return PackedWeights(w_rows, w_out, b_hid, b_out)
+    w_x = np.concatenate([w_rows[:F], w_rows[F + (L - 1) * H : F + (L - 1) * H + F]])
+    return PackedWeights(w_rows, w_x, w_out, b_hid, b_out)

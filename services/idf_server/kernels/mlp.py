@@ -37,6 +37,10 @@ Precisions (storage of weights and activations; accumulation is always fp32):
 ``fp16x3``, ``bf16x3``  compensated: each operand is split into hi + lo halves (x = hi + lo,
             hi = half(x), lo = half(x − hi)) and a product is hi·hi + lo·hi + hi·lo, three
             tensor-core matmuls for close to fp32 accuracy (the ReLU masks then match fp32).
+``fp16x2``  half compensated: the activations are split (hi·hi + lo·hi), the weights are only
+            rounded to fp16, two tensor-core matmuls. On the shipped model the weight rounding
+            alone costs ≈ 0.3 mm (max over 4k pairs, float64 simulation) against ≈ 0.7 mm for
+            plain fp16, where activation rounding dominates (evenly over the layers).
 """
 
 from __future__ import annotations
@@ -57,6 +61,7 @@ STORAGE = {
     "tf32": wp.float32,
     "fp16": wp.float16,
     "bf16": wp.bfloat16,
+    "fp16x2": wp.float16,
     "fp16x3": wp.float16,
     "bf16x3": wp.bfloat16,
 }
@@ -66,8 +71,9 @@ EPILOGUES = ("layer", "chunk")
 
 
 def compensated(precision: str) -> bool:
-    """Whether ``precision`` splits operands into hi + lo halves (three products per matmul)."""
-    return precision.endswith("x3")
+    """Whether ``precision`` splits the activations into hi + lo halves (x2: two products per
+    matmul; x3: the weights too, three products)."""
+    return precision.endswith(("x2", "x3"))
 
 
 @functools.cache
@@ -87,7 +93,8 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
 
     DT = STORAGE[precision]
     TF32 = precision == "tf32"
-    COMP = compensated(precision)
+    COMP = compensated(precision)  # activations split into hi + lo
+    COMP_W = precision.endswith("x3")  # weights split too
     DOF = layout.dof
     NT = tangents
     R = layout.rows
@@ -109,8 +116,8 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
     ROW_SKIP_X = F + (L - 1) * H  # first row of the skip layer's x-part in w_rows
     FH = F + H  # columns of the activation tile [x | h]
     CHUNK = layout.epilogue == "chunk"
-    if CHUNK:  # two hidden buffers (ping-pong) and one chunk of pre-activations
-        FH = F + 2 * H
+    if CHUNK:  # two hidden buffers (ping-pong; x has its own fp32 tile) and one chunk of Z
+        FH = 2 * H
         ZR, ZC = R, NC
     else:
         ZR, ZC = R, H
@@ -121,7 +128,8 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
     NO_EPI = "epilogue" in ablate
     WF_R, WF_C = (H, NC) if NO_LOAD else (1, 1)
     N_EPI = -(-(R * NC) // BLOCK)  # SIMT epilogue iterations per chunk (chunk mode)
-    HOUT = F + ((L - 1) % 2) * H if CHUNK else F  # first column of the last hidden layer in A
+    HOUT = ((L - 1) % 2) * H if CHUNK else F  # first column of the last hidden layer in A
+    XR, XC = (R, F) if CHUNK else (1, 1)  # chunk mode: the input features in fp32, their own tile
 
     @wp.func
     def hi(v: float):
@@ -222,6 +230,7 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
         y: wp.array2d[float],
         radii: wp.array[float],
         w_rows: wp.array2d[DT],
+        w_x: wp.array2d[float],
         w_out: wp.array2d[DT],
         w_rows_lo: wp.array2d[DT],
         w_out_lo: wp.array2d[DT],
@@ -245,9 +254,10 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
         # of a runtime `if` into a runtime value (and tile shapes must be compile-time): read
         # every extent once here, outside any branch, so they stay constants.
         R + S + RU + F + KC + NC + NNC + H + NKH + EC + NEC + OP + L + SKIP + BLOCK + N_FILL + ROW_SKIP_X + FH
-        DOF + NT + LO_ROWS + LO_COLS + ZR + ZC + WF_R + WF_C + N_EPI + HOUT
+        DOF + NT + LO_ROWS + LO_COLS + ZR + ZC + WF_R + WF_C + N_EPI + HOUT + XR + XC
         TF32
         COMP
+        COMP_W
         CHUNK
 
         # One activation tile A = [x | h], (R, F + H): columns [0, F) hold the input features
@@ -258,6 +268,7 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
         A = wp.tile_zeros(shape=(R, FH), dtype=DT)
         A_lo = wp.tile_zeros(shape=(LO_ROWS, LO_COLS), dtype=DT)
         Z = wp.tile_zeros(shape=(ZR, ZC), dtype=float)
+        X = wp.tile_zeros(shape=(XR, XC), dtype=float)
         W_fixed = wp.tile_zeros(shape=(WF_R, WF_C), dtype=DT)  # ablation "load" only
         if wp.static(NO_LOAD):
             W_fixed = wp.tile_load(w_rows, shape=(WF_R, WF_C), offset=(F, 0))
@@ -271,16 +282,19 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
             v = float(0.0)
             if idx[2] != 0 and r < RU:
                 v = feature(q, y, idx[0], idx[1], r // S, c)
-            A[r, c] = hi(v)
-            if COMP:
-                A_lo[r, c] = lo(v)
+            if wp.static(CHUNK):
+                X[r, c] = v
+            else:
+                A[r, c] = hi(v)
+                if COMP:
+                    A_lo[r, c] = lo(v)
 
         # ---- hidden layers, "chunk" epilogue: per N chunk, Z = A_src @ W_lᵀ[:, chunk], then bias +
         # ReLU straight into the other hidden buffer (A holds [x | h_even | h_odd]) ----
         if wp.static(CHUNK):
             for l in range(L):
-                src = F + ((l + 1) % 2) * H  # layer l - 1's output (l ≥ 1)
-                dst = F + (l % 2) * H
+                src = ((l + 1) % 2) * H  # layer l - 1's output (l ≥ 1)
+                dst = (l % 2) * H
                 xrow = int(0)
                 xbeta = float(0.0)
                 if l == SKIP:
@@ -308,24 +322,16 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
                                     wp.tile_view(A_lo, offset=(0, src), shape=(R, H)),
                                     wp.tile_load(w_rows, shape=(H, NC), offset=(hrow, n0)), Z, 1.0, 1.0,
                                 )  # fmt: skip
+                            if wp.static(COMP_W):
                                 wp.tile_matmul(
                                     wp.tile_view(A, offset=(0, src), shape=(R, H)),
                                     wp.tile_load(w_rows_lo, shape=(H, NC), offset=(hrow, n0)), Z, 1.0, 1.0,
                                 )  # fmt: skip
-                    if l == 0 or l == SKIP:  # x-part: (R, F) @ (F, NC)
-                        Wx = wp.tile_load(w_rows, shape=(F, NC), offset=(xrow, n0))
-                        if wp.static(TF32):
-                            wp.tile_matmul(
-                                wp.tile_view(A, offset=(0, 0), shape=(R, F)), Wx, Z, 1.0, xbeta, precision="tf32"
-                            )
-                        else:
-                            wp.tile_matmul(wp.tile_view(A, offset=(0, 0), shape=(R, F)), Wx, Z, 1.0, xbeta)
-                        if wp.static(COMP):
-                            wp.tile_matmul(wp.tile_view(A_lo, offset=(0, 0), shape=(R, F)), Wx, Z, 1.0, 1.0)
-                            wp.tile_matmul(
-                                wp.tile_view(A, offset=(0, 0), shape=(R, F)),
-                                wp.tile_load(w_rows_lo, shape=(F, NC), offset=(xrow, n0)), Z, 1.0, 1.0,
-                            )  # fmt: skip
+                    if l == 0 or l == SKIP:  # x-part in fp32 (K = F is small): (R, F) @ (F, NC)
+                        xr = int(0)
+                        if l == SKIP:
+                            xr = F
+                        wp.tile_matmul(X, wp.tile_load(w_x, shape=(F, NC), offset=(xr, n0)), Z, 1.0, xbeta)
                     # SIMT epilogue: row r = j·S + s (j = 0 primal, j ≥ 1 tangent j − 1)
                     if wp.static(not NO_EPI):
                         for it in range(N_EPI):
@@ -378,6 +384,7 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
                                 wp.tile_view(A_lo, offset=(0, F), shape=(R, H)), Wh,
                                 wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
                             )  # fmt: skip
+                        if wp.static(COMP_W):
                             wp.tile_matmul(
                                 wp.tile_view(A, offset=(0, F), shape=(R, H)),
                                 wp.tile_load(w_rows_lo, shape=(H, NC), offset=(hrow, n0)),
@@ -400,6 +407,7 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
                                 wp.tile_view(A_lo, offset=(0, 0), shape=(R, F)), Wx,
                                 wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
                             )  # fmt: skip
+                        if wp.static(COMP_W):
                             wp.tile_matmul(
                                 wp.tile_view(A, offset=(0, 0), shape=(R, F)),
                                 wp.tile_load(w_rows_lo, shape=(F, NC), offset=(xrow, n0)),
@@ -455,6 +463,7 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
                 wp.tile_matmul(wp.tile_view(A, offset=(0, HOUT + kc * KC), shape=(R, KC)), Wo, Zo, 1.0, 1.0)
             if COMP:
                 wp.tile_matmul(wp.tile_view(A_lo, offset=(0, HOUT + kc * KC), shape=(R, KC)), Wo, Zo, 1.0, 1.0)
+            if wp.static(COMP_W):
                 wp.tile_matmul(
                     wp.tile_view(A, offset=(0, HOUT + kc * KC), shape=(R, KC)),
                     wp.tile_load(w_out_lo, shape=(KC, OP), offset=(kc * KC, 0)),
