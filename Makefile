@@ -58,7 +58,7 @@ exp-qpik: install
 	$(PY) -m services.controller.experiments qp-ik --trials 100 --out bench/results/exp-qpik.json
 
 exp-mppi: install
-	$(PY) -m services.controller.experiments mppi --trials 100 --out bench/results/exp-mppi.json
+	$(PY) -m services.controller.experiments mppi --trials 100 --jobs $(or $(JOBS),1) --out bench/results/exp-mppi.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -48,6 +48,22 @@ states (which does act while waiting), β ∈ {0.5, 1} rad/s², "reflect", d_act
 samples are not the bottleneck: with a collision cost on every rollout state the baseline does
 not drive into the spheres; it waits, because the rollouts see them static at their current
 positions. Everything is torch, batched and device-agnostic.
+
+Where the baseline does get stuck (``fig2-slow``: two r = 10 cm spheres overlapping along the
+path, ±8 cm at 0.05 Hz, so they block it at every phase and barely move in a trial; same pilot,
+N = 100, H = 20, 10 s cap): the baseline goes over the top in every trial (Δz up to +0.25 m),
+free seeds in ≈ 200–300 iterations; when both spheres sit high (seeds 5 and 7 of 8) it stays
+nearly at rest ≈ 3 cm from the start for ≈ 2.5–3 s (a local minimum: goal pull against the
+collision hinge of the elbow/forearm) until the samples find the route over — ≈ 690 iterations.
+The heuristic does not free it: at rest (and moving away) the "current" gate gives f_c ≈ 0, the
+stuck seeds take the same time with it on. 8 seeds, paired speed-up vs off: on 0.99 [0.86, 1.22];
+r₀ = ½ (acts at rest) 0.65 [0.47, 0.84] (pushes the samples off every route, one seed never
+reached); "rollout" 0.84 [0.60, 1.06]; "rollout" + "reflect" 0.84 [0.58, 1.04] (one seed not
+reached). 24 seeds, off vs on (bench/results/mppi-pilot-cpu-fig2-slow.json): success 0.92 vs
+0.88 (unreached within 10 s: 2 vs 3 seeds, no collision in either), mean iterations of the
+reached 514 vs 529, paired speed-up 0.94 [0.83, 1.04], wins/losses 9/14, time nearly at rest far
+from the goal 2.6 vs 3.1 s per trial. The gate on cos(q̇, ∇Γ) and a gradient of the closest pair
+at the current state cannot see a local minimum at rest; the paper's claim is not reproduced here.
 """
 
 from __future__ import annotations
