@@ -77,11 +77,23 @@ class ServiceExited(ServiceError):
 
 
 # ------------------------------------------------------------------------------- helpers
+_HANDED_OUT: set[int] = set()
+_PORT_LOCK = threading.Lock()
+
+
 def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port on ``host`` that was free a moment ago (the kernel's ephemeral choice)."""
-    with socket.socket() as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
+    """A TCP port on ``host`` that was free a moment ago (the kernel's ephemeral choice), never
+    one this process handed out before: the kernel may offer a just-closed port again, and two
+    stacks started side by side must not share a rendezvous."""
+    with _PORT_LOCK:
+        for _ in range(100):
+            with socket.socket() as s:
+                s.bind((host, 0))
+                port = s.getsockname()[1]
+            if port not in _HANDED_OUT:
+                _HANDED_OUT.add(port)
+                return port
+    raise OSError("free_port: no new free port after 100 tries")
 
 
 def module_argv(module: str, *args: str) -> list[str]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -111,7 +112,8 @@ def test_mppi_harness_tiny_on_cpu_with_two_parallel_stacks(tmp_path):
         assert arm["freq_hz"] > 0 and "mppi.total" in arm["timing_ms"] and "idf_query" in arm["timing_ms"]
     assert "--heuristic" in doc["arms"]["modified"] and doc["arms"]["modified"][-1] == "on"
     # two stacks, each on its own rendezvous with its own services and logs
-    endpoints = {ln.split("zenoh rendezvous ")[1].split(",")[0] for ln in err.splitlines() if "zenoh rendezvous" in ln}
+    # (progress bars share lines with the messages: search the whole stream)
+    endpoints = set(re.findall(r"zenoh rendezvous (tcp/[0-9.]+:[0-9]+)", err))
     assert len(endpoints) == 2
     assert (tmp_path / "logs/job0/idf-server.err").exists() and (tmp_path / "logs/job1/idf-sim.err").exists()
     md = out.with_suffix(".md").read_text()
