@@ -118,19 +118,21 @@ def main() -> int:
     precisions = tuple(args.precisions.split(",")) if args.precisions else None
     rows = run_kernel_benchmarks(weights, args.device, args.quick, precisions)
     device_name = rows[0]["device"] if rows else args.device
-    rows += end_to_end(args.model, args.device, device_name, 50 if args.quick else args.queries)
     out = args.out or RESULTS / f"server-{'gpu' if args.device.startswith('cuda') else 'cpu'}.jsonl"
     out.parent.mkdir(parents=True, exist_ok=True)
     stamp = dict(model=weights.model_id, host=platform.node(), date=time.strftime("%Y-%m-%d"),
                  torch_threads=torch.get_num_threads(), quick=args.quick)
-    with open(out, "w") as f:
+    with open(out, "w") as f:  # the kernel rows first: a run cut short still leaves them
         for r in rows:
             f.write(json.dumps({**r, **stamp}) + "\n")
-    print_table([r for r in rows if r["bench"] != "server-e2e"])
+    print_table(rows)
+    e2e = end_to_end(args.model, args.device, device_name, 50 if args.quick else args.queries)
+    with open(out, "a") as f:
+        for r in e2e:
+            f.write(json.dumps({**r, **stamp}) + "\n")
     print("\nend to end (1 × 1k min + gradients):")
-    for r in rows:
-        if r["bench"] == "server-e2e":
-            print(f"  {r['impl']:16s} p50 {r['p50_ms']:8.3f} ms  p99 {r['p99_ms']:8.3f} ms  × baseline {r['x_baseline']:.2f}")
+    for r in e2e:
+        print(f"  {r['impl']:16s} p50 {r['p50_ms']:8.3f} ms  p99 {r['p99_ms']:8.3f} ms  × baseline {r['x_baseline']:.2f}")
     print(f"wrote {out}")
     return 0
 
