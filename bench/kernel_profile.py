@@ -8,6 +8,7 @@ pairs + gradients at 1k, 64k and 1M pairs, min + gradients for 1 × 1k and 1k ×
 
     python -m bench.kernel_profile --device cuda --out $OUT/kernel-profile.jsonl
     python -m bench.kernel_profile --list          # the variant names
+    python -m bench.kernel_profile --device cpu --quick --only fp32-layer-r64-n32,fp16x2-chunk-r64-n32
 
 The variants' kernels are compiled ahead of time by ``tools/device/aot.py`` (no GPU needed), so a
 run on the GPU machine only loads them.
@@ -67,7 +68,7 @@ def variant_kernels(weights) -> list:
     return out
 
 
-def run(device: str, out: Path | None, only: list[str] | None) -> None:
+def run(device: str, out: Path | None, only: list[str] | None, quick: bool = False) -> None:
     import warp as wp
 
     from idf.model.weights import load_weights
@@ -77,12 +78,13 @@ def run(device: str, out: Path | None, only: list[str] | None) -> None:
     rng = np.random.default_rng(2)
     dof = weights.arch.dof
     cases = {}
-    for n in (1_000, 65_536, 1_048_576):
+    for n in (256, 1_024) if quick else (1_000, 65_536, 1_048_576):
         cases[f"pairs{n}"] = ("pairs", rng.uniform(-2.6, 2.6, (n, dof)).astype(np.float32),
                               rng.uniform(-1, 1, (n, 3)).astype(np.float32), n)  # fmt: skip
     y1k = rng.uniform(-1, 1, (1000, 3)).astype(np.float32)
     cases["min1x1k"] = ("min", rng.uniform(-2.6, 2.6, (1, dof)).astype(np.float32), y1k, 1000)
-    cases["min1kx1k"] = ("min", rng.uniform(-2.6, 2.6, (1000, dof)).astype(np.float32), y1k, 1_000_000)
+    nb = 4 if quick else 1000
+    cases["min1kx1k"] = ("min", rng.uniform(-2.6, 2.6, (nb, dof)).astype(np.float32), y1k, nb * 1000)
     ref = None
     dev_name = wp.get_device(device).name
     rows = []
@@ -103,13 +105,13 @@ def run(device: str, out: Path | None, only: list[str] | None) -> None:
             call = (lambda q=q, y=y: eng.pairs(q, y, gradients=True)) if mode == "pairs" else (
                 lambda q=q, y=y: eng.min(q, y, gradients=True))  # fmt: skip
             samples = []
-            for _ in range(12):
+            for _ in range(4 if quick else 12):
                 res = call()
                 samples.append(eng.last_timing.kernel_ms)
             us = float(np.median(samples[2:])) * 1e3
             row[f"{cname}_us"] = round(us, 1)
             row[f"{cname}_pairs_per_s"] = pairs / (us * 1e-6)
-            if cname == "pairs65536" and not kw.get("ablate"):
+            if cname == ("pairs1024" if quick else "pairs65536") and not kw.get("ablate"):
                 d, g = res
                 if ref is None and prec == "fp32":
                     ref = (d, g)
@@ -131,11 +133,12 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--only", default=None, help="comma list of variant names")
     p.add_argument("--list", action="store_true")
+    p.add_argument("--quick", action="store_true", help="tiny sizes (a CPU smoke run of this script)")
     a = p.parse_args()
     if a.list:
         print("\n".join(VARIANTS))
         return
-    run(a.device, a.out, a.only.split(",") if a.only else None)
+    run(a.device, a.out, a.only.split(",") if a.only else None, a.quick)
 
 
 if __name__ == "__main__":
