@@ -160,6 +160,12 @@ def test_min_matches_brute_force(engine, weights, B, P, dense):
     keep = np.stack([[keep[b, a[b, k]] > RELU_MARGIN for k in range(9)] for b in range(B)])
     tol = GRAD_RTOL * np.maximum(np.abs(g_ref), GRAD_FLOOR)
     assert np.all((np.abs(g - g_ref) <= tol) | ~keep[..., None])
+    # without gradients min mode always runs (small P: several configurations packed per tile)
+    d0, a0, g0 = engine.min(q, y, r, gradients=False)
+    assert g0 is None
+    assert_dist(d0, rd.min(1))
+    chosen = np.take_along_axis(rd, a0[:, None, :].astype(np.int64), 1)[:, 0]
+    assert np.all(chosen - rd.min(1) <= DIST_TOL)
 
 
 def test_min_links_subset_without_gradients_matches_grid(engine):

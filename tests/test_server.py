@@ -227,24 +227,26 @@ def test_fused_batch_equals_separate_queries():
 
 
 @pytest.mark.parametrize("gradients", [False, True])
-def test_min_with_few_points_uses_grid_and_agrees(gradients):
-    """With fewer spheres than links and gradients, the handler reduces a dense grid on the host
-    (fewer rows: P·8 < P + K·8): same answer as the fused min kernel (distances, arg-min,
-    gradients at the arg-min point). Without gradients it runs the min kernel."""
+def test_min_with_few_points_agrees_with_a_reduced_grid(gradients):
+    """With fewer spheres than links and gradients the engine runs min as one dense launch
+    (fewer rows: P·8 < P + K·8) and reduces on the device; without gradients, or with fewer links
+    than points, it runs min mode. Either way the handler's answer equals the grid reduced here
+    (distances, arg-min, gradients at the arg-min point)."""
     engine = IdfEngine(WEIGHTS, device="cpu")
     handler = DistanceHandler(engine, ROBOT.lower, ROBOT.upper)
     rng = np.random.default_rng(5)
     q, y = sample(rng, 9, 3)
     r = rng.uniform(0, 0.1, 3)
-    links = (8, 1, 0, 2, 3)
-    assert handler._min_via_grid(3, gradients, len(links)) == gradients
-    assert not handler._min_via_grid(3, gradients, 1)
-    a = handler(DistanceQuery(q=q, points=y, radii=r, mode=QueryMode.MIN, gradients=gradients, links=links))
-    d, am, g = engine.min(q, y, r, gradients=gradients, links=list(links))
-    np.testing.assert_array_equal(a.argmin, am)
-    np.testing.assert_allclose(a.distances, d, atol=1e-6)
-    if gradients:
-        np.testing.assert_allclose(a.gradients, g, atol=1e-5)
+    for links in ((8, 1, 0, 2, 3), (4,)):
+        assert engine.min_runs_dense(9, 3, len(links), gradients) == (gradients and len(links) > 1)
+        a = handler(DistanceQuery(q=q, points=y, radii=r, mode=QueryMode.MIN, gradients=gradients, links=links))
+        d, g = engine.grid(q, y, r, gradients=gradients, links=list(links))
+        am = np.argmin(d, axis=1)
+        b, k = np.meshgrid(np.arange(9), np.arange(len(links)), indexing="ij")
+        np.testing.assert_array_equal(a.argmin, am)
+        np.testing.assert_allclose(a.distances, d[b, am, k], atol=1e-6)
+        if gradients:
+            np.testing.assert_allclose(a.gradients, g[b, am, k], atol=1e-5)
 
 
 def test_small_queries_with_different_points_fuse_into_one_launch():

@@ -79,7 +79,8 @@ class EngineConfig:
     ablate: profiling only (wrong results): kernel stages to skip (see ``mlp_kernel``).
     min_dense_max_pairs: ``min`` with gradients for at most this many pairs (B·P) runs as one
         dense launch (every pair with its Jacobian) plus an on-device reduction, instead of the
-        two dependent waves of min mode (latency-bound small queries); 0 turns it off.
+        two dependent waves of min mode (latency-bound small queries); 0: only where the dense
+        launch has fewer rows anyway (see :meth:`IdfEngine.min_runs_dense`).
     cuda_graphs: capture a repeated call signature into a CUDA graph.
     graph_after: capture on this many-th call of one signature (the first call compiles/loads).
     plan_cache: most call signatures remembered (least recently used are dropped).
@@ -315,6 +316,16 @@ class IdfEngine:
             a = np.array(self._outi.host_view(0, B * K)).reshape(B, K)
         return d, a, g
 
+    def min_runs_dense(self, B: int, P: int, K: int, gradients: bool) -> bool:
+        """Whether ``min`` with B configurations, P points and K links runs as one dense launch
+        (grid with Jacobians + on-device reduction): with gradients, when that evaluates fewer
+        rows — P·(1+dof) against min mode's P forward + K·(1+dof) at the arg-mins, i.e. fewer
+        points than links (a handful of spheres) — or when B·P ≤ ``min_dense_max_pairs``."""
+        if not gradients:
+            return False
+        t1 = 1 + self.dof
+        return P * t1 < P + K * t1 or B * P <= self.config.min_dense_max_pairs
+
     def kernel_modules(self) -> list:
         """The Warp modules of every fused-kernel variant this engine may launch."""
         return [self._kernel(l, t).module for l in self._layouts.values() for t in (0, self.dof)]
@@ -474,7 +485,7 @@ class IdfEngine:
 
     def _build_min(self, B: int, P: int, gradients: bool, lk: tuple[int, ...]) -> _Plan:
         K = len(lk)
-        if gradients and B * P <= self.config.min_dense_max_pairs:
+        if self.min_runs_dense(B, P, K, gradients):
             return self._build_min_dense(B, P, lk)
         lay_f = self._layout(0, lambda l: _min_blocks(B, P, l.rows)[0])
         blocks, C, G = _min_blocks(B, P, lay_f.rows)

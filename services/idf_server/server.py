@@ -102,21 +102,8 @@ class DistanceHandler:
         if mode is QueryMode.GRID:
             d, g = self.engine.grid(q, points, radii, gradients=gradients, links=links)
             return DistanceAnswer(d, g)
-        if self._min_via_grid(len(points), gradients, len(links or ()) or self.engine.n_links):
-            return _reduce_min(*self.engine.grid(q, points, radii, gradients=gradients, links=links))
         d, a, g = self.engine.min(q, points, radii, gradients=gradients, links=links)
         return DistanceAnswer(d, g, a)
-
-    def _min_via_grid(self, n_points: int, gradients: bool, n_links: int) -> bool:
-        """Fewer points than links, with gradients (a handful of obstacle spheres): a dense
-        ``grid`` (every pair's 1 + 7 rows give the Jacobian rows of all K links) plus a host
-        reduction evaluates fewer rows than ``min``, which runs the P points forward and then
-        1 + 7 rows per link at its arg-min: grid P·8 rows, min P + K·8 (the kernel packs the
-        points of several configurations into one tile, so there is no per-tile padding)."""
-        if not gradients:
-            return False
-        t1 = 1 + self.engine.dof
-        return n_points * t1 < n_points + n_links * t1
 
     # ---------------------------------------------------------------- a batch
     def _group_key(self, dq: DistanceQuery) -> tuple:
@@ -128,7 +115,8 @@ class DistanceHandler:
         if dq.mode is QueryMode.PAIRS:
             return ("pairs",) + base
         small = dq.evaluations <= DENSE_FUSION_MAX_PAIRS
-        if small and (dq.mode is QueryMode.GRID or self._min_via_grid(dq.n_points, dq.gradients, len(dq.links) or self.engine.n_links)):
+        K = len(dq.links) or self.engine.n_links
+        if small and (dq.mode is QueryMode.GRID or self.engine.min_runs_dense(dq.batch, dq.n_points, K, dq.gradients)):
             return ("dense",) + base
         radii = b"" if dq.radii is None or not np.any(dq.radii) else dq.radii.tobytes()
         return (dq.mode,) + base + (dq.points.shape, dq.points.tobytes(), radii)
