@@ -29,7 +29,7 @@ MODEL = ROOT / "services/idf_server/models/panda.npz"
 
 def _v(prec: str, rows: int, nc: int, block: int = 256, epi: str = "layer", ablate: tuple[str, ...] = ()):
     return prec, dict(
-        rows_cuda_small=rows, rows_cuda_large=rows, n_chunk_cuda=nc, block_dim_cuda=block, epilogue_cuda=epi,
+        rows_cuda_small=rows, rows_cuda_large=rows, n_chunk_cuda=nc, block_dim_cuda=block, epilogue=epi,
         ablate=ablate,
     )  # fmt: skip
 

@@ -43,7 +43,7 @@ def weights() -> IdfWeights:
 @pytest.fixture(scope="module", params=[(d, e) for d in DEVICES for e in EPILOGUES], ids=lambda p: f"{p[0]}-{p[1]}")
 def engine(request, weights) -> IdfEngine:
     device, epilogue = request.param
-    return IdfEngine(weights, device=device, config=EngineConfig(epilogue_cpu=epilogue, epilogue_cuda=epilogue))
+    return IdfEngine(weights, device=device, config=EngineConfig(epilogue=epilogue))
 
 
 def sample(rng, n: int, dof: int = 7):
@@ -303,21 +303,21 @@ def test_engine_kernels_are_what_the_engine_launches(weights):
     variants the engine uses, on CPU here (CUDA layouts need no device to be listed)."""
     from services.idf_server.engine import engine_kernels
 
-    cfg = EngineConfig(epilogue_cpu="chunk")
+    cfg = EngineConfig(epilogue="layer")
     eng = IdfEngine(weights, config=cfg)
     assert [k.key for k in engine_kernels(weights, "fp32", cfg, cuda=False)] == eng.kernel_variants
     cuda = engine_kernels(weights, "fp16", EngineConfig(rows_cuda_small=16, rows_cuda_large=128, n_chunk_cuda=32,
-                                                        epilogue_cuda="chunk"), cuda=True)  # fmt: skip
+                                                        epilogue="chunk"), cuda=True)  # fmt: skip
     assert len(cuda) == 4 and all("_cep" in k.key and k.module.options["block_dim"] == 256 for k in cuda)
 
 
 def test_engine_overrides_parse_and_reject_bad_input(monkeypatch):
-    cfg = EngineConfig.parse("rows_cuda_large=128, epilogue_cuda=chunk, ablate=load+matmul, cuda_graphs=false")
-    assert (cfg.rows_cuda_large, cfg.epilogue_cuda, cfg.ablate, cfg.cuda_graphs) == (128, "chunk", ("load", "matmul"), False)
+    cfg = EngineConfig.parse("rows_cuda_large=128, epilogue=layer, ablate=load+matmul, cuda_graphs=false")
+    assert (cfg.rows_cuda_large, cfg.epilogue, cfg.ablate, cfg.cuda_graphs) == (128, "layer", ("load", "matmul"), False)
     monkeypatch.setenv("IDF_ENGINE", "rows_cpu=32")
     assert EngineConfig.from_env().rows_cpu == 32
     for bad, match in [("nope=1", "expected name=value"), ("rows_cpu=x", "integer"), ("rows_cpu=12", "multiple of 8"),
-                       ("epilogue_cuda=tiles", "epilogue"), ("ablate=fast", "ablate"), ("cuda_graphs=maybe", "true or false")]:
+                       ("epilogue=tiles", "epilogue"), ("ablate=fast", "ablate"), ("cuda_graphs=maybe", "true or false")]:
         with pytest.raises(ConfigError, match=match):
             EngineConfig.parse(bad)
 
@@ -333,7 +333,6 @@ def test_fp16x2_meets_the_accuracy_target_on_the_shipped_model():
     q = load_robot().random_configurations(2000, rng)
     y = rng.uniform(-0.8, 0.8, (2000, 3))
     d0, g0 = IdfEngine(w).pairs(q, y, gradients=True)
-    cfg = EngineConfig(epilogue_cpu="chunk")
-    d, g = IdfEngine(w, precision="fp16x2", config=cfg).pairs(q, y, gradients=True)
+    d, g = IdfEngine(w, precision="fp16x2").pairs(q, y, gradients=True)
     assert np.abs(d - d0).max() <= 5e-4
     assert np.linalg.norm(g - g0) / np.linalg.norm(g0) <= 0.01

@@ -74,8 +74,9 @@ class EngineConfig:
         None: 128 for fp16/bf16 with the "chunk" epilogue (it fits), else 64.
     n_chunk_cuda: weight-tile columns on CUDA (None: 32; 64 for fp16/bf16 with "layer").
     block_dim_cuda: threads per block on CUDA.
-    epilogue_cuda, epilogue_cpu: the kernels' bias/ReLU stage, "layer" or "chunk" (see
-        :class:`~services.idf_server.kernels.layout.KernelLayout`).
+    epilogue: the kernels' bias/ReLU stage, "chunk" (default) or "layer" (see
+        :class:`~services.idf_server.kernels.layout.KernelLayout`; same results in fp32, same
+        speed on the CPU; "layer" is kept as the path last verified on a GPU until "chunk" is).
     ablate: profiling only (wrong results): kernel stages to skip (see ``mlp_kernel``).
     min_dense_max_pairs: ``min`` with gradients for at most this many pairs (B·P) runs as one
         dense launch (every pair with its Jacobian) plus an on-device reduction, instead of the
@@ -94,8 +95,7 @@ class EngineConfig:
     rows_cuda_large: int | None = None
     n_chunk_cuda: int | None = None
     block_dim_cuda: int = 256
-    epilogue_cuda: str = "chunk"
-    epilogue_cpu: str = "layer"
+    epilogue: str = "chunk"
     ablate: tuple[str, ...] = ()
     min_dense_max_pairs: int = 0
     cuda_graphs: bool = True
@@ -116,9 +116,8 @@ class EngineConfig:
         for name in ("rows_cpu", "rows_cuda_small", "rows_cuda_large"):
             if getattr(self, name) is not None and getattr(self, name) % 8:
                 raise ConfigError(f"EngineConfig.{name}: expected a multiple of 8, got {getattr(self, name)}")
-        for name in ("epilogue_cuda", "epilogue_cpu"):
-            if getattr(self, name) not in EPILOGUES:
-                raise ConfigError(f"EngineConfig.{name}: {getattr(self, name)!r}, expected one of {list(EPILOGUES)}")
+        if self.epilogue not in EPILOGUES:
+            raise ConfigError(f"EngineConfig.epilogue: {self.epilogue!r}, expected one of {list(EPILOGUES)}")
         if not set(self.ablate) <= set(ABLATIONS):
             raise ConfigError(f"EngineConfig.ablate: {self.ablate!r}, expected a subset of {list(ABLATIONS)}")
 
@@ -126,7 +125,7 @@ class EngineConfig:
     @classmethod
     def parse(cls, text: str, base: "EngineConfig | None" = None) -> "EngineConfig":
         """``base`` (default: the defaults) with overrides "name=value,name=value", e.g.
-        "rows_cuda_large=128,epilogue_cuda=chunk" (ints, booleans true/false, strings; ``ablate``
+        "rows_cuda_large=128,epilogue=layer" (ints, booleans true/false, strings; ``ablate``
         as "load+matmul")."""
         base = base or cls()
         kw: dict = {}
@@ -612,12 +611,12 @@ def engine_layouts(weights: IdfWeights, precision: str, config: EngineConfig, cu
     c = config
     if cuda:
         half = precision in ("fp16", "bf16")
-        n_chunk = c.n_chunk_cuda or (64 if half and c.epilogue_cuda == "layer" else 32)
-        large = c.rows_cuda_large or (128 if half and c.epilogue_cuda == "chunk" else 64)
+        n_chunk = c.n_chunk_cuda or (64 if half and c.epilogue == "layer" else 32)
+        large = c.rows_cuda_large or (128 if half and c.epilogue == "chunk" else 64)
         rows = (c.rows_cuda_small, large)
-        layouts = {r: layout_for(weights, True, r, n_chunk, c.block_dim_cuda, c.epilogue_cuda) for r in rows}
+        layouts = {r: layout_for(weights, True, r, n_chunk, c.block_dim_cuda, c.epilogue) for r in rows}
     else:
-        layouts = {c.rows_cpu: layout_for(weights, False, c.rows_cpu, c.n_chunk_cpu, epilogue=c.epilogue_cpu)}
+        layouts = {c.rows_cpu: layout_for(weights, False, c.rows_cpu, c.n_chunk_cpu, epilogue=c.epilogue)}
     for lay in layouts.values():
         lay.check(weights.arch.dof, precision, cuda)
         lay.check(0, precision, cuda)
