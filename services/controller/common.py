@@ -42,6 +42,7 @@ from idf.control.provider import MinDistances
 from idf.control.tasks import PoseGoal, rotation_from_quaternion_xyzw
 from idf.errors import ConfigError, IdfError
 
+CLOCKS = ("realtime", "lockstep")  # a controller's pacing: its own rate, or one command per sim state
 MIN_RATE_HZ = 200.0  # the paper's rate: a controller may not be configured slower
 
 

@@ -52,6 +52,7 @@ from idf.control.tasks import PoseGoal
 from idf.errors import ConfigError, IdfError, ValidationError
 from idf.robot import Robot, load_robot
 from services.controller.common import (
+    CLOCKS,
     ClientProvider,
     RateLoop,
     SafeStop,
@@ -63,7 +64,6 @@ from services.controller.common import (
     run_control_loop,
 )
 
-CLOCKS = ("realtime", "lockstep")
 DEFAULT_POSITION_TOLERANCE_M = 0.02
 DEFAULT_ORIENTATION_TOLERANCE_RAD = 0.1
 MAX_SHIFT_S = 1.0  # a gap between states longer than this restarts the policy

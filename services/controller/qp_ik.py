@@ -37,6 +37,7 @@ from idf.control.tasks import PoseGoal, pose_error
 from idf.errors import ConfigError, IdfError
 from idf.robot import Robot, load_robot
 from services.controller.common import (
+    CLOCKS,
     MIN_RATE_HZ,
     ClientProvider,
     PipelinedProvider,
@@ -50,7 +51,6 @@ from services.controller.common import (
     run_control_loop,
 )
 
-CLOCKS = ("realtime", "lockstep")
 OBSTACLE_PAIRS = ("closest", "per-sphere")
 DEFAULT_POSITION_TOLERANCE_M = 0.01
 DEFAULT_ORIENTATION_TOLERANCE_RAD = 0.1
