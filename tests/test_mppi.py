@@ -375,6 +375,30 @@ def test_mppi_avoids_an_obstacle_on_the_way(robot, provider):
     assert reached is not None and clearance > 0.0, (reached, clearance)
 
 
+def test_rollout_queries_stay_within_the_joint_limits(robot, provider):
+    """Long rollouts from a state racing at a joint limit overshoot it; the distance queries (which
+    a server refuses outside the limits) are clamped to them, and the step still succeeds."""
+    seen = []
+
+    class Recording:
+        def min_distances(self, q, points, radii=None, gradients=True):
+            seen.append(np.asarray(q, np.float64).copy())
+            return provider.min_distances(q, points, radii, gradients)
+
+    q = Q_HOME.copy()
+    q[3] = robot.lower[3] + 0.01
+    qd = np.zeros(7)
+    qd[3] = -0.9 * robot.velocity_limits[3]
+    m = Mppi(robot, Recording(), MppiConfig(particles=64, horizon=30))
+    obstacle, radius = np.array([[0.5, 0.0, 0.3]]), np.array([0.05])
+    for _ in range(3):
+        m.step(q, qd, robot.ee_pose(Q_HOME), obstacle, radius, elapsed=0.01)
+    qs = np.concatenate(seen)
+    assert len(qs) >= 3 * 64 * 30
+    assert np.all(qs >= robot.lower - 1e-6) and np.all(qs <= robot.upper + 1e-6)
+    assert np.isclose(qs[:, 3].min(), robot.lower[3], atol=1e-6)  # without the clamp: below it
+
+
 def test_inputs_and_config_are_validated(robot, provider):
     m = Mppi(robot, config=MppiConfig(particles=8, horizon=4))
     goal = robot.ee_pose(Q_HOME)

@@ -275,6 +275,7 @@ class Mppi:
         self.v_max = t(self._v_max_np)
         m = self.cfg.cost.joint_limit_margin
         self.q_lo, self.q_hi = t(robot.lower + m), t(robot.upper - m)
+        self.q_min, self.q_max = t(robot.lower), t(robot.upper)  # the distance queries stay inside
         dts = self.cfg.step_durations()
         self.dt = t(dts)
         self.t_start = t(np.concatenate([[0.0], np.cumsum(dts)[:-1]]))  # start time of each step
@@ -490,7 +491,10 @@ class Mppi:
         sw.lap("rollout")
         pending = None
         if points is not None:  # the distance query runs while FK and the other costs are computed
-            flat = qs.reshape(-1, self.dof).cpu().numpy()
+            # Rollouts may overshoot a hard limit (the joint-limit cost penalises it); the model is
+            # only valid (and a server only answers) within the limits, so query the clamped state.
+            q_query = torch.maximum(torch.minimum(qs, self.q_max), self.q_min)
+            flat = q_query.reshape(-1, self.dof).cpu().numpy()
             pending = self._submit(flat, points, radii)
         p_ee, R_ee = self.fk.ee_pose(qs)
         sw.lap("fk")
