@@ -278,6 +278,29 @@ def test_rollout_is_a_double_integrator_with_velocity_limits(device):
     assert torch.allclose(qd[0, -1, sat].abs(), vmax[sat])
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_warp_rollout_equals_the_torch_loop(device):
+    """The one-launch Warp rollout (the default on CUDA) against the reference loop: random
+    controls that saturate some joints' velocity limits, a growing step schedule."""
+    from idf.control.rollout_warp import rollout_warp
+
+    g = torch.Generator().manual_seed(4)
+    N, H = 37, 30
+    u = (torch.randn(N, H, 7, generator=g) * 4.0).to(device)
+    dt = torch.tensor(MppiConfig(horizon=H, dt=0.02, base_ratio=0.5, max_dt=0.2).step_durations(),
+                      dtype=torch.float32).to(device)  # fmt: skip
+    q0, qd0 = torch.linspace(-1, 1, 7).to(device), torch.linspace(1.0, -1.0, 7).to(device)
+    v_max = torch.tensor([2.0, 2.0, 2.0, 2.0, 2.5, 2.5, 2.5]).to(device)
+    q_ref, v_ref = rollout(q0, qd0, u.clone(), dt, v_max)
+    q, v = rollout_warp(q0, qd0, u, dt, v_max)
+    assert q.shape == v.shape == (N, H, 7) and q.device == u.device
+    assert (v_ref.abs() >= v_max - 1e-6).any()  # the limits are active somewhere
+    assert torch.allclose(v, v_ref, atol=1e-5, rtol=0) and torch.allclose(q, q_ref, atol=1e-5, rtol=0)
+    assert not torch.allclose(q[:, 1:], q_ref[:, :-1], atol=1e-3)  # the check can fail: steps differ
+    with pytest.raises(ConfigError, match="rollout_impl"):
+        MppiConfig(rollout_impl="numba")
+
+
 def test_step_durations_and_shift(robot):
     storm = MppiConfig(horizon=30, dt=0.02, base_ratio=0.5, max_dt=0.2).step_durations()
     assert storm.shape == (30,) and np.allclose(storm[:15], 0.02) and storm[-1] == pytest.approx(0.2)
@@ -389,7 +412,7 @@ def test_rollout_queries_stay_within_the_joint_limits(robot, provider):
     q[3] = robot.lower[3] + 0.01
     qd = np.zeros(7)
     qd[3] = -0.9 * robot.velocity_limits[3]
-    m = Mppi(robot, Recording(), MppiConfig(particles=64, horizon=30))
+    m = Mppi(robot, Recording(), MppiConfig(particles=64, horizon=30, rollout_impl="warp"))  # both paths clamp
     obstacle, radius = np.array([[0.5, 0.0, 0.3]]), np.array([0.05])
     for _ in range(3):
         m.step(q, qd, robot.ee_pose(Q_HOME), obstacle, radius, elapsed=0.01)

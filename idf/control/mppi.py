@@ -53,6 +53,7 @@ from idf.model.torch_model import resolve_device  # noqa: F401 - re-exported: de
 from idf import validate
 from idf.control.batched_fk import BatchedFK, rotation_error
 from idf.control.provider import DistanceProvider
+from idf.control.rollout_warp import rollout_warp
 from idf.control.tasks import PoseGoal
 from idf.control.reprojection import (
     ClosestPair,
@@ -121,6 +122,7 @@ class MppiConfig:
     velocity_scale: float = 1.0  # fraction of the robot's velocity limits used in rollouts
     shift: str = "repeat"  # "repeat" | "zero": how the mean is filled past the horizon
     overlap_query: bool = True  # run the rollout distance query on a worker thread during FK/costs
+    rollout_impl: str = "auto"  # "torch" (a loop over H) | "warp" (one launch) | "auto": warp on CUDA
     seed: int = 0
     cost: CostConfig = field(default_factory=CostConfig)
     heuristic: HeuristicConfig = field(default_factory=HeuristicConfig)
@@ -152,6 +154,8 @@ class MppiConfig:
             raise ConfigError(f"knots: {self.knots}, expected 0 (white noise) or ≥ 2")
         if self.shift not in ("repeat", "zero"):
             raise ConfigError(f"shift: {self.shift!r}, expected 'repeat' or 'zero'")
+        if self.rollout_impl not in ("auto", "torch", "warp"):
+            raise ConfigError(f"rollout_impl: {self.rollout_impl!r}, expected 'auto', 'torch' or 'warp'")
         if self.max_acceleration <= 0:
             raise ConfigError(f"max_acceleration: {self.max_acceleration}, expected > 0")
 
@@ -276,6 +280,8 @@ class Mppi:
         m = self.cfg.cost.joint_limit_margin
         self.q_lo, self.q_hi = t(robot.lower + m), t(robot.upper - m)
         self.q_min, self.q_max = t(robot.lower), t(robot.upper)  # the distance queries stay inside
+        impl = self.cfg.rollout_impl
+        self._warp_rollout = impl == "warp" or (impl == "auto" and torch.device(dev).type == "cuda")
         dts = self.cfg.step_durations()
         self.dt = t(dts)
         self.t_start = t(np.concatenate([[0.0], np.cumsum(dts)[:-1]]))  # start time of each step
@@ -485,7 +491,10 @@ class Mppi:
                 correct = self._corrector(q0, d0, g)
             sw.lap("heuristic")
         u = torch.maximum(torch.minimum(u, self.a_max), -self.a_max)
-        qs, qds = rollout(q0, qd0, u, self.dt, self.v_max, correct)
+        if correct is None and self._warp_rollout:
+            qs, qds = rollout_warp(q0, qd0, u, self.dt, self.v_max)
+        else:
+            qs, qds = rollout(q0, qd0, u, self.dt, self.v_max, correct)
         self.last_controls = u  # (N, H, dof) the rolled-out samples (as corrected), for inspection
         fc_mean = self._fc_sum / max(self._fc_count, 1) if correct is not None else fc
         sw.lap("rollout")
