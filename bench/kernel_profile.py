@@ -27,10 +27,10 @@ ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "services/idf_server/models/panda.npz"
 
 
-def _v(prec: str, rows: int, nc: int, block: int = 256, epi: str = "layer", ablate: tuple[str, ...] = ()):
+def _v(prec: str, rows: int, nc: int, block: int = 256, epi: str = "layer", ablate: tuple[str, ...] = (), ks: int = 0):
     return prec, dict(
         rows_cuda_small=rows, rows_cuda_large=rows, n_chunk_cuda=nc, block_dim_cuda=block, epilogue=epi,
-        ablate=ablate,
+        ablate=ablate, k_split_cuda=ks,
     )  # fmt: skip
 
 
@@ -55,16 +55,34 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "fp16x3-chunk-r64-n32": _v("fp16x3", 64, 32, epi="chunk"),
     "fp16x2-chunk-r64-n32": _v("fp16x2", 64, 32, epi="chunk"),
     "fp16x2-chunk-r64-n64": _v("fp16x2", 64, 64, epi="chunk"),
+    # K-split ("wide") weight tiles: larger products per matmul call (more output per thread)
+    "fp32-layer-r64-n256-k32": _v("fp32", 64, 256, ks=32),
+    "fp32-layer-r32-n256-k64": _v("fp32", 32, 256, ks=64),
+    "fp32-layer-r64-n128-k64": _v("fp32", 64, 128, ks=64),
+    "fp32-layer-r64-n256-k32-b128": _v("fp32", 64, 256, 128, ks=32),
+    "fp32-layer-r16-n256-k32": _v("fp32", 16, 256, ks=32),
+    "fp16-layer-r16-n256-k64": _v("fp16", 16, 256, ks=64),
+    "fp32-chunk-r32-n128-k64": _v("fp32", 32, 128, epi="chunk", ks=64),
+    "fp32-chunk-r64-n64-k64": _v("fp32", 64, 64, epi="chunk", ks=64),
+    "tf32-layer-r64-n256-k32": _v("tf32", 64, 256, ks=32),
+    "fp16-layer-r64-n256-k64": _v("fp16", 64, 256, ks=64),
+    "fp16-chunk-r128-n64-k128": _v("fp16", 128, 64, epi="chunk", ks=128),
+    "fp16x2-layer-r64-n256-k32": _v("fp16x2", 64, 256, ks=32),
+    "fp16x2-chunk-r64-n128-k64": _v("fp16x2", 64, 128, epi="chunk", ks=64),
 }
 
 
-def variant_kernels(weights) -> list:
-    """Every kernel of every variant (for tools/device/aot.py)."""
+def variant_kernels(weights, names: list[str] | None = None) -> list:
+    """Every kernel of every variant, or of the ``names`` given (for tools/device/aot.py)."""
     from services.idf_server.engine import EngineConfig, engine_kernels
 
+    unknown = set(names or ()) - set(VARIANTS)
+    if unknown:
+        raise SystemExit(f"unknown variants {sorted(unknown)}; see --list")
     out = []
-    for prec, kw in VARIANTS.values():
-        out += engine_kernels(weights, prec, EngineConfig(**kw), cuda=True)
+    for name, (prec, kw) in VARIANTS.items():
+        if names is None or name in names:
+            out += engine_kernels(weights, prec, EngineConfig(**kw), cuda=True)
     return out
 
 

@@ -41,7 +41,9 @@ def _percentiles(samples: list[float]) -> dict:
 
 def end_to_end(weights_path: str, device: str, device_name: str, queries: int, configs: int = 1,
                points: int = 1000) -> list[dict]:
-    """Round trips of a min+gradients query through a real server process, and the in-process baseline."""
+    """Round trips of a min+gradients query through a real server process, and the in-process
+    baseline; plus the same server answering a 1 × 1-point query without gradients (``tiny``:
+    the fixed cost of Zenoh, encoding and the server's queue, next to its compute time)."""
     from idf.model.weights import load_weights
     from idf.robot import load_robot
     from protocol import IdfClient
@@ -82,17 +84,29 @@ def end_to_end(weights_path: str, device: str, device_name: str, queries: int, c
                 res = client.query(q, y, mode="min", gradients=True, timeout=30)
                 remote.append(time.perf_counter() - t0)
                 compute.append(res.compute_time_s)
+            y1 = y[:1]
+            for _ in range(10):
+                client.query(q, y1, mode="min", timeout=30)
+            tiny, tiny_compute = [], []
+            for _ in range(queries):
+                t0 = time.perf_counter()
+                res = client.query(q, y1, mode="min", timeout=30)
+                tiny.append(time.perf_counter() - t0)
+                tiny_compute.append(res.compute_time_s)
     finally:
         proc.send_signal(signal.SIGINT)
         try:
             proc.wait(20)
         except subprocess.TimeoutExpired:
             proc.kill()
-    lp, rp = _percentiles(local), _percentiles(remote)
+    lp, rp, tp = _percentiles(local), _percentiles(remote), _percentiles(tiny)
     return [
         {**base, "impl": "warp-inprocess", **lp, "pairs_per_s": configs * points / np.median(local), "x_baseline": 1.0},
         {**base, "impl": "warp-zenoh", **rp, "pairs_per_s": configs * points / np.median(remote),
          "server_compute_p50_ms": float(np.median(compute) * 1e3), "x_baseline": rp["p50_ms"] / lp["p50_ms"]},
+        {**base, "impl": "warp-zenoh-tiny", "points": 1, "pairs": configs, "gradients": False, **tp,
+         "pairs_per_s": configs / np.median(tiny), "server_compute_p50_ms": float(np.median(tiny_compute) * 1e3),
+         "x_baseline": tp["p50_ms"] / lp["p50_ms"]},
     ]
 
 
@@ -104,6 +118,7 @@ def main() -> int:
     p.add_argument("--precisions", default=None, help="comma list (default: fp32 on CPU, all on CUDA)")
     p.add_argument("--queries", type=int, default=300, help="end-to-end round trips")
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--no-e2e", action="store_false", dest="e2e", help="kernel rows only")
     args = p.parse_args()
 
     import torch
@@ -126,13 +141,17 @@ def main() -> int:
         for r in rows:
             f.write(json.dumps({**r, **stamp}) + "\n")
     print_table(rows)
+    if not args.e2e:
+        print(f"wrote {out}")
+        return 0
     e2e = end_to_end(args.model, args.device, device_name, 50 if args.quick else args.queries)
     with open(out, "a") as f:
         for r in e2e:
             f.write(json.dumps({**r, **stamp}) + "\n")
-    print("\nend to end (1 × 1k min + gradients):")
+    print("\nend to end (1 × 1k min + gradients; tiny: 1 × 1 point, no gradients):")
     for r in e2e:
-        print(f"  {r['impl']:16s} p50 {r['p50_ms']:8.3f} ms  p99 {r['p99_ms']:8.3f} ms  × baseline {r['x_baseline']:.2f}")
+        extra = f"  server compute p50 {r['server_compute_p50_ms']:.3f} ms" if "server_compute_p50_ms" in r else ""
+        print(f"  {r['impl']:16s} p50 {r['p50_ms']:8.3f} ms  p99 {r['p99_ms']:8.3f} ms  × baseline {r['x_baseline']:.2f}{extra}")
     print(f"wrote {out}")
     return 0
 

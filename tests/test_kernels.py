@@ -40,10 +40,18 @@ def weights() -> IdfWeights:
     return IdfWeights.random(seed=3)
 
 
-@pytest.fixture(scope="module", params=[(d, e) for d in DEVICES for e in EPILOGUES], ids=lambda p: f"{p[0]}-{p[1]}")
+# Kernel designs under test: each epilogue with whole-K weight tiles, and K-split ("wide") tiles:
+# full-width products accumulated over 64-row weight tiles (layer), 64 × 64 tiles (chunk).
+DESIGNS = {e: dict(epilogue=e) for e in EPILOGUES} | {
+    "layer-wide": dict(epilogue="layer", n_chunk_cpu=256, k_split_cpu=64, n_chunk_cuda=256, k_split_cuda=32),
+    "chunk-k64": dict(epilogue="chunk", n_chunk_cpu=64, k_split_cpu=64, n_chunk_cuda=64, k_split_cuda=64),
+}
+
+
+@pytest.fixture(scope="module", params=[(d, e) for d in DEVICES for e in DESIGNS], ids=lambda p: f"{p[0]}-{p[1]}")
 def engine(request, weights) -> IdfEngine:
-    device, epilogue = request.param
-    return IdfEngine(weights, device=device, config=EngineConfig(epilogue=epilogue))
+    device, design = request.param
+    return IdfEngine(weights, device=device, config=EngineConfig(**DESIGNS[design]))
 
 
 def sample(rng, n: int, dof: int = 7):
@@ -309,6 +317,27 @@ def test_engine_kernels_are_what_the_engine_launches(weights):
     cuda = engine_kernels(weights, "fp16", EngineConfig(rows_cuda_small=16, rows_cuda_large=128, n_chunk_cuda=32,
                                                         epilogue="chunk"), cuda=True)  # fmt: skip
     assert len(cuda) == 4 and all("_cep" in k.key and k.module.options["block_dim"] == 256 for k in cuda)
+
+
+def test_cuda_designs_fit_and_yield_to_overrides(weights):
+    """Every precision's measured CUDA design fits an H100 block (checked without a device); an
+    explicit other epilogue gets that epilogue's whole-K tiles; explicit tiles win."""
+    from services.idf_server.engine import CUDA_DESIGNS, PRECISIONS, cuda_design, engine_layouts
+
+    assert set(CUDA_DESIGNS) == set(PRECISIONS)
+    for prec in PRECISIONS:
+        lays = engine_layouts(weights, prec, EngineConfig(), cuda=True)
+        epi, nc, ks, large = CUDA_DESIGNS[prec]
+        assert sorted(lays) == [16, large] and all((l.epilogue, l.n_chunk, l.k_tile) == (epi, nc, ks or 256)
+                                                    for l in lays.values())  # fmt: skip
+    assert cuda_design("fp16", EngineConfig(epilogue="chunk")) == ("chunk", 32, 0, 128)
+    assert cuda_design("fp32", EngineConfig(epilogue="layer", k_split_cuda=0, n_chunk_cuda=32)) == ("layer", 32, 0, 64)
+    cpu = engine_layouts(weights, "fp32", EngineConfig(), cuda=False)
+    assert [(l.epilogue, l.k_split, l.block_dim) for l in cpu.values()] == [("chunk", 0, 1)]
+    with pytest.raises(ConfigError, match="k_split_cuda"):
+        EngineConfig(k_split_cuda=-1)
+    with pytest.raises(ConfigError, match="k_split"):
+        engine_layouts(weights, "fp32", EngineConfig(k_split_cuda=48), cuda=True)  # 256 % 48
 
 
 def test_engine_overrides_parse_and_reject_bad_input(monkeypatch):

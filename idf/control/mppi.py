@@ -371,12 +371,13 @@ class Mppi:
 
         return correct
 
-    def _submit(self, flat: np.ndarray, points: np.ndarray, radii: np.ndarray):
-        """Start the rollout distance query; returns a callable giving (MinDistances, seconds)."""
+    def _submit(self, flat: np.ndarray, points: np.ndarray, radii: np.ndarray, gradients: bool = False):
+        """Start a distance query (the rollout states', or with ``gradients`` the current state's)
+        on the worker thread; returns a callable giving (MinDistances, seconds)."""
 
         def query():
             t0 = time.perf_counter()
-            md = self.provider.min_distances(flat, points, radii, gradients=False)
+            md = self.provider.min_distances(flat, points, radii, gradients=gradients)
             return md, time.perf_counter() - t0
 
         if not self.cfg.overlap_query:
@@ -466,7 +467,11 @@ class Mppi:
         """
         q_np, qd_np, goal, points, radii = self._inputs(q, qd, goal, points, radii)
         cfg, dev = self.cfg, self.device
+        hc = cfg.heuristic
         sw = _Stopwatch(dev)
+        state_pending = None
+        if points is not None and hc.enabled:  # Γ, ∂Γ/∂q at the current state, while sampling
+            state_pending = self._submit(q_np[None].astype(np.float32), points, radii, gradients=True)
         if self.iteration > 0:
             self.shift(cfg.control_dt if elapsed is None else float(elapsed))
         sw.lap("shift")
@@ -476,9 +481,8 @@ class Mppi:
         sw.lap("sampling")
 
         closest, fc, correct = None, 0.0, None
-        hc = cfg.heuristic
-        if points is not None and hc.enabled:
-            md = self.provider.min_distances(q_np[None].astype(np.float32), points, radii, gradients=True)
+        if state_pending is not None:
+            md, _ = state_pending()
             closest = closest_pair(md)
             sw.lap("state_query")
             g = torch.as_tensor(closest.gradient, dtype=torch.float32, device=dev)

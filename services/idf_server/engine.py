@@ -70,13 +70,15 @@ class EngineConfig:
     rows_cpu, n_chunk_cpu: activation rows and weight-tile columns per block on the CPU (tile
         memory there is 256 KiB).
     rows_cuda_small / rows_cuda_large: rows per block on CUDA; the small tile is used when the
-        large one would not fill the GPU (latency-bound queries such as 1 × 1k ``min``); large
-        None: 128 for fp16/bf16 with the "chunk" epilogue (it fits), else 64.
-    n_chunk_cuda: weight-tile columns on CUDA (None: 32; 64 for fp16/bf16 with "layer").
+        large one would not fill the GPU (latency-bound queries such as 1 × 1k ``min``).
+    n_chunk_cuda, k_split_cuda: the hidden-layer weight tiles on CUDA (k_split × n_chunk; k_split
+        0: the whole hidden width; see :class:`~services.idf_server.kernels.layout.KernelLayout`).
+    epilogue: the kernels' bias/ReLU stage, "layer" or "chunk".
+        On CUDA, None fields take the measured per-precision design of :data:`CUDA_DESIGNS`
+        (an epilogue other than the design's falls back to that epilogue's whole-K tiles). On the
+        CPU, None is "chunk" (same results as "layer" in fp32, same speed there).
     block_dim_cuda: threads per block on CUDA.
-    epilogue: the kernels' bias/ReLU stage, "chunk" (default) or "layer" (see
-        :class:`~services.idf_server.kernels.layout.KernelLayout`; same results in fp32, same
-        speed on the CPU; "layer" is kept as the path last verified on a GPU until "chunk" is).
+    k_split_cpu: K tile rows on the CPU (0: whole).
     ablate: profiling only (wrong results): kernel stages to skip (see ``mlp_kernel``).
     min_dense_max_pairs: ``min`` with gradients for at most this many pairs (B·P) runs as one
         dense launch (every pair with its Jacobian) plus an on-device reduction, instead of the
@@ -95,7 +97,9 @@ class EngineConfig:
     rows_cuda_large: int | None = None
     n_chunk_cuda: int | None = None
     block_dim_cuda: int = 256
-    epilogue: str = "chunk"
+    k_split_cpu: int = 0
+    k_split_cuda: int | None = None
+    epilogue: str | None = None
     ablate: tuple[str, ...] = ()
     min_dense_max_pairs: int = 0
     cuda_graphs: bool = True
@@ -107,6 +111,12 @@ class EngineConfig:
         if isinstance(self.min_dense_max_pairs, bool) or not isinstance(self.min_dense_max_pairs, int) \
                 or self.min_dense_max_pairs < 0:
             raise ConfigError(f"EngineConfig.min_dense_max_pairs: expected an integer ≥ 0, got {self.min_dense_max_pairs!r}")
+        for name in ("k_split_cpu", "k_split_cuda"):
+            v = getattr(self, name)
+            if v is None and name == "k_split_cuda":
+                continue
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ConfigError(f"EngineConfig.{name}: expected an integer ≥ 0 (0: whole), got {v!r}")
         names = ["max_pairs", "rows_cpu", "n_chunk_cpu", "rows_cuda_small", "block_dim_cuda", "graph_after",
                  "plan_cache"] + [n for n in ("n_chunk_cuda", "rows_cuda_large") if getattr(self, n) is not None]  # fmt: skip
         for name in names:
@@ -116,7 +126,7 @@ class EngineConfig:
         for name in ("rows_cpu", "rows_cuda_small", "rows_cuda_large"):
             if getattr(self, name) is not None and getattr(self, name) % 8:
                 raise ConfigError(f"EngineConfig.{name}: expected a multiple of 8, got {getattr(self, name)}")
-        if self.epilogue not in EPILOGUES:
+        if self.epilogue is not None and self.epilogue not in EPILOGUES:
             raise ConfigError(f"EngineConfig.epilogue: {self.epilogue!r}, expected one of {list(EPILOGUES)}")
         if not set(self.ablate) <= set(ABLATIONS):
             raise ConfigError(f"EngineConfig.ablate: {self.ablate!r}, expected a subset of {list(ABLATIONS)}")
@@ -143,7 +153,7 @@ class EngineConfig:
                 if value.lower() not in ("true", "false", "1", "0"):
                     raise ConfigError(f"engine override {item!r}: expected true or false")
                 kw[name] = value.lower() in ("true", "1")
-            elif name in ("n_chunk_cuda", "rows_cuda_large") or isinstance(current, int):
+            elif name in ("n_chunk_cuda", "rows_cuda_large", "k_split_cuda") or isinstance(current, int):
                 try:
                     kw[name] = int(value)
                 except ValueError:
@@ -605,18 +615,48 @@ class IdfEngine:
         return d, g
 
 
+# The CUDA kernel design per precision: (epilogue, n_chunk, k_split, rows of the large layout).
+# Fastest for pairs + ∂Γ/∂q at 1M pairs of the designs profiled on an H200 (2026-12-16,
+# bench/results/kernel-profile-gpu-h200.jsonl): wide products accumulated over K tiles give each
+# thread a larger output tile, which relieves the shared-memory pipe that limited the whole-K
+# (rows × n_chunk = 64 × 32) products (ncu: L1/MIO-bound, 12.5 % occupancy). fp32 1.37×, fp16
+# 1.73×, fp16x2 1.71× faster than the previous defaults (chunk, n_chunk 32, whole K).
+CUDA_DESIGNS: dict[str, tuple[str, int, int, int]] = {
+    "fp32": ("layer", 128, 64, 64),
+    "tf32": ("layer", 256, 32, 64),
+    "fp16": ("layer", 256, 64, 64),
+    "bf16": ("layer", 256, 64, 64),
+    "fp16x2": ("layer", 256, 32, 64),
+    "fp16x3": ("layer", 128, 32, 64),  # not profiled: fp16x2's design at half the width (their
+    "bf16x3": ("layer", 128, 32, 64),  # weight lo-halves need a second weight tile)
+}
+
+
+def cuda_design(precision: str, config: EngineConfig) -> tuple[str, int, int, int]:
+    """(epilogue, n_chunk, k_split, large rows) on CUDA: ``config``'s fields where set, else
+    :data:`CUDA_DESIGNS`; an epilogue other than the design's gets that epilogue's whole-K tiles
+    (n_chunk 32, or 64 for fp16/bf16 with "layer"; 128 rows for fp16/bf16 with "chunk")."""
+    c = config
+    epi, nc, ks, large = CUDA_DESIGNS[precision]
+    if c.epilogue is not None and c.epilogue != epi:
+        half = precision in ("fp16", "bf16")
+        epi, ks = c.epilogue, 0
+        nc = 64 if half and epi == "layer" else 32
+        large = 128 if half and epi == "chunk" else 64
+    return (epi, c.n_chunk_cuda or nc, ks if c.k_split_cuda is None else c.k_split_cuda, c.rows_cuda_large or large)
+
+
 def engine_layouts(weights: IdfWeights, precision: str, config: EngineConfig, cuda: bool) -> dict[int, KernelLayout]:
     """The kernel layouts (by rows) an engine with ``config`` uses on a CUDA device or the CPU,
     checked to fit; no device needed (ahead-of-time compilation uses it too)."""
     c = config
     if cuda:
-        half = precision in ("fp16", "bf16")
-        n_chunk = c.n_chunk_cuda or (64 if half and c.epilogue == "layer" else 32)
-        large = c.rows_cuda_large or (128 if half and c.epilogue == "chunk" else 64)
+        epi, n_chunk, k_split, large = cuda_design(precision, c)
         rows = (c.rows_cuda_small, large)
-        layouts = {r: layout_for(weights, True, r, n_chunk, c.block_dim_cuda, c.epilogue) for r in rows}
+        layouts = {r: layout_for(weights, True, r, n_chunk, c.block_dim_cuda, epi, k_split) for r in rows}
     else:
-        layouts = {c.rows_cpu: layout_for(weights, False, c.rows_cpu, c.n_chunk_cpu, epilogue=c.epilogue)}
+        layouts = {c.rows_cpu: layout_for(weights, False, c.rows_cpu, c.n_chunk_cpu, epilogue=c.epilogue or "chunk",
+                                          k_split=c.k_split_cpu)}
     for lay in layouts.values():
         lay.check(weights.arch.dof, precision, cuda)
         lay.check(0, precision, cuda)

@@ -11,6 +11,7 @@ where Warp finds the modules by their hash (same Warp version, same sources). ``
 
     python tools/device/aot.py                         # sm_90 (H100, H200) → .device/warp-cache.tar.xz
     python tools/device/aot.py --no-profile --arch 90
+    python tools/device/aot.py --variants fp32-chunk-r64-n32 --engine epilogue=layer,n_chunk_cuda=256,k_split_cuda=32
 """
 
 from __future__ import annotations
@@ -32,6 +33,9 @@ def main() -> None:
     p.add_argument("--arch", type=int, default=90)
     p.add_argument("--out", type=Path, default=ROOT / ".device/warp-cache.tar.xz")
     p.add_argument("--no-profile", action="store_true", help="only the engine's default variants")
+    p.add_argument("--variants", default=None, help="comma list: only these bench/kernel_profile.py variants")
+    p.add_argument("--engine", action="append", default=[], metavar="OVERRIDES",
+                   help="also the kernels of EngineConfig.parse(OVERRIDES) in every precision (repeatable)")
     p.add_argument("--precisions", default="fp32,tf32,fp16,bf16,fp16x2,fp16x3")
     p.add_argument("--ptx", action="store_true", help="also PTX (for drivers ≥ the toolkit without the env)")
     p.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 4))
@@ -51,12 +55,14 @@ def main() -> None:
 
     weights = load_weights(ROOT / "services/idf_server/models/panda.npz")
     kernels = []
+    configs = [EngineConfig()] + [EngineConfig.parse(o) for o in a.engine]
     for prec in a.precisions.split(","):
-        kernels += engine_kernels(weights, prec, EngineConfig(), cuda=True)
+        for cfg in configs:
+            kernels += engine_kernels(weights, prec, cfg, cuda=True)
     if not a.no_profile:
         from bench.kernel_profile import variant_kernels
 
-        kernels += variant_kernels(weights)
+        kernels += variant_kernels(weights, a.variants.split(",") if a.variants else None)
     modules = {id(k.module): k.module for k in kernels}
     modules[id(mlp_module)] = mlp_module.__name__  # min_finish
     modules[id(reduce_module)] = reduce_module.__name__  # dense_min

@@ -28,7 +28,10 @@ class KernelLayout:
 
     rows: activation rows per block (pairs × (1 + tangents)).
     k_chunk: padded input feature count F, and the K chunk of the output layer.
-    n_chunk: output columns per hidden-layer matmul (the weight tile is H × n_chunk, K whole).
+    n_chunk: output columns per hidden-layer matmul.
+    k_split: rows of each streamed hidden-layer weight tile (the tile is k_split × n_chunk and a
+        product accumulates over hidden/k_split of them); 0: K whole (hidden × n_chunk). Wide
+        products (n_chunk = hidden) give each thread a larger register tile of the output.
     e_chunk: column chunk of the elementwise (bias, ReLU, tangent mask) stage.
     block_dim: threads per block (1 on CPU, where Warp runs blocks on one lane).
     hidden, n_hidden, skip_layer, dof, out_pad: the network (hidden width, hidden layer count,
@@ -51,6 +54,12 @@ class KernelLayout:
     dof: int
     out_pad: int
     epilogue: str = "layer"
+    k_split: int = 0
+
+    @property
+    def k_tile(self) -> int:
+        """Rows of a streamed hidden-layer weight tile."""
+        return self.k_split or self.hidden
 
     def shared_bytes(self, precision: str) -> int:
         sb = STORAGE_BYTES[precision]
@@ -59,10 +68,10 @@ class KernelLayout:
         r, f, h, nc, op = self.rows, self.k_chunk, self.hidden, self.n_chunk, self.out_pad
         if self.epilogue == "chunk":  # [h_even | h_odd], Z chunk, fp32 x and its fp32 weights
             activations = halves * r * 2 * h * sb + r * nc * 4 + r * f * 4
-            weight_tiles = w_halves * (h * nc * sb + f * op * sb) + f * nc * 4
+            weight_tiles = w_halves * (self.k_tile * nc * sb + f * op * sb) + f * nc * 4
         else:
             activations = halves * r * (f + h) * sb + r * h * 4
-            weight_tiles = w_halves * ((h + f) * nc * sb + f * op * sb)
+            weight_tiles = w_halves * ((self.k_tile + f) * nc * sb + f * op * sb)
         return activations + weight_tiles + r * op * 4 + self.e_chunk * 4
 
     def check(self, tangents: int, precision: str, device_is_cuda: bool) -> None:
@@ -76,10 +85,11 @@ class KernelLayout:
             raise ConfigError(
                 f"layout rows·k_chunk = {self.rows * self.k_chunk} is not a multiple of block_dim {self.block_dim}"
             )
-        if self.hidden % self.k_chunk or self.hidden % self.e_chunk or self.hidden % self.n_chunk:
+        if self.hidden % self.k_chunk or self.hidden % self.e_chunk or self.hidden % self.n_chunk \
+                or self.k_split < 0 or self.hidden % self.k_tile:
             raise ConfigError(
                 f"layout: hidden width {self.hidden} must be a multiple of k_chunk {self.k_chunk}, "
-                f"n_chunk {self.n_chunk} and e_chunk {self.e_chunk}"
+                f"n_chunk {self.n_chunk}, e_chunk {self.e_chunk} and k_split {self.k_split} (0: whole)"
             )
         limit = CUDA_SHARED_BYTES if device_is_cuda else CPU_SHARED_BYTES
         need = self.shared_bytes(precision)
@@ -96,9 +106,11 @@ def layout_for(
     n_chunk: int = 32,
     block_dim: int = 256,
     epilogue: str = "layer",
+    k_split: int = 0,
 ) -> KernelLayout:
     """The layout for ``weights`` with ``rows`` activation rows and ``n_chunk``-column weight tiles
-    per block; ``block_dim`` threads on CUDA (always 1 on the CPU); ``epilogue`` "layer" | "chunk"."""
+    per block; ``block_dim`` threads on CUDA (always 1 on the CPU); ``epilogue`` "layer" | "chunk";
+    ``k_split`` rows per streamed hidden weight tile (0: whole K)."""
     arch = weights.arch
     widths = set(arch.hidden)
     if len(widths) != 1:
@@ -123,6 +135,7 @@ def layout_for(
         dof=arch.dof,
         out_pad=-(-arch.outputs // 16) * 16,
         epilogue=epilogue,
+        k_split=0 if k_split == hidden else k_split,
     )
 
 

@@ -4,7 +4,8 @@ One block evaluates ``layout.rows`` rows: ``S = rows // (1 + tangents)`` (config
 pairs, each as one primal row ``h`` and, with ``tangents = dof``, one row per joint holding the
 tangent ``∂h/∂q_j``. Rows are ordered tangent-major (rows ``[0, S)`` primal, rows
 ``[(j+1)S, (j+2)S)`` tangent ``j``), so every layer is ONE matmul of the whole activation tile
-(rows × H) against the layer's transposed weights, streamed in (H × n_chunk) column tiles::
+(rows × H) against the layer's transposed weights, streamed in (k_split × n_chunk) tiles (a
+product over the whole K, or accumulated over hidden / k_split of them; see ``KernelLayout``)::
 
     Z      = A @ W_lᵀ                       (fp32 accumulation, shared memory)
     h'     = relu(Z_h + b_l)                (primal rows)
@@ -105,6 +106,8 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
     NC = layout.n_chunk  # N chunk (output columns) of a hidden-layer matmul
     H = layout.hidden
     NNC = H // NC
+    KS = layout.k_tile  # rows of a streamed hidden weight tile
+    NKS = H // KS
     NKH = H // KC
     EC = layout.e_chunk
     NEC = H // EC
@@ -126,7 +129,7 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
     NO_LOAD = "load" in ablate
     NO_MATMUL = "matmul" in ablate
     NO_EPI = "epilogue" in ablate
-    WF_R, WF_C = (H, NC) if NO_LOAD else (1, 1)
+    WF_R, WF_C = (KS, NC) if NO_LOAD else (1, 1)
     N_EPI = -(-(R * NC) // BLOCK)  # SIMT epilogue iterations per chunk (chunk mode)
     HOUT = ((L - 1) % 2) * H if CHUNK else F  # first column of the last hidden layer in A
     XR, XC = (R, F) if CHUNK else (1, 1)  # chunk mode: the input features in fp32, their own tile
@@ -253,7 +256,7 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
         # Warp 1.19 phi-merges a closure constant whose first read happens inside both branches
         # of a runtime `if` into a runtime value (and tile shapes must be compile-time): read
         # every extent once here, outside any branch, so they stay constants.
-        R + S + RU + F + KC + NC + NNC + H + NKH + EC + NEC + OP + L + SKIP + BLOCK + N_FILL + ROW_SKIP_X + FH
+        R + S + RU + F + KC + NC + NNC + KS + NKS + H + NKH + EC + NEC + OP + L + SKIP + BLOCK + N_FILL + ROW_SKIP_X + FH
         DOF + NT + LO_ROWS + LO_COLS + ZR + ZC + WF_R + WF_C + N_EPI + HOUT + XR + XC
         TF32
         COMP
@@ -303,30 +306,35 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
                 for nc in range(NNC):
                     n0 = nc * NC
                     if wp.static(not NO_MATMUL):
-                        if l > 0:
-                            hrow = F + (l - 1) * H
-                            if wp.static(NO_LOAD):
-                                wp.tile_matmul(wp.tile_view(A, offset=(0, src), shape=(R, H)), W_fixed, Z, 1.0, 0.0)
-                            elif wp.static(TF32):
-                                wp.tile_matmul(
-                                    wp.tile_view(A, offset=(0, src), shape=(R, H)),
-                                    wp.tile_load(w_rows, shape=(H, NC), offset=(hrow, n0)), Z, 1.0, 0.0, precision="tf32",
-                                )  # fmt: skip
-                            else:
-                                wp.tile_matmul(
-                                    wp.tile_view(A, offset=(0, src), shape=(R, H)),
-                                    wp.tile_load(w_rows, shape=(H, NC), offset=(hrow, n0)), Z, 1.0, 0.0,
-                                )  # fmt: skip
-                            if wp.static(COMP):
-                                wp.tile_matmul(
-                                    wp.tile_view(A_lo, offset=(0, src), shape=(R, H)),
-                                    wp.tile_load(w_rows, shape=(H, NC), offset=(hrow, n0)), Z, 1.0, 1.0,
-                                )  # fmt: skip
-                            if wp.static(COMP_W):
-                                wp.tile_matmul(
-                                    wp.tile_view(A, offset=(0, src), shape=(R, H)),
-                                    wp.tile_load(w_rows_lo, shape=(H, NC), offset=(hrow, n0)), Z, 1.0, 1.0,
-                                )  # fmt: skip
+                        if l > 0:  # Z = h @ W_lᵀ[:, chunk], accumulated over NKS (KS × NC) weight tiles
+                            for ks in range(NKS):
+                                k0 = ks * KS
+                                hrow = F + (l - 1) * H + k0
+                                kb = float(0.0)
+                                if ks > 0:
+                                    kb = 1.0
+                                if wp.static(NO_LOAD):
+                                    wp.tile_matmul(wp.tile_view(A, offset=(0, src + k0), shape=(R, KS)), W_fixed, Z, 1.0, kb)
+                                elif wp.static(TF32):
+                                    wp.tile_matmul(
+                                        wp.tile_view(A, offset=(0, src + k0), shape=(R, KS)),
+                                        wp.tile_load(w_rows, shape=(KS, NC), offset=(hrow, n0)), Z, 1.0, kb, precision="tf32",
+                                    )  # fmt: skip
+                                else:
+                                    wp.tile_matmul(
+                                        wp.tile_view(A, offset=(0, src + k0), shape=(R, KS)),
+                                        wp.tile_load(w_rows, shape=(KS, NC), offset=(hrow, n0)), Z, 1.0, kb,
+                                    )  # fmt: skip
+                                if wp.static(COMP):
+                                    wp.tile_matmul(
+                                        wp.tile_view(A_lo, offset=(0, src + k0), shape=(R, KS)),
+                                        wp.tile_load(w_rows, shape=(KS, NC), offset=(hrow, n0)), Z, 1.0, 1.0,
+                                    )  # fmt: skip
+                                if wp.static(COMP_W):
+                                    wp.tile_matmul(
+                                        wp.tile_view(A, offset=(0, src + k0), shape=(R, KS)),
+                                        wp.tile_load(w_rows_lo, shape=(KS, NC), offset=(hrow, n0)), Z, 1.0, 1.0,
+                                    )  # fmt: skip
                     if l == 0 or l == SKIP:  # x-part in fp32 (K = F is small): (R, F) @ (F, NC)
                         xr = int(0)
                         if l == SKIP:
@@ -360,36 +368,40 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
                     xbeta = 1.0
                 for nc in range(NNC):
                     n0 = nc * NC
-                    if wp.static(NO_LOAD and not NO_MATMUL):
-                        if l > 0:
+                    for ks in range(NKS if l > 0 else 0):  # h-part: (R, H) @ (H, NC) in NKS K tiles
+                        k0 = ks * KS
+                        hrow = F + (l - 1) * H + k0
+                        kb = float(0.0)
+                        if ks > 0:
+                            kb = 1.0
+                        if wp.static(NO_LOAD and not NO_MATMUL):
                             wp.tile_matmul(
-                                wp.tile_view(A, offset=(0, F), shape=(R, H)), W_fixed,
-                                wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 0.0,
+                                wp.tile_view(A, offset=(0, F + k0), shape=(R, KS)), W_fixed,
+                                wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, kb,
                             )  # fmt: skip
-                    if l > 0 and not wp.static(NO_LOAD or NO_MATMUL):  # h-part: (R, H) @ (H, NC)
-                        hrow = F + (l - 1) * H
-                        Wh = wp.tile_load(w_rows, shape=(H, NC), offset=(hrow, n0))
-                        if TF32:
-                            wp.tile_matmul(
-                                wp.tile_view(A, offset=(0, F), shape=(R, H)), Wh,
-                                wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 0.0, precision="tf32",
-                            )  # fmt: skip
-                        else:
-                            wp.tile_matmul(
-                                wp.tile_view(A, offset=(0, F), shape=(R, H)), Wh,
-                                wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 0.0,
-                            )  # fmt: skip
-                        if COMP:
-                            wp.tile_matmul(
-                                wp.tile_view(A_lo, offset=(0, F), shape=(R, H)), Wh,
-                                wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
-                            )  # fmt: skip
-                        if wp.static(COMP_W):
-                            wp.tile_matmul(
-                                wp.tile_view(A, offset=(0, F), shape=(R, H)),
-                                wp.tile_load(w_rows_lo, shape=(H, NC), offset=(hrow, n0)),
-                                wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
-                            )  # fmt: skip
+                        if wp.static(not (NO_LOAD or NO_MATMUL)):
+                            Wh = wp.tile_load(w_rows, shape=(KS, NC), offset=(hrow, n0))
+                            if TF32:
+                                wp.tile_matmul(
+                                    wp.tile_view(A, offset=(0, F + k0), shape=(R, KS)), Wh,
+                                    wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, kb, precision="tf32",
+                                )  # fmt: skip
+                            else:
+                                wp.tile_matmul(
+                                    wp.tile_view(A, offset=(0, F + k0), shape=(R, KS)), Wh,
+                                    wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, kb,
+                                )  # fmt: skip
+                            if COMP:
+                                wp.tile_matmul(
+                                    wp.tile_view(A_lo, offset=(0, F + k0), shape=(R, KS)), Wh,
+                                    wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
+                                )  # fmt: skip
+                            if wp.static(COMP_W):
+                                wp.tile_matmul(
+                                    wp.tile_view(A, offset=(0, F + k0), shape=(R, KS)),
+                                    wp.tile_load(w_rows_lo, shape=(KS, NC), offset=(hrow, n0)),
+                                    wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
+                                )  # fmt: skip
                     if l == 0 or l == SKIP:  # x-part: (R, F) @ (F, NC)
                         Wx = wp.tile_load(w_rows, shape=(F, NC), offset=(xrow, n0))
                         if TF32:
@@ -527,6 +539,7 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
                         out_g[n, kk, j] = Zo[(j + 1) * S + s, k]
 
     key = f"idf_mlp_{precision}_t{NT}_r{R}_n{NC}_e{EC}_b{BLOCK}" + ("_cep" if CHUNK else "")
+    key += f"_k{KS}" if layout.k_split else ""
     key += "".join(f"_no{a}" for a in sorted(ablate))
     mlp.__name__ = key
     mlp.__qualname__ = key
