@@ -27,10 +27,11 @@ ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "services/idf_server/models/panda.npz"
 
 
-def _v(prec: str, rows: int, nc: int, block: int = 256, epi: str = "layer", ablate: tuple[str, ...] = (), ks: int = 0):
+def _v(prec: str, rows: int, nc: int, block: int = 256, epi: str = "layer", ablate: tuple[str, ...] = (), ks: int = 0,
+       gemm: str = "mathdx"):
     return prec, dict(
         rows_cuda_small=rows, rows_cuda_large=rows, n_chunk_cuda=nc, block_dim_cuda=block, epilogue=epi,
-        ablate=ablate, k_split_cuda=ks,
+        ablate=ablate, k_split_cuda=ks, gemm_cuda=gemm,
     )  # fmt: skip
 
 
@@ -69,6 +70,14 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "fp16-chunk-r128-n64-k128": _v("fp16", 128, 64, epi="chunk", ks=128),
     "fp16x2-layer-r64-n256-k32": _v("fp16x2", 64, 256, ks=32),
     "fp16x2-chunk-r64-n128-k64": _v("fp16x2", 64, 128, epi="chunk", ks=64),
+    # not yet profiled (added 2026-12-16 after the first K-split results): deeper K tiles, the
+    # scalar GEMM, ablations of the new fp32 design
+    "fp32-layer-r64-n128-k128": _v("fp32", 64, 128, ks=128),
+    "fp16-layer-r64-n256-k128": _v("fp16", 64, 256, ks=128),
+    "fp32-layer-r64-n128-k64-scalar": _v("fp32", 64, 128, ks=64, gemm="scalar"),
+    "fp32-layer-r16-n128-k64-scalar": _v("fp32", 16, 128, ks=64, gemm="scalar"),
+    "fp32-layer-r64-n128-k64-nomatmul": _v("fp32", 64, 128, ks=64, ablate=("matmul",)),
+    "fp32-layer-r64-n128-k64-noload": _v("fp32", 64, 128, ks=64, ablate=("load",)),
 }
 
 

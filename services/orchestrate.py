@@ -124,7 +124,12 @@ _PR_SET_PDEATHSIG = 1
 
 
 def _set_parent_death_signal() -> None:
-    """In the child: SIGTERM it when the orchestrator dies (Linux ``PR_SET_PDEATHSIG``)."""
+    """In the child: SIGTERM it when the orchestrator dies (Linux ``PR_SET_PDEATHSIG``), and
+    SIGINT/SIGTERM back to their defaults: an orchestrator started in the background by a
+    non-interactive shell inherits SIGINT ignored, and its services must still stop politely on
+    SIGINT (Python keeps an inherited SIG_IGN instead of raising KeyboardInterrupt)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     if _PRCTL is not None:
         _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
 

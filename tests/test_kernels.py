@@ -317,6 +317,8 @@ def test_engine_kernels_are_what_the_engine_launches(weights):
     cuda = engine_kernels(weights, "fp16", EngineConfig(rows_cuda_small=16, rows_cuda_large=128, n_chunk_cuda=32,
                                                         epilogue="chunk"), cuda=True)  # fmt: skip
     assert len(cuda) == 4 and all("_cep" in k.key and k.module.options["block_dim"] == 256 for k in cuda)
+    scalar = engine_kernels(weights, "fp32", EngineConfig(gemm_cuda="scalar"), cuda=True)
+    assert all(k.key.endswith("_sgemm") and k.module.options["enable_mathdx_gemm"] is False for k in scalar)
 
 
 def test_cuda_designs_fit_and_yield_to_overrides(weights):
@@ -346,7 +348,8 @@ def test_engine_overrides_parse_and_reject_bad_input(monkeypatch):
     monkeypatch.setenv("IDF_ENGINE", "rows_cpu=32")
     assert EngineConfig.from_env().rows_cpu == 32
     for bad, match in [("nope=1", "expected name=value"), ("rows_cpu=x", "integer"), ("rows_cpu=12", "multiple of 8"),
-                       ("epilogue=tiles", "epilogue"), ("ablate=fast", "ablate"), ("cuda_graphs=maybe", "true or false")]:
+                       ("epilogue=tiles", "epilogue"), ("ablate=fast", "ablate"), ("cuda_graphs=maybe", "true or false"),
+                       ("gemm_cuda=cublas", "gemm_cuda")]:
         with pytest.raises(ConfigError, match=match):
             EngineConfig.parse(bad)
 

@@ -47,6 +47,7 @@ from services.idf_server.kernels.mlp import (
     STORAGE,
     compensated,
     ABLATIONS,
+    GEMMS,
     EPILOGUES,
     min_finish,
     mlp_kernel,
@@ -80,6 +81,7 @@ class EngineConfig:
     block_dim_cuda: threads per block on CUDA.
     k_split_cpu: K tile rows on the CPU (0: whole).
     ablate: profiling only (wrong results): kernel stages to skip (see ``mlp_kernel``).
+    gemm_cuda: "mathdx" (cuBLASDx tile products) or "scalar" (Warp's cooperative GEMM) on CUDA.
     min_dense_max_pairs: ``min`` with gradients for at most this many pairs (B·P) runs as one
         dense launch (every pair with its Jacobian) plus an on-device reduction, instead of the
         two dependent waves of min mode (latency-bound small queries); 0: only where the dense
@@ -101,6 +103,7 @@ class EngineConfig:
     k_split_cuda: int | None = None
     epilogue: str | None = None
     ablate: tuple[str, ...] = ()
+    gemm_cuda: str = "mathdx"
     min_dense_max_pairs: int = 0
     cuda_graphs: bool = True
     graph_after: int = 2
@@ -128,6 +131,8 @@ class EngineConfig:
                 raise ConfigError(f"EngineConfig.{name}: expected a multiple of 8, got {getattr(self, name)}")
         if self.epilogue is not None and self.epilogue not in EPILOGUES:
             raise ConfigError(f"EngineConfig.epilogue: {self.epilogue!r}, expected one of {list(EPILOGUES)}")
+        if self.gemm_cuda not in GEMMS:
+            raise ConfigError(f"EngineConfig.gemm_cuda: {self.gemm_cuda!r}, expected one of {list(GEMMS)}")
         if not set(self.ablate) <= set(ABLATIONS):
             raise ConfigError(f"EngineConfig.ablate: {self.ablate!r}, expected a subset of {list(ABLATIONS)}")
 
@@ -226,6 +231,7 @@ class IdfEngine:
         self.device_name = self._dev.name if self.is_cuda else _cpu_name()
 
         self._layouts = engine_layouts(weights, precision, self.config, self.is_cuda)
+        self._gemm = self.config.gemm_cuda if self.is_cuda else "mathdx"
         any_layout = next(iter(self._layouts.values()))  # packing is independent of rows
         packed = pack_weights(weights, any_layout)
         dt = STORAGE[precision]
@@ -379,7 +385,7 @@ class IdfEngine:
         return [self._kernel(l, t).key for l in self._layouts.values() for t in (0, self.dof)]
 
     def _kernel(self, layout: KernelLayout, tangents: int):
-        return mlp_kernel(layout, tangents, self.precision, tuple(self.config.ablate))
+        return mlp_kernel(layout, tangents, self.precision, tuple(self.config.ablate), self._gemm)
 
     # ------------------------------------------------------------------------------ validation
     def _radii(self, radii, n: int) -> np.ndarray | None:
@@ -666,7 +672,8 @@ def engine_layouts(weights: IdfWeights, precision: str, config: EngineConfig, cu
 def engine_kernels(weights: IdfWeights, precision: str, config: EngineConfig, cuda: bool) -> list:
     """Every fused-kernel variant an engine with ``config`` may launch (for ahead-of-time builds)."""
     lays = engine_layouts(weights, precision, config, cuda).values()
-    return [mlp_kernel(l, t, precision, tuple(config.ablate)) for l in lays for t in (0, weights.arch.dof)]
+    gemm = config.gemm_cuda if cuda else "mathdx"
+    return [mlp_kernel(l, t, precision, tuple(config.ablate), gemm) for l in lays for t in (0, weights.arch.dof)]
 
 
 def _min_blocks(B: int, P: int, rows: int) -> tuple[int, int, int]:

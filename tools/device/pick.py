@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import sys
 
-KEYS = ("rows_cuda_small", "rows_cuda_large", "n_chunk_cuda", "block_dim_cuda", "epilogue", "k_split_cuda")
+KEYS = ("rows_cuda_small", "rows_cuda_large", "n_chunk_cuda", "block_dim_cuda", "epilogue", "k_split_cuda", "gemm_cuda")
 
 
 def main() -> None:

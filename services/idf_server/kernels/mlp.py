@@ -69,6 +69,7 @@ STORAGE = {
 PRECISIONS = tuple(STORAGE)
 ABLATIONS = ("load", "matmul", "epilogue")
 EPILOGUES = ("layer", "chunk")
+GEMMS = ("mathdx", "scalar")
 
 
 def compensated(precision: str) -> bool:
@@ -78,17 +79,25 @@ def compensated(precision: str) -> bool:
 
 
 @functools.cache
-def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tuple[str, ...] = ()) -> wp.Kernel:
+def mlp_kernel(
+    layout: KernelLayout, tangents: int, precision: str, ablate: tuple[str, ...] = (), gemm: str = "mathdx"
+) -> wp.Kernel:
     """The fused kernel for one tile layout, tangent count (0: forward only, dof: Jacobian) and
     precision (see :data:`PRECISIONS`). Cached: one compiled module per variant.
 
     ``ablate`` (profiling only: the results are wrong) removes stages to see where the time goes:
     "load" streams no weight tiles (one tile is loaded once and reused), "matmul" skips the
-    hidden-layer products, "epilogue" skips bias, ReLU and the tangent masks."""
+    hidden-layer products, "epilogue" skips bias, ReLU and the tangent masks.
+
+    ``gemm`` (CUDA): "mathdx" — tile products by cuBLASDx; "scalar" — Warp's cooperative scalar
+    GEMM (``enable_mathdx_gemm=False``; no LTO build, sometimes faster for small tiles). The CPU
+    always uses the scalar path."""
     if precision not in STORAGE:
         raise ValueError(f"precision {precision!r}; expected one of {list(STORAGE)}")
     if tangents not in (0, layout.dof):
         raise ValueError(f"tangents {tangents}; expected 0 or dof={layout.dof}")
+    if gemm not in GEMMS:
+        raise ValueError(f"gemm {gemm!r}; expected one of {list(GEMMS)}")
     if not set(ablate) <= set(ABLATIONS):
         raise ValueError(f"ablate {ablate!r}; expected a subset of {list(ABLATIONS)}")
 
@@ -541,6 +550,7 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
     key = f"idf_mlp_{precision}_t{NT}_r{R}_n{NC}_e{EC}_b{BLOCK}" + ("_cep" if CHUNK else "")
     key += f"_k{KS}" if layout.k_split else ""
     key += "".join(f"_no{a}" for a in sorted(ablate))
+    key += "_sgemm" if gemm == "scalar" else ""
     mlp.__name__ = key
     mlp.__qualname__ = key
     # max_unroll 1: every loop stays a loop (small code, fast clang/NVRTC builds); no backward
@@ -548,6 +558,8 @@ def mlp_kernel(layout: KernelLayout, tangents: int, precision: str, ablate: tupl
     # block_dim in the module options: an ahead-of-time build (tools/device/aot.py) then compiles
     # the variant the engine launches.
     options = {"enable_backward": False, "max_unroll": 1, "block_dim": BLOCK}
+    if gemm == "scalar":
+        options["enable_mathdx_gemm"] = False
     return wp.kernel(mlp, module="unique", module_options=options)
 
 
