@@ -12,6 +12,7 @@ import argparse
 import importlib
 import sys
 
+from idf.alloc import tune_allocator
 from idf.errors import IdfError
 
 CONTROLLERS = {
@@ -29,6 +30,7 @@ def _usage() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    tune_allocator()  # megabyte messages without page-fault storms (idf/alloc.py)
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return 0 if argv else 2

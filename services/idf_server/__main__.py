@@ -13,6 +13,7 @@ import signal
 import sys
 import threading
 
+from idf.alloc import tune_allocator
 from idf.errors import IdfError
 from protocol.zenoh_config import add_zenoh_args, open_session
 from services.idf_server.server import DEFAULT_MODEL, IdfServer, ServerConfig
@@ -39,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    tune_allocator()  # megabyte messages without page-fault storms (idf/alloc.py)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s",
                         stream=sys.stderr)
     stop = threading.Event()

@@ -16,6 +16,7 @@ import signal
 import sys
 import threading
 
+from idf.alloc import tune_allocator
 from idf.errors import IdfError
 from idf.sim import available_scenarios
 from protocol import add_zenoh_args, open_session
@@ -78,6 +79,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
+    tune_allocator()  # megabyte messages without page-fault storms (idf/alloc.py)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         config = SimServiceConfig(
