@@ -75,6 +75,8 @@ class IdfClient:
         links: Sequence[int | str] | None = None,
         timeout: float = 1.0,
         server_id: str | None = None,
+        *,
+        argmin: bool = True,
     ) -> DistanceResult:
         """Γ(q, y) − r for q (B, dof) rad and points (P, 3) m in the base frame.
 
@@ -83,8 +85,10 @@ class IdfClient:
         ``timeout`` s bounds the whole round trip.
         ``server_id``: None sends on the shared key (one of the servers answers); an id sends on
         that server's own key ``<ns>/<robot>/distance/<server_id>``.
+        ``argmin=False`` (mode "min"): the reply leaves the arg-min indices out (``argmin`` None),
+        half the bytes of a no-gradient reply, for clients that need only the distances.
         """
-        dq = self._build(q, points, mode, gradients, radii, links, timeout)
+        dq = self._build(q, points, mode, gradients, radii, links, timeout, argmin)
         key = self._key(server_id)
         t0 = time.perf_counter()
         first = None
@@ -106,9 +110,11 @@ class IdfClient:
         links: Sequence[int | str] | None = None,
         timeout: float = 1.0,
         server_id: str | None = None,
+        *,
+        argmin: bool = True,
     ) -> DistanceResult:
         """:meth:`query` for asyncio: no thread is blocked while waiting for the reply."""
-        dq = self._build(q, points, mode, gradients, radii, links, timeout)
+        dq = self._build(q, points, mode, gradients, radii, links, timeout, argmin)
         key = self._key(server_id)
         loop = asyncio.get_running_loop()
         fut: asyncio.Future[ReplyData | None] = loop.create_future()
@@ -154,11 +160,12 @@ class IdfClient:
             target=zenoh.QueryTarget.BEST_MATCHING, consolidation=zenoh.ConsolidationMode.NONE,
         )
 
-    def _build(self, q, points, mode, gradients, radii, links, timeout) -> DistanceQuery:
+    def _build(self, q, points, mode, gradients, radii, links, timeout, argmin: bool = True) -> DistanceQuery:
         if not isinstance(timeout, (int, float)) or not timeout > 0:
             raise InvalidArgumentError(f"timeout: expected a number of seconds > 0, got {timeout!r}")
         return DistanceQuery(q=q, points=points, mode=mode, radii=radii, gradients=gradients,
-                             links=self._resolve_links(links, timeout), request_id=next(self._ids) & ((1 << 64) - 1))
+                             links=self._resolve_links(links, timeout), request_id=next(self._ids) & ((1 << 64) - 1),
+                             omit_argmin=not argmin)
 
     def _finish(self, dq: DistanceQuery, first: ReplyData | None, t0: float, timeout: float,
                 key: str | None = None) -> DistanceResult:

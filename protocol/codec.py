@@ -13,6 +13,7 @@ side :func:`encode` and :func:`decode_reply`.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import TypeVar
 
 import numpy as np
@@ -133,11 +134,12 @@ def encode_reply(
     server_id: str = "",
     n_links: int | None = None,
 ) -> bytes:
-    """Server side: encode the answer to ``query`` after checking its shapes against the query."""
+    """Server side: encode the answer to ``query`` after checking its shapes against the query
+    (an ``argmin`` the query omitted is left out)."""
     reply = DistanceReply(
         distances=distances,
         gradients=gradients,
-        argmin=argmin,
+        argmin=None if query.omit_argmin else argmin,
         compute_time_s=compute_time_s,
         model_id=model_id,
         server_id=server_id,
@@ -171,4 +173,6 @@ def decode_reply(
         except ProtocolError as exc:
             exc.request_id = reply.request_id
             raise
+        if query.omit_argmin and reply.argmin is not None:  # a 1.0 server ignored omit_argmin
+            reply = dataclasses.replace(reply, argmin=None)
     return reply

@@ -42,7 +42,7 @@ from protocol.messages import (
 )
 from protocol.tensors import FLOAT, INT, from_tensor, to_tensor
 
-PROTOCOL_VERSION = (1, 0)  # (major, minor); SPEC.md "Versioning"
+PROTOCOL_VERSION = (1, 1)  # (major, minor); SPEC.md "Versioning" (1.1: DistanceQuery.omit_argmin)
 DEFAULT_DOF = 7            # the Panda arm
 DEFAULT_LINKS = 9          # link0..link7, hand
 
@@ -116,6 +116,7 @@ def _query_to_pb(m: DistanceQuery, out: pb.DistanceQuery) -> None:
         to_tensor(m.radii, out.radii)
     out.gradients = m.gradients
     out.links[:] = list(m.links)
+    out.omit_argmin = m.omit_argmin
 
 
 def _reply_to_pb(m: DistanceReply, out: pb.DistanceReply) -> None:
@@ -251,6 +252,7 @@ def _query_from_pb(p: pb.DistanceQuery, ctx: Context) -> DistanceQuery:
         gradients=p.gradients,
         links=tuple(p.links),
         request_id=p.request_id,
+        omit_argmin=p.omit_argmin,
     )
     check_query(query, ctx)
     return query
@@ -281,7 +283,7 @@ def check_query(query: DistanceQuery, ctx: Context = Context()) -> None:
 def estimate_reply_bytes(query: DistanceQuery, n_links: int) -> int:
     """Bytes of the reply's arrays at 4 bytes per element (FP32 distances/gradients, INT32 argmin)."""
     n = int(np.prod(query.distances_shape(n_links)))
-    per = 1 + (query.dof if query.gradients else 0) + (1 if query.mode is QueryMode.MIN else 0)
+    per = 1 + (query.dof if query.gradients else 0) + (1 if query.wants_argmin else 0)
     return 4 * n * per
 
 

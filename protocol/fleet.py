@@ -288,6 +288,8 @@ class FleetClient:
         links: Sequence[int | str] | None = None,
         timeout: float = 1.0,
         server_id: str | None = None,
+        *,
+        argmin: bool = True,
     ) -> DistanceResult:
         """Γ(q, y) − r for q (B, dof) rad and points (P, 3) m (base frame), as :meth:`IdfClient.query`.
 
@@ -295,8 +297,9 @@ class FleetClient:
         ``server_id`` pins the whole query to that server (no splitting, no retry elsewhere).
         """
         if server_id is not None:
-            return self._client.query(q, points, mode, gradients, radii, links, timeout, server_id=server_id)
-        dq = self._client._build(q, points, mode, gradients, radii, links, timeout)
+            return self._client.query(q, points, mode, gradients, radii, links, timeout, server_id=server_id,
+                                      argmin=argmin)
+        dq = self._client._build(q, points, mode, gradients, radii, links, timeout, argmin)
         t0, deadline = time.perf_counter(), time.monotonic() + timeout
         events: queue.SimpleQueue = queue.SimpleQueue()
         with self._lock:
@@ -317,9 +320,12 @@ class FleetClient:
         links: Sequence[int | str] | None = None,
         timeout: float = 1.0,
         server_id: str | None = None,
+        *,
+        argmin: bool = True,
     ) -> DistanceResult:
         """:meth:`query` for asyncio (runs it on a worker thread)."""
-        return await asyncio.to_thread(self.query, q, points, mode, gradients, radii, links, timeout, server_id)
+        return await asyncio.to_thread(self.query, q, points, mode, gradients, radii, links, timeout, server_id,
+                                       argmin=argmin)
 
     def _run(self, dq: DistanceQuery, events: queue.SimpleQueue, t0: float, deadline: float,
              timeout: float) -> DistanceResult:

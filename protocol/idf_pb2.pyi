@@ -90,7 +90,7 @@ class Error(_message.Message):
     def __init__(self, code: _Optional[_Union[ErrorCode, str]] = ..., message: _Optional[str] = ...) -> None: ...
 
 class DistanceQuery(_message.Message):
-    __slots__ = ("request_id", "mode", "q", "points", "radii", "gradients", "links", "version")
+    __slots__ = ("request_id", "mode", "q", "points", "radii", "gradients", "links", "omit_argmin", "version")
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
     Q_FIELD_NUMBER: _ClassVar[int]
@@ -98,6 +98,7 @@ class DistanceQuery(_message.Message):
     RADII_FIELD_NUMBER: _ClassVar[int]
     GRADIENTS_FIELD_NUMBER: _ClassVar[int]
     LINKS_FIELD_NUMBER: _ClassVar[int]
+    OMIT_ARGMIN_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     request_id: int
     mode: QueryMode
@@ -106,8 +107,9 @@ class DistanceQuery(_message.Message):
     radii: Tensor
     gradients: bool
     links: _containers.RepeatedScalarFieldContainer[int]
+    omit_argmin: bool
     version: ProtocolVersion
-    def __init__(self, request_id: _Optional[int] = ..., mode: _Optional[_Union[QueryMode, str]] = ..., q: _Optional[_Union[Tensor, _Mapping]] = ..., points: _Optional[_Union[Tensor, _Mapping]] = ..., radii: _Optional[_Union[Tensor, _Mapping]] = ..., gradients: _Optional[bool] = ..., links: _Optional[_Iterable[int]] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
+    def __init__(self, request_id: _Optional[int] = ..., mode: _Optional[_Union[QueryMode, str]] = ..., q: _Optional[_Union[Tensor, _Mapping]] = ..., points: _Optional[_Union[Tensor, _Mapping]] = ..., radii: _Optional[_Union[Tensor, _Mapping]] = ..., gradients: _Optional[bool] = ..., links: _Optional[_Iterable[int]] = ..., omit_argmin: _Optional[bool] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
 
 class DistanceReply(_message.Message):
     __slots__ = ("request_id", "error", "distances", "gradients", "argmin", "compute_time_s", "model_id", "server_id", "version")

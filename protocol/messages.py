@@ -78,6 +78,7 @@ class DistanceQuery(Message):
     gradients: bool = False
     links: tuple[int, ...] = ()
     request_id: int = 0
+    omit_argmin: bool = False  # MIN only: the reply carries no argmin
 
     def __post_init__(self) -> None:
         if np.ndim(self.q) != 2:
@@ -107,6 +108,9 @@ class DistanceQuery(Message):
         set_field(self, "gradients", check_bool(self.gradients, "gradients"))
         set_field(self, "links", links)
         set_field(self, "request_id", check_int(self.request_id, "request_id", 0, UINT64_MAX))
+        set_field(self, "omit_argmin", check_bool(self.omit_argmin, "omit_argmin"))
+        if self.omit_argmin and mode is not QueryMode.MIN:
+            raise InvalidArgumentError(f"omit_argmin: only in mode 'min', got mode {mode.value!r}")
 
     @property
     def batch(self) -> int:
@@ -119,6 +123,11 @@ class DistanceQuery(Message):
     @property
     def dof(self) -> int:
         return self.q.shape[1]
+
+    @property
+    def wants_argmin(self) -> bool:
+        """Whether the reply carries argmin (MIN, unless omitted)."""
+        return self.mode is QueryMode.MIN and not self.omit_argmin
 
     @property
     def evaluations(self) -> int:
@@ -205,8 +214,10 @@ class DistanceReply(Message):
             raise InvalidArgumentError(f"gradients: {'missing' if query.gradients else 'not requested'}")
         if self.gradients is not None and self.gradients.shape[-1] != query.dof:
             raise InvalidArgumentError(f"gradients: last axis {self.gradients.shape[-1]}, expected dof {query.dof}")
-        if (query.mode is QueryMode.MIN) != (self.argmin is not None):
-            raise InvalidArgumentError(f"argmin: {'missing' if query.mode is QueryMode.MIN else 'only in mode min'}")
+        if query.wants_argmin and self.argmin is None:
+            raise InvalidArgumentError("argmin: missing")
+        if query.mode is not QueryMode.MIN and self.argmin is not None:
+            raise InvalidArgumentError("argmin: only in mode min")  # (with omit_argmin it may come: a 1.0 server)
         if self.argmin is not None and (self.argmin >= query.n_points).any():
             bad = int(self.argmin.max())
             raise InvalidArgumentError(f"argmin: index {bad} out of range for {query.n_points} points")

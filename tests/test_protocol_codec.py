@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from hypothesis import strategies as st
 from idf.errors import IdfError, ValidationError
 from protocol import generate, make_vectors
 from protocol import idf_pb2 as pb
+from protocol.convert import estimate_reply_bytes
 from protocol.codec import CODECS, PROTOCOL_VERSION, decode, decode_query, decode_reply, encode, encode_error, encode_reply, parse, to_protobuf
 from protocol.errors import ErrorCode, InvalidArgumentError, NonFiniteError, ProtocolError, RequestTimeoutError, TooLargeError, error_for
 from protocol.jsonio import json_to_message, message_to_json
@@ -204,6 +206,8 @@ def test_encoding_is_deterministic_and_canonical():
         (dict(q=np.zeros((1, 7)), points=np.zeros((3, 3)), gradients=1), ErrorCode.INVALID_ARGUMENT, "gradients: expected a bool"),
         (dict(q=np.zeros((1, 7)), points=np.zeros((3, 3)), links=(1, 1)), ErrorCode.INVALID_ARGUMENT, "unique"),
         (dict(q=np.zeros((1, 7)), points=np.zeros((3, 3)), request_id=-1), ErrorCode.INVALID_ARGUMENT, "request_id"),
+        (dict(q=np.zeros((3, 7)), points=np.zeros((3, 3)), mode="pairs", omit_argmin=True), ErrorCode.INVALID_ARGUMENT,
+         "omit_argmin: only in mode 'min'"),
     ],
 )
 def test_query_construction_errors_name_the_argument(kwargs, code, words):
@@ -232,6 +236,17 @@ def test_reply_shape_checks_against_query():
                        ((d, g, None), "argmin: missing"), ((d, g, a + 3), "out of range")]:
         with pytest.raises(InvalidArgumentError, match=words):
             encode_reply(q, *bad)
+    lean = dataclasses.replace(q, omit_argmin=True)  # the reply must then leave argmin out
+    back = decode_query(encode(lean))
+    assert back.omit_argmin and not back.wants_argmin and q.wants_argmin
+    assert decode_reply(encode_reply(lean, d, g, None), lean).argmin is None
+    sent = encode_reply(lean, d, g, a)  # a handler that computed it anyway: left out of the reply
+    assert decode_reply(sent, lean).argmin is None
+    with pytest.raises(InvalidArgumentError, match="argmin: missing"):
+        decode_reply(sent, q)
+    old_server = encode_reply(q, d, g, a)  # a 1.0 server ignores omit_argmin: the client drops argmin
+    assert decode_reply(old_server, lean).argmin is None
+    assert estimate_reply_bytes(lean, 9) < estimate_reply_bytes(q, 9)
 
 
 def test_misc_message_validation():

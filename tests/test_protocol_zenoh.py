@@ -172,6 +172,9 @@ def test_pairs_and_grid_modes_and_link_subsets(client):
     assert r.gradients is None and r.distances.shape == (4, 5, 2)
     r = client.query(Q[:1].astype(np.float32), Y.astype(np.float32), mode="min", links=[1])
     assert r.distances.shape == (1, 1)
+    lean = client.query(Q, Y, mode="min", radii=R, argmin=False)  # distances only, same values
+    np.testing.assert_array_equal(lean.distances, client.query(Q, Y, mode="min", radii=R).distances)
+    assert lean.argmin is None and lean.gradients is None
 
 
 def test_async_query(client):

@@ -52,7 +52,7 @@ from idf.model.torch_model import resolve_device  # noqa: F401 - re-exported: de
 
 from idf import validate
 from idf.control.batched_fk import BatchedFK, rotation_error
-from idf.control.provider import DistanceProvider
+from idf.control.provider import DistanceProvider, MinDistances
 from idf.control.rollout_warp import rollout_warp
 from idf.control.tasks import PoseGoal
 from idf.control.reprojection import (
@@ -375,9 +375,14 @@ class Mppi:
         """Start a distance query (the rollout states', or with ``gradients`` the current state's)
         on the worker thread; returns a callable giving (MinDistances, seconds)."""
 
+        values = None if gradients else getattr(self.provider, "min_distance_values", None)
+
         def query():
             t0 = time.perf_counter()
-            md = self.provider.min_distances(flat, points, radii, gradients=gradients)
+            if values is not None:  # distances only: no arg-mins over the wire
+                md = MinDistances(values(flat, points, radii), None, None)
+            else:
+                md = self.provider.min_distances(flat, points, radii, gradients=gradients)
             return md, time.perf_counter() - t0
 
         if not self.cfg.overlap_query:

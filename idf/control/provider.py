@@ -20,16 +20,20 @@ class MinDistances:
     """Per configuration and link, the minimum over the obstacle points (spheres).
 
     distances: (B, K) m, Γ_k(q_b, y_s*) − r_s* at the closest point s*.
-    argmin: (B, K) int, index s* of that point.
+    argmin: (B, K) int, index s* of that point (None from a distances-only query).
     gradients: (B, K, dof) ∂Γ/∂q at (q_b, y_s*) (1/1: m/rad), or None when not requested.
     """
 
     distances: np.ndarray
-    argmin: np.ndarray
+    argmin: np.ndarray | None
     gradients: np.ndarray | None
 
 
 class DistanceProvider(Protocol):
+    """What controllers need. A provider may also offer ``min_distance_values(q, points, radii)``
+    → (B, K) float32 distances only (no arg-mins, no gradients; MPPI's rollout queries use it when
+    present, e.g. to halve a remote reply); without it :meth:`min_distances` serves."""
+
     def min_distances(
         self, q: np.ndarray, points: np.ndarray, radii: np.ndarray | None = None, gradients: bool = True
     ) -> MinDistances:

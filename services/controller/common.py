@@ -306,6 +306,13 @@ class ClientProvider:
         grads = None if r.gradients is None else np.asarray(r.gradients, np.float64)
         return MinDistances(np.asarray(r.distances, np.float64), np.asarray(r.argmin), grads)
 
+    def min_distance_values(self, q, points, radii=None) -> np.ndarray:
+        """(B, K) float32 m: the min over points only — the reply carries no arg-mins (half the
+        bytes of :meth:`min_distances` without gradients; MPPI's rollout queries)."""
+        r = self.client.query(np.atleast_2d(q), points, mode="min", radii=radii, timeout=self.timeout_s, argmin=False)
+        self.last_latency_s, self.last_compute_s, self.model_id = r.latency_s, r.compute_time_s, r.model_id
+        return np.asarray(r.distances, np.float32)
+
     def grid_distances(self, q, points, radii=None, gradients=True) -> tuple[np.ndarray, np.ndarray | None]:
         """Every (configuration, point) pair, one ``grid`` query: distances (B, P, K) m (Γ − r)
         and gradients (B, P, K, dof) m/rad (None when not requested)."""
