@@ -342,6 +342,23 @@ def test_cuda_designs_fit_and_yield_to_overrides(weights):
         engine_layouts(weights, "fp32", EngineConfig(k_split_cuda=48), cuda=True)  # 256 % 48
 
 
+def test_layout_and_dense_min_choices_follow_the_cost_model(weights):
+    """The CUDA choices (no device needed): the H200 profile measured 1 000 pairs + ∂Γ/∂q at 206 µs
+    with 64-row tiles (125 blocks, one wave on 132 SMs) and 527 µs with 16-row tiles (4 waves),
+    while a 1 000-row forward wave is faster in 16-row tiles; min 1 × 1k then runs dense (one wave)
+    rather than as two dependent waves, larger min batches as two waves."""
+    from services.idf_server.engine import _min_blocks, choose_layout, dense_min_is_faster, engine_layouts
+
+    lays = engine_layouts(weights, "fp32", EngineConfig(), cuda=True).values()
+    rows = lambda n, t1: (lambda l: -(-n // (l.rows // t1)))  # noqa: E731 - blocks of n samples
+    assert choose_layout(lays, rows(1000, 8), 132)[0].rows == 64
+    assert choose_layout(lays, lambda l: _min_blocks(1, 1000, l.rows)[0], 132)[0].rows == 16
+    assert choose_layout(lays, rows(1 << 20, 8), 132)[0].rows == 64 and choose_layout(lays, rows(1, 8), 132)[0].rows == 16
+    assert dense_min_is_faster(1, 1000, 9, 7, lays, 132) and dense_min_is_faster(1, 100, 9, 7, lays, 132)
+    assert not dense_min_is_faster(1, 10_000, 9, 7, lays, 132) and not dense_min_is_faster(1000, 1000, 9, 7, lays, 132)
+    assert not dense_min_is_faster(1, 1000, 9, 7, lays, 8)  # a small GPU: dense would take many waves
+
+
 def test_engine_overrides_parse_and_reject_bad_input(monkeypatch):
     cfg = EngineConfig.parse("rows_cuda_large=128, epilogue=layer, ablate=load+matmul, cuda_graphs=false")
     assert (cfg.rows_cuda_large, cfg.epilogue, cfg.ablate, cfg.cuda_graphs) == (128, "layer", ("load", "matmul"), False)

@@ -85,7 +85,8 @@ class EngineConfig:
     min_dense_max_pairs: ``min`` with gradients for at most this many pairs (B·P) runs as one
         dense launch (every pair with its Jacobian) plus an on-device reduction, instead of the
         two dependent waves of min mode (latency-bound small queries); 0: only where the dense
-        launch has fewer rows anyway (see :meth:`IdfEngine.min_runs_dense`).
+        launch has fewer rows anyway or, on CUDA, where :func:`dense_min_is_faster` estimates it
+        faster (see :meth:`IdfEngine.min_runs_dense`).
     cuda_graphs: capture a repeated call signature into a CUDA graph.
     graph_after: capture on this many-th call of one signature (the first call compiles/loads).
     plan_cache: most call signatures remembered (least recently used are dropped).
@@ -335,11 +336,15 @@ class IdfEngine:
         """Whether ``min`` with B configurations, P points and K links runs as one dense launch
         (grid with Jacobians + on-device reduction): with gradients, when that evaluates fewer
         rows — P·(1+dof) against min mode's P forward + K·(1+dof) at the arg-mins, i.e. fewer
-        points than links (a handful of spheres) — or when B·P ≤ ``min_dense_max_pairs``."""
+        points than links (a handful of spheres) — when B·P ≤ ``min_dense_max_pairs``, or on
+        CUDA when the cost model estimates it faster (:func:`dense_min_is_faster`: 1 × 1k runs as
+        one wave of 125 blocks instead of two dependent waves)."""
         if not gradients:
             return False
         t1 = 1 + self.dof
-        return P * t1 < P + K * t1 or B * P <= self.config.min_dense_max_pairs
+        if P * t1 < P + K * t1 or B * P <= self.config.min_dense_max_pairs:
+            return True
+        return self.is_cuda and dense_min_is_faster(B, P, K, self.dof, self._layouts.values(), self._dev.sm_count)
 
     def kernel_modules(self) -> list:
         """The Warp modules of every fused-kernel variant this engine may launch."""
@@ -449,11 +454,11 @@ class IdfEngine:
         return plan
 
     def _layout(self, tangents: int, blocks_of) -> KernelLayout:
-        """The large tile unless it would leave SMs idle (then the small one); CPU: the only one."""
+        """On CUDA the layout of least estimated time: waves (blocks / SMs, rounded up) × the time
+        of one block, modelled as rows + :data:`BLOCK_FIXED_ROWS`; CPU: the only one."""
         if not self.is_cuda:
             return next(iter(self._layouts.values()))
-        small, large = self._layouts[min(self._layouts)], self._layouts[max(self._layouts)]
-        return large if blocks_of(large) >= self._dev.sm_count else small
+        return choose_layout(self._layouts.values(), blocks_of, self._dev.sm_count)[0]
 
     def _reserve(self, n_in: int, n_out: int, n_outi: int = 0, n_part: int = 0) -> None:
         moved = self._in.reserve(n_in) | self._out.reserve(n_out) | self._outi.reserve(n_outi)
@@ -650,6 +655,41 @@ def cuda_design(precision: str, config: EngineConfig) -> tuple[str, int, int, in
         nc = 64 if half and epi == "layer" else 32
         large = 128 if half and epi == "chunk" else 64
     return (epi, c.n_chunk_cuda or nc, ks if c.k_split_cuda is None else c.k_split_cuda, c.rows_cuda_large or large)
+
+
+# A block's time grows with its rows plus a fixed part (the serial chain of weight-tile loads,
+# products and barriers through 5 layers), here in rows: H200 fp32, pairs + ∂Γ/∂q, one block per
+# SM busy: 16 rows 130 µs, 64 rows 197 µs (bench/results/kernel-profile-gpu-h200.jsonl) → ≈ 1.4 µs
+# a row + 108 µs ≈ 77 rows. So a 16-row tile only wins where it needs no more waves than the
+# 64-row one: 1 000 pairs + ∂Γ/∂q dense (125 blocks of 64 rows, one wave) took 206 µs with 64 rows
+# and 527 µs with 16 (4 waves); the 1 000-row forward wave of min 1 × 1k is faster with 16.
+BLOCK_FIXED_ROWS = 80
+
+
+def choose_layout(layouts, blocks_of, sms: int) -> tuple[KernelLayout, int]:
+    """(layout, cost) of least estimated time for a launch of ``blocks_of(layout)`` blocks on
+    ``sms`` SMs: waves × (rows + BLOCK_FIXED_ROWS), ties to the larger tile."""
+    def cost(lay: KernelLayout) -> int:
+        return -(-blocks_of(lay) // sms) * (lay.rows + BLOCK_FIXED_ROWS)
+
+    best = min(layouts, key=lambda lay: (cost(lay), -lay.rows))
+    return best, cost(best)
+
+
+def dense_min_is_faster(B: int, P: int, K: int, dof: int, layouts, sms: int) -> bool:
+    """Whether ``min`` with gradients is estimated faster as one dense launch (B·P pairs with
+    Jacobians, then an on-device reduction) than as two dependent waves (B·P forward rows, then
+    K Jacobian rows per configuration); only for batches the dense launch covers in at most two
+    waves of the largest tile (its scratch is B·P·K·(1+dof) floats)."""
+    t1 = 1 + dof
+    n = B * P
+    largest = max(lay.rows for lay in layouts)
+    if n * t1 > 2 * sms * largest:
+        return False
+    _, dense = choose_layout(layouts, lambda l: -(-n // (l.rows // t1)), sms)
+    _, fwd = choose_layout(layouts, lambda l: _min_blocks(B, P, l.rows)[0], sms)
+    _, grad = choose_layout(layouts, lambda l: -(-(B * K) // (l.rows // t1)), sms)
+    return dense < fwd + grad
 
 
 def engine_layouts(weights: IdfWeights, precision: str, config: EngineConfig, cuda: bool) -> dict[int, KernelLayout]:
