@@ -184,6 +184,7 @@ class MppiStep:
     closest: ClosestPair | None  # closest link/obstacle pair at the current state
     timing: dict[str, float]  # [s] per stage (STAGES) and "total"
     query_s: float = float("nan")  # [s] duration of the rollout distance query itself (overlapped)
+    query_compute_s: float = float("nan")  # [s] of which the server's compute (decode → encode), if known
 
 
 def rollout(
@@ -294,6 +295,7 @@ class Mppi:
         self.gen = torch.Generator(device=dev)
         self._pool: ThreadPoolExecutor | None = None
         self.last_query_s = float("nan")  # round trip of the last rollout distance query
+        self.last_query_compute_s = float("nan")  # its server compute time, where the provider says
         self.last_controls: torch.Tensor | None = None
         self.reset()
 
@@ -373,7 +375,8 @@ class Mppi:
 
     def _submit(self, flat: np.ndarray, points: np.ndarray, radii: np.ndarray, gradients: bool = False):
         """Start a distance query (the rollout states', or with ``gradients`` the current state's)
-        on the worker thread; returns a callable giving (MinDistances, seconds)."""
+        on the worker thread; returns a callable giving (MinDistances, round-trip seconds, the
+        server's compute seconds — the provider's ``last_compute_s``, NaN if it has none)."""
 
         values = None if gradients else getattr(self.provider, "min_distance_values", None)
 
@@ -383,7 +386,7 @@ class Mppi:
                 md = MinDistances(values(flat, points, radii), None, None)
             else:
                 md = self.provider.min_distances(flat, points, radii, gradients=gradients)
-            return md, time.perf_counter() - t0
+            return md, time.perf_counter() - t0, float(getattr(self.provider, "last_compute_s", float("nan")))
 
         if not self.cfg.overlap_query:
             result = query()
@@ -487,7 +490,7 @@ class Mppi:
 
         closest, fc, correct = None, 0.0, None
         if state_pending is not None:
-            md, _ = state_pending()
+            md, _, _ = state_pending()
             closest = closest_pair(md)
             sw.lap("state_query")
             g = torch.as_tensor(closest.gradient, dtype=torch.float32, device=dev)
@@ -520,7 +523,7 @@ class Mppi:
         R_goal = None if goal.rotation is None else torch.as_tensor(goal.rotation, dtype=torch.float32, device=dev)
         dist = None
         if pending is not None:
-            md, self.last_query_s = pending()
+            md, self.last_query_s, self.last_query_compute_s = pending()
             dist = torch.as_tensor(np.asarray(md.distances, np.float32), device=dev).reshape(*qs.shape[:2], -1)
         sw.lap("collision")
         total, terms = self._costs(u, qs, qds, p_ee, R_ee, p_goal, R_goal, dist)
@@ -560,4 +563,5 @@ class Mppi:
             closest=closest,
             timing=sw.total(),
             query_s=self.last_query_s if points is not None else float("nan"),
+            query_compute_s=self.last_query_compute_s if points is not None else float("nan"),
         )

@@ -235,6 +235,8 @@ class MppiController:
             self.timer.record(f"mppi.{name}", seconds)
         if np.isfinite(step.query_s):
             self.timer.record("idf_query", step.query_s)
+        if np.isfinite(step.query_compute_s):
+            self.timer.record("idf_query_server", step.query_compute_s)
         if step.fc > 0:
             self.counts["heuristic_active"] += 1
         self.fc_sum += step.fc
