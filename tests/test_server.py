@@ -104,6 +104,12 @@ def test_every_mode_matches_torch(stack):
     picked = d[b, res.argmin, k]
     assert np.max(np.abs(picked - d.min(1))) <= D_TOL  # ties may pick another index of equal value
     check_close(res.distances, res.gradients, d.min(1), g[b, res.argmin, k])
+    # distances only (protocol 1.1 omit_argmin), as MPPI's rollout queries ask through ClientProvider
+    from services.controller.common import ClientProvider
+
+    values = ClientProvider(client, 30.0).min_distance_values(q, y, r)
+    assert values.dtype == np.float32 and np.max(np.abs(values - d.min(1))) <= D_TOL
+    assert client.query(q, y, mode="min", radii=r, timeout=30, argmin=False).argmin is None
 
 
 def test_concurrent_clients_and_garbage(stack):
