@@ -493,14 +493,16 @@ class Mppi:
             md, _, _ = state_pending()
             closest = closest_pair(md)
             sw.lap("state_query")
-            g = torch.as_tensor(closest.gradient, dtype=torch.float32, device=dev)
-            d0 = torch.tensor(closest.distance, dtype=torch.float32, device=dev)
-            fc = float(correction_coefficient(d0, qd0, g, hc))
+            # f_c from (dof,)-sized values on the host: no device round trip before the rollout
+            g_host = torch.as_tensor(np.asarray(closest.gradient), dtype=torch.float32)
+            d_host = torch.tensor(closest.distance, dtype=torch.float32)
+            fc = float(correction_coefficient(d_host, torch.as_tensor(qd_np, dtype=torch.float32), g_host, hc))
+            g = g_host.to(dev)
             if hc.evaluation == "current":
                 if fc > 0:
                     u = reproject(u, g, fc, hc)
             else:
-                correct = self._corrector(q0, d0, g)
+                correct = self._corrector(q0, d_host.to(dev), g)
             sw.lap("heuristic")
         u = torch.maximum(torch.minimum(u, self.a_max), -self.a_max)
         if correct is None and self._warp_rollout:
