@@ -39,6 +39,20 @@ def _percentiles(samples: list[float]) -> dict:
     return dict(p50_ms=float(np.percentile(a, 50)), p99_ms=float(np.percentile(a, 99)), mean_ms=float(a.mean()))
 
 
+def _timed(call, queries: int, warmup: int) -> tuple[list[float], list[float]]:
+    """Wall seconds of ``queries`` calls after ``warmup`` untimed ones, and each result's
+    ``compute_time_s`` (NaN where the result has none)."""
+    for _ in range(warmup):
+        call()
+    wall, compute = [], []
+    for _ in range(queries):
+        t0 = time.perf_counter()
+        res = call()
+        wall.append(time.perf_counter() - t0)
+        compute.append(getattr(res, "compute_time_s", float("nan")))
+    return wall, compute
+
+
 def end_to_end(weights_path: str, device: str, device_name: str, queries: int, configs: int = 1,
                points: int = 1000) -> list[dict]:
     """Round trips of a min+gradients query through a real server process, and the in-process
@@ -58,13 +72,7 @@ def end_to_end(weights_path: str, device: str, device_name: str, queries: int, c
                 points=points, pairs=configs * points, gradients=True)
 
     engine = IdfEngine(load_weights(weights_path), device=device)
-    for _ in range(5):
-        engine.min(q, y, gradients=True)
-    local = []
-    for _ in range(queries):
-        t0 = time.perf_counter()
-        engine.min(q, y, gradients=True)
-        local.append(time.perf_counter() - t0)
+    local, _ = _timed(lambda: engine.min(q, y, gradients=True), queries, warmup=5)
     del engine
 
     rdv = f"tcp/127.0.0.1:{free_port()}"
@@ -76,23 +84,8 @@ def end_to_end(weights_path: str, device: str, device_name: str, queries: int, c
         with open_session(ZenohOptions(rendezvous=rdv)) as session:
             client = IdfClient(session)
             client.wait_for_server(timeout=600)
-            for _ in range(10):
-                client.query(q, y, mode="min", gradients=True, timeout=30)
-            remote, compute = [], []
-            for _ in range(queries):
-                t0 = time.perf_counter()
-                res = client.query(q, y, mode="min", gradients=True, timeout=30)
-                remote.append(time.perf_counter() - t0)
-                compute.append(res.compute_time_s)
-            y1 = y[:1]
-            for _ in range(10):
-                client.query(q, y1, mode="min", timeout=30)
-            tiny, tiny_compute = [], []
-            for _ in range(queries):
-                t0 = time.perf_counter()
-                res = client.query(q, y1, mode="min", timeout=30)
-                tiny.append(time.perf_counter() - t0)
-                tiny_compute.append(res.compute_time_s)
+            remote, compute = _timed(lambda: client.query(q, y, mode="min", gradients=True, timeout=30), queries, 10)
+            tiny, tiny_compute = _timed(lambda: client.query(q, y[:1], mode="min", timeout=30), queries, 10)
     finally:
         proc.send_signal(signal.SIGINT)
         try:

@@ -13,7 +13,6 @@ side :func:`encode` and :func:`decode_reply`.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import TypeVar
 
 import numpy as np
@@ -37,6 +36,7 @@ from protocol.errors import (
     TooLargeError,
     UnsupportedVersionError,
 )
+from protocol.fields import set_field
 from protocol.limits import DEFAULT_LIMITS, Limits
 from protocol.messages import DistanceQuery, DistanceReply, ErrorInfo, Message
 
@@ -174,5 +174,5 @@ def decode_reply(
             exc.request_id = reply.request_id
             raise
         if query.omit_argmin and reply.argmin is not None:  # a 1.0 server ignored omit_argmin
-            reply = dataclasses.replace(reply, argmin=None)
+            set_field(reply, "argmin", None)  # (already validated: no second pass over the arrays)
     return reply

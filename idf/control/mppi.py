@@ -497,12 +497,11 @@ class Mppi:
             g_host = torch.as_tensor(np.asarray(closest.gradient), dtype=torch.float32)
             d_host = torch.tensor(closest.distance, dtype=torch.float32)
             fc = float(correction_coefficient(d_host, torch.as_tensor(qd_np, dtype=torch.float32), g_host, hc))
-            g = g_host.to(dev)
             if hc.evaluation == "current":
                 if fc > 0:
-                    u = reproject(u, g, fc, hc)
+                    u = reproject(u, g_host.to(dev), fc, hc)
             else:
-                correct = self._corrector(q0, d_host.to(dev), g)
+                correct = self._corrector(q0, d_host.to(dev), g_host.to(dev))
             sw.lap("heuristic")
         u = torch.maximum(torch.minimum(u, self.a_max), -self.a_max)
         if correct is None and self._warp_rollout:

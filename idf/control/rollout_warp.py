@@ -57,9 +57,6 @@ def rollout_warp(
         return qs, vs
     args = [_wp(q0.reshape(dof)), _wp(qd0.reshape(dof)), _wp(u), _wp(dt.reshape(H)), _wp(v_max.reshape(dof)),
             wp.from_torch(qs), wp.from_torch(vs)]  # fmt: skip
-    if u.is_cuda:
-        stream = wp.stream_from_torch(u.device)
-        wp.launch(_rollout_kernel, dim=(N, dof), inputs=args[:5], outputs=args[5:], device=stream.device, stream=stream)
-    else:
-        wp.launch(_rollout_kernel, dim=(N, dof), inputs=args[:5], outputs=args[5:], device="cpu")
+    stream = wp.stream_from_torch(u.device) if u.is_cuda else None  # torch's current stream
+    wp.launch(_rollout_kernel, dim=(N, dof), inputs=args[:5], outputs=args[5:], device=args[0].device, stream=stream)
     return qs, vs

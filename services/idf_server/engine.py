@@ -232,7 +232,6 @@ class IdfEngine:
         self.device_name = self._dev.name if self.is_cuda else _cpu_name()
 
         self._layouts = engine_layouts(weights, precision, self.config, self.is_cuda)
-        self._gemm = self.config.gemm_cuda if self.is_cuda else "mathdx"
         any_layout = next(iter(self._layouts.values()))  # packing is independent of rows
         packed = pack_weights(weights, any_layout)
         dt = STORAGE[precision]
@@ -390,7 +389,7 @@ class IdfEngine:
         return [self._kernel(l, t).key for l in self._layouts.values() for t in (0, self.dof)]
 
     def _kernel(self, layout: KernelLayout, tangents: int):
-        return mlp_kernel(layout, tangents, self.precision, tuple(self.config.ablate), self._gemm)
+        return variant_kernel(layout, tangents, self.precision, self.config, self.is_cuda)
 
     # ------------------------------------------------------------------------------ validation
     def _radii(self, radii, n: int) -> np.ndarray | None:
@@ -712,8 +711,12 @@ def engine_layouts(weights: IdfWeights, precision: str, config: EngineConfig, cu
 def engine_kernels(weights: IdfWeights, precision: str, config: EngineConfig, cuda: bool) -> list:
     """Every fused-kernel variant an engine with ``config`` may launch (for ahead-of-time builds)."""
     lays = engine_layouts(weights, precision, config, cuda).values()
-    gemm = config.gemm_cuda if cuda else "mathdx"
-    return [mlp_kernel(l, t, precision, tuple(config.ablate), gemm) for l in lays for t in (0, weights.arch.dof)]
+    return [variant_kernel(l, t, precision, config, cuda) for l in lays for t in (0, weights.arch.dof)]
+
+
+def variant_kernel(layout: KernelLayout, tangents: int, precision: str, config: EngineConfig, cuda: bool):
+    """The fused kernel ``config`` asks for with ``layout`` (the GEMM choice applies to CUDA only)."""
+    return mlp_kernel(layout, tangents, precision, tuple(config.ablate), config.gemm_cuda if cuda else "mathdx")
 
 
 def _min_blocks(B: int, P: int, rows: int) -> tuple[int, int, int]:

@@ -9,10 +9,13 @@ for a benchmark run of that configuration on the same machine.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
+from pathlib import Path
 
-KEYS = ("rows_cuda_small", "rows_cuda_large", "n_chunk_cuda", "block_dim_cuda", "epilogue", "k_split_cuda", "gemm_cuda")
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
 
 
 def main() -> None:
@@ -23,7 +26,10 @@ def main() -> None:
     if not rows:
         raise SystemExit(f"no {precision} rows with {case} in {path}")
     best = min(rows, key=lambda r: r[f"{case}_us"])
-    print(",".join(f"{k}={best[k]}" for k in KEYS if k in best))
+    from services.idf_server.engine import EngineConfig  # the variant's fields are EngineConfig's
+
+    keys = [f.name for f in dataclasses.fields(EngineConfig) if f.name in best and f.name != "ablate"]
+    print(",".join(f"{k}={best[k]}" for k in keys))
     print(f"{best['variant']}: {best[f'{case}_us']} us", file=sys.stderr)
 
 
