@@ -343,8 +343,9 @@ def test_mppi_converges_on_an_obstacle_free_reach(robot, device):
 
 @pytest.mark.parametrize("evaluation", ["current", "rollout"])
 def test_heuristic_reprojects_the_samples_moving_into_an_obstacle(robot, provider, evaluation):
-    """Same seed with the heuristic on and off: inward normal components shrink, f_c > 0; with
-    ``fraction`` < 1 the remaining samples (and particle 0, the mean) are left as sampled."""
+    """Same seed with the heuristic on and off: inward normal components shrink, f_c > 0; the
+    nominal particles (the mean first) and, with ``fraction`` < 1, the remaining samples are left
+    as sampled."""
     q, qd = Q_HOME.copy(), np.zeros(7)
     p_ee = robot.ee_pose(q)[:3, 3]
     obstacle, radius = p_ee + np.array([0.0, 0.12, 0.0]), np.array([0.03])
@@ -357,6 +358,7 @@ def test_heuristic_reprojects_the_samples_moving_into_an_obstacle(robot, provide
     for on in (False, True):
         heur = HeuristicConfig(enabled=on, evaluation=evaluation, fraction=0.5 if evaluation == "rollout" else 1.0)
         m = Mppi(robot, provider, replace(cfg, heuristic=heur))
+        m.mean[:] = torch.as_tensor(-cp.gradient / np.linalg.norm(cp.gradient), dtype=torch.float32)  # plan: into it
         step = m.step(q, qd, goal, obstacle[None], radius)
         runs[on] = (step, m.last_controls.double())
     step_on = runs[True][0]
@@ -364,10 +366,13 @@ def test_heuristic_reprojects_the_samples_moving_into_an_obstacle(robot, provide
     assert 0 < step_on.fc_mean <= 1
     g = torch.tensor(cp.gradient)
     u_off, u_on = runs[False][1], runs[True][1]
+    # the nominal particles (mean, brake, coasting) and, with fraction < 1, the first of the
+    # others are never changed
+    nominal = 1 + int(cfg.brake_particle) + int(cfg.null_fraction * 64)
+    kept = 64 - round((0.5 if evaluation == "rollout" else 1.0) * (64 - nominal))
+    assert nominal >= 2 and torch.equal(u_on[:kept], u_off[:kept])
+    u_off, u_on = u_off[kept:], u_on[kept:]
     if evaluation == "rollout":
-        kept = 64 - round(0.5 * (64 - 2))  # mean, brake, then the unmodified half
-        assert torch.equal(u_on[:kept], u_off[:kept])
-        u_off, u_on = u_off[kept:], u_on[kept:]
         n_off, _, _ = decompose(u_off[:, 0], g)  # step 0: every sample moves straight in
         n_on, _, _ = decompose(u_on[:, 0], g)
     else:

@@ -347,14 +347,23 @@ class Mppi:
             u[first : first + self.n_zero] = 0.0
         return u
 
+    def _reprojected_rows(self) -> slice:
+        """The particles eq. (4) changes: ``heuristic.fraction`` of the sampled ones, never the
+        nominal particles (the mean, the brake and the coasting sequences), which keep the plan
+        itself (and the stop) available to the update — reprojecting the mean too left the robot
+        unable to approach a goal next to an obstacle (fig2 seed 58: stalled 1.7 cm short for 15 s)."""
+        N = self.cfg.particles
+        first = 1 + int(self.cfg.brake_particle) + self.n_zero
+        n_mod = int(round(self.cfg.heuristic.fraction * (N - first)))
+        return slice(N - n_mod, N)  # the sampled particles are exchangeable: take the last n_mod
+
     def _corrector(self, q0: torch.Tensor, d0: torch.Tensor, g: torch.Tensor):
         """Per-step eq. (4) at predicted states for :func:`rollout`: the samples chosen by
         ``heuristic.fraction`` (never the mean, brake and coasting particles) within the first
         ``heuristic.steps`` steps; clamps the result to the acceleration limits."""
-        hc, N = self.cfg.heuristic, self.cfg.particles
-        first = 1 + int(self.cfg.brake_particle) + self.n_zero
-        n_mod = int(round(hc.fraction * (N - first)))
-        rows = slice(N - n_mod, N)  # the sampled particles are exchangeable: take the last n_mod
+        hc = self.cfg.heuristic
+        rows = self._reprojected_rows()
+        N, n_mod = self.cfg.particles, rows.stop - rows.start
         steps = self.cfg.horizon if hc.steps is None else hc.steps
         self._fc_sum, self._fc_count = 0.0, 0
         sums = []
@@ -498,8 +507,9 @@ class Mppi:
             d_host = torch.tensor(closest.distance, dtype=torch.float32)
             fc = float(correction_coefficient(d_host, torch.as_tensor(qd_np, dtype=torch.float32), g_host, hc))
             if hc.evaluation == "current":
-                if fc > 0:
-                    u = reproject(u, g_host.to(dev), fc, hc)
+                rows = self._reprojected_rows()
+                if fc > 0 and rows.stop > rows.start:
+                    u[rows] = reproject(u[rows], g_host.to(dev), fc, hc)
             else:
                 correct = self._corrector(q0, d_host.to(dev), g_host.to(dev))
             sw.lap("heuristic")
