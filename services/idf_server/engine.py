@@ -49,6 +49,7 @@ from services.idf_server.kernels.mlp import (
     ABLATIONS,
     GEMMS,
     EPILOGUES,
+    WEIGHT_LOADS,
     min_finish,
     mlp_kernel,
 )
@@ -82,6 +83,8 @@ class EngineConfig:
     k_split_cpu: K tile rows on the CPU (0: whole).
     ablate: profiling only (wrong results): kernel stages to skip (see ``mlp_kernel``).
     gemm_cuda: "mathdx" (cuBLASDx tile products) or "scalar" (Warp's cooperative GEMM) on CUDA.
+    weight_load: how the "layer" epilogue streams its hidden weight tiles: "register",
+        "shared" or "prefetch" (the next tile in flight during each product; see ``mlp_kernel``).
     min_dense_max_pairs: ``min`` with gradients for at most this many pairs (B·P) runs as one
         dense launch (every pair with its Jacobian) plus an on-device reduction, instead of the
         two dependent waves of min mode (latency-bound small queries); 0: only where the dense
@@ -105,6 +108,7 @@ class EngineConfig:
     epilogue: str | None = None
     ablate: tuple[str, ...] = ()
     gemm_cuda: str = "mathdx"
+    weight_load: str = "register"
     min_dense_max_pairs: int = 0
     cuda_graphs: bool = True
     graph_after: int = 2
@@ -134,6 +138,8 @@ class EngineConfig:
             raise ConfigError(f"EngineConfig.epilogue: {self.epilogue!r}, expected one of {list(EPILOGUES)}")
         if self.gemm_cuda not in GEMMS:
             raise ConfigError(f"EngineConfig.gemm_cuda: {self.gemm_cuda!r}, expected one of {list(GEMMS)}")
+        if self.weight_load not in WEIGHT_LOADS:
+            raise ConfigError(f"EngineConfig.weight_load: {self.weight_load!r}, expected one of {list(WEIGHT_LOADS)}")
         if not set(self.ablate) <= set(ABLATIONS):
             raise ConfigError(f"EngineConfig.ablate: {self.ablate!r}, expected a subset of {list(ABLATIONS)}")
 
@@ -634,8 +640,8 @@ class IdfEngine:
 CUDA_DESIGNS: dict[str, tuple[str, int, int, int]] = {
     "fp32": ("layer", 128, 64, 64),
     "tf32": ("layer", 256, 32, 64),
-    "fp16": ("layer", 256, 64, 64),
-    "bf16": ("layer", 256, 64, 64),
+    "fp16": ("layer", 256, 128, 64),  # k128: 107.7 ms vs 127.1 (k64) at 1M pairs, same run (session 5)
+    "bf16": ("layer", 256, 128, 64),  # as fp16 (not profiled)
     "fp16x2": ("layer", 256, 32, 64),
     "fp16x3": ("layer", 128, 32, 64),  # not profiled: fp16x2's design at half the width (their
     "bf16x3": ("layer", 128, 32, 64),  # weight lo-halves need a second weight tile)
@@ -703,8 +709,8 @@ def engine_layouts(weights: IdfWeights, precision: str, config: EngineConfig, cu
         layouts = {c.rows_cpu: layout_for(weights, False, c.rows_cpu, c.n_chunk_cpu, epilogue=c.epilogue or "chunk",
                                           k_split=c.k_split_cpu)}
     for lay in layouts.values():
-        lay.check(weights.arch.dof, precision, cuda)
-        lay.check(0, precision, cuda)
+        lay.check(weights.arch.dof, precision, cuda, c.weight_load)
+        lay.check(0, precision, cuda, c.weight_load)
     return layouts
 
 
@@ -716,7 +722,8 @@ def engine_kernels(weights: IdfWeights, precision: str, config: EngineConfig, cu
 
 def variant_kernel(layout: KernelLayout, tangents: int, precision: str, config: EngineConfig, cuda: bool):
     """The fused kernel ``config`` asks for with ``layout`` (the GEMM choice applies to CUDA only)."""
-    return mlp_kernel(layout, tangents, precision, tuple(config.ablate), config.gemm_cuda if cuda else "mathdx")
+    gemm = config.gemm_cuda if cuda else "mathdx"
+    return mlp_kernel(layout, tangents, precision, tuple(config.ablate), gemm, config.weight_load)
 
 
 def _min_blocks(B: int, P: int, rows: int) -> tuple[int, int, int]:
