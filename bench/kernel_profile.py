@@ -28,10 +28,10 @@ MODEL = ROOT / "services/idf_server/models/panda.npz"
 
 
 def _v(prec: str, rows: int, nc: int, block: int = 256, epi: str = "layer", ablate: tuple[str, ...] = (), ks: int = 0,
-       gemm: str = "mathdx", wl: str = "register"):
+       gemm: str = "mathdx"):
     return prec, dict(
         rows_cuda_small=rows, rows_cuda_large=rows, n_chunk_cuda=nc, block_dim_cuda=block, epilogue=epi,
-        ablate=ablate, k_split_cuda=ks, gemm_cuda=gemm, weight_load=wl,
+        ablate=ablate, k_split_cuda=ks, gemm_cuda=gemm,
     )  # fmt: skip
 
 
@@ -78,17 +78,6 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "fp32-layer-r16-n128-k64-scalar": _v("fp32", 16, 128, ks=64, gemm="scalar"),
     "fp32-layer-r64-n128-k64-nomatmul": _v("fp32", 64, 128, ks=64, ablate=("matmul",)),
     "fp32-layer-r64-n128-k64-noload": _v("fp32", 64, 128, ks=64, ablate=("load",)),
-    # not yet profiled (added 2026-12-16, session 5): weight tiles straight into shared memory, or
-    # the next tile prefetched into registers during each product (EngineConfig.weight_load)
-    "fp32-layer-r64-n128-k64-shared": _v("fp32", 64, 128, ks=64, wl="shared"),
-    "fp32-layer-r64-n128-k64-prefetch": _v("fp32", 64, 128, ks=64, wl="prefetch"),
-    "fp32-layer-r16-n128-k64-prefetch": _v("fp32", 16, 128, ks=64, wl="prefetch"),
-    "tf32-layer-r64-n128-k64-prefetch": _v("tf32", 64, 128, ks=64, wl="prefetch"),
-    "fp16-layer-r64-n256-k64-prefetch": _v("fp16", 64, 256, ks=64, wl="prefetch"),
-    "fp16-layer-r64-n256-k64-shared": _v("fp16", 64, 256, ks=64, wl="shared"),
-    "fp16-layer-r64-n256-k128-shared": _v("fp16", 64, 256, ks=128, wl="shared"),
-    "fp16-layer-r16-n256-k64-prefetch": _v("fp16", 16, 256, ks=64, wl="prefetch"),
-    "fp16x2-layer-r64-n256-k32-prefetch": _v("fp16x2", 64, 256, ks=32, wl="prefetch"),
 }
 
 

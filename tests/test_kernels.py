@@ -45,8 +45,6 @@ def weights() -> IdfWeights:
 DESIGNS = {e: dict(epilogue=e) for e in EPILOGUES} | {
     "layer-wide": dict(epilogue="layer", n_chunk_cpu=256, k_split_cpu=64, n_chunk_cuda=256, k_split_cuda=32),
     "chunk-k64": dict(epilogue="chunk", n_chunk_cpu=64, k_split_cpu=64, n_chunk_cuda=64, k_split_cuda=64),
-    "layer-prefetch": dict(epilogue="layer", n_chunk_cpu=128, k_split_cpu=64, n_chunk_cuda=128, k_split_cuda=64,
-                           weight_load="prefetch"),
 }
 
 
@@ -387,20 +385,3 @@ def test_fp16x2_meets_the_accuracy_target_on_the_shipped_model():
     d, g = IdfEngine(w, precision="fp16x2").pairs(q, y, gradients=True)
     assert np.abs(d - d0).max() <= 5e-4
     assert np.linalg.norm(g - g0) / np.linalg.norm(g0) <= 0.01
-
-
-@pytest.mark.parametrize("precision", ["fp32", "tf32", "fp16x2", "fp16x3"])
-@pytest.mark.parametrize("weight_load", ["shared", "prefetch"])
-def test_weight_loads_match_the_register_load(weights, precision, weight_load):
-    """The weight-tile streaming variants compute the same products in the same order as the
-    register load, in every precision path of the "layer" epilogue (plain, TF32, compensated)."""
-    rng = np.random.default_rng(23)
-    q, y = sample(rng, 20)
-    design = dict(epilogue="layer", n_chunk_cpu=128, k_split_cpu=64)
-    base = IdfEngine(weights, device="cpu", precision=precision, config=EngineConfig(**design))
-    other = IdfEngine(weights, device="cpu", precision=precision, config=EngineConfig(**design, weight_load=weight_load))
-    d0, g0 = base.pairs(q, y, gradients=True)
-    d1, g1 = other.pairs(q, y, gradients=True)
-    assert other.kernel_variants != base.kernel_variants
-    np.testing.assert_allclose(d1, d0, rtol=0, atol=1e-6)
-    np.testing.assert_allclose(g1, g0, rtol=0, atol=1e-5)

@@ -49,7 +49,6 @@ from services.idf_server.kernels.mlp import (
     ABLATIONS,
     GEMMS,
     EPILOGUES,
-    WEIGHT_LOADS,
     min_finish,
     mlp_kernel,
 )
@@ -83,8 +82,6 @@ class EngineConfig:
     k_split_cpu: K tile rows on the CPU (0: whole).
     ablate: profiling only (wrong results): kernel stages to skip (see ``mlp_kernel``).
     gemm_cuda: "mathdx" (cuBLASDx tile products) or "scalar" (Warp's cooperative GEMM) on CUDA.
-    weight_load: how the "layer" epilogue streams its hidden weight tiles: "register",
-        "shared" or "prefetch" (the next tile in flight during each product; see ``mlp_kernel``).
     min_dense_max_pairs: ``min`` with gradients for at most this many pairs (B·P) runs as one
         dense launch (every pair with its Jacobian) plus an on-device reduction, instead of the
         two dependent waves of min mode (latency-bound small queries); 0: only where the dense
@@ -108,7 +105,6 @@ class EngineConfig:
     epilogue: str | None = None
     ablate: tuple[str, ...] = ()
     gemm_cuda: str = "mathdx"
-    weight_load: str = "register"
     min_dense_max_pairs: int = 0
     cuda_graphs: bool = True
     graph_after: int = 2
@@ -138,8 +134,6 @@ class EngineConfig:
             raise ConfigError(f"EngineConfig.epilogue: {self.epilogue!r}, expected one of {list(EPILOGUES)}")
         if self.gemm_cuda not in GEMMS:
             raise ConfigError(f"EngineConfig.gemm_cuda: {self.gemm_cuda!r}, expected one of {list(GEMMS)}")
-        if self.weight_load not in WEIGHT_LOADS:
-            raise ConfigError(f"EngineConfig.weight_load: {self.weight_load!r}, expected one of {list(WEIGHT_LOADS)}")
         if not set(self.ablate) <= set(ABLATIONS):
             raise ConfigError(f"EngineConfig.ablate: {self.ablate!r}, expected a subset of {list(ABLATIONS)}")
 
@@ -637,10 +631,15 @@ class IdfEngine:
 # thread a larger output tile, which relieves the shared-memory pipe that limited the whole-K
 # (rows × n_chunk = 64 × 32) products (ncu: L1/MIO-bound, 12.5 % occupancy). fp32 1.37×, fp16
 # 1.73×, fp16x2 1.71× faster than the previous defaults (chunk, n_chunk 32, whole K).
+# Tried and dropped (H100, session 5, bench/results/kernel-profile-gpu-h100.jsonl): weight tiles
+# loaded straight into shared memory (128-bit loads) — the same time as the register load; the
+# next tile prefetched into registers during each product — 1.43× slower in fp16 (the loop-carried
+# register tile), and in fp32 it did not fit: Warp reserves shared memory for every tile
+# expression of the kernel, live or not (the launch asked for 254 KiB).
 CUDA_DESIGNS: dict[str, tuple[str, int, int, int]] = {
     "fp32": ("layer", 128, 64, 64),
     "tf32": ("layer", 256, 32, 64),
-    "fp16": ("layer", 256, 128, 64),  # k128: 107.7 ms vs 127.1 (k64) at 1M pairs, same run (session 5)
+    "fp16": ("layer", 256, 128, 64),  # k128: 105.8 vs 124.6 ms (k64) at 1M pairs (H100, session 5)
     "bf16": ("layer", 256, 128, 64),  # as fp16 (not profiled)
     "fp16x2": ("layer", 256, 32, 64),
     "fp16x3": ("layer", 128, 32, 64),  # not profiled: fp16x2's design at half the width (their
@@ -709,8 +708,8 @@ def engine_layouts(weights: IdfWeights, precision: str, config: EngineConfig, cu
         layouts = {c.rows_cpu: layout_for(weights, False, c.rows_cpu, c.n_chunk_cpu, epilogue=c.epilogue or "chunk",
                                           k_split=c.k_split_cpu)}
     for lay in layouts.values():
-        lay.check(weights.arch.dof, precision, cuda, c.weight_load)
-        lay.check(0, precision, cuda, c.weight_load)
+        lay.check(weights.arch.dof, precision, cuda)
+        lay.check(0, precision, cuda)
     return layouts
 
 
@@ -722,8 +721,7 @@ def engine_kernels(weights: IdfWeights, precision: str, config: EngineConfig, cu
 
 def variant_kernel(layout: KernelLayout, tangents: int, precision: str, config: EngineConfig, cuda: bool):
     """The fused kernel ``config`` asks for with ``layout`` (the GEMM choice applies to CUDA only)."""
-    gemm = config.gemm_cuda if cuda else "mathdx"
-    return mlp_kernel(layout, tangents, precision, tuple(config.ablate), gemm, config.weight_load)
+    return mlp_kernel(layout, tangents, precision, tuple(config.ablate), config.gemm_cuda if cuda else "mathdx")
 
 
 def _min_blocks(B: int, P: int, rows: int) -> tuple[int, int, int]:

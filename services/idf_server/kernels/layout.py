@@ -61,11 +61,8 @@ class KernelLayout:
         """Rows of a streamed hidden-layer weight tile."""
         return self.k_split or self.hidden
 
-    def shared_bytes(self, precision: str, weight_load: str = "register") -> int:
-        """Tile memory per block; ``weight_load`` "prefetch" holds a second weight tile while the
-        register-resident one is staged into shared memory for its product."""
+    def shared_bytes(self, precision: str) -> int:
         sb = STORAGE_BYTES[precision]
-        extra = self.k_tile * self.n_chunk * sb if weight_load == "prefetch" and self.epilogue == "layer" else 0
         halves = 2 if precision.endswith(("x2", "x3")) else 1  # compensated: hi and lo activations
         w_halves = 2 if precision.endswith("x3") else 1  # and weights
         r, f, h, nc, op = self.rows, self.k_chunk, self.hidden, self.n_chunk, self.out_pad
@@ -75,9 +72,9 @@ class KernelLayout:
         else:
             activations = halves * r * (f + h) * sb + r * h * 4
             weight_tiles = w_halves * ((self.k_tile + f) * nc * sb + f * op * sb)
-        return activations + weight_tiles + extra + r * op * 4 + self.e_chunk * 4
+        return activations + weight_tiles + r * op * 4 + self.e_chunk * 4
 
-    def check(self, tangents: int, precision: str, device_is_cuda: bool, weight_load: str = "register") -> None:
+    def check(self, tangents: int, precision: str, device_is_cuda: bool) -> None:
         """Raise ConfigError if this layout cannot hold ``tangents`` or does not fit the device."""
         t1 = tangents + 1
         if self.epilogue not in ("layer", "chunk"):
@@ -95,10 +92,10 @@ class KernelLayout:
                 f"n_chunk {self.n_chunk}, e_chunk {self.e_chunk} and k_split {self.k_split} (0: whole)"
             )
         limit = CUDA_SHARED_BYTES if device_is_cuda else CPU_SHARED_BYTES
-        need = self.shared_bytes(precision, weight_load)
+        need = self.shared_bytes(precision)
         if need > limit:
             raise ConfigError(
-                f"layout {self} needs {need} B of tile memory in {precision} ({weight_load} weight loads), more than the {limit} B available"
+                f"layout {self} needs {need} B of tile memory in {precision}, more than the {limit} B available"
             )
 
 

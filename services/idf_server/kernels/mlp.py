@@ -70,7 +70,6 @@ PRECISIONS = tuple(STORAGE)
 ABLATIONS = ("load", "matmul", "epilogue")
 EPILOGUES = ("layer", "chunk")
 GEMMS = ("mathdx", "scalar")
-WEIGHT_LOADS = ("register", "shared", "prefetch")
 
 
 def compensated(precision: str) -> bool:
@@ -81,12 +80,7 @@ def compensated(precision: str) -> bool:
 
 @functools.cache
 def mlp_kernel(
-    layout: KernelLayout,
-    tangents: int,
-    precision: str,
-    ablate: tuple[str, ...] = (),
-    gemm: str = "mathdx",
-    weight_load: str = "register",
+    layout: KernelLayout, tangents: int, precision: str, ablate: tuple[str, ...] = (), gemm: str = "mathdx"
 ) -> wp.Kernel:
     """The fused kernel for one tile layout, tangent count (0: forward only, dof: Jacobian) and
     precision (see :data:`PRECISIONS`). Cached: one compiled module per variant.
@@ -97,14 +91,7 @@ def mlp_kernel(
 
     ``gemm`` (CUDA): "mathdx" — tile products by cuBLASDx; "scalar" — Warp's cooperative scalar
     GEMM (``enable_mathdx_gemm=False``; no LTO build, sometimes faster for small tiles). The CPU
-    always uses the scalar path.
-
-    ``weight_load`` (the "layer" epilogue's hidden-layer weight tiles): "register" — each tile is
-    loaded into registers (bounds-checked scalar loads) just before its product, which copies it
-    to shared memory; "shared" — straight into shared memory (128-bit loads); "prefetch" — a
-    layer's NNC·NKS products run as one unrolled sequence and the tile of product i + 1 is loaded
-    into registers before product i starts, so the load latency hides behind the product (one
-    tile of registers more per thread)."""
+    always uses the scalar path."""
     if precision not in STORAGE:
         raise ValueError(f"precision {precision!r}; expected one of {list(STORAGE)}")
     if tangents not in (0, layout.dof):
@@ -113,8 +100,6 @@ def mlp_kernel(
         raise ValueError(f"gemm {gemm!r}; expected one of {list(GEMMS)}")
     if not set(ablate) <= set(ABLATIONS):
         raise ValueError(f"ablate {ablate!r}; expected a subset of {list(ABLATIONS)}")
-    if weight_load not in WEIGHT_LOADS:
-        raise ValueError(f"weight_load {weight_load!r}; expected one of {list(WEIGHT_LOADS)}")
 
     DT = STORAGE[precision]
     TF32 = precision == "tf32"
@@ -157,10 +142,6 @@ def mlp_kernel(
     N_EPI = -(-(R * NC) // BLOCK)  # SIMT epilogue iterations per chunk (chunk mode)
     HOUT = ((L - 1) % 2) * H if CHUNK else F  # first column of the last hidden layer in A
     XR, XC = (R, F) if CHUNK else (1, 1)  # chunk mode: the input features in fp32, their own tile
-    PREFETCH = weight_load == "prefetch" and not CHUNK and not (NO_LOAD or NO_MATMUL)
-    W_SHARED = weight_load == "shared"
-    NSTEP = NNC * NKS  # products of one hidden layer's h-part (prefetch)
-    NKS_REG = 0 if PREFETCH else NKS  # K tiles of the loop below (prefetch: done above)
 
     @wp.func
     def hi(v: float):
@@ -394,48 +375,9 @@ def mlp_kernel(
                 if l == SKIP:
                     xrow = ROW_SKIP_X
                     xbeta = 1.0
-                if wp.static(PREFETCH):
-                    if l > 0:
-                        # h-part as NSTEP products (step i: N chunk i // NKS, K tile i % NKS); the
-                        # weight tile of step i + 1 is in flight into registers while product i
-                        # runs (the last step re-loads its own tile: no branch on a tile variable)
-                        hbase = F + (l - 1) * H
-                        Wn = wp.tile_load(w_rows, shape=(KS, NC), offset=(hbase, 0), bounds_check=False)
-                        for i in range(NSTEP):
-                            Wc = Wn
-                            nx = wp.min(i + 1, NSTEP - 1)
-                            Wn = wp.tile_load(
-                                w_rows, shape=(KS, NC), offset=(hbase + (nx % NKS) * KS, (nx // NKS) * NC), bounds_check=False
-                            )  # fmt: skip
-                            k0 = (i % NKS) * KS
-                            n0 = (i // NKS) * NC
-                            kb = float(0.0)
-                            if i % NKS > 0:
-                                kb = 1.0
-                            if TF32:
-                                wp.tile_matmul(
-                                    wp.tile_view(A, offset=(0, F + k0), shape=(R, KS)), Wc,
-                                    wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, kb, precision="tf32",
-                                )  # fmt: skip
-                            else:
-                                wp.tile_matmul(
-                                    wp.tile_view(A, offset=(0, F + k0), shape=(R, KS)), Wc,
-                                    wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, kb,
-                                )  # fmt: skip
-                            if COMP:
-                                wp.tile_matmul(
-                                    wp.tile_view(A_lo, offset=(0, F + k0), shape=(R, KS)), Wc,
-                                    wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
-                                )  # fmt: skip
-                            if wp.static(COMP_W):
-                                wp.tile_matmul(
-                                    wp.tile_view(A, offset=(0, F + k0), shape=(R, KS)),
-                                    wp.tile_load(w_rows_lo, shape=(KS, NC), offset=(hbase + k0, n0)),
-                                    wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, 1.0,
-                                )  # fmt: skip
                 for nc in range(NNC):
                     n0 = nc * NC
-                    for ks in range(NKS_REG if l > 0 else 0):  # h-part: (R, H) @ (H, NC) in NKS K tiles
+                    for ks in range(NKS if l > 0 else 0):  # h-part: (R, H) @ (H, NC) in NKS K tiles
                         k0 = ks * KS
                         hrow = F + (l - 1) * H + k0
                         kb = float(0.0)
@@ -447,10 +389,7 @@ def mlp_kernel(
                                 wp.tile_view(Z, offset=(0, n0), shape=(R, NC)), 1.0, kb,
                             )  # fmt: skip
                         if wp.static(not (NO_LOAD or NO_MATMUL)):
-                            if wp.static(W_SHARED):
-                                Wh = wp.tile_load(w_rows, shape=(KS, NC), offset=(hrow, n0), storage="shared")
-                            else:
-                                Wh = wp.tile_load(w_rows, shape=(KS, NC), offset=(hrow, n0))
+                            Wh = wp.tile_load(w_rows, shape=(KS, NC), offset=(hrow, n0))
                             if TF32:
                                 wp.tile_matmul(
                                     wp.tile_view(A, offset=(0, F + k0), shape=(R, KS)), Wh,
@@ -612,7 +551,6 @@ def mlp_kernel(
     key += f"_k{KS}" if layout.k_split else ""
     key += "".join(f"_no{a}" for a in sorted(ablate))
     key += "_sgemm" if gemm == "scalar" else ""
-    key += {"register": "", "shared": "_wsh", "prefetch": "_wpf"}[weight_load] if not CHUNK else ""
     mlp.__name__ = key
     mlp.__qualname__ = key
     # max_unroll 1: every loop stays a loop (small code, fast clang/NVRTC builds); no backward
