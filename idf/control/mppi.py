@@ -551,11 +551,12 @@ class Mppi:
             var = (1 - cfg.step_size_cov) * self.std**2 + cfg.step_size_cov * var
             self.std = var.sqrt().clamp(cfg.min_std, cfg.max_std)
         action = torch.maximum(torch.minimum(self.mean[0], self.a_max), -self.a_max)
-        best = int(torch.argmin(total))
-        stats = torch.stack([total.min(), total.mean(), dist.min() if dist is not None else total.new_tensor(math.inf)])
-        best_terms = torch.stack([v[best] for v in terms.values()])
-        action_np = action.cpu().numpy().astype(np.float64)
-        stats_np, best_np = stats.cpu().numpy(), best_terms.cpu().numpy()
+        best_terms = torch.stack(list(terms.values()))[:, torch.argmin(total)]
+        stats = torch.stack([cmin, total.mean(), dist.min() if dist is not None else total.new_tensor(math.inf)])
+        # one device → host copy (and sync) for everything the step reports
+        packed = torch.cat([action, stats, best_terms]).cpu().numpy()
+        action_np = packed[: self.dof].astype(np.float64)
+        stats_np, best_np = packed[self.dof : self.dof + 3], packed[self.dof + 3 :]
         sw.lap("update")
         self.iteration += 1
         dt0 = cfg.control_dt
