@@ -1,9 +1,20 @@
-"""Protocol overhead: codec time and loopback round trip of distance queries, without a model.
+"""Protocol overhead: our request path against raw Zenoh get/reply, without a model.
 
-``python -m protocol.bench [--out bench/results/protocol-loopback]`` starts a server process
-whose handler returns zeros of the right shapes (no compute), sweeps the batch size B of MIN
-queries with gradients against P spheres, and writes ``<out>.json`` and ``<out>.png``
-(latency percentiles vs B). What it measures is the floor a real server adds its compute to.
+``python -m protocol.bench [--out bench/results/protocol-loopback]`` starts one server process
+(its own loopback port, no rendezvous) that serves
+
+* the distance service with a handler returning zeros of the right shapes (no compute), and
+* two raw queryables answering any query with a fixed byte string of the length of our reply:
+  ``raw`` from Zenoh's callback, ``raw-worker`` from a worker thread (the hop our server makes).
+
+For each case (MIN queries with gradients: 1 configuration × 1000 points, 1 × 1, then a sweep of
+the batch B at P points) the client sends, interleaved query by query, a raw get with the encoded
+query's bytes, a raw-worker get and an ``IdfClient.query`` (build, validate, encode, get, decode,
+check: the whole client call), in ``--rounds`` rounds. Per round it takes p50/p99 of each path;
+the report is the median over rounds, and the ratio idf p50 / raw p50. ``server_compute`` is the
+server's ``compute_time_s`` (decode to encode), ``codec`` both sides' codec work in one process.
+Writes ``<out>.json`` and ``<out>.png``. Numbers are only comparable within one run (one machine,
+its load at the time).
 """
 
 from __future__ import annotations
@@ -11,18 +22,22 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
+import queue
 import socket
+import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from protocol.codec import decode_query, decode_reply, encode, encode_reply
 from protocol.keys import Keys
 from protocol.messages import DistanceQuery, QueryMode
 
 K = 9
+PATHS = ("raw", "raw-worker", "idf")
 
 
 def _zeros(query: DistanceQuery):
@@ -33,14 +48,41 @@ def _zeros(query: DistanceQuery):
     return d, g, a
 
 
+def _reply_bytes(query: DistanceQuery) -> bytes:
+    """What the zeros server answers to ``query`` (same length as the real reply)."""
+    return encode_reply(query, *_zeros(query), compute_time_s=1e-4, model_id="zeros", server_id="bench0")
+
+
 def _serve(port: int, ns: str, ready, stop) -> None:
+    import zenoh
+
     from protocol.server import ServerInfo, serve_distance
     from protocol.zenoh_config import ZenohOptions, open_session
 
+    replies: dict[int, bytes] = {}  # reply length (selector parameter "n") -> zeros of that length
+
+    def raw(query: zenoh.Query) -> None:
+        n = int(query.parameters.get("n"))
+        query.payload.to_bytes()  # the same payload copy our server makes
+        query.reply(query.key_expr, replies.setdefault(n, bytes(n)))
+
+    pending: queue.SimpleQueue = queue.SimpleQueue()
+
+    def worker() -> None:
+        while True:
+            query = pending.get()
+            raw(query)
+            query.drop()
+
+    threading.Thread(target=worker, daemon=True).start()
     with open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), rendezvous="")) as s:
+        raw_q = s.declare_queryable(f"{ns}/raw", raw, complete=True)
+        worker_q = s.declare_queryable(f"{ns}/raw-worker", pending.put, complete=True)
         with serve_distance(s, Keys("panda", ns), _zeros, ServerInfo("bench0", "zeros")):
             ready.set()
             stop.wait()
+        raw_q.undeclare()
+        worker_q.undeclare()
 
 
 def _percentiles(x: list[float]) -> dict[str, float]:
@@ -59,12 +101,62 @@ def codec_time(query: DistanceQuery, reps: int) -> list[float]:
     return out
 
 
+def _cases(args: argparse.Namespace) -> list[tuple[int, int]]:
+    """(B, P) of every case: the small queries first, then the B sweep."""
+    return [(1, 1000), (1, 1)] + [(b, args.points) for b in args.batches]
+
+
+def _measure(session, client, ns: str, b: int, p: int, rounds: int, reps: int, rng) -> dict:
+    import zenoh
+
+    q = rng.uniform(-1, 1, (b, 7)).astype(np.float32)
+    points = rng.uniform(-1, 1, (p, 3)).astype(np.float32)
+    query = DistanceQuery(q=q, points=points, mode="min", gradients=True)
+    payload, n_reply = encode(query), len(_reply_bytes(query))
+    opts = dict(payload=payload, timeout=5.0, target=zenoh.QueryTarget.BEST_MATCHING,
+                consolidation=zenoh.ConsolidationMode.NONE)
+
+    def raw(key: str):
+        def get() -> None:
+            for reply in session.get(f"{ns}/{key}?n={n_reply}", **opts):
+                reply.ok.payload.to_bytes()
+                break
+        return get
+
+    calls = {"raw": raw("raw"), "raw-worker": raw("raw-worker"),
+             "idf": lambda: client.query(q, points, mode="min", gradients=True, timeout=5.0)}
+    for _ in range(20):  # warm up
+        for call in calls.values():
+            call()
+    per_round: dict[str, list[dict]] = {k: [] for k in PATHS}
+    compute: list[float] = []
+    for _ in range(rounds):
+        times: dict[str, list[float]] = {k: [] for k in PATHS}
+        for _ in range(reps):
+            for name in PATHS:  # interleaved: the three paths see the same load
+                t0 = time.perf_counter()
+                result = calls[name]()
+                times[name].append(time.perf_counter() - t0)
+            compute.append(result.compute_time_s)  # idf's, the last path
+        for name in PATHS:
+            per_round[name].append(_percentiles(times[name]))
+    row = {"B": b, "P": p, "rounds": rounds, "reps": reps, "request_bytes": len(payload), "reply_bytes": n_reply}
+    for name in PATHS:
+        row[name] = {stat: float(np.median([r[stat] for r in per_round[name]])) for stat in ("p50_s", "p90_s", "p99_s")}
+    row["ratio_p50"] = row["idf"]["p50_s"] / row["raw"]["p50_s"]
+    row["server_compute"] = _percentiles(compute)
+    row["codec"] = _percentiles(codec_time(query, min(reps, 500)))
+    return row
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("bench/results/protocol-loopback"))
-    parser.add_argument("--batches", type=int, nargs="+", default=[1, 10, 100, 1000, 10000])
-    parser.add_argument("--points", type=int, default=16, help="P spheres per query")
-    parser.add_argument("--reps", type=int, default=200)
+    parser.add_argument("--batches", type=int, nargs="*", default=[10, 100, 1000, 10000],
+                        help="B of the sweep (after the 1×1000 and 1×1 cases)")
+    parser.add_argument("--points", type=int, default=16, help="P spheres per query of the sweep")
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--reps", type=int, default=400, help="queries per path, round and case (fewer for large B)")
     args = parser.parse_args(argv)
 
     from protocol.client import IdfClient
@@ -86,36 +178,31 @@ def main(argv: list[str] | None = None) -> int:
             client = IdfClient(session, keys=Keys("panda", ns))
             client.wait_for_server(timeout=10)
             rng = np.random.default_rng(0)
-            points, radii = rng.uniform(-1, 1, (args.points, 3)), rng.uniform(0, 0.1, args.points)
-            for b in tqdm(args.batches, desc="batch sizes"):
-                q = rng.uniform(-1, 1, (b, 7)).astype(np.float32)
-                reps = max(10, min(args.reps, 200_000 // b))
-                query = DistanceQuery(q=q, points=points.astype(np.float32), radii=radii.astype(np.float32),
-                                      mode="min", gradients=True)
-                codec = codec_time(query, reps)
-                for _ in range(3):  # warm up
-                    client.query(q, points, mode="min", gradients=True, radii=radii)
-                rtt, compute = [], []
-                for _ in tqdm(range(reps), desc=f"B={b}", leave=False):
-                    r = client.query(q, points, mode="min", gradients=True, radii=radii, timeout=5.0)
-                    rtt.append(r.latency_s)
-                    compute.append(r.compute_time_s)
-                rows.append({"B": b, "P": args.points, "reps": reps, "request_bytes": len(encode(query)),
-                             "round_trip": _percentiles(rtt), "server_compute": _percentiles(compute),
-                             "codec": _percentiles(codec)})
+            for b, p in _cases(args):
+                reps = min(args.reps, max(10, 2_000_000 // (b * p)))
+                rows.append(_measure(session, client, ns, b, p, args.rounds, reps, rng))
+                _print(rows[-1])
     finally:
         stop.set()
         server.join(10)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    result = {"what": "MIN queries with gradients, zero-compute server, loopback TCP, separate processes",
+    result = {"what": "MIN queries with gradients, zero-compute server, loopback TCP, separate processes; "
+                      "raw = Zenoh get/reply of the same bytes, idf = IdfClient.query end to end; "
+                      "medians over rounds of per-round percentiles",
+              "host": {"cpus": os.cpu_count(), "loadavg_1m_at_end": os.getloadavg()[0], "python": sys.version.split()[0]},
               "rows": rows}
     args.out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
     _plot(rows, args.out.with_suffix(".png"))
-    for r in rows:
-        print(f"B={r['B']:>6}  round trip p50 {r['round_trip']['p50_s'] * 1e3:7.3f} ms  p99 "
-              f"{r['round_trip']['p99_s'] * 1e3:7.3f} ms  codec p50 {r['codec']['p50_s'] * 1e3:7.3f} ms")
     print(f"wrote {args.out.with_suffix('.json')} and {args.out.with_suffix('.png')}")
     return 0
+
+
+def _print(r: dict) -> None:
+    ms = lambda path, stat: r[path][stat] * 1e3  # noqa: E731
+    print(f"B={r['B']:>5} P={r['P']:>5}  " + "  ".join(
+        f"{path} p50 {ms(path, 'p50_s'):6.3f} p99 {ms(path, 'p99_s'):6.3f} ms" for path in PATHS)
+        + f"  ratio {r['ratio_p50']:4.2f}  server {r['server_compute']['p50_s'] * 1e3:6.3f}"
+        f"  codec {r['codec']['p50_s'] * 1e3:6.3f} ms")
 
 
 def _plot(rows: list[dict], path: Path) -> None:
@@ -124,16 +211,18 @@ def _plot(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    b = [r["B"] for r in rows]
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for key, label, style in [("round_trip", "round trip", "-o"), ("codec", "codec only", "--s"),
-                              ("server_compute", "server compute_time_s (decode + handler)", ":^")]:
-        ax.plot(b, [r[key]["p50_s"] * 1e3 for r in rows], style, label=f"{label} p50")
-    ax.fill_between(b, [r["round_trip"]["p50_s"] * 1e3 for r in rows], [r["round_trip"]["p99_s"] * 1e3 for r in rows],
-                    alpha=0.2, label="round trip p50–p99")
-    ax.set(xscale="log", yscale="log", xlabel="configurations per query B", ylabel="latency [ms]",
-           title=f"idf protocol overhead, MIN + gradients, P = {rows[0]['P']}")
-    ax.grid(True, which="both", alpha=0.3)
+    labels = [f"{r['B']}×{r['P']}" for r in rows]
+    x = np.arange(len(rows))
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for i, name in enumerate(PATHS):
+        p50 = np.array([r[name]["p50_s"] for r in rows]) * 1e3
+        p99 = np.array([r[name]["p99_s"] for r in rows]) * 1e3
+        ax.bar(x + (i - 1) * 0.27, p50, 0.27, yerr=[np.zeros_like(p50), p99 - p50], capsize=2,
+               label=f"{name} p50 (bar to p99)")
+    ax.plot(x + 0.27, [r["codec"]["p50_s"] * 1e3 for r in rows], "k_", markersize=12, label="codec p50 (in process)")
+    ax.set(xticks=x, xticklabels=labels, yscale="log", xlabel="B configurations × P points", ylabel="latency [ms]",
+           title="idf protocol vs raw Zenoh get/reply, MIN + gradients, zero-compute server")
+    ax.grid(True, axis="y", which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

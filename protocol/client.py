@@ -31,6 +31,8 @@ from protocol.messages import DistanceQuery, QueryMode, ServerStatus
 from protocol.transport import ReplyData, check_first_reply, encoding_for
 
 _QUERY_ENCODING = encoding_for(DistanceQuery)
+_UINT64 = (1 << 64) - 1
+_TARGET, _CONSOLIDATION = zenoh.QueryTarget.BEST_MATCHING, zenoh.ConsolidationMode.NONE
 
 
 @dataclass(frozen=True)
@@ -92,10 +94,8 @@ class IdfClient:
         key = self._key(server_id)
         t0 = time.perf_counter()
         first = None
-        for reply in self.session.get(
-            key, payload=encode(dq), encoding=_QUERY_ENCODING, timeout=timeout,
-            target=zenoh.QueryTarget.BEST_MATCHING, consolidation=zenoh.ConsolidationMode.NONE,
-        ):
+        for reply in self.session.get(key, payload=encode(dq), encoding=_QUERY_ENCODING, timeout=timeout,
+                                      target=_TARGET, consolidation=_CONSOLIDATION):
             first = ReplyData.of(reply)
             break
         return self._finish(dq, first, t0, timeout, key)
@@ -156,16 +156,15 @@ class IdfClient:
 
         self.session.get(
             key, zenoh.handlers.Callback(lambda reply: once(ReplyData.of(reply)), lambda: once(None), indirect=False),
-            payload=encode(dq), encoding=_QUERY_ENCODING, timeout=timeout,
-            target=zenoh.QueryTarget.BEST_MATCHING, consolidation=zenoh.ConsolidationMode.NONE,
+            payload=encode(dq), encoding=_QUERY_ENCODING, timeout=timeout, target=_TARGET, consolidation=_CONSOLIDATION,
         )
 
     def _build(self, q, points, mode, gradients, radii, links, timeout, argmin: bool = True) -> DistanceQuery:
         if not isinstance(timeout, (int, float)) or not timeout > 0:
             raise InvalidArgumentError(f"timeout: expected a number of seconds > 0, got {timeout!r}")
         return DistanceQuery(q=q, points=points, mode=mode, radii=radii, gradients=gradients,
-                             links=self._resolve_links(links, timeout), request_id=next(self._ids) & ((1 << 64) - 1),
-                             omit_argmin=not argmin)
+                             links=() if links is None else self._resolve_links(links, timeout),
+                             request_id=next(self._ids) & _UINT64, omit_argmin=not argmin)
 
     def _finish(self, dq: DistanceQuery, first: ReplyData | None, t0: float, timeout: float,
                 key: str | None = None) -> DistanceResult:
@@ -179,8 +178,11 @@ class IdfClient:
             raise MalformedError(f"{key}: error reply without an error field", dq.request_id)
         if reply.request_id != dq.request_id:
             raise InternalError(f"{key}: reply for request {reply.request_id}, expected {dq.request_id}", dq.request_id)
-        return DistanceResult(reply.distances, reply.gradients, reply.argmin, reply.compute_time_s,  # type: ignore[arg-type]
-                              time.perf_counter() - t0, reply.model_id, reply.server_id, reply.request_id)
+        result = object.__new__(DistanceResult)  # DistanceResult(...) without the frozen __init__'s per-field setattr
+        result.__dict__.update(distances=reply.distances, gradients=reply.gradients, argmin=reply.argmin,
+                               compute_time_s=reply.compute_time_s, latency_s=time.perf_counter() - t0,
+                               model_id=reply.model_id, server_id=reply.server_id, request_id=reply.request_id)
+        return result
 
     def _resolve_links(self, links: Sequence[int | str] | None, timeout: float) -> tuple[int, ...]:
         if links is None:

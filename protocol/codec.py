@@ -66,11 +66,12 @@ def encode(msg: Message) -> bytes:
 def parse(data: object, cls: type[M], limits: Limits = DEFAULT_LIMITS) -> PbMessage:
     """Parse bytes into the protobuf message for ``cls`` and check size and version (no field checks)."""
     codec = CODECS[cls]
-    if hasattr(data, "to_bytes") and not isinstance(data, (bytes, bytearray, memoryview)):
-        data = data.to_bytes()  # zenoh.ZBytes
-    if not isinstance(data, (bytes, bytearray, memoryview)):
-        raise MalformedError(f"{cls.__name__}: expected bytes, got {type(data).__name__}")
-    data = bytes(data)
+    if type(data) is not bytes:
+        if hasattr(data, "to_bytes") and not isinstance(data, (bytearray, memoryview)):
+            data = data.to_bytes()  # zenoh.ZBytes
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise MalformedError(f"{cls.__name__}: expected bytes, got {type(data).__name__}")
+        data = bytes(data)
     limit = limits.max_reply_bytes if codec.reply else limits.max_payload_bytes
     if len(data) > limit:
         raise TooLargeError(f"{cls.__name__}: payload of {len(data)} bytes, limit {limit}")
@@ -136,7 +137,7 @@ def encode_reply(
 ) -> bytes:
     """Server side: encode the answer to ``query`` after checking its shapes against the query
     (an ``argmin`` the query omitted is left out)."""
-    reply = DistanceReply(
+    reply = DistanceReply._from_fields(
         distances=distances,
         gradients=gradients,
         argmin=None if query.omit_argmin else argmin,
@@ -144,6 +145,7 @@ def encode_reply(
         model_id=model_id,
         server_id=server_id,
         request_id=query.request_id,
+        error=None,
     )
     reply.check_answers(query, n_links)
     return encode(reply)

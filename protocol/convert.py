@@ -8,10 +8,10 @@ checks its own structure) and applies the receiver's :class:`Context` (dof, link
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
-import numpy as np
 from google.protobuf.message import Message as PbMessage
 
 from protocol import idf_pb2 as pb
@@ -50,8 +50,7 @@ _MODES = {QueryMode.PAIRS: pb.QUERY_MODE_PAIRS, QueryMode.GRID: pb.QUERY_MODE_GR
 _COMMAND_MODES = {CommandMode.VELOCITY: pb.COMMAND_MODE_VELOCITY, CommandMode.ACCELERATION: pb.COMMAND_MODE_ACCELERATION}
 
 
-@dataclass(frozen=True)
-class Context:
+class Context(NamedTuple):  # (a tuple: built once per decoded message, cheaply)
     """What the receiver knows: robot dof (None = any), model links K (None = any), limits."""
 
     dof: int | None = DEFAULT_DOF
@@ -72,16 +71,21 @@ def _enum_from_pb(value: int, table: dict, name: str, enum_name: str):
     raise UnimplementedError(f"{name}: unknown {enum_name} value {value}; this receiver implements {known}")
 
 
-def _tensor(p: PbMessage, field: str, allowed: tuple[int, ...], ndim: int | tuple[int, ...], prefix: str = "", required: bool = True):
+def _tensor(p: PbMessage, field: str, allowed: tuple[int, ...], ndim: int | tuple[int, ...], prefix: str = "",
+            required: bool = True, finite: bool = True):
+    """The decoded tensor ``field`` of ``p`` (None if absent and not required). ``finite=False``:
+    the message dataclass checks the values under the same name (once is enough on the hot path)."""
     name = prefix + field
     if not p.HasField(field):
         if required:
             raise InvalidArgumentError(f"{name}: required tensor is absent")
         return None
-    return from_tensor(getattr(p, field), name, allowed, ndim)
+    return from_tensor(getattr(p, field), name, allowed, ndim, finite=finite)
 
 
 def _string(value: str, name: str, max_bytes: int) -> str:
+    if 4 * len(value) <= max_bytes:  # UTF-8 takes at most 4 bytes per code point
+        return value
     n = len(value.encode("utf-8", "surrogatepass"))
     if n > max_bytes:
         raise TooLargeError(f"{name}: {n} bytes, limit {max_bytes}")
@@ -95,8 +99,11 @@ def _check_dof(n: int, name: str, ctx: Context) -> None:
         raise TooLargeError(f"{name}: {n} joints, limit {ctx.limits.max_dof}")
 
 
+_VERSION = pb.ProtocolVersion(major=PROTOCOL_VERSION[0], minor=PROTOCOL_VERSION[1])
+
+
 def set_version(out: PbMessage) -> None:
-    out.version.major, out.version.minor = PROTOCOL_VERSION
+    out.version.CopyFrom(_VERSION)
 
 
 # ---------------------------------------------------------------- dataclass -> protobuf
@@ -240,15 +247,16 @@ def _error_from_pb(p: pb.Error, ctx: Context) -> ErrorInfo:
 
 def _query_from_pb(p: pb.DistanceQuery, ctx: Context) -> DistanceQuery:
     lim = ctx.limits
-    for name, axis, limit in (("q", "configurations", lim.max_configs), ("points", "points", lim.max_points)):
-        shape = list(getattr(p, name).shape)
-        if shape and shape[0] > limit:
-            raise TooLargeError(f"{name}: {shape[0]} {axis}, limit {limit}")
-    query = DistanceQuery(
-        q=_tensor(p, "q", FLOAT, 2),
-        points=_tensor(p, "points", FLOAT, 2),
+    b, n = p.q.shape, p.points.shape  # checked before the tensors are decoded
+    if b and b[0] > lim.max_configs:
+        raise TooLargeError(f"q: {b[0]} configurations, limit {lim.max_configs}")
+    if n and n[0] > lim.max_points:
+        raise TooLargeError(f"points: {n[0]} points, limit {lim.max_points}")
+    query = DistanceQuery._from_fields(  # checks the values of q, points, radii
+        q=_tensor(p, "q", FLOAT, 2, finite=False),
+        points=_tensor(p, "points", FLOAT, 2, finite=False),
         mode=_enum_from_pb(p.mode, _MODES, "mode", "QUERY_MODE"),
-        radii=_tensor(p, "radii", FLOAT, 1, required=False),
+        radii=_tensor(p, "radii", FLOAT, 1, required=False, finite=False),
         gradients=p.gradients,
         links=tuple(p.links),
         request_id=p.request_id,
@@ -261,18 +269,20 @@ def _query_from_pb(p: pb.DistanceQuery, ctx: Context) -> DistanceQuery:
 def check_query(query: DistanceQuery, ctx: Context = Context()) -> None:
     """Raise if ``query`` does not fit the receiver: dof, link indices, size limits."""
     lim = ctx.limits
-    _check_dof(query.dof, "q", ctx)
-    if ctx.n_links is not None:
+    (b, dof), p = query.q.shape, query.points.shape[0]
+    _check_dof(dof, "q", ctx)
+    if ctx.n_links is not None and query.links:
         bad = [k for k in query.links if k >= ctx.n_links]
         if bad:
             raise InvalidArgumentError(f"links: index {bad[0]} out of range, the model has {ctx.n_links} links (0..{ctx.n_links - 1})")
-    if query.batch > lim.max_configs:
-        raise TooLargeError(f"q: {query.batch} configurations, limit {lim.max_configs}")
-    if query.n_points > lim.max_points:
-        raise TooLargeError(f"points: {query.n_points} points, limit {lim.max_points}")
-    if query.evaluations > lim.max_evaluations:
+    if b > lim.max_configs:
+        raise TooLargeError(f"q: {b} configurations, limit {lim.max_configs}")
+    if p > lim.max_points:
+        raise TooLargeError(f"points: {p} points, limit {lim.max_points}")
+    evaluations = b if query.mode is QueryMode.PAIRS else b * p
+    if evaluations > lim.max_evaluations:
         raise TooLargeError(
-            f"mode {query.mode.value!r}: {query.evaluations} evaluations (B={query.batch}, P={query.n_points}), "
+            f"mode {query.mode.value!r}: {evaluations} evaluations (B={b}, P={p}), "
             f"limit {lim.max_evaluations}; split the batch"
         )
     est = estimate_reply_bytes(query, ctx.n_links or DEFAULT_LINKS)
@@ -282,31 +292,30 @@ def check_query(query: DistanceQuery, ctx: Context = Context()) -> None:
 
 def estimate_reply_bytes(query: DistanceQuery, n_links: int) -> int:
     """Bytes of the reply's arrays at 4 bytes per element (FP32 distances/gradients, INT32 argmin)."""
-    n = int(np.prod(query.distances_shape(n_links)))
-    per = 1 + (query.dof if query.gradients else 0) + (1 if query.wants_argmin else 0)
+    n = math.prod(query.distances_shape(n_links))
+    per = 1 + (query.q.shape[1] if query.gradients else 0) + (1 if query.wants_argmin else 0)  # + dof, + argmin
     return 4 * n * per
 
 
 def _reply_from_pb(p: pb.DistanceReply, ctx: Context) -> DistanceReply:
     lim = ctx.limits
-    if p.HasField("error") and p.error.code != 0:
+    if p.HasField("error"):
         return DistanceReply(
             request_id=p.request_id,
-            error=_error_from_pb(p.error, ctx),
+            error=_error_from_pb(p.error, ctx),  # raises on ERROR_CODE_OK: not an error
             model_id=_string(p.model_id, "model_id", lim.max_string_bytes),
             server_id=_string(p.server_id, "server_id", lim.max_string_bytes),
             compute_time_s=p.compute_time_s,
         )
-    if p.HasField("error"):
-        _error_from_pb(p.error, ctx)  # raises: OK is not an error
-    reply = DistanceReply(
-        distances=_tensor(p, "distances", FLOAT, (2, 3)),
-        gradients=_tensor(p, "gradients", FLOAT, len(p.distances.shape) + 1, required=False),
+    reply = DistanceReply._from_fields(  # checks the values of distances, gradients, argmin
+        distances=_tensor(p, "distances", FLOAT, (2, 3), finite=False),
+        gradients=_tensor(p, "gradients", FLOAT, len(p.distances.shape) + 1, required=False, finite=False),
         argmin=_tensor(p, "argmin", INT, 2, required=False),
         compute_time_s=p.compute_time_s,
         model_id=_string(p.model_id, "model_id", lim.max_string_bytes),
         server_id=_string(p.server_id, "server_id", lim.max_string_bytes),
         request_id=p.request_id,
+        error=None,
     )
     if reply.gradients is not None:
         _check_dof(reply.gradients.shape[-1], "gradients", ctx)

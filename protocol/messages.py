@@ -12,6 +12,7 @@ Units: m, rad, s; stamps are int64 nanoseconds.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields
 from enum import Enum
 
@@ -36,12 +37,78 @@ from protocol.fields import (
     set_field,
 )
 from protocol.limits import DEFAULT_LIMITS, Limits
+from protocol.tensors import all_finite
+
+_FLOAT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
+_INDEX_DTYPES = (np.dtype(np.int32), np.dtype(np.int64))
+
+
+# Fast paths of the field checks for what decoders and most callers pass (a query crosses these
+# checks on both sides, and each Python call or numpy call on a small array costs about a
+# microsecond): an ndarray already of an accepted dtype, C-contiguous and of the right shape is
+# returned as is once its values pass; anything else goes to the general check, which converts
+# or raises the error naming the field.
+
+
+def _fits(value: object, dtypes: tuple[np.dtype, ...], shape: tuple[int | None, ...]) -> bool:
+    """Whether ``value`` is an ndarray that needs no conversion: dtype in ``dtypes``, C order, ``shape``."""
+    if type(value) is not np.ndarray or value.dtype not in dtypes or not value.flags.c_contiguous:
+        return False
+    have = value.shape
+    if have == shape:  # an exact pattern (argmin, radii)
+        return True
+    if len(have) != len(shape):
+        return False
+    for want, n in zip(shape, have):
+        if want is not None and want != n:
+            return False
+    return True
+
+
+def _floats(value: object, name: str, shape: tuple[int | None, ...], nonnegative: bool = False) -> np.ndarray:
+    """:func:`~protocol.fields.float_array`: a finite float32/float64 array of ``shape``."""
+    if (
+        _fits(value, _FLOAT_DTYPES, shape)
+        and all_finite(value)  # type: ignore[arg-type]
+        and not (nonnegative and value.size and np.minimum.reduce(value, None) < 0)  # type: ignore[union-attr]
+    ):
+        return value  # type: ignore[return-value]
+    return float_array(value, name, shape, nonnegative)
+
+
+def _indices(value: object, name: str, shape: tuple[int | None, ...]) -> np.ndarray:
+    """:func:`~protocol.fields.index_array`: a non-negative int32/int64 array of ``shape``."""
+    if _fits(value, _INDEX_DTYPES, shape) and (value.size == 0 or np.minimum.reduce(value, None) >= 0):  # type: ignore[union-attr]
+        return value  # type: ignore[return-value]
+    return index_array(value, name, shape)
+
+
+def _store(msg: object, **values: object) -> None:
+    """Assign normalized fields of a frozen dataclass at once (what ``set_field`` does one by one)."""
+    msg.__dict__.update(values)
+
+
+def _uint64(value: object, name: str) -> int:
+    """:func:`~protocol.fields.check_int` for a uint64 (ids)."""
+    if type(value) is int and 0 <= value <= UINT64_MAX:
+        return value
+    return check_int(value, name, 0, UINT64_MAX)
+
+
+def _seconds(value: object, name: str) -> float:
+    """:func:`~protocol.fields.check_float` for a duration (finite, >= 0)."""
+    if type(value) is float and 0.0 <= value < math.inf:
+        return value
+    return check_float(value, name, nonnegative=True)
 
 
 class QueryMode(str, Enum):
     PAIRS = "pairs"  # B == P, one-to-one          -> (B, K)
     GRID = "grid"    # every config x every point  -> (B, P, K)
     MIN = "min"      # min over points per link    -> (B, K) + argmin (B, K)
+
+
+_QUERY_MODES = {m.value: m for m in QueryMode}
 
 
 class CommandMode(str, Enum):
@@ -58,6 +125,17 @@ class Message:
         return all(same(getattr(self, f.name), getattr(other, f.name)) for f in fields(self))  # type: ignore[arg-type]
 
     __hash__ = None  # type: ignore[assignment]
+
+    @classmethod
+    def _from_fields(cls, **values: object):
+        """``cls(**values)`` for a caller that gives every field (the codec's hot path): validated
+        by ``__post_init__`` the same way, without the frozen ``__init__``'s per-field setattr."""
+        if len(values) != len(cls.__dataclass_fields__):  # type: ignore[attr-defined]
+            raise TypeError(f"{cls.__name__}._from_fields: expected every field, got {sorted(values)}")
+        msg = object.__new__(cls)
+        msg.__dict__.update(values)
+        msg.__post_init__()  # type: ignore[attr-defined]
+        return msg
 
 
 # ---------------------------------------------------------------- distance queries
@@ -81,35 +159,37 @@ class DistanceQuery(Message):
     omit_argmin: bool = False  # MIN only: the reply carries no argmin
 
     def __post_init__(self) -> None:
-        if np.ndim(self.q) != 2:
+        if (self.q.ndim if type(self.q) is np.ndarray else np.ndim(self.q)) != 2:
             raise InvalidArgumentError(
                 f"q: expected shape (B, dof), got {np.shape(self.q)}; use q[None] for one configuration"
             )
-        q = float_array(self.q, "q", (None, None))
-        points = float_array(self.points, "points", (None, 3))
-        if q.shape[0] < 1 or q.shape[1] < 1:
+        q = _floats(self.q, "q", (None, None))
+        points = _floats(self.points, "points", (None, 3))
+        (b, dof), n_points = q.shape, points.shape[0]
+        if b < 1 or dof < 1:
             raise InvalidArgumentError(f"q: expected shape (B, dof) with B >= 1, dof >= 1, got {q.shape}")
-        if points.shape[0] < 1:
+        if n_points < 1:
             raise InvalidArgumentError(f"points: expected shape (P, 3) with P >= 1, got {points.shape}")
-        mode = enum_value(self.mode, QueryMode, "mode")
-        if mode is QueryMode.PAIRS and q.shape[0] != points.shape[0]:
+        mode = _QUERY_MODES.get(self.mode) if isinstance(self.mode, str) else None  # a QueryMode or its value
+        if mode is None:
+            mode = enum_value(self.mode, QueryMode, "mode")  # converts or raises
+        if mode is QueryMode.PAIRS and b != n_points:
             raise InvalidArgumentError(
-                f"mode 'pairs': q has {q.shape[0]} configurations and points has {points.shape[0]} rows; "
+                f"mode 'pairs': q has {b} configurations and points has {n_points} rows; "
                 "expected equal counts (use 'grid' for every combination)"
             )
-        radii = None if self.radii is None else float_array(self.radii, "radii", (points.shape[0],), nonnegative=True)
-        links = tuple(check_int(v, f"links[{i}]", 0, UINT32_MAX) for i, v in enumerate(as_tuple(self.links, "links")))
-        if len(set(links)) != len(links):
-            raise InvalidArgumentError(f"links: expected unique link indices, got {list(links)}")
-        set_field(self, "q", q)
-        set_field(self, "points", points)
-        set_field(self, "mode", mode)
-        set_field(self, "radii", radii)
-        set_field(self, "gradients", check_bool(self.gradients, "gradients"))
-        set_field(self, "links", links)
-        set_field(self, "request_id", check_int(self.request_id, "request_id", 0, UINT64_MAX))
-        set_field(self, "omit_argmin", check_bool(self.omit_argmin, "omit_argmin"))
-        if self.omit_argmin and mode is not QueryMode.MIN:
+        radii = None if self.radii is None else _floats(self.radii, "radii", (n_points,), nonnegative=True)
+        links = self.links
+        if type(links) is not tuple or links:  # (an empty tuple needs no checks)
+            links = tuple(check_int(v, f"links[{i}]", 0, UINT32_MAX) for i, v in enumerate(as_tuple(links, "links")))
+            if len(set(links)) != len(links):
+                raise InvalidArgumentError(f"links: expected unique link indices, got {list(links)}")
+        gradients = self.gradients if type(self.gradients) is bool else check_bool(self.gradients, "gradients")
+        request_id = _uint64(self.request_id, "request_id")
+        omit_argmin = self.omit_argmin if type(self.omit_argmin) is bool else check_bool(self.omit_argmin, "omit_argmin")
+        _store(self, q=q, points=points, mode=mode, radii=radii, gradients=gradients, links=links,
+               request_id=request_id, omit_argmin=omit_argmin)
+        if omit_argmin and mode is not QueryMode.MIN:
             raise InvalidArgumentError(f"omit_argmin: only in mode 'min', got mode {mode.value!r}")
 
     @property
@@ -132,12 +212,14 @@ class DistanceQuery(Message):
     @property
     def evaluations(self) -> int:
         """Γ evaluations the query costs: B (PAIRS) or B·P (GRID, MIN)."""
-        return self.batch if self.mode is QueryMode.PAIRS else self.batch * self.n_points
+        b = self.q.shape[0]
+        return b if self.mode is QueryMode.PAIRS else b * self.points.shape[0]
 
     def distances_shape(self, n_links: int) -> tuple[int, ...]:
         """Shape of the reply's distances when the model has ``n_links`` links."""
         k = len(self.links) or n_links
-        return (self.batch, self.n_points, k) if self.mode is QueryMode.GRID else (self.batch, k)
+        b = self.q.shape[0]
+        return (b, self.points.shape[0], k) if self.mode is QueryMode.GRID else (b, k)
 
 
 @dataclass(frozen=True, eq=False)
@@ -170,29 +252,30 @@ class DistanceReply(Message):
     error: ErrorInfo | None = None
 
     def __post_init__(self) -> None:
-        set_field(self, "request_id", check_int(self.request_id, "request_id", 0, UINT64_MAX))
-        set_field(self, "compute_time_s", check_float(self.compute_time_s, "compute_time_s", nonnegative=True))
-        set_field(self, "model_id", check_str(self.model_id, "model_id"))
-        set_field(self, "server_id", check_str(self.server_id, "server_id"))
+        request_id = _uint64(self.request_id, "request_id")
+        compute_time_s = _seconds(self.compute_time_s, "compute_time_s")
+        check_str(self.model_id, "model_id")
+        check_str(self.server_id, "server_id")
         if self.error is not None:
             if not isinstance(self.error, ErrorInfo):
                 raise InvalidArgumentError(f"error: expected an ErrorInfo, got {self.error!r}")
             if any(a is not None for a in (self.distances, self.gradients, self.argmin)):
                 raise InvalidArgumentError("error reply: expected no distances, gradients or argmin")
+            _store(self, request_id=request_id, compute_time_s=compute_time_s)
             return
         if self.distances is None:
             raise InvalidArgumentError("distances: required in a reply without error")
-        d = float_array(self.distances, "distances", (None,) * np.ndim(self.distances))
+        d = self.distances
+        d = _floats(d, "distances", (None,) * (d.ndim if type(d) is np.ndarray else np.ndim(d)))
         if d.ndim not in (2, 3):
             raise InvalidArgumentError(f"distances: expected shape (B, K) or (B, P, K), got {d.shape}")
-        set_field(self, "distances", d)
-        if self.gradients is not None:
-            g = float_array(self.gradients, "gradients", (*d.shape, None))
-            set_field(self, "gradients", g)
-        if self.argmin is not None:
+        g = None if self.gradients is None else _floats(self.gradients, "gradients", (*d.shape, None))
+        argmin = self.argmin
+        if argmin is not None:
             if d.ndim != 2:
                 raise InvalidArgumentError(f"argmin: only for (B, K) distances, got distances {d.shape}")
-            set_field(self, "argmin", index_array(self.argmin, "argmin", d.shape))
+            argmin = _indices(argmin, "argmin", d.shape)
+        _store(self, request_id=request_id, compute_time_s=compute_time_s, distances=d, gradients=g, argmin=argmin)
 
     def check_answers(self, query: DistanceQuery, n_links: int | None = None) -> None:
         """Raise unless this (successful) reply has the shapes ``query`` asks for.
@@ -201,26 +284,30 @@ class DistanceReply(Message):
         """
         if self.error is not None:
             return
-        assert self.distances is not None
-        k = self.distances.shape[-1]
-        if query.links and k != len(query.links):
-            raise InvalidArgumentError(f"distances: K = {k}, expected {len(query.links)} (the requested links)")
-        if not query.links and n_links is not None and k != n_links:
+        d, g, a = self.distances, self.gradients, self.argmin
+        assert d is not None
+        k = d.shape[-1]
+        if query.links:
+            if k != len(query.links):
+                raise InvalidArgumentError(f"distances: K = {k}, expected {len(query.links)} (the requested links)")
+        elif n_links is not None and k != n_links:
             raise InvalidArgumentError(f"distances: K = {k}, expected the model's {n_links} links")
         want = query.distances_shape(k)
-        if self.distances.shape != want:
-            raise InvalidArgumentError(f"distances: shape {self.distances.shape}, expected {want} for mode {query.mode.value!r}")
-        if query.gradients != (self.gradients is not None):
+        if d.shape != want:
+            raise InvalidArgumentError(f"distances: shape {d.shape}, expected {want} for mode {query.mode.value!r}")
+        if query.gradients != (g is not None):
             raise InvalidArgumentError(f"gradients: {'missing' if query.gradients else 'not requested'}")
-        if self.gradients is not None and self.gradients.shape[-1] != query.dof:
-            raise InvalidArgumentError(f"gradients: last axis {self.gradients.shape[-1]}, expected dof {query.dof}")
-        if query.wants_argmin and self.argmin is None:
-            raise InvalidArgumentError("argmin: missing")
-        if query.mode is not QueryMode.MIN and self.argmin is not None:
+        if g is not None and g.shape[-1] != query.q.shape[1]:
+            raise InvalidArgumentError(f"gradients: last axis {g.shape[-1]}, expected dof {query.dof}")
+        if a is None:
+            if query.mode is QueryMode.MIN and not query.omit_argmin:
+                raise InvalidArgumentError("argmin: missing")
+            return
+        if query.mode is not QueryMode.MIN:
             raise InvalidArgumentError("argmin: only in mode min")  # (with omit_argmin it may come: a 1.0 server)
-        if self.argmin is not None and (self.argmin >= query.n_points).any():
-            bad = int(self.argmin.max())
-            raise InvalidArgumentError(f"argmin: index {bad} out of range for {query.n_points} points")
+        p = query.points.shape[0]
+        if a.size and np.maximum.reduce(a, None) >= p:
+            raise InvalidArgumentError(f"argmin: index {int(a.max())} out of range for {p} points")
 
 
 # ---------------------------------------------------------------- state, commands
@@ -236,11 +323,11 @@ class JointState(Message):
     sequence: int = 0
 
     def __post_init__(self) -> None:
-        p = float_array(self.positions, "positions", (None,))
+        p = _floats(self.positions, "positions", (None,))
         if p.shape[0] < 1:
             raise InvalidArgumentError("positions: expected at least one joint, got shape (0,)")
         set_field(self, "positions", p)
-        set_field(self, "velocities", float_array(self.velocities, "velocities", p.shape))
+        set_field(self, "velocities", _floats(self.velocities, "velocities", p.shape))
         set_field(self, "stamp_ns", check_stamp(self.stamp_ns, "stamp_ns"))
         set_field(self, "sequence", check_int(self.sequence, "sequence", 0, UINT64_MAX))
 
@@ -260,7 +347,7 @@ class JointCommand(Message):
     state_sequence: int = 0
 
     def __post_init__(self) -> None:
-        v = float_array(self.values, "values", (None,))
+        v = _floats(self.values, "values", (None,))
         if v.shape[0] < 1:
             raise InvalidArgumentError("values: expected at least one joint, got shape (0,)")
         set_field(self, "values", v)
@@ -286,11 +373,11 @@ class Spheres(Message):
     velocities: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        c = float_array(self.centers, "spheres.centers", (None, 3))
+        c = _floats(self.centers, "spheres.centers", (None, 3))
         set_field(self, "centers", c)
-        set_field(self, "radii", float_array(self.radii, "spheres.radii", (c.shape[0],), nonnegative=True))
+        set_field(self, "radii", _floats(self.radii, "spheres.radii", (c.shape[0],), nonnegative=True))
         if self.velocities is not None:
-            set_field(self, "velocities", float_array(self.velocities, "spheres.velocities", c.shape))
+            set_field(self, "velocities", _floats(self.velocities, "spheres.velocities", c.shape))
 
     def __len__(self) -> int:
         return self.centers.shape[0]
@@ -304,7 +391,7 @@ class PointCloud(Message):
     name: str = ""
 
     def __post_init__(self) -> None:
-        set_field(self, "points", float_array(self.points, "clouds.points", (None, 3)))
+        set_field(self, "points", _floats(self.points, "clouds.points", (None, 3)))
         set_field(self, "name", check_str(self.name, "clouds.name"))
 
 
@@ -351,8 +438,8 @@ class Goal(Message):
     sequence: int = 0
 
     def __post_init__(self) -> None:
-        set_field(self, "position", float_array(self.position, "position", (3,)))
-        quat = float_array(self.quaternion_xyzw, "quaternion_xyzw", (4,))
+        set_field(self, "position", _floats(self.position, "position", (3,)))
+        quat = _floats(self.quaternion_xyzw, "quaternion_xyzw", (4,))
         norm = float(np.linalg.norm(quat.astype(np.float64)))
         if abs(norm - 1.0) > QUAT_NORM_TOL:
             raise InvalidArgumentError(f"quaternion_xyzw: norm {norm:.6g}, expected 1 ± {QUAT_NORM_TOL}")
@@ -447,12 +534,12 @@ class Reset(Message):
             if self.velocities is not None:
                 raise InvalidArgumentError("reset.velocities: only allowed together with reset.positions")
             return
-        p = float_array(self.positions, "reset.positions", (None,))
+        p = _floats(self.positions, "reset.positions", (None,))
         if p.shape[0] < 1:
             raise InvalidArgumentError("reset.positions: expected at least one joint, got shape (0,)")
         set_field(self, "positions", p)
         if self.velocities is not None:
-            set_field(self, "velocities", float_array(self.velocities, "reset.velocities", p.shape))
+            set_field(self, "velocities", _floats(self.velocities, "reset.velocities", p.shape))
 
 
 @dataclass(frozen=True, eq=False)

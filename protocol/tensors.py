@@ -7,6 +7,8 @@ shape. Values come back as native-endian copies (writable, not views into the pa
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from protocol import idf_pb2 as pb
@@ -19,7 +21,8 @@ WIRE_DTYPES: dict[int, np.dtype] = {
     pb.DATA_TYPE_INT32: np.dtype("<i4"),
     pb.DATA_TYPE_INT64: np.dtype("<i8"),
 }
-_BY_NUMPY = {dt.newbyteorder("="): code for code, dt in WIRE_DTYPES.items()}
+# numpy dtype of either byte order -> wire datatype
+_BY_NUMPY = {d: code for code, dt in WIRE_DTYPES.items() for d in (dt, dt.newbyteorder(">"))}
 FLOAT = (pb.DATA_TYPE_FP32, pb.DATA_TYPE_FP64)
 INT = (pb.DATA_TYPE_INT32, pb.DATA_TYPE_INT64)
 
@@ -33,54 +36,69 @@ def datatype_name(code: int) -> str:
 
 
 def to_tensor(arr: np.ndarray, out: pb.Tensor | None = None) -> pb.Tensor:
-    """Encode a float32/float64/int32/int64 array (any byte order) as a Tensor."""
-    arr = np.asarray(arr)
-    code = _BY_NUMPY.get(arr.dtype.newbyteorder("="))
+    """Encode a float32/float64/int32/int64 array (any byte order, any memory layout) as a Tensor."""
+    if type(arr) is not np.ndarray:
+        arr = np.asarray(arr)
+    code = _BY_NUMPY.get(arr.dtype)
     if code is None:
         raise InvalidArgumentError(
             f"tensor: dtype {arr.dtype} has no wire datatype; expected float32, float64, int32 or int64"
         )
     t = pb.Tensor() if out is None else out
     t.datatype = code
-    t.shape[:] = list(arr.shape)
-    t.raw_contents = np.ascontiguousarray(arr, dtype=WIRE_DTYPES[code]).tobytes()
+    t.shape[:] = arr.shape
+    wire = WIRE_DTYPES[code]
+    t.raw_contents = (arr if arr.dtype == wire else arr.astype(wire)).tobytes()  # tobytes: C order
     return t
 
 
-def from_tensor(t: pb.Tensor, name: str, allowed: tuple[int, ...], ndim: int | tuple[int, ...]) -> np.ndarray:
+def from_tensor(
+    t: pb.Tensor, name: str, allowed: tuple[int, ...], ndim: int | tuple[int, ...], *, finite: bool = True
+) -> np.ndarray:
     """Decode ``t`` for field ``name``; its datatype must be in ``allowed`` and its rank ``ndim`` (or one of).
 
-    Float values must be finite (:class:`NonFiniteError`); other mismatches raise
-    :class:`InvalidArgumentError` naming the field, what came and what was expected.
+    Float values must be finite (:class:`NonFiniteError`; ``finite=False`` leaves that check to the
+    caller); other mismatches raise :class:`InvalidArgumentError` naming the field, what came and
+    what was expected.
     """
-    if t.datatype not in allowed:
+    code = t.datatype
+    if code not in allowed:
         want = " | ".join(datatype_name(a) for a in allowed)
-        raise InvalidArgumentError(f"{name}: datatype {datatype_name(t.datatype)}, expected {want}")
-    shape = tuple(int(s) for s in t.shape)
+        raise InvalidArgumentError(f"{name}: datatype {datatype_name(code)}, expected {want}")
+    shape = tuple(t.shape[:])  # (a slice of a repeated field is a list: cheaper than iterating it)
     ranks = (ndim,) if isinstance(ndim, int) else ndim
     if len(shape) not in ranks:
         want = " or ".join(map(str, ranks))
         raise InvalidArgumentError(f"{name}: shape {list(shape)} has rank {len(shape)}, expected rank {want}")
-    dtype = WIRE_DTYPES[t.datatype]
-    count = 1
-    for s in shape:
-        count *= s
-    want_bytes = count * dtype.itemsize
+    dtype = WIRE_DTYPES[code]
     raw = t.raw_contents  # each attribute read copies out of the protobuf arena: read once
+    want_bytes = math.prod(shape) * dtype.itemsize
     if len(raw) != want_bytes:
         raise InvalidArgumentError(
             f"{name}: raw_contents has {len(raw)} bytes, expected {want_bytes} "
-            f"for shape {list(shape)} {datatype_name(t.datatype)}"
+            f"for shape {list(shape)} {datatype_name(code)}"
         )
-    arr = np.frombuffer(raw, dtype=dtype).reshape(shape).astype(dtype.newbyteorder("="))
-    if arr.dtype.kind == "f":
+    try:  # one copy, into a writable buffer
+        arr = np.ndarray(shape, dtype, bytearray(raw))
+    except (TypeError, ValueError) as exc:  # e.g. shape (0, 2**63): no bytes, but more dimensions than numpy allows
+        raise InvalidArgumentError(f"{name}: shape {list(shape)} is not representable ({exc})") from None
+    if not dtype.isnative:  # a big-endian host
+        arr = arr.astype(dtype.newbyteorder("="))
+    if finite and code in FLOAT:
         check_finite(arr, name)
     return arr
 
 
+def all_finite(arr: np.ndarray) -> bool:
+    """Whether every value of the float array ``arr`` is finite."""
+    if arr.size <= 32:  # a query's q, a reply's distances: summing Python floats beats two numpy calls
+        if math.isfinite(sum(arr.ravel().tolist())):  # NaN and ±inf propagate; an overflow (float64
+            return True                               # values ~1e307) falls through to the exact test
+    return bool(np.logical_and.reduce(np.isfinite(arr), None))
+
+
 def check_finite(arr: np.ndarray, name: str) -> None:
-    """Raise :class:`NonFiniteError` naming the first NaN/inf of ``arr``."""
-    finite = np.isfinite(arr)
-    if not finite.all():
-        idx = np.argwhere(~finite)[0].tolist()
+    """Raise :class:`NonFiniteError` naming the first NaN/inf of the float array ``arr``."""
+    if not all_finite(arr):
+        idx = np.argwhere(~np.isfinite(arr))[0].tolist()
         raise NonFiniteError(f"{name}: expected finite values, got {arr[tuple(idx)]} at index {idx}")

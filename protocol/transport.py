@@ -34,9 +34,10 @@ def payload_bytes(obj: zenoh.Sample | zenoh.Query | zenoh.ReplyError) -> bytes |
     return None if p is None else p.to_bytes()
 
 
-@dataclass(frozen=True)
+@dataclass
 class ReplyData:
-    """What the client keeps of a Zenoh reply: ok or error, payload and encoding."""
+    """What the client keeps of a Zenoh reply: ok or error, payload, and for an error reply its
+    encoding (which tells an idf error reply from one of Zenoh's own; "" for a sample)."""
 
     ok: bool
     payload: bytes
@@ -44,8 +45,9 @@ class ReplyData:
 
     @staticmethod
     def of(reply: zenoh.Reply) -> "ReplyData":
-        if reply.ok is not None:
-            return ReplyData(True, reply.ok.payload.to_bytes(), str(reply.ok.encoding))
+        sample = reply.ok
+        if sample is not None:
+            return ReplyData(True, sample.payload.to_bytes(), "")
         err = reply.err
         return ReplyData(False, err.payload.to_bytes(), str(err.encoding))
 
@@ -77,9 +79,13 @@ class QueryWorker:
 
     Zenoh's callback only enqueues; the worker takes up to ``max_batch`` queued queries at a time
     and calls ``handle(queries)``, which must reply to each one. Every query is dropped
-    (finalized) after ``handle`` returns, even if it raised. When the queue is full, ``reject``
-    replies immediately (e.g. UNAVAILABLE) so the client is not left waiting. ``extra_keys``
-    declare more queryables feeding the same queue (a server's own distance key).
+    (finalized) after ``handle`` returns, even if it raised. When ``queue_size`` queries wait,
+    ``reject`` replies to a new one immediately (e.g. UNAVAILABLE) so the client is not left
+    waiting. ``extra_keys`` declare more queryables feeding the same queue (a server's own
+    distance key).
+
+    Batching never delays a query on an idle worker: it takes what is already queued, and only
+    with ``max_wait_s`` > 0 waits that long after the first query for more.
     """
 
     def __init__(
@@ -100,20 +106,25 @@ class QueryWorker:
         self._handle = handle
         self._reject = reject
         self._max_batch = max(1, int(max_batch))
-        self._queue: queue.Queue[zenoh.Query] = queue.Queue(maxsize=queue_size)
-        self._stop = threading.Event()
+        self._queue_size = max(1, int(queue_size))
+        # A SimpleQueue (C, one wake-up per put) and a lock for the bound, instead of queue.Queue
+        # (Python locks and conditions): the enqueue/dequeue hop is on every query's path.
+        self._queue: queue.SimpleQueue[zenoh.Query | None] = queue.SimpleQueue()
+        self._enqueue_lock = threading.Lock()
+        self._closing = False
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
         self._queryables = [session.declare_queryable(k, self._on_query, complete=True) for k in (key, *extra_keys)]
 
     def _on_query(self, query: zenoh.Query) -> None:
-        if self._stop.is_set():
-            self._finish(query, "server is shutting down")
-            return
-        try:
-            self._queue.put_nowait(query)
-        except queue.Full:
-            self._finish(query, f"server queue full ({self._queue.maxsize} queries waiting)")
+        with self._enqueue_lock:
+            reason = ("server is shutting down" if self._closing
+                      else f"server queue full ({self._queue_size} queries waiting)" if self._queue.qsize() >= self._queue_size
+                      else None)
+            if reason is None:
+                self._queue.put(query)
+                return
+        self._finish(query, reason)
 
     def _finish(self, query: zenoh.Query, reason: str) -> None:
         try:
@@ -123,20 +134,34 @@ class QueryWorker:
         finally:
             query.drop()
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                batch = [self._queue.get(timeout=0.1)]
-            except queue.Empty:
-                continue
-            # Dynamic batching: after the first query, wait at most max_wait_s for more.
-            deadline = time.monotonic() + self._max_wait_s
-            while len(batch) < self._max_batch:
-                left = deadline - time.monotonic()
+    def _next_batch(self) -> list[zenoh.Query] | None:
+        """The next batch: the first query (blocking), what else is queued, and with ``max_wait_s``
+        what comes within that time after the first; None once :meth:`close` was called."""
+        first = self._queue.get()
+        if first is None or self._closing:
+            if first is not None:
+                self._finish(first, "server is shutting down")
+            return None
+        batch = [first]
+        deadline = time.monotonic() + self._max_wait_s if self._max_wait_s > 0 else 0.0
+        while len(batch) < self._max_batch:
+            if not self._queue.empty():
+                query = self._queue.get_nowait()
+            elif deadline and (left := deadline - time.monotonic()) > 0:
                 try:
-                    batch.append(self._queue.get(timeout=left) if left > 0 else self._queue.get_nowait())
+                    query = self._queue.get(timeout=left)
                 except queue.Empty:
                     break
+            else:
+                break
+            if query is None:  # close(): serve this batch, then stop
+                self._queue.put(None)
+                break
+            batch.append(query)
+        return batch
+
+    def _run(self) -> None:
+        while (batch := self._next_batch()) is not None:
             try:
                 self._handle(batch)
             except Exception:  # noqa: BLE001 - keep serving; handle() should have replied
@@ -147,17 +172,19 @@ class QueryWorker:
 
     def close(self) -> None:
         """Undeclare the queryable, stop the worker, reject what is still queued."""
-        if self._stop.is_set():
-            return
-        self._stop.set()
+        with self._enqueue_lock:
+            if self._closing:
+                return
+            self._closing = True
         for queryable in self._queryables:
             queryable.undeclare()
+        self._queue.put(None)
         self._thread.join(timeout=5.0)
-        while True:
-            try:
-                self._finish(self._queue.get_nowait(), "server is shutting down")
-            except queue.Empty:
-                break
+        while not self._queue.empty():
+            query = self._queue.get_nowait()
+            if query is not None:
+                self._finish(query, "server is shutting down")
+        self._queue.put(None)  # a worker still in handle() after the join timeout stops next
 
     def __enter__(self) -> "QueryWorker":
         return self

@@ -79,7 +79,7 @@ class DistanceHandler:
     def _check(self, dq: DistanceQuery) -> None:
         q = dq.q
         bad = (q < self.lower) | (q > self.upper)
-        if np.any(bad):
+        if bad.any():  # (the method, not np.any: no Python-level dispatch on every query)
             b, j = (int(v) for v in np.argwhere(bad)[0])
             raise ValidationError(
                 f"q[{b}, {j}] = {q[b, j]:.6g} rad is outside joint {j}'s limits "
