@@ -13,6 +13,7 @@ Failures raise :class:`~protocol.errors.ProtocolError` subclasses carrying the c
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import itertools
 import random
 import threading
@@ -47,6 +48,9 @@ class DistanceResult:
     model_id: str
     server_id: str
     request_id: int
+
+
+_RESULT_FIELDS = {f.name for f in dataclasses.fields(DistanceResult)}
 
 
 class IdfClient:
@@ -178,10 +182,13 @@ class IdfClient:
             raise MalformedError(f"{key}: error reply without an error field", dq.request_id)
         if reply.request_id != dq.request_id:
             raise InternalError(f"{key}: reply for request {reply.request_id}, expected {dq.request_id}", dq.request_id)
+        values = dict(distances=reply.distances, gradients=reply.gradients, argmin=reply.argmin,
+                      compute_time_s=reply.compute_time_s, latency_s=time.perf_counter() - t0,
+                      model_id=reply.model_id, server_id=reply.server_id, request_id=reply.request_id)
+        if values.keys() != _RESULT_FIELDS:  # a field added to DistanceResult must be set here too
+            raise InternalError(f"DistanceResult fields {sorted(_RESULT_FIELDS)}, set {sorted(values)}", dq.request_id)
         result = object.__new__(DistanceResult)  # DistanceResult(...) without the frozen __init__'s per-field setattr
-        result.__dict__.update(distances=reply.distances, gradients=reply.gradients, argmin=reply.argmin,
-                               compute_time_s=reply.compute_time_s, latency_s=time.perf_counter() - t0,
-                               model_id=reply.model_id, server_id=reply.server_id, request_id=reply.request_id)
+        result.__dict__.update(values)
         return result
 
     def _resolve_links(self, links: Sequence[int | str] | None, timeout: float) -> tuple[int, ...]:
