@@ -70,8 +70,8 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "fp16-chunk-r128-n64-k128": _v("fp16", 128, 64, epi="chunk", ks=128),
     "fp16x2-layer-r64-n256-k32": _v("fp16x2", 64, 256, ks=32),
     "fp16x2-chunk-r64-n128-k64": _v("fp16x2", 64, 128, epi="chunk", ks=64),
-    # not yet profiled (added 2026-12-16 after the first K-split results): deeper K tiles, the
-    # scalar GEMM, ablations of the new fp32 design
+    # deeper K tiles, the scalar GEMM, ablations of the fp32 design (profiled on the H200 in
+    # session 5: fp16 k128 became the default, the scalar GEMM is slower)
     "fp32-layer-r64-n128-k128": _v("fp32", 64, 128, ks=128),
     "fp16-layer-r64-n256-k128": _v("fp16", 64, 256, ks=128),
     "fp32-layer-r64-n128-k64-scalar": _v("fp32", 64, 128, ks=64, gemm="scalar"),

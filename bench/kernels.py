@@ -53,17 +53,23 @@ def sizes_for(device: str, quick: bool) -> Sizes:
     return Sizes((1_000, 4_096), ((1, 1_000), (1, 10_000), (16, 1_000)), 5)
 
 
-def _median_time(fn: Callable[[], float | None], repeats: int, warmup: int = 2) -> tuple[float, float | None]:
-    """(median wall s, median GPU ms or None); ``fn`` returns its GPU ms (or None)."""
+def timed_calls(fn: Callable[[], object], repeats: int, warmup: int = 2) -> tuple[list[float], list[object]]:
+    """Wall seconds of ``repeats`` calls of ``fn`` after ``warmup`` untimed ones, and what each returned."""
     for _ in range(warmup):
         fn()
-    walls, gpus = [], []
+    walls, results = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        g = fn()
+        r = fn()
         walls.append(time.perf_counter() - t0)
-        if g is not None:
-            gpus.append(g)
+        results.append(r)
+    return walls, results
+
+
+def _median_time(fn: Callable[[], float | None], repeats: int, warmup: int = 2) -> tuple[float, float | None]:
+    """(median wall s, median GPU ms or None); ``fn`` returns its GPU ms (or None)."""
+    walls, results = timed_calls(fn, repeats, warmup)
+    gpus = [g for g in results if g is not None]
     return statistics.median(walls), (statistics.median(gpus) if gpus else None)
 
 

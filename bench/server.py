@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.kernels import RESULTS, print_table, run_kernel_benchmarks
+from bench.kernels import RESULTS, print_table, run_kernel_benchmarks, timed_calls
 from services.orchestrate import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -42,15 +42,8 @@ def _percentiles(samples: list[float]) -> dict:
 def _timed(call, queries: int, warmup: int) -> tuple[list[float], list[float]]:
     """Wall seconds of ``queries`` calls after ``warmup`` untimed ones, and each result's
     ``compute_time_s`` (NaN where the result has none)."""
-    for _ in range(warmup):
-        call()
-    wall, compute = [], []
-    for _ in range(queries):
-        t0 = time.perf_counter()
-        res = call()
-        wall.append(time.perf_counter() - t0)
-        compute.append(getattr(res, "compute_time_s", float("nan")))
-    return wall, compute
+    wall, results = timed_calls(call, queries, warmup)
+    return wall, [getattr(res, "compute_time_s", float("nan")) for res in results]
 
 
 def end_to_end(weights_path: str, device: str, device_name: str, queries: int, configs: int = 1,

@@ -12,7 +12,6 @@ Units: m, rad, s; stamps are int64 nanoseconds.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, fields
 from enum import Enum
 
@@ -37,69 +36,11 @@ from protocol.fields import (
     set_field,
 )
 from protocol.limits import DEFAULT_LIMITS, Limits
-from protocol.tensors import all_finite
-
-_FLOAT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
-_INDEX_DTYPES = (np.dtype(np.int32), np.dtype(np.int64))
-
-
-# Fast paths of the field checks for what decoders and most callers pass (a query crosses these
-# checks on both sides, and each Python call or numpy call on a small array costs about a
-# microsecond): an ndarray already of an accepted dtype, C-contiguous and of the right shape is
-# returned as is once its values pass; anything else goes to the general check, which converts
-# or raises the error naming the field.
-
-
-def _fits(value: object, dtypes: tuple[np.dtype, ...], shape: tuple[int | None, ...]) -> bool:
-    """Whether ``value`` is an ndarray that needs no conversion: dtype in ``dtypes``, C order, ``shape``."""
-    if type(value) is not np.ndarray or value.dtype not in dtypes or not value.flags.c_contiguous:
-        return False
-    have = value.shape
-    if have == shape:  # an exact pattern (argmin, radii)
-        return True
-    if len(have) != len(shape):
-        return False
-    for want, n in zip(shape, have):
-        if want is not None and want != n:
-            return False
-    return True
-
-
-def _floats(value: object, name: str, shape: tuple[int | None, ...], nonnegative: bool = False) -> np.ndarray:
-    """:func:`~protocol.fields.float_array`: a finite float32/float64 array of ``shape``."""
-    if (
-        _fits(value, _FLOAT_DTYPES, shape)
-        and all_finite(value)  # type: ignore[arg-type]
-        and not (nonnegative and value.size and np.minimum.reduce(value, None) < 0)  # type: ignore[union-attr]
-    ):
-        return value  # type: ignore[return-value]
-    return float_array(value, name, shape, nonnegative)
-
-
-def _indices(value: object, name: str, shape: tuple[int | None, ...]) -> np.ndarray:
-    """:func:`~protocol.fields.index_array`: a non-negative int32/int64 array of ``shape``."""
-    if _fits(value, _INDEX_DTYPES, shape) and (value.size == 0 or np.minimum.reduce(value, None) >= 0):  # type: ignore[union-attr]
-        return value  # type: ignore[return-value]
-    return index_array(value, name, shape)
 
 
 def _store(msg: object, **values: object) -> None:
     """Assign normalized fields of a frozen dataclass at once (what ``set_field`` does one by one)."""
     msg.__dict__.update(values)
-
-
-def _uint64(value: object, name: str) -> int:
-    """:func:`~protocol.fields.check_int` for a uint64 (ids)."""
-    if type(value) is int and 0 <= value <= UINT64_MAX:
-        return value
-    return check_int(value, name, 0, UINT64_MAX)
-
-
-def _seconds(value: object, name: str) -> float:
-    """:func:`~protocol.fields.check_float` for a duration (finite, >= 0)."""
-    if type(value) is float and 0.0 <= value < math.inf:
-        return value
-    return check_float(value, name, nonnegative=True)
 
 
 class QueryMode(str, Enum):
@@ -163,8 +104,8 @@ class DistanceQuery(Message):
             raise InvalidArgumentError(
                 f"q: expected shape (B, dof), got {np.shape(self.q)}; use q[None] for one configuration"
             )
-        q = _floats(self.q, "q", (None, None))
-        points = _floats(self.points, "points", (None, 3))
+        q = float_array(self.q, "q", (None, None))
+        points = float_array(self.points, "points", (None, 3))
         (b, dof), n_points = q.shape, points.shape[0]
         if b < 1 or dof < 1:
             raise InvalidArgumentError(f"q: expected shape (B, dof) with B >= 1, dof >= 1, got {q.shape}")
@@ -178,15 +119,15 @@ class DistanceQuery(Message):
                 f"mode 'pairs': q has {b} configurations and points has {n_points} rows; "
                 "expected equal counts (use 'grid' for every combination)"
             )
-        radii = None if self.radii is None else _floats(self.radii, "radii", (n_points,), nonnegative=True)
+        radii = None if self.radii is None else float_array(self.radii, "radii", (n_points,), nonnegative=True)
         links = self.links
         if type(links) is not tuple or links:  # (an empty tuple needs no checks)
             links = tuple(check_int(v, f"links[{i}]", 0, UINT32_MAX) for i, v in enumerate(as_tuple(links, "links")))
             if len(set(links)) != len(links):
                 raise InvalidArgumentError(f"links: expected unique link indices, got {list(links)}")
-        gradients = self.gradients if type(self.gradients) is bool else check_bool(self.gradients, "gradients")
-        request_id = _uint64(self.request_id, "request_id")
-        omit_argmin = self.omit_argmin if type(self.omit_argmin) is bool else check_bool(self.omit_argmin, "omit_argmin")
+        gradients = check_bool(self.gradients, "gradients")
+        request_id = check_int(self.request_id, "request_id", 0, UINT64_MAX)
+        omit_argmin = check_bool(self.omit_argmin, "omit_argmin")
         _store(self, q=q, points=points, mode=mode, radii=radii, gradients=gradients, links=links,
                request_id=request_id, omit_argmin=omit_argmin)
         if omit_argmin and mode is not QueryMode.MIN:
@@ -252,8 +193,8 @@ class DistanceReply(Message):
     error: ErrorInfo | None = None
 
     def __post_init__(self) -> None:
-        request_id = _uint64(self.request_id, "request_id")
-        compute_time_s = _seconds(self.compute_time_s, "compute_time_s")
+        request_id = check_int(self.request_id, "request_id", 0, UINT64_MAX)
+        compute_time_s = check_float(self.compute_time_s, "compute_time_s", nonnegative=True)
         check_str(self.model_id, "model_id")
         check_str(self.server_id, "server_id")
         if self.error is not None:
@@ -266,15 +207,15 @@ class DistanceReply(Message):
         if self.distances is None:
             raise InvalidArgumentError("distances: required in a reply without error")
         d = self.distances
-        d = _floats(d, "distances", (None,) * (d.ndim if type(d) is np.ndarray else np.ndim(d)))
+        d = float_array(d, "distances", (None,) * (d.ndim if type(d) is np.ndarray else np.ndim(d)))
         if d.ndim not in (2, 3):
             raise InvalidArgumentError(f"distances: expected shape (B, K) or (B, P, K), got {d.shape}")
-        g = None if self.gradients is None else _floats(self.gradients, "gradients", (*d.shape, None))
+        g = None if self.gradients is None else float_array(self.gradients, "gradients", (*d.shape, None))
         argmin = self.argmin
         if argmin is not None:
             if d.ndim != 2:
                 raise InvalidArgumentError(f"argmin: only for (B, K) distances, got distances {d.shape}")
-            argmin = _indices(argmin, "argmin", d.shape)
+            argmin = index_array(argmin, "argmin", d.shape)
         _store(self, request_id=request_id, compute_time_s=compute_time_s, distances=d, gradients=g, argmin=argmin)
 
     def check_answers(self, query: DistanceQuery, n_links: int | None = None) -> None:
@@ -323,11 +264,11 @@ class JointState(Message):
     sequence: int = 0
 
     def __post_init__(self) -> None:
-        p = _floats(self.positions, "positions", (None,))
+        p = float_array(self.positions, "positions", (None,))
         if p.shape[0] < 1:
             raise InvalidArgumentError("positions: expected at least one joint, got shape (0,)")
         set_field(self, "positions", p)
-        set_field(self, "velocities", _floats(self.velocities, "velocities", p.shape))
+        set_field(self, "velocities", float_array(self.velocities, "velocities", p.shape))
         set_field(self, "stamp_ns", check_stamp(self.stamp_ns, "stamp_ns"))
         set_field(self, "sequence", check_int(self.sequence, "sequence", 0, UINT64_MAX))
 
@@ -347,7 +288,7 @@ class JointCommand(Message):
     state_sequence: int = 0
 
     def __post_init__(self) -> None:
-        v = _floats(self.values, "values", (None,))
+        v = float_array(self.values, "values", (None,))
         if v.shape[0] < 1:
             raise InvalidArgumentError("values: expected at least one joint, got shape (0,)")
         set_field(self, "values", v)
@@ -373,11 +314,11 @@ class Spheres(Message):
     velocities: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        c = _floats(self.centers, "spheres.centers", (None, 3))
+        c = float_array(self.centers, "spheres.centers", (None, 3))
         set_field(self, "centers", c)
-        set_field(self, "radii", _floats(self.radii, "spheres.radii", (c.shape[0],), nonnegative=True))
+        set_field(self, "radii", float_array(self.radii, "spheres.radii", (c.shape[0],), nonnegative=True))
         if self.velocities is not None:
-            set_field(self, "velocities", _floats(self.velocities, "spheres.velocities", c.shape))
+            set_field(self, "velocities", float_array(self.velocities, "spheres.velocities", c.shape))
 
     def __len__(self) -> int:
         return self.centers.shape[0]
@@ -391,7 +332,7 @@ class PointCloud(Message):
     name: str = ""
 
     def __post_init__(self) -> None:
-        set_field(self, "points", _floats(self.points, "clouds.points", (None, 3)))
+        set_field(self, "points", float_array(self.points, "clouds.points", (None, 3)))
         set_field(self, "name", check_str(self.name, "clouds.name"))
 
 
@@ -438,8 +379,8 @@ class Goal(Message):
     sequence: int = 0
 
     def __post_init__(self) -> None:
-        set_field(self, "position", _floats(self.position, "position", (3,)))
-        quat = _floats(self.quaternion_xyzw, "quaternion_xyzw", (4,))
+        set_field(self, "position", float_array(self.position, "position", (3,)))
+        quat = float_array(self.quaternion_xyzw, "quaternion_xyzw", (4,))
         norm = float(np.linalg.norm(quat.astype(np.float64)))
         if abs(norm - 1.0) > QUAT_NORM_TOL:
             raise InvalidArgumentError(f"quaternion_xyzw: norm {norm:.6g}, expected 1 ± {QUAT_NORM_TOL}")
@@ -534,12 +475,12 @@ class Reset(Message):
             if self.velocities is not None:
                 raise InvalidArgumentError("reset.velocities: only allowed together with reset.positions")
             return
-        p = _floats(self.positions, "reset.positions", (None,))
+        p = float_array(self.positions, "reset.positions", (None,))
         if p.shape[0] < 1:
             raise InvalidArgumentError("reset.positions: expected at least one joint, got shape (0,)")
         set_field(self, "positions", p)
         if self.velocities is not None:
-            set_field(self, "velocities", _floats(self.velocities, "reset.velocities", p.shape))
+            set_field(self, "velocities", float_array(self.velocities, "reset.velocities", p.shape))
 
 
 @dataclass(frozen=True, eq=False)

@@ -363,7 +363,7 @@ class Mppi:
         ``heuristic.steps`` steps; clamps the result to the acceleration limits."""
         hc = self.cfg.heuristic
         rows = self._reprojected_rows()
-        N, n_mod = self.cfg.particles, rows.stop - rows.start
+        n_mod = rows.stop - rows.start
         steps = self.cfg.horizon if hc.steps is None else hc.steps
         self._fc_sum, self._fc_count = 0.0, 0
         sums = []

@@ -90,7 +90,7 @@ def mlp_kernel(
     hidden-layer products, "epilogue" skips bias, ReLU and the tangent masks.
 
     ``gemm`` (CUDA): "mathdx" — tile products by cuBLASDx; "scalar" — Warp's cooperative scalar
-    GEMM (``enable_mathdx_gemm=False``; no LTO build, sometimes faster for small tiles). The CPU
+    GEMM (``enable_mathdx_gemm=False``; no LTO build, but 1.13× slower on the H200). The CPU
     always uses the scalar path."""
     if precision not in STORAGE:
         raise ValueError(f"precision {precision!r}; expected one of {list(STORAGE)}")
@@ -324,21 +324,18 @@ def mlp_kernel(
                                     kb = 1.0
                                 if wp.static(NO_LOAD):
                                     wp.tile_matmul(wp.tile_view(A, offset=(0, src + k0), shape=(R, KS)), W_fixed, Z, 1.0, kb)
-                                elif wp.static(TF32):
-                                    wp.tile_matmul(
-                                        wp.tile_view(A, offset=(0, src + k0), shape=(R, KS)),
-                                        wp.tile_load(w_rows, shape=(KS, NC), offset=(hrow, n0)), Z, 1.0, kb, precision="tf32",
-                                    )  # fmt: skip
-                                else:
-                                    wp.tile_matmul(
-                                        wp.tile_view(A, offset=(0, src + k0), shape=(R, KS)),
-                                        wp.tile_load(w_rows, shape=(KS, NC), offset=(hrow, n0)), Z, 1.0, kb,
-                                    )  # fmt: skip
-                                if wp.static(COMP):
-                                    wp.tile_matmul(
-                                        wp.tile_view(A_lo, offset=(0, src + k0), shape=(R, KS)),
-                                        wp.tile_load(w_rows, shape=(KS, NC), offset=(hrow, n0)), Z, 1.0, 1.0,
-                                    )  # fmt: skip
+                                    if wp.static(COMP):
+                                        wp.tile_matmul(wp.tile_view(A_lo, offset=(0, src + k0), shape=(R, KS)), W_fixed, Z, 1.0, 1.0)
+                                else:  # one load of the weight tile serves the hi and (compensated) lo products
+                                    Wh = wp.tile_load(w_rows, shape=(KS, NC), offset=(hrow, n0))
+                                    if wp.static(TF32):
+                                        wp.tile_matmul(
+                                            wp.tile_view(A, offset=(0, src + k0), shape=(R, KS)), Wh, Z, 1.0, kb, precision="tf32"
+                                        )  # fmt: skip
+                                    else:
+                                        wp.tile_matmul(wp.tile_view(A, offset=(0, src + k0), shape=(R, KS)), Wh, Z, 1.0, kb)
+                                    if wp.static(COMP):
+                                        wp.tile_matmul(wp.tile_view(A_lo, offset=(0, src + k0), shape=(R, KS)), Wh, Z, 1.0, 1.0)
                                 if wp.static(COMP_W):
                                     wp.tile_matmul(
                                         wp.tile_view(A, offset=(0, src + k0), shape=(R, KS)),
