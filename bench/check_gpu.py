@@ -36,13 +36,14 @@ def _status(ok: bool) -> str:
     return "PASS" if ok else "FAIL"
 
 
-def check_equivalence(weights, device: str) -> bool:
-    """fp32 engine on ``device`` against the float64 reference, all modes, odd sizes."""
+def check_equivalence(weights, device: str, precision: str = "fp32") -> bool:
+    """The ``precision`` engine (fp32; fp16x3, which claims fp32 accuracy) on ``device`` against
+    the float64 reference, all modes, odd sizes, with the fp32 criteria."""
     from idf.model.torch_model import reference
     from services.idf_server.engine import IdfEngine
     from tests.test_kernels import DIST_TOL, GRAD_FLOOR, GRAD_RTOL, RELU_MARGIN, relu_margin
 
-    eng = IdfEngine(weights, device)
+    eng = IdfEngine(weights, device, precision)
     rng = np.random.default_rng(0)
     dof, K = weights.arch.dof, weights.arch.outputs
     ok_all = True
@@ -57,7 +58,7 @@ def check_equivalence(weights, device: str) -> bool:
         tol = GRAD_RTOL * np.maximum(np.abs(ref[keep]), GRAD_FLOOR)
         return float(np.max(np.abs(g[keep] - ref[keep]) / tol)) if keep.any() else 0.0
 
-    print(f"equivalence, fp32 on {eng.device_name}:")
+    print(f"equivalence, {precision} ({eng.kernel} kernel) on {eng.device_name}:")
     for n in (1, 7, 33, 1000, 4099):
         q = rng.uniform(-2.6, 2.6, (n, dof))
         y = rng.uniform(-1, 1, (n, 3))

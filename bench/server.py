@@ -61,10 +61,9 @@ def end_to_end(weights_path: str, device: str, device_name: str, queries: int, c
     robot = load_robot(shared=True)
     q = robot.random_configurations(configs, rng)
     y = rng.uniform(-0.8, 0.8, (points, 3))
-    base = dict(bench="server-e2e", device=device_name, precision="fp32", mode="min", configs=configs,
+    engine = IdfEngine(load_weights(weights_path), device=device, precision="auto")  # the server's default
+    base = dict(bench="server-e2e", device=device_name, precision=engine.precision, mode="min", configs=configs,
                 points=points, pairs=configs * points, gradients=True)
-
-    engine = IdfEngine(load_weights(weights_path), device=device)
     local, _ = _timed(lambda: engine.min(q, y, gradients=True), queries, warmup=5)
     del engine
 

@@ -24,6 +24,7 @@ from idf.model.torch_model import reference
 from idf.model.weights import Architecture, IdfWeights
 from services.idf_server.engine import EngineConfig, IdfEngine
 from services.idf_server.kernels import EPILOGUES
+from services.idf_server.kernels.mma import MMA_PRECISIONS, fragments, mma_layout_for, pack_mma
 
 wp.config.log_level = wp.LOG_WARNING
 
@@ -45,13 +46,18 @@ def weights() -> IdfWeights:
 DESIGNS = {e: dict(epilogue=e) for e in EPILOGUES} | {
     "layer-wide": dict(epilogue="layer", n_chunk_cpu=256, k_split_cpu=64, n_chunk_cuda=256, k_split_cuda=32),
     "chunk-k64": dict(epilogue="chunk", n_chunk_cpu=64, k_split_cpu=64, n_chunk_cuda=64, k_split_cuda=64),
+    # the warp-level MMA kernel in its compensated precision, held to the fp32 criteria (on the CPU
+    # its scalar branch: the fragment packing, features, masks and result stages)
+    "mma-fp16x3": dict(kernel="mma", precision="fp16x3"),
 }
 
 
 @pytest.fixture(scope="module", params=[(d, e) for d in DEVICES for e in DESIGNS], ids=lambda p: f"{p[0]}-{p[1]}")
 def engine(request, weights) -> IdfEngine:
     device, design = request.param
-    return IdfEngine(weights, device=device, config=EngineConfig(**DESIGNS[design]))
+    kw = dict(DESIGNS[design])
+    precision = kw.pop("precision", "fp32")
+    return IdfEngine(weights, device=device, precision=precision, config=EngineConfig(**kw))
 
 
 def sample(rng, n: int, dof: int = 7):
@@ -147,7 +153,8 @@ def test_grid_matches_reference(engine, weights):
 @pytest.mark.parametrize("dense", [False, True], ids=["min", "dense"])
 def test_min_matches_brute_force(engine, weights, B, P, dense):
     if dense:  # the same engine, min with gradients as one dense launch + on-device reduction
-        engine = IdfEngine(weights, device=engine.device, config=dataclasses.replace(engine.config, min_dense_max_pairs=10**6))
+        engine = IdfEngine(weights, device=engine.device, precision=engine.precision,
+                           config=dataclasses.replace(engine.config, min_dense_max_pairs=10**6))
     rng = np.random.default_rng(B * 100 + P)
     q, _ = sample(rng, B)
     y = rng.uniform(-1, 1, (P, 3))
@@ -292,11 +299,12 @@ REDUCED = {
 }
 
 
-@pytest.mark.parametrize("precision", list(REDUCED))
-def test_reduced_precision_accuracy(weights, precision):
+@pytest.mark.parametrize("precision,kernel", [(p, "tile") for p in REDUCED] + [(p, "mma") for p in MMA_PRECISIONS])
+def test_reduced_precision_accuracy(weights, precision, kernel):
     rng = np.random.default_rng(21)
     q, y = sample(rng, 33)
-    eng = IdfEngine(weights, device=DEVICES[-1], precision=precision)
+    eng = IdfEngine(weights, device=DEVICES[-1], precision=precision, config=EngineConfig(kernel=kernel))
+    assert eng.kernel == kernel
     d, g = eng.pairs(q, y, gradients=True)
     rd, rg = reference(weights, q, y)
     dist_bound, grad_bound = REDUCED[precision]
@@ -315,7 +323,7 @@ def test_engine_kernels_are_what_the_engine_launches(weights):
     eng = IdfEngine(weights, config=cfg)
     assert [k.key for k in engine_kernels(weights, "fp32", cfg, cuda=False)] == eng.kernel_variants
     cuda = engine_kernels(weights, "fp16", EngineConfig(rows_cuda_small=16, rows_cuda_large=128, n_chunk_cuda=32,
-                                                        epilogue="chunk"), cuda=True)  # fmt: skip
+                                                        epilogue="chunk", kernel="tile"), cuda=True)  # fmt: skip
     assert len(cuda) == 4 and all("_cep" in k.key and k.module.options["block_dim"] == 256 for k in cuda)
     scalar = engine_kernels(weights, "fp32", EngineConfig(gemm_cuda="scalar"), cuda=True)
     assert all(k.key.endswith("_sgemm") and k.module.options["enable_mathdx_gemm"] is False for k in scalar)
@@ -328,7 +336,7 @@ def test_cuda_designs_fit_and_yield_to_overrides(weights):
 
     assert set(CUDA_DESIGNS) == set(PRECISIONS)
     for prec in PRECISIONS:
-        lays = engine_layouts(weights, prec, EngineConfig(), cuda=True)
+        lays = engine_layouts(weights, prec, EngineConfig(kernel="tile"), cuda=True)
         epi, nc, ks, large = CUDA_DESIGNS[prec]
         assert sorted(lays) == [16, large] and all((l.epilogue, l.n_chunk, l.k_tile) == (epi, nc, ks or 256)
                                                     for l in lays.values())  # fmt: skip
@@ -385,3 +393,80 @@ def test_fp16x2_meets_the_accuracy_target_on_the_shipped_model():
     d, g = IdfEngine(w, precision="fp16x2").pairs(q, y, gradients=True)
     assert np.abs(d - d0).max() <= 5e-4
     assert np.linalg.norm(g - g0) / np.linalg.norm(g0) <= 0.01
+
+
+# ------------------------------------------------------------------------------ the mma kernel
+@pytest.mark.parametrize("precision", ["fp16", "bf16x3"])
+def test_mma_fragments_hold_every_weight_once_in_mma_order(weights, precision):
+    """Unpacking the fragment arrays by the mma.m16n8k16 B-operand map (lane = 4g + t holds
+    W[8nt + g, 16ks + 2t + {0, 1, 8, 9}]) gives back each layer's padded matrix, hi + lo summing to
+    the fp32 weights (x3) or rounded to the storage type."""
+    from services.idf_server.kernels.mma import bits_value, layer_matrices
+
+    lay = mma_layout_for(weights, False, 64)
+    hi, lo = pack_mma(weights, lay, precision)
+    bf16 = precision.startswith("bf16")
+    hb, lb = hi.view(np.uint16), lo.view(np.uint16)
+    off = 0
+    for m in layer_matrices(weights, lay.out_pad):
+        N, K = m.shape
+        n_idx, k_idx = np.meshgrid(np.arange(N), np.arange(K), indexing="ij")
+        g, nt, ks, k16 = n_idx % 8, n_idx // 8, k_idx // 16, k_idx % 16
+        t, reg, half = (k16 % 8) // 2, k16 // 8, k16 % 2
+        u16 = off + ((((nt * (K // 16) + ks) * 32 + 4 * g + t) * 2 + reg) * 2 + half)
+        w_hi = bits_value(hb[u16], bf16)
+        if precision.endswith("x3"):
+            np.testing.assert_allclose(w_hi + bits_value(lb[u16], bf16), m, rtol=2**-15, atol=1e-30)
+        else:
+            np.testing.assert_array_equal(w_hi, m.astype(np.float16).astype(np.float32))
+        off += N * K
+    assert off == hb.size
+    with pytest.raises(AssertionError):
+        fragments(np.zeros((8, 8), np.uint16))  # K must be whole k steps
+
+
+def test_mma_kernel_choice_layouts_and_bad_configurations(weights):
+    """CUDA defaults to the mma kernel for the half-precision storage types (rows 16 for forward
+    waves only, 64 for Jacobians too), the tile kernel otherwise and on the CPU; the mma
+    kernel refuses fp32/tf32 and layouts that cannot hold its tangent rows."""
+    from services.idf_server.engine import MMA_ROWS_CUDA, engine_kernels, engine_layouts, kernel_choice
+    from services.idf_server.kernels.mma import MmaLayout, mma_kernel
+
+    for prec in MMA_PRECISIONS:
+        assert kernel_choice(prec, EngineConfig(), cuda=True) == "mma"
+        assert kernel_choice(prec, EngineConfig(), cuda=False) == "tile"
+        lays = engine_layouts(weights, prec, EngineConfig(), cuda=True)
+        assert tuple(sorted(lays)) == MMA_ROWS_CUDA and all(isinstance(l, MmaLayout) for l in lays.values())
+        assert [l.holds(7) for l in lays.values()] == [False, True]
+        assert len(engine_kernels(weights, prec, EngineConfig(), cuda=True)) == 3
+    assert kernel_choice("fp32", EngineConfig(), cuda=True) == "tile"
+    with pytest.raises(ConfigError, match="mma"):
+        IdfEngine(weights, precision="fp32", config=EngineConfig(kernel="mma"))
+    with pytest.raises(ConfigError, match="kernel"):
+        EngineConfig(kernel="cublas")
+    with pytest.raises(ConfigError, match="holds"):
+        IdfEngine(weights, precision="fp16", config=EngineConfig(kernel="mma", rows_cpu=32))
+    with pytest.raises(ValueError, match="cannot hold"):
+        mma_kernel(mma_layout_for(weights, True, 16), 7, "fp16")
+    with pytest.raises(ConfigError, match="shared memory"):
+        mma_layout_for(weights, True, 512).check(7, "fp16x3", True)
+
+
+def test_auto_precision_and_the_half_precision_point_bound(weights):
+    """"auto" is fp32 on the CPU (fp16x3, fp32-equivalent on the mma kernel, on CUDA); the half
+    storage types refuse points they cannot represent instead of answering inf, fp32 takes them."""
+    from services.idf_server.engine import AUTO_PRECISION, HALF_POINT_LIMIT_M
+
+    assert IdfEngine(weights, precision="auto").precision == "fp32" and AUTO_PRECISION["cuda"] == "fp16x3"
+    far = np.array([[2 * HALF_POINT_LIMIT_M, 0.0, 0.0]])
+    for kernel in ("tile", "mma"):
+        eng = IdfEngine(weights, precision="fp16x3", config=EngineConfig(kernel=kernel))
+        with pytest.raises(ValidationError, match="beyond"):
+            eng.min(np.zeros((1, 7)), far)
+        with pytest.raises(ValidationError, match="beyond"):
+            eng.pairs(np.zeros((1, 7)), far)
+        d, _ = eng.pairs(np.zeros((1, 7)), far / 4)  # within the bound: finite
+        assert np.isfinite(d).all()
+    assert np.isfinite(IdfEngine(weights).pairs(np.zeros((1, 7)), far)[0]).all()
+    with pytest.raises(ConfigError, match="auto"):
+        IdfEngine(weights, precision="fp64")

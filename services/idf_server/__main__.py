@@ -24,7 +24,8 @@ def build_parser() -> argparse.ArgumentParser:
     d = ServerConfig()
     p.add_argument("--model", default=str(DEFAULT_MODEL), help="weights file (default: the shipped Panda model)")
     p.add_argument("--device", default=d.device, help="auto | cpu | cuda | cuda:N (default auto)")
-    p.add_argument("--precision", default=d.precision, help="fp32 | tf32 | fp16 | bf16 | fp16x2 | fp16x3 | bf16x3 (default fp32)")
+    p.add_argument("--precision", default=d.precision, help="auto | fp32 | tf32 | fp16 | bf16 | fp16x2 | fp16x3 | bf16x3 (default auto: fp16x3 on CUDA, "
+                   "fp32-equivalent there; fp32 on the CPU)")
     p.add_argument("--namespace", default=d.namespace, help="key-expression namespace (default idf)")
     p.add_argument("--server-id", default="", help="id in liveliness/status keys (default <host>-<pid>)")
     p.add_argument("--max-batch", type=int, default=d.max_batch, help="queries coalesced per launch at most")

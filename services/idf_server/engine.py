@@ -36,7 +36,8 @@ from idf import validate
 from idf.errors import ConfigError, ValidationError
 from idf.model.weights import IdfWeights
 from services.idf_server.kernels.buffers import FlatBuffer
-from services.idf_server.kernels.layout import KernelLayout, layout_for, pack_weights
+from services.idf_server.kernels.layout import STORAGE_BYTES, KernelLayout, layout_for, pack_weights
+from services.idf_server.kernels.mma import MMA_PRECISIONS, MmaLayout, mma_kernel, mma_layout_for, pack_mma
 from services.idf_server.kernels.reduce import REDUCE_BLOCK, dense_min
 from services.idf_server.kernels.mlp import (
     MODE_GRID,
@@ -82,6 +83,10 @@ class EngineConfig:
     k_split_cpu: K tile rows on the CPU (0: whole).
     ablate: profiling only (wrong results): kernel stages to skip (see ``mlp_kernel``).
     gemm_cuda: "mathdx" (cuBLASDx tile products) or "scalar" (Warp's cooperative GEMM) on CUDA.
+    kernel: "tile" (:mod:`~services.idf_server.kernels.mlp`, every precision) or "mma" (warp-level
+        tensor-core MMA, :mod:`~services.idf_server.kernels.mma`, the half-precision storage types);
+        None: "mma" on CUDA for those precisions, "tile" otherwise and on the CPU (where the mma
+        kernel runs scalar code, for tests).
     min_dense_max_pairs: ``min`` with gradients for at most this many pairs (B·P) runs as one
         dense launch (every pair with its Jacobian) plus an on-device reduction, instead of the
         two dependent waves of min mode (latency-bound small queries); 0: only where the dense
@@ -105,6 +110,7 @@ class EngineConfig:
     epilogue: str | None = None
     ablate: tuple[str, ...] = ()
     gemm_cuda: str = "mathdx"
+    kernel: str | None = None
     min_dense_max_pairs: int = 0
     cuda_graphs: bool = True
     graph_after: int = 2
@@ -136,6 +142,8 @@ class EngineConfig:
             raise ConfigError(f"EngineConfig.gemm_cuda: {self.gemm_cuda!r}, expected one of {list(GEMMS)}")
         if not set(self.ablate) <= set(ABLATIONS):
             raise ConfigError(f"EngineConfig.ablate: {self.ablate!r}, expected a subset of {list(ABLATIONS)}")
+        if self.kernel is not None and self.kernel not in KERNELS:
+            raise ConfigError(f"EngineConfig.kernel: {self.kernel!r}, expected one of {list(KERNELS)}")
 
 
     @classmethod
@@ -218,24 +226,32 @@ class IdfEngine:
     ):
         if not isinstance(weights, IdfWeights):
             raise ConfigError(f"weights: expected an IdfWeights, got {type(weights).__name__}")
-        if precision not in PRECISIONS:
-            raise ConfigError(f"precision: {precision!r} is not one of {list(PRECISIONS)}")
+        if precision != "auto" and precision not in PRECISIONS:
+            raise ConfigError(f"precision: {precision!r} is not one of {['auto', *PRECISIONS]}")
         self.config = config or EngineConfig.from_env()
         self.weights = weights
-        self.precision = precision
         self.dof = weights.arch.dof
         self.n_links = weights.arch.outputs
         self.model_id = weights.model_id
         self.device = self._resolve_device(device)
         self._dev = wp.get_device(self.device)
         self.is_cuda = self._dev.is_cuda
+        self.precision = precision = AUTO_PRECISION["cuda" if self.is_cuda else "cpu"] if precision == "auto" else precision
+        # half-precision storage overflows (65504) for points ~4 km out (pre-activations grow
+        # ≈ 16 per metre on the shipped model): such points are refused, not answered with inf
+        self._point_limit = HALF_POINT_LIMIT_M if STORAGE_BYTES[precision] == 2 else None
         self.device_name = self._dev.name if self.is_cuda else _cpu_name()
 
         self._layouts = engine_layouts(weights, precision, self.config, self.is_cuda)
         any_layout = next(iter(self._layouts.values()))  # packing is independent of rows
-        packed = pack_weights(weights, any_layout)
+        self.kernel = "mma" if isinstance(any_layout, MmaLayout) else "tile"
+        packed = pack_weights(weights, layout_for(weights, self.is_cuda, 64))
         dt = STORAGE[precision]
         with wp.ScopedDevice(self._dev):
+            if self.kernel == "mma":
+                hi, lo = pack_mma(weights, any_layout, precision)
+                self._w_frag = wp.array(hi, dtype=wp.uint32, device=self._dev)
+                self._w_frag_lo = wp.array(lo, dtype=wp.uint32, device=self._dev)
             self._w_rows = wp.array(packed.w_rows, dtype=dt, device=self._dev)
             self._w_x = wp.array(packed.w_x, dtype=wp.float32, device=self._dev)
             self._w_out = wp.array(packed.w_out, dtype=dt, device=self._dev)
@@ -271,6 +287,7 @@ class IdfEngine:
         q = validate.array(q, "q", (None, self.dof), np.float32)
         n = len(q)
         y = validate.array(y, "y", (n, 3), np.float32)
+        self._check_points(y)
         r = self._radii(radii, n)
         lk = self._links(links)
         gradients = _flag(gradients, "gradients")
@@ -288,6 +305,7 @@ class IdfEngine:
         """Γ for every configuration × point: dist (B, P, K) m, grad (B, P, K, dof) m/rad or None."""
         q = validate.array(q, "q", (None, self.dof), np.float32)
         y = validate.array(y, "y", (None, 3), np.float32)
+        self._check_points(y)
         B, P = len(q), len(y)
         r = self._radii(radii, P)
         lk = self._links(links)
@@ -309,6 +327,7 @@ class IdfEngine:
         argmin (B, K) int32 (lowest index on ties), grad (B, K, dof) m/rad at the arg-min or None."""
         q = validate.array(q, "q", (None, self.dof), np.float32)
         y = validate.array(y, "y", (None, 3), np.float32)
+        self._check_points(y)
         B, P = len(q), len(y)
         if P == 0:
             raise ValidationError("y: min needs at least one point, got shape (0, 3)")
@@ -347,7 +366,7 @@ class IdfEngine:
 
     def kernel_modules(self) -> list:
         """The Warp modules of every fused-kernel variant this engine may launch."""
-        return [self._kernel(l, t).module for l in self._layouts.values() for t in (0, self.dof)]
+        return [self._kernel(l, t).module for l in self._layouts.values() for t in (0, self.dof) if l.holds(t)]
 
     def warmup(self, max_workers: int | None = None) -> float:
         """Compile (in parallel) and load every kernel variant, then run one tiny call per mode;
@@ -386,7 +405,7 @@ class IdfEngine:
     @property
     def kernel_variants(self) -> list[str]:
         """Names of the fused-kernel variants (precision, tangents, rows, chunks, threads)."""
-        return [self._kernel(l, t).key for l in self._layouts.values() for t in (0, self.dof)]
+        return [self._kernel(l, t).key for l in self._layouts.values() for t in (0, self.dof) if l.holds(t)]
 
     def _kernel(self, layout: KernelLayout, tangents: int):
         return variant_kernel(layout, tangents, self.precision, self.config, self.is_cuda)
@@ -417,6 +436,13 @@ class IdfEngine:
         if len(set(arr.tolist())) != arr.size:
             raise ValidationError(f"links: duplicate indices in {arr.tolist()}")
         return tuple(int(v) for v in arr)
+
+    def _check_points(self, y: np.ndarray) -> None:
+        if self._point_limit is not None and y.size and float(np.abs(y).max()) > self._point_limit:
+            raise ValidationError(
+                f"y: coordinates beyond ±{self._point_limit:g} m are outside what precision {self.precision} "
+                f"represents (max |y| = {float(np.abs(y).max()):.3g} m)"
+            )
 
     def _check_pairs(self, n: int, what: str) -> None:
         if n > self.config.max_pairs:
@@ -455,9 +481,10 @@ class IdfEngine:
     def _layout(self, tangents: int, blocks_of) -> KernelLayout:
         """On CUDA the layout of least estimated time: waves (blocks / SMs, rounded up) × the time
         of one block, modelled as rows + :data:`BLOCK_FIXED_ROWS`; CPU: the only one."""
+        layouts = [lay for lay in self._layouts.values() if lay.holds(tangents)]
         if not self.is_cuda:
-            return next(iter(self._layouts.values()))
-        return choose_layout(self._layouts.values(), blocks_of, self._dev.sm_count)[0]
+            return layouts[0]
+        return choose_layout(layouts, blocks_of, self._dev.sm_count)[0]
 
     def _reserve(self, n_in: int, n_out: int, n_outi: int = 0, n_part: int = 0) -> None:
         moved = self._in.reserve(n_in) | self._out.reserve(n_out) | self._outi.reserve(n_outi)
@@ -483,6 +510,8 @@ class IdfEngine:
         )
 
     def _weights_args(self):
+        if self.kernel == "mma":
+            return [self._w_frag, self._w_frag_lo, self._b_hid, self._b_out]
         return [self._w_rows, self._w_x, self._w_out, self._w_rows_lo, self._w_out_lo, self._b_hid, self._b_out]
 
     def _build_dense(self, mode: int, nq: int, ny: int, gradients: bool, lk: tuple[int, ...]) -> _Plan:
@@ -493,8 +522,8 @@ class IdfEngine:
         n_out = _align(n * K) + (n * K * self.dof if gradients else 0)
         self._reserve(n_in, n_out)
         qv, yv, rv = self._inputs(nq, ny)
-        lay = self._layout(T, lambda l: -(-n // (l.rows // (T + 1))))
-        S = lay.rows // (T + 1)
+        lay = self._layout(T, lambda l: -(-n // l.pairs(T)))
+        S = lay.pairs(T)
         out_d = self._out.view(0, (n, K))
         out_g = self._out.view(_align(n * K), (n, K, self.dof)) if gradients else self._dummy_f3
         args = [qv, yv, rv, *self._weights_args(), self._links_array(lk), self._dummy_i2,
@@ -527,8 +556,8 @@ class IdfEngine:
         if gradients:
             T = self.dof
             n = B * K
-            lay_g = self._layout(T, lambda l: -(-n // (l.rows // (T + 1))))
-            S = lay_g.rows // (T + 1)
+            lay_g = self._layout(T, lambda l: -(-n // l.pairs(T)))
+            S = lay_g.pairs(T)
             out_g = self._out.view(_align(B * K), (B, K, self.dof))
             jac = [qv, yv, rv, *self._weights_args(), links, out_i,
                    MODE_MIN_GRAD, n, P, 0, 0, self._dummy_f2, out_g, self._dummy_f2, self._dummy_i2]  # fmt: skip
@@ -546,8 +575,8 @@ class IdfEngine:
         links = self._links_array(lk)
         dense_d = self._part_d.view(0, (n, K))
         dense_g = self._part_d.view(_align(n * K), (n, K, self.dof))
-        lay = self._layout(T, lambda l: -(-n // (l.rows // (T + 1))))
-        S = lay.rows // (T + 1)
+        lay = self._layout(T, lambda l: -(-n // l.pairs(T)))
+        S = lay.pairs(T)
         args = [qv, yv, rv, *self._weights_args(), links, self._dummy_i2,
                 MODE_GRID, n, P, 0, 0, dense_d, dense_g, self._dummy_f2, self._dummy_i2]  # fmt: skip
         out_d = self._out.view(0, (B, K))
@@ -690,9 +719,10 @@ def dense_min_is_faster(B: int, P: int, K: int, dof: int, layouts, sms: int) -> 
     largest = max(lay.rows for lay in layouts)
     if n * t1 > 2 * sms * largest:
         return False
-    _, dense = choose_layout(layouts, lambda l: -(-n // (l.rows // t1)), sms)
+    jac = [lay for lay in layouts if lay.holds(dof)]
+    _, dense = choose_layout(jac, lambda l: -(-n // l.pairs(dof)), sms)
     _, fwd = choose_layout(layouts, lambda l: _min_blocks(B, P, l.rows)[0], sms)
-    _, grad = choose_layout(layouts, lambda l: -(-(B * K) // (l.rows // t1)), sms)
+    _, grad = choose_layout(jac, lambda l: -(-(B * K) // l.pairs(dof)), sms)
     return dense < fwd + grad
 
 
@@ -700,6 +730,14 @@ def engine_layouts(weights: IdfWeights, precision: str, config: EngineConfig, cu
     """The kernel layouts (by rows) an engine with ``config`` uses on a CUDA device or the CPU,
     checked to fit; no device needed (ahead-of-time compilation uses it too)."""
     c = config
+    if kernel_choice(precision, config, cuda) == "mma":
+        rows = MMA_ROWS_CUDA if cuda else (c.rows_cpu,)
+        layouts = {r: mma_layout_for(weights, cuda, r) for r in rows}
+        if not any(lay.holds(weights.arch.dof) for lay in layouts.values()):
+            raise ConfigError(f"mma kernel: no layout of rows {rows} holds a pair with its {weights.arch.dof} tangents")
+        for lay in layouts.values():
+            lay.check(0, precision, cuda)
+        return layouts
     if cuda:
         epi, n_chunk, k_split, large = cuda_design(precision, c)
         rows = (c.rows_cuda_small, large)
@@ -716,11 +754,34 @@ def engine_layouts(weights: IdfWeights, precision: str, config: EngineConfig, cu
 def engine_kernels(weights: IdfWeights, precision: str, config: EngineConfig, cuda: bool) -> list:
     """Every fused-kernel variant an engine with ``config`` may launch (for ahead-of-time builds)."""
     lays = engine_layouts(weights, precision, config, cuda).values()
-    return [variant_kernel(l, t, precision, config, cuda) for l in lays for t in (0, weights.arch.dof)]
+    return [variant_kernel(l, t, precision, config, cuda) for l in lays for t in (0, weights.arch.dof) if l.holds(t)]
 
 
-def variant_kernel(layout: KernelLayout, tangents: int, precision: str, config: EngineConfig, cuda: bool):
+KERNELS = ("tile", "mma")
+# Rows per block of the mma kernel on CUDA: 16 (forward waves of small min queries) and 64 (8 pairs
+# with their Jacobians). 128-row blocks (166 registers a thread: one block per SM) were slower in
+# every case measured (H200, bench/results/mma-probe-gpu-h200.jsonl): 1M pairs + ∂Γ/∂q fp16
+# 21.3 vs 14.7 ms, min 1k × 1k fp16 3.39 vs 2.23 ms.
+MMA_ROWS_CUDA = (16, 64)
+# precision "auto": the fastest that passes the fp32 equivalence bar (1e-5 m, 1e-4 relative) on
+# the device — fp16x3 on the mma kernel (bench.check_gpu, H200), plain fp32 on the CPU
+AUTO_PRECISION = {"cuda": "fp16x3", "cpu": "fp32"}
+HALF_POINT_LIMIT_M = 1000.0
+
+
+def kernel_choice(precision: str, config: EngineConfig, cuda: bool) -> str:
+    """"tile" or "mma" for ``precision`` under ``config`` (see :attr:`EngineConfig.kernel`)."""
+    if config.kernel is not None:
+        if config.kernel == "mma" and precision not in MMA_PRECISIONS:
+            raise ConfigError(f"EngineConfig.kernel 'mma' runs {list(MMA_PRECISIONS)}, not {precision!r}")
+        return config.kernel
+    return "mma" if cuda and precision in MMA_PRECISIONS else "tile"
+
+
+def variant_kernel(layout, tangents: int, precision: str, config: EngineConfig, cuda: bool):
     """The fused kernel ``config`` asks for with ``layout`` (the GEMM choice applies to CUDA only)."""
+    if isinstance(layout, MmaLayout):
+        return mma_kernel(layout, tangents, precision)
     return mlp_kernel(layout, tangents, precision, tuple(config.ablate), config.gemm_cuda if cuda else "mathdx")
 
 

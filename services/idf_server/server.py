@@ -43,7 +43,7 @@ class ServerConfig:
 
     model: str = str(DEFAULT_MODEL)  # weights file (.npz, idf-mlp format)
     device: str = "auto"  # "auto" (first CUDA device, else CPU) | "cpu" | "cuda" | "cuda:N"
-    precision: str = "fp32"  # engine precision, see IdfEngine
+    precision: str = "auto"  # engine precision, see IdfEngine ("auto": fp16x3 on CUDA, fp32 on the CPU)
     namespace: str = "idf"
     server_id: str = ""  # default: <host>-<pid>
     max_batch: int = 64  # queries coalesced into one launch at most
@@ -229,7 +229,7 @@ class IdfServer:
         info = ServerInfo(
             server_id=config.resolved_server_id(),
             model_id=weights.model_id,
-            device=f"{self.engine.device} ({self.engine.device_name}, {config.precision})",
+            device=f"{self.engine.device} ({self.engine.device_name}, {self.engine.precision})",
             dof=weights.arch.dof,
             joint_names=tuple(robot.joint_names),
             link_names=tuple(robot.link_names),

@@ -56,6 +56,13 @@ class KernelLayout:
     epilogue: str = "layer"
     k_split: int = 0
 
+    def pairs(self, tangents: int) -> int:
+        """(configuration, point) pairs per block with ``tangents`` tangent rows each."""
+        return self.rows // (tangents + 1)
+
+    def holds(self, tangents: int) -> bool:
+        return self.rows >= tangents + 1
+
     @property
     def k_tile(self) -> int:
         """Rows of a streamed hidden-layer weight tile."""
