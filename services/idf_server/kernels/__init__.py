@@ -1,7 +1,9 @@
 """Fused Warp kernels of the IDF server: MLP inference and forward-mode ∂Γ/∂q in one launch.
 
-``mlp_kernel(layout, tangents, precision)`` builds (and caches) one kernel variant; ``layout_for``
-picks its tile extents for a model and device; ``pack_weights`` lays the weights out for it.
+``mlp_kernel(layout, tangents, precision)`` builds (and caches) one tile-kernel variant (Warp's
+tile API, every precision); ``layout_for`` picks its tile extents for a model and device;
+``pack_weights`` lays the weights out for it. ``mma.mma_kernel`` is the warp-level tensor-core
+kernel for the half-precision storage types on CUDA (``mma_layout_for``, ``pack_mma``).
 :class:`services.idf_server.engine.IdfEngine` is the object that allocates buffers and launches.
 """
 
