@@ -271,12 +271,15 @@ def test_bad_configuration_is_a_config_error(weights):
 
 
 # ------------------------------------------------------------------------------ generality
-@pytest.mark.parametrize("device", DEVICES)
-def test_other_architecture(device):
-    """Another joint count, width, depth, skip layer and output count."""
+@pytest.mark.parametrize("device,kernel", [(d, k) for d in DEVICES for k in ("tile", "mma")])
+def test_other_architecture(device, kernel):
+    """Another joint count, width, depth, skip layer and output count (the mma kernel in fp16x3,
+    held to the fp32 criteria like the tile kernel in fp32)."""
     arch = Architecture(dof=6, hidden=(64, 64, 64, 64), skip_layer=2, outputs=5)
     w = IdfWeights.random(arch, seed=1)
-    eng = IdfEngine(w, device=device)
+    eng = IdfEngine(w, device=device, precision="fp16x3" if kernel == "mma" else "fp32",
+                    config=EngineConfig(kernel=kernel))
+    assert eng.kernel == kernel
     rng = np.random.default_rng(0)
     q, y = sample(rng, 9, dof=6)
     d, g = eng.pairs(q, y, gradients=True, links=[4, 0])
@@ -470,3 +473,16 @@ def test_auto_precision_and_the_half_precision_point_bound(weights):
     assert np.isfinite(IdfEngine(weights).pairs(np.zeros((1, 7)), far)[0]).all()
     with pytest.raises(ConfigError, match="auto"):
         IdfEngine(weights, precision="fp64")
+
+
+def test_auto_precision_falls_back_to_fp32_where_the_mma_kernel_cannot_run():
+    """"auto" on CUDA is fp16x3 for the shipped architecture, fp32 for a model the mma kernel
+    cannot hold (hidden 96: not a multiple of 64; 9 joints: 10 rows a pair, no 8 pairs in 64 rows)."""
+    from services.idf_server.engine import resolve_precision
+
+    cfg = EngineConfig()
+    assert resolve_precision("auto", IdfWeights.random(seed=0), cfg, cuda=True) == "fp16x3"
+    assert resolve_precision("auto", IdfWeights.random(seed=0), cfg, cuda=False) == "fp32"
+    for arch in (Architecture(hidden=(96, 96, 96, 96), skip_layer=2), Architecture(dof=9)):
+        assert resolve_precision("auto", IdfWeights.random(arch, seed=0), cfg, cuda=True) == "fp32"
+    assert resolve_precision("bf16", IdfWeights.random(seed=0), cfg, cuda=True) == "bf16"

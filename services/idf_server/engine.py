@@ -33,7 +33,7 @@ import numpy as np
 import warp as wp
 
 from idf import validate
-from idf.errors import ConfigError, ValidationError
+from idf.errors import ConfigError, ModelFormatError, ValidationError
 from idf.model.weights import IdfWeights
 from services.idf_server.kernels.buffers import FlatBuffer
 from services.idf_server.kernels.layout import STORAGE_BYTES, KernelLayout, layout_for, pack_weights
@@ -236,7 +236,7 @@ class IdfEngine:
         self.device = self._resolve_device(device)
         self._dev = wp.get_device(self.device)
         self.is_cuda = self._dev.is_cuda
-        self.precision = precision = AUTO_PRECISION["cuda" if self.is_cuda else "cpu"] if precision == "auto" else precision
+        self.precision = precision = resolve_precision(precision, weights, self.config, self.is_cuda)
         # half-precision storage overflows (65504) for points ~4 km out (pre-activations grow
         # ≈ 16 per metre on the shipped model): such points are refused, not answered with inf
         self._point_limit = HALF_POINT_LIMIT_M if STORAGE_BYTES[precision] == 2 else None
@@ -767,6 +767,20 @@ MMA_ROWS_CUDA = (16, 64)
 # the device — fp16x3 on the mma kernel (bench.check_gpu, H200), plain fp32 on the CPU
 AUTO_PRECISION = {"cuda": "fp16x3", "cpu": "fp32"}
 HALF_POINT_LIMIT_M = 1000.0
+
+
+def resolve_precision(precision: str, weights: IdfWeights, config: EngineConfig, cuda: bool) -> str:
+    """``precision``, with "auto" resolved: :data:`AUTO_PRECISION` for the device, or fp32 where
+    the model does not fit the mma kernel (e.g. a hidden width that is not a multiple of 64, or
+    too many joints for 8 pairs of tangent rows in a 64-row block)."""
+    if precision != "auto":
+        return precision
+    choice = AUTO_PRECISION["cuda" if cuda else "cpu"]
+    try:
+        engine_layouts(weights, choice, config, cuda)
+    except (ConfigError, ModelFormatError):
+        return "fp32"
+    return choice
 
 
 def kernel_choice(precision: str, config: EngineConfig, cuda: bool) -> str:

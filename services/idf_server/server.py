@@ -123,6 +123,13 @@ class DistanceHandler:
 
     def batch(self, queries: Sequence[DistanceQuery]) -> list[DistanceAnswer | BaseException]:
         """One answer (or the exception) per query, in order, with compatible queries fused."""
+        if len(queries) == 1:  # the common case at low load: no grouping, one check
+            try:
+                dq = queries[0]
+                self._check(dq)
+                return [self._run(dq.mode, dq.q, dq.points, dq.radii, dq.gradients, dq.links)]
+            except Exception as exc:  # noqa: BLE001 - reported to this query's client
+                return [exc]
         out: list[DistanceAnswer | BaseException | None] = [None] * len(queries)
         groups: dict[tuple, list[int]] = {}
         for i, dq in enumerate(queries):
@@ -159,8 +166,9 @@ class DistanceHandler:
         return out  # type: ignore[return-value]
 
     def _fused(self, qs: list[DistanceQuery]) -> list[DistanceAnswer]:
-        if len(qs) == 1:
-            return [self(qs[0])]
+        if len(qs) == 1:  # already checked by batch()
+            dq = qs[0]
+            return [self._run(dq.mode, dq.q, dq.points, dq.radii, dq.gradients, dq.links)]
         first = qs[0]
         if self._group_key(first)[0] == "dense":
             return self._fused_dense(qs)
