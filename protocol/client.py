@@ -29,7 +29,7 @@ from protocol.errors import InternalError, InvalidArgumentError, MalformedError,
 from protocol.keys import DEFAULT_NAMESPACE, DEFAULT_ROBOT, Keys
 from protocol.liveliness import live
 from protocol.messages import DistanceQuery, QueryMode, ServerStatus
-from protocol.transport import ReplyData, check_first_reply, encoding_for
+from protocol.transport import ReplyData, check_first_reply, encoding_for, tune_allocator
 
 _QUERY_ENCODING = encoding_for(DistanceQuery)
 _UINT64 = (1 << 64) - 1
@@ -64,6 +64,7 @@ class IdfClient:
         *,
         keys: Keys | None = None,
     ):
+        tune_allocator()  # large payloads: no page faults per message (see transport.tune_allocator)
         self.session = session
         self.keys = keys or Keys(robot, namespace)
         self._ids = itertools.count(random.getrandbits(32) << 16)  # distinct across clients, +1 per query

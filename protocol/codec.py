@@ -36,9 +36,11 @@ from protocol.errors import (
     TooLargeError,
     UnsupportedVersionError,
 )
+from protocol import idf_pb2 as pb
 from protocol.fields import set_field
 from protocol.limits import DEFAULT_LIMITS, Limits
 from protocol.messages import DistanceQuery, DistanceReply, ErrorInfo, Message
+from protocol.tensors import tensor_field_parts
 
 M = TypeVar("M", bound=Message)
 
@@ -148,7 +150,27 @@ def encode_reply(
         error=None,
     )
     reply.check_answers(query, n_links)
-    return encode(reply)
+    return _encode_answer(reply)
+
+
+def _encode_answer(reply: DistanceReply) -> bytes:
+    """``encode(reply)`` for an answer (no error), byte for byte, with the tensors' values copied
+    once (into the joined result) instead of three times (tobytes, the protobuf field, the
+    serialized string): protobuf writes fields in number order, so the serializations of fields
+    1, then 3–5 (:func:`~protocol.tensors.tensor_field_parts`), then 6 and up, concatenate to the
+    deterministic encoding. A 540 kB reply (15 000 × 9 distances) encodes in a fraction of the time."""
+    head, tail = pb.DistanceReply(), pb.DistanceReply()
+    head.request_id = reply.request_id
+    tail.compute_time_s = reply.compute_time_s
+    tail.model_id = reply.model_id
+    tail.server_id = reply.server_id
+    set_version(tail)
+    parts = [head.SerializeToString(deterministic=True)]
+    for number, arr in ((3, reply.distances), (4, reply.gradients), (5, reply.argmin)):
+        if arr is not None:
+            parts += tensor_field_parts(number, arr)
+    parts.append(tail.SerializeToString(deterministic=True))
+    return b"".join(parts)
 
 
 def encode_error(code: ErrorCode | int, message: str, request_id: int = 0, *, server_id: str = "", model_id: str = "") -> bytes:

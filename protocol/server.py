@@ -38,7 +38,7 @@ from protocol.keys import Keys, check_chunk
 from protocol.limits import DEFAULT_LIMITS, Limits
 from protocol.liveliness import declare_alive
 from protocol.messages import DistanceQuery, DistanceReply, LatencyStats, ServerStatus
-from protocol.transport import QueryWorker, encoding_for, payload_bytes
+from protocol.transport import QueryWorker, encoding_for, payload_bytes, tune_allocator
 
 log = logging.getLogger("protocol.server")
 
@@ -116,6 +116,7 @@ class DistanceService:
         queue_size: int = 64,
         ready: bool = True,
     ):
+        tune_allocator()  # large payloads: no page faults per message (see transport.tune_allocator)
         self.keys, self.info, self.limits = keys, info, limits
         self._handler, self._batch_handler = handler, batch_handler
         self._started = time.monotonic()

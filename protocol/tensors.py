@@ -52,6 +52,40 @@ def to_tensor(arr: np.ndarray, out: pb.Tensor | None = None) -> pb.Tensor:
     return t
 
 
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while n >= 0x80:
+        out.append((n & 0x7F) | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+def tensor_field_parts(field_number: int, arr: np.ndarray) -> list:
+    """The wire bytes of ``arr`` as the Tensor-typed field ``field_number`` (< 16) of an enclosing
+    message, as parts to join: exactly what protobuf's deterministic serialization writes for
+    :func:`to_tensor` (tag, length, datatype, packed shape, raw_contents), but the values are not
+    copied through a protobuf arena and a serialized string — the part is a view of ``arr`` (or of
+    its little-endian C-order copy), so joining the parts is the only copy of the values."""
+    if type(arr) is not np.ndarray:
+        arr = np.asarray(arr)
+    code = _BY_NUMPY.get(arr.dtype)
+    if code is None:
+        raise InvalidArgumentError(
+            f"tensor: dtype {arr.dtype} has no wire datatype; expected float32, float64, int32 or int64"
+        )
+    wire = WIRE_DTYPES[code]
+    a = np.ascontiguousarray(arr if arr.dtype == wire else arr.astype(wire))
+    meta = pb.Tensor()
+    meta.datatype = code
+    meta.shape[:] = a.shape
+    head = meta.SerializeToString(deterministic=True)
+    n = a.nbytes
+    raw_head = (b"\x1a" + _varint(n)) if n else b""  # field 3 (raw_contents), length-delimited
+    body = len(head) + len(raw_head) + n
+    return [bytes(((field_number << 3) | 2,)) + _varint(body) + head + raw_head, memoryview(a).cast("B") if n else b""]
+
+
 def from_tensor(
     t: pb.Tensor, name: str, allowed: tuple[int, ...], ndim: int | tuple[int, ...], *, finite: bool = True
 ) -> np.ndarray:

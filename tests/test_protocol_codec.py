@@ -329,3 +329,37 @@ def test_config_flags(monkeypatch, tmp_path):
         zenoh_config(ZenohOptions(mode="client", listen=("tcp/127.0.0.1:1",)))
     with pytest.raises(ConfigError, match="--mode"):
         ZenohOptions(mode="broker")
+
+
+def test_fast_answer_encoding_is_byte_identical_to_protobuf():
+    """encode_reply writes the tensors' bytes without the protobuf copies; the result must be the
+    deterministic protobuf encoding byte for byte: every tensor combination, dtype, empty and
+    non-contiguous arrays, large request ids."""
+    from protocol.codec import _encode_answer
+    from protocol.messages import DistanceReply
+
+    rng = np.random.default_rng(0)
+    n = 0
+    for B, K, dof in [(0, 9, 7), (1, 9, 7), (1500, 9, 7), (3, 2, 6)]:
+        for grads in (False, True):
+            for arg in (None, np.int32, np.int64):
+                for dt in (np.float32, np.float64):
+                    d = np.asfortranarray(rng.normal(size=(B, K)).astype(dt))
+                    g = rng.normal(size=(B, K, dof)).astype(dt)[:, :, ::-1] if grads else None
+                    a = rng.integers(0, 5, (B, K)).astype(arg) if arg else None
+                    r = DistanceReply(distances=d, gradients=g, argmin=a, compute_time_s=1.5e-4, model_id="m-1",
+                                      server_id="srv", request_id=2**40 + 7)  # fmt: skip
+                    assert _encode_answer(r) == encode(r), (B, K, grads, arg, dt)
+                    n += 1
+    r = DistanceReply(distances=np.zeros((2, 9), np.float32))  # every scalar field at its default
+    assert _encode_answer(r) == encode(r) and n == 48
+
+
+def test_allocator_tuning_applies_once_on_glibc():
+    import platform
+
+    from protocol.transport import tune_allocator
+
+    assert tune_allocator() is tune_allocator()
+    if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+        assert tune_allocator() is True
