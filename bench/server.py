@@ -47,7 +47,7 @@ def _timed(call, queries: int, warmup: int) -> tuple[list[float], list[float]]:
 
 
 def end_to_end(weights_path: str, device: str, device_name: str, queries: int, configs: int = 1,
-               points: int = 1000) -> list[dict]:
+               points: int = 1000, spin_s: float = 0.0) -> list[dict]:
     """Round trips of a min+gradients query through a real server process, and the in-process
     baseline; plus the same server answering a 1 × 1-point query without gradients (``tiny``:
     the fixed cost of Zenoh, encoding and the server's queue, next to its compute time)."""
@@ -63,18 +63,19 @@ def end_to_end(weights_path: str, device: str, device_name: str, queries: int, c
     y = rng.uniform(-0.8, 0.8, (points, 3))
     engine = IdfEngine(load_weights(weights_path), device=device, precision="auto")  # the server's default
     base = dict(bench="server-e2e", device=device_name, precision=engine.precision, mode="min", configs=configs,
-                points=points, pairs=configs * points, gradients=True)
+                points=points, pairs=configs * points, gradients=True, spin_ms=spin_s * 1e3)
     local, _ = _timed(lambda: engine.min(q, y, gradients=True), queries, warmup=5)
     del engine
 
     rdv = f"tcp/127.0.0.1:{free_port()}"
     env = dict(os.environ, IDF_ZENOH_RENDEZVOUS=rdv)
     proc = subprocess.Popen([sys.executable, "-m", "services.idf_server", "--model", weights_path,
-                             "--device", device, "--log-level", "WARNING"], cwd=ROOT, env=env,
+                             "--device", device, "--log-level", "WARNING", "--spin-ms", str(spin_s * 1e3)],
+                            cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL)
     try:
         with open_session(ZenohOptions(rendezvous=rdv)) as session:
-            client = IdfClient(session)
+            client = IdfClient(session, spin_s=spin_s)
             client.wait_for_server(timeout=600)
             remote, compute = _timed(lambda: client.query(q, y, mode="min", gradients=True, timeout=30), queries, 10)
             tiny, tiny_compute = _timed(lambda: client.query(q, y[:1], mode="min", timeout=30), queries, 10)
@@ -104,6 +105,9 @@ def main() -> int:
     p.add_argument("--queries", type=int, default=300, help="end-to-end round trips")
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--no-e2e", action="store_false", dest="e2e", help="kernel rows only")
+    p.add_argument("--spin-ms", type=float, default=0.0,
+                   help="also end to end with the server and the client polling this long (ms) before blocking")
+    p.add_argument("--e2e-only", action="store_true", help="no kernel rows")
     args = p.parse_args()
 
     import torch
@@ -116,7 +120,7 @@ def main() -> int:
         torch.set_num_threads(1)  # Warp's CPU kernels run on one thread: compare like with like
     weights = load_weights(args.model)
     precisions = tuple(args.precisions.split(",")) if args.precisions else None
-    rows = run_kernel_benchmarks(weights, args.device, args.quick, precisions)
+    rows = [] if args.e2e_only else run_kernel_benchmarks(weights, args.device, args.quick, precisions)
     device_name = rows[0]["device"] if rows else args.device
     out = args.out or RESULTS / f"server-{'gpu' if args.device.startswith('cuda') else 'cpu'}.jsonl"
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -130,13 +134,16 @@ def main() -> int:
         print(f"wrote {out}")
         return 0
     e2e = end_to_end(args.model, args.device, device_name, 50 if args.quick else args.queries)
+    if args.spin_ms > 0:
+        e2e += [{**r, "impl": r["impl"] + "-spin"} for r in end_to_end(args.model, args.device, device_name,
+                50 if args.quick else args.queries, spin_s=args.spin_ms / 1e3) if r["impl"] != "warp-inprocess"]  # fmt: skip
     with open(out, "a") as f:
         for r in e2e:
             f.write(json.dumps({**r, **stamp}) + "\n")
     print("\nend to end (1 × 1k min + gradients; tiny: 1 × 1 point, no gradients):")
     for r in e2e:
         extra = f"  server compute p50 {r['server_compute_p50_ms']:.3f} ms" if "server_compute_p50_ms" in r else ""
-        print(f"  {r['impl']:16s} p50 {r['p50_ms']:8.3f} ms  p99 {r['p99_ms']:8.3f} ms  × baseline {r['x_baseline']:.2f}{extra}")
+        print(f"  {r['impl']:21s} p50 {r['p50_ms']:8.3f} ms  p99 {r['p99_ms']:8.3f} ms  × baseline {r['x_baseline']:.2f}{extra}")
     print(f"wrote {out}")
     return 0
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import itertools
+import queue
 import random
 import threading
 import time
@@ -29,7 +30,7 @@ from protocol.errors import InternalError, InvalidArgumentError, MalformedError,
 from protocol.keys import DEFAULT_NAMESPACE, DEFAULT_ROBOT, Keys
 from protocol.liveliness import live
 from protocol.messages import DistanceQuery, QueryMode, ServerStatus
-from protocol.transport import ReplyData, check_first_reply, encoding_for, tune_allocator
+from protocol.transport import ReplyData, check_first_reply, encoding_for, spin_until, tune_allocator
 
 _QUERY_ENCODING = encoding_for(DistanceQuery)
 _UINT64 = (1 << 64) - 1
@@ -63,7 +64,12 @@ class IdfClient:
         namespace: str = DEFAULT_NAMESPACE,
         *,
         keys: Keys | None = None,
+        spin_s: float = 0.0,
     ):
+        """``spin_s`` > 0: :meth:`query` polls for its reply (yielding the GIL) for up to that long
+        before it blocks, so the calling core stays awake for the decode (see
+        :class:`~protocol.transport.QueryWorker`'s ``spin_s``); 0 (default): block in Zenoh."""
+        self.spin_s = max(0.0, float(spin_s))
         tune_allocator()  # large payloads: no page faults per message (see transport.tune_allocator)
         self.session = session
         self.keys = keys or Keys(robot, namespace)
@@ -99,6 +105,15 @@ class IdfClient:
         key = self._key(server_id)
         t0 = time.perf_counter()
         first = None
+        if self.spin_s > 0:
+            box: queue.SimpleQueue = queue.SimpleQueue()
+            self._send(dq, key, timeout, box.put)
+            spin_until(box, min(self.spin_s, timeout))
+            try:
+                first = box.get(timeout=timeout + 1.0)  # the get ends (None) by its own timeout
+            except queue.Empty:
+                first = None
+            return self._finish(dq, first, t0, timeout, key)
         for reply in self.session.get(key, payload=encode(dq), encoding=_QUERY_ENCODING, timeout=timeout,
                                       target=_TARGET, consolidation=_CONSOLIDATION):
             first = ReplyData.of(reply)

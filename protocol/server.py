@@ -115,6 +115,7 @@ class DistanceService:
         max_wait_s: float = 0.0,
         queue_size: int = 64,
         ready: bool = True,
+        spin_s: float = 0.0,
     ):
         tune_allocator()  # large payloads: no page faults per message (see transport.tune_allocator)
         self.keys, self.info, self.limits = keys, info, limits
@@ -127,7 +128,7 @@ class DistanceService:
         self._worker = QueryWorker(session, keys.distance, self._handle, self._reject,
                                    max_batch=max_batch if batch_handler else 1, max_wait_s=max_wait_s,
                                    queue_size=queue_size, extra_keys=(keys.distance_of(info.server_id),),
-                                   name=f"idf-distance-{info.server_id}")
+                                   name=f"idf-distance-{info.server_id}", spin_s=spin_s)
         self._shared_key = zenoh.KeyExpr(keys.distance)
         self._status = session.declare_queryable(keys.status(info.server_id), self._on_status, complete=True)
         self._token = declare_alive(session, keys, "server", info.server_id)

@@ -102,6 +102,17 @@ def check_first_reply(first: ReplyData | None, elapsed: float, timeout: float, k
     return first
 
 
+def spin_until(box: queue.SimpleQueue, seconds: float) -> bool:
+    """Poll ``box`` for up to ``seconds``, releasing the GIL on every turn (``time.sleep(0)``), so
+    the thread that fills it (a Zenoh callback) is never held up; True once it is not empty."""
+    end = time.perf_counter() + seconds
+    while box.empty():
+        if time.perf_counter() >= end:
+            return False
+        time.sleep(0)
+    return True
+
+
 class QueryWorker:
     """A queryable whose queries are handled on one worker thread, never on a Zenoh thread.
 
@@ -114,6 +125,12 @@ class QueryWorker:
 
     Batching never delays a query on an idle worker: it takes what is already queued, and only
     with ``max_wait_s`` > 0 waits that long after the first query for more.
+
+    ``spin_s`` > 0 keeps the worker polling the queue (yielding the GIL on every turn) for that
+    long after each batch before it blocks: a core that slept ~1 ms runs the next query's Python
+    about twice as slowly (measured: 0.44 vs 0.21–0.27 ms for decode + handler of a 1 × 1k query
+    on an H200 host, bench/results/query-breakdown-gpu-h200.json), so a latency-critical server
+    trades a busy core while clients are active for that. 0 (default): block at once.
     """
 
     def __init__(
@@ -128,8 +145,10 @@ class QueryWorker:
         queue_size: int = 64,
         name: str = "idf-query-worker",
         extra_keys: tuple[str, ...] = (),
+        spin_s: float = 0.0,
     ):
         self.key = key
+        self._spin_s = max(0.0, float(spin_s))
         self._max_wait_s = max(0.0, float(max_wait_s))
         self._handle = handle
         self._reject = reject
@@ -165,6 +184,8 @@ class QueryWorker:
     def _next_batch(self) -> list[zenoh.Query] | None:
         """The next batch: the first query (blocking), what else is queued, and with ``max_wait_s``
         what comes within that time after the first; None once :meth:`close` was called."""
+        if self._spin_s > 0:
+            spin_until(self._queue, self._spin_s)
         first = self._queue.get()
         if first is None or self._closing:
             if first is not None:

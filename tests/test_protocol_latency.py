@@ -202,3 +202,31 @@ def test_reply_checks_on_both_sides():
         encode_reply(dq, d, g, a, compute_time_s=float("nan"))
     with pytest.raises(TypeError, match="every field"):
         DistanceReply._from_fields(distances=d)
+
+
+def test_polling_server_and_client_answer_like_blocking_ones(sessions):
+    """spin_s on both sides (poll before blocking): the same answers, batching of what queued
+    the client still validates before sending, a client with nothing to answer it still fails
+    fast (UNAVAILABLE when the get ends, not at its timeout)."""
+    from protocol.transport import spin_until
+    import queue as queue_mod
+
+    gate = Gate()
+    gate.release.set()
+    svc, client = _serve(sessions, "spin", gate, max_batch=4, spin_s=0.05)
+    spinning = IdfClient(sessions[1], keys=client.keys, spin_s=0.05)
+    for c in (client, spinning):
+        r = c.query(Q, Y, mode="min", gradients=True, timeout=10)
+        assert r.distances.shape == (1, K) and r.gradients.shape == (1, K, 7) and r.argmin.shape == (1, K)
+    with pytest.raises(InvalidArgumentError):
+        spinning.query(np.full((1, 7), np.nan, np.float32), Y, timeout=10)
+    nobody = IdfClient(sessions[1], keys=Keys("panda", f"{NS}/nobody"), spin_s=0.05)
+    t0 = time.monotonic()
+    with pytest.raises(UnavailableError):
+        nobody.query(Q, Y, timeout=5.0)
+    assert time.monotonic() - t0 < 4.5  # ended with the get, not by the timeout
+    box = queue_mod.SimpleQueue()
+    assert spin_until(box, 0.01) is False
+    box.put(1)
+    assert spin_until(box, 10.0) is True
+    svc.close()

@@ -32,6 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-wait-ms", type=float, default=d.batch_wait_s * 1e3,
                    help="after a query arrives, wait at most this long for more to batch (ms)")
     p.add_argument("--queue-size", type=int, default=d.queue_size, help="queued queries before UNAVAILABLE")
+    p.add_argument("--spin-ms", type=float, default=d.spin_s * 1e3,
+                   help="after each query, poll this long for the next before blocking (ms; 0: off): lower "
+                        "latency for frequent queries, a busy core while they come")
     p.add_argument("--q-tolerance", type=float, default=d.q_tolerance, help="rad accepted beyond the joint limits")
     p.add_argument("--no-warmup", action="store_true", help="report ready before compiling the kernels")
     p.add_argument("--log-level", default="INFO")
@@ -52,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
             model=args.model, device=args.device, precision=args.precision, namespace=args.namespace,
             server_id=args.server_id, max_batch=args.max_batch, batch_wait_s=args.batch_wait_ms / 1e3,
             queue_size=args.queue_size, q_tolerance=args.q_tolerance, warmup=not args.no_warmup,
+            spin_s=args.spin_ms / 1e3,
         )
         with open_session(args) as session:
             server = IdfServer(session, config)

@@ -53,12 +53,17 @@ class ServerConfig:
     queue_size: int = 256  # queued queries before new ones get UNAVAILABLE
     q_tolerance: float = 0.02  # rad beyond the joint limits still accepted (extrapolation)
     warmup: bool = True  # compile and run every kernel variant before reporting ready
+    # After each query, poll for the next one this long (s) before blocking: keeps the core awake
+    # for latency-critical clients at the cost of a busy core while they query (0: off).
+    spin_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.max_batch < 1:
             raise ConfigError(f"max_batch: expected ≥ 1, got {self.max_batch}")
         if not (0.0 <= self.batch_wait_s <= 1.0):
             raise ConfigError(f"batch_wait_s: expected in [0, 1] s, got {self.batch_wait_s}")
+        if not (0.0 <= self.spin_s <= 1.0):
+            raise ConfigError(f"spin_s: expected in [0, 1] s, got {self.spin_s}")
         if self.q_tolerance < 0:
             raise ConfigError(f"q_tolerance: expected ≥ 0 rad, got {self.q_tolerance}")
 
@@ -245,7 +250,7 @@ class IdfServer:
         self.service: DistanceService = serve_distance(
             session, self.keys, self.handler, info,
             batch_handler=self.handler.batch, max_batch=config.max_batch, max_wait_s=config.batch_wait_s,
-            queue_size=config.queue_size, ready=False,
+            queue_size=config.queue_size, ready=False, spin_s=config.spin_s,
         )
         if config.warmup:
             self.engine.warmup()
