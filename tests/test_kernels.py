@@ -443,6 +443,10 @@ def test_mma_kernel_choice_layouts_and_bad_configurations(weights):
         assert [l.holds(7) for l in lays.values()] == [False, True]
         assert len(engine_kernels(weights, prec, EngineConfig(), cuda=True)) == 3
     assert kernel_choice("fp32", EngineConfig(), cuda=True) == "tile"
+    # tuning or profiling the tile kernel (bench.kernel_profile) keeps the tile kernel
+    assert kernel_choice("fp16", EngineConfig(epilogue="chunk"), cuda=True) == "tile"
+    assert kernel_choice("fp16", EngineConfig(ablate=("load",)), cuda=True) == "tile"
+    assert kernel_choice("fp16", EngineConfig(epilogue="chunk", kernel="mma"), cuda=True) == "mma"
     with pytest.raises(ConfigError, match="mma"):
         IdfEngine(weights, precision="fp32", config=EngineConfig(kernel="mma"))
     with pytest.raises(ConfigError, match="kernel"):

@@ -783,12 +783,21 @@ def resolve_precision(precision: str, weights: IdfWeights, config: EngineConfig,
     return choice
 
 
+# EngineConfig fields that only shape the tile kernel: setting one (profiling, tuning) without
+# naming a kernel means the tile kernel
+TILE_FIELDS = ("rows_cuda_large", "n_chunk_cuda", "k_split_cuda", "epilogue", "ablate", "gemm_cuda")
+
+
 def kernel_choice(precision: str, config: EngineConfig, cuda: bool) -> str:
-    """"tile" or "mma" for ``precision`` under ``config`` (see :attr:`EngineConfig.kernel`)."""
+    """"tile" or "mma" for ``precision`` under ``config`` (see :attr:`EngineConfig.kernel`; a
+    config that sets a tile-only field, :data:`TILE_FIELDS`, and no kernel gets the tile kernel)."""
     if config.kernel is not None:
         if config.kernel == "mma" and precision not in MMA_PRECISIONS:
             raise ConfigError(f"EngineConfig.kernel 'mma' runs {list(MMA_PRECISIONS)}, not {precision!r}")
         return config.kernel
+    defaults = EngineConfig()
+    if any(getattr(config, f) != getattr(defaults, f) for f in TILE_FIELDS):
+        return "tile"
     return "mma" if cuda and precision in MMA_PRECISIONS else "tile"
 
 
