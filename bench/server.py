@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.kernels import RESULTS, print_table, run_kernel_benchmarks, timed_calls
+from bench.kernels import RESULTS, plot, print_table, run_kernel_benchmarks, timed_calls
 from services.orchestrate import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -130,6 +130,8 @@ def main() -> int:
         for r in rows:
             f.write(json.dumps({**r, **stamp}) + "\n")
     print_table(rows)
+    if rows:
+        plot(rows, out.with_suffix(".png"))
     if not args.e2e:
         print(f"wrote {out}")
         return 0
