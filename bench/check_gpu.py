@@ -231,6 +231,8 @@ def main(
         print(f"  {e.precision}: {e.kernel_variants}")
 
     ok = check_equivalence(weights, device)
+    # "auto" (the server's default on CUDA) is fp16x3 on the mma kernel: it must pass the fp32 bar too
+    ok &= check_equivalence(weights, device, "fp16x3")
     accuracy = check_reduced_precision(weights, device, precisions)
     if not bench:
         print(f"equivalence: {_status(ok)}")
