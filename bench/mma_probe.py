@@ -32,6 +32,7 @@ def main() -> None:
     from idf.model.torch_model import IdfMLP, distances_and_jacobian_autograd
     from idf.model.weights import load_weights
     from services.idf_server.engine import EngineConfig, IdfEngine
+    from services.idf_server.kernels.mma import mma_layout_for
 
     w = load_weights(ROOT / "services/idf_server/models/panda.npz")
     precs = a.precisions.split(",")
@@ -56,8 +57,8 @@ def main() -> None:
 
     def engine(prec, rows=None, kernel=None):
         eng = IdfEngine(w, "cuda", prec, dataclasses.replace(cfg, kernel=kernel))
-        if rows is not None:
-            eng._layouts = {r: lay for r, lay in eng._layouts.items() if r in rows}
+        if rows is not None:  # only these block sizes (any rows, not just the engine's defaults)
+            eng._layouts = {r: mma_layout_for(w, True, r) for r in rows}
         return eng
 
     n = a.pairs

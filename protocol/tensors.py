@@ -35,8 +35,8 @@ def datatype_name(code: int) -> str:
         return f"<unknown {code}>"
 
 
-def to_tensor(arr: np.ndarray, out: pb.Tensor | None = None) -> pb.Tensor:
-    """Encode a float32/float64/int32/int64 array (any byte order, any memory layout) as a Tensor."""
+def _wire(arr: np.ndarray) -> tuple[int, np.ndarray]:
+    """(wire datatype, ``arr`` in its little-endian dtype; no copy when it already is)."""
     if type(arr) is not np.ndarray:
         arr = np.asarray(arr)
     code = _BY_NUMPY.get(arr.dtype)
@@ -44,11 +44,17 @@ def to_tensor(arr: np.ndarray, out: pb.Tensor | None = None) -> pb.Tensor:
         raise InvalidArgumentError(
             f"tensor: dtype {arr.dtype} has no wire datatype; expected float32, float64, int32 or int64"
         )
+    wire = WIRE_DTYPES[code]
+    return code, (arr if arr.dtype == wire else arr.astype(wire))
+
+
+def to_tensor(arr: np.ndarray, out: pb.Tensor | None = None) -> pb.Tensor:
+    """Encode a float32/float64/int32/int64 array (any byte order, any memory layout) as a Tensor."""
+    code, arr = _wire(arr)
     t = pb.Tensor() if out is None else out
     t.datatype = code
     t.shape[:] = arr.shape
-    wire = WIRE_DTYPES[code]
-    t.raw_contents = (arr if arr.dtype == wire else arr.astype(wire)).tobytes()  # tobytes: C order
+    t.raw_contents = arr.tobytes()  # tobytes: C order
     return t
 
 
@@ -67,15 +73,8 @@ def tensor_field_parts(field_number: int, arr: np.ndarray) -> list:
     :func:`to_tensor` (tag, length, datatype, packed shape, raw_contents), but the values are not
     copied through a protobuf arena and a serialized string — the part is a view of ``arr`` (or of
     its little-endian C-order copy), so joining the parts is the only copy of the values."""
-    if type(arr) is not np.ndarray:
-        arr = np.asarray(arr)
-    code = _BY_NUMPY.get(arr.dtype)
-    if code is None:
-        raise InvalidArgumentError(
-            f"tensor: dtype {arr.dtype} has no wire datatype; expected float32, float64, int32 or int64"
-        )
-    wire = WIRE_DTYPES[code]
-    a = np.ascontiguousarray(arr if arr.dtype == wire else arr.astype(wire))
+    code, a = _wire(arr)
+    a = np.ascontiguousarray(a)
     meta = pb.Tensor()
     meta.datatype = code
     meta.shape[:] = a.shape

@@ -411,7 +411,7 @@ def test_mma_fragments_hold_every_weight_once_in_mma_order(weights, precision):
     bf16 = precision.startswith("bf16")
     hb, lb = hi.view(np.uint16), lo.view(np.uint16)
     off = 0
-    for m in layer_matrices(weights, lay.out_pad):
+    for m in layer_matrices(weights, lay):
         N, K = m.shape
         n_idx, k_idx = np.meshgrid(np.arange(N), np.arange(K), indexing="ij")
         g, nt, ks, k16 = n_idx % 8, n_idx // 8, k_idx // 16, k_idx % 16

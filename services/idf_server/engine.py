@@ -37,7 +37,15 @@ from idf.errors import ConfigError, ModelFormatError, ValidationError
 from idf.model.weights import IdfWeights
 from services.idf_server.kernels.buffers import FlatBuffer
 from services.idf_server.kernels.layout import STORAGE_BYTES, KernelLayout, layout_for, pack_weights
-from services.idf_server.kernels.mma import MMA_PRECISIONS, MmaLayout, mma_kernel, mma_layout_for, pack_mma
+from services.idf_server.kernels.mma import (
+    MMA_PRECISIONS,
+    MmaLayout,
+    bits_value,
+    half_bits,
+    mma_kernel,
+    mma_layout_for,
+    pack_mma,
+)
 from services.idf_server.kernels.reduce import REDUCE_BLOCK, dense_min
 from services.idf_server.kernels.mlp import (
     MODE_GRID,
@@ -245,21 +253,22 @@ class IdfEngine:
         self._layouts = engine_layouts(weights, precision, self.config, self.is_cuda)
         any_layout = next(iter(self._layouts.values()))  # packing is independent of rows
         self.kernel = "mma" if isinstance(any_layout, MmaLayout) else "tile"
-        packed = pack_weights(weights, layout_for(weights, self.is_cuda, 64))
+        packed = pack_weights(weights, any_layout)  # (MmaLayout has the network fields packing reads)
         dt = STORAGE[precision]
         with wp.ScopedDevice(self._dev):
-            if self.kernel == "mma":
+            if self.kernel == "mma":  # the weights as mma fragments; biases as for the tile kernel
                 hi, lo = pack_mma(weights, any_layout, precision)
                 self._w_frag = wp.array(hi, dtype=wp.uint32, device=self._dev)
                 self._w_frag_lo = wp.array(lo, dtype=wp.uint32, device=self._dev)
-            self._w_rows = wp.array(packed.w_rows, dtype=dt, device=self._dev)
-            self._w_x = wp.array(packed.w_x, dtype=wp.float32, device=self._dev)
-            self._w_out = wp.array(packed.w_out, dtype=dt, device=self._dev)
-            if precision.endswith("x3"):  # lo halves of the weights: what the storage type dropped
-                self._w_rows_lo = wp.array(packed.w_rows - _rounded(packed.w_rows, dt), dtype=dt, device=self._dev)
-                self._w_out_lo = wp.array(packed.w_out - _rounded(packed.w_out, dt), dtype=dt, device=self._dev)
             else:
-                self._w_rows_lo = self._w_out_lo = wp.zeros((1, 1), dtype=dt, device=self._dev)
+                self._w_rows = wp.array(packed.w_rows, dtype=dt, device=self._dev)
+                self._w_x = wp.array(packed.w_x, dtype=wp.float32, device=self._dev)
+                self._w_out = wp.array(packed.w_out, dtype=dt, device=self._dev)
+                if precision.endswith("x3"):  # lo halves of the weights: what the storage type dropped
+                    self._w_rows_lo = wp.array(packed.w_rows - _rounded(packed.w_rows, dt), dtype=dt, device=self._dev)
+                    self._w_out_lo = wp.array(packed.w_out - _rounded(packed.w_out, dt), dtype=dt, device=self._dev)
+                else:
+                    self._w_rows_lo = self._w_out_lo = wp.zeros((1, 1), dtype=dt, device=self._dev)
             self._b_hid = wp.array(packed.b_hid, dtype=wp.float32, device=self._dev)
             self._b_out = wp.array(packed.b_out, dtype=wp.float32, device=self._dev)
             self._in = FlatBuffer(self._dev, wp.float32, staged=True)
@@ -827,10 +836,8 @@ def _flag(v, name: str) -> bool:
 
 def _rounded(a: np.ndarray, dtype) -> np.ndarray:
     """``a`` (float32) rounded to ``dtype`` the way Warp stores it (nearest even), as float32."""
-    if dtype == wp.float16:
-        return a.astype(np.float16).astype(np.float32)
-    bits = wp.array(a, dtype=wp.bfloat16, device="cpu").numpy().astype(np.uint32) << 16
-    return bits.view(np.float32).reshape(a.shape)
+    bf16 = dtype == wp.bfloat16
+    return bits_value(half_bits(a, bf16), bf16).reshape(a.shape)
 
 
 def _cpu_name() -> str:

@@ -128,13 +128,6 @@ class DistanceHandler:
 
     def batch(self, queries: Sequence[DistanceQuery]) -> list[DistanceAnswer | BaseException]:
         """One answer (or the exception) per query, in order, with compatible queries fused."""
-        if len(queries) == 1:  # the common case at low load: no grouping, one check
-            try:
-                dq = queries[0]
-                self._check(dq)
-                return [self._run(dq.mode, dq.q, dq.points, dq.radii, dq.gradients, dq.links)]
-            except Exception as exc:  # noqa: BLE001 - reported to this query's client
-                return [exc]
         out: list[DistanceAnswer | BaseException | None] = [None] * len(queries)
         groups: dict[tuple, list[int]] = {}
         for i, dq in enumerate(queries):

@@ -45,8 +45,9 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from idf.errors import ConfigError, ModelFormatError
+from idf.errors import ConfigError
 from idf.model.weights import IdfWeights
+from services.idf_server.kernels.layout import layout_for, pack_weights
 
 MMA_PRECISIONS = ("fp16", "bf16", "fp16x2", "fp16x3", "bf16x3")
 CUDA_SHARED_BYTES = 227 * 1024
@@ -68,7 +69,6 @@ class MmaLayout:
     dof: int
     out_pad: int
     k_chunk: int = F_PAD  # the padded feature count (the tile kernel's name for it)
-    epilogue: str = "mma"
 
     def pairs(self, tangents: int) -> int:
         """Pairs per block with ``tangents`` tangent rows each (0: this layout cannot hold them)."""
@@ -98,56 +98,31 @@ class MmaLayout:
 
 
 def mma_layout_for(weights: IdfWeights, device_is_cuda: bool, rows: int) -> MmaLayout:
-    arch = weights.arch
-    widths = set(arch.hidden)
-    if len(widths) != 1:
-        raise ModelFormatError(f"architecture: hidden widths {arch.hidden} must all be equal for the mma kernel")
-    if arch.n_features > F_PAD:
-        raise ModelFormatError(f"architecture: {arch.n_features} input features exceed the kernel's {F_PAD}")
-    return MmaLayout(
-        rows=rows,
-        block_dim=32 * WARPS if device_is_cuda else 1,
-        hidden=widths.pop(),
-        n_hidden=len(arch.hidden),
-        skip_layer=arch.skip_layer,
-        dof=arch.dof,
-        out_pad=-(-arch.outputs // 16) * 16,
-    )
+    """The mma layout of ``rows`` rows for ``weights``: the network's extents as the tile kernel
+    reads them (:func:`~.layout.layout_for` validates the architecture)."""
+    t = layout_for(weights, device_is_cuda, rows)
+    return MmaLayout(rows=rows, block_dim=32 * WARPS if device_is_cuda else 1, hidden=t.hidden, n_hidden=t.n_hidden,
+                     skip_layer=t.skip_layer, dof=t.dof, out_pad=t.out_pad, k_chunk=t.k_chunk)  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------ weights
-def layer_matrices(weights: IdfWeights, out_pad: int) -> list[np.ndarray]:
-    """W0 .. WL as float32 (N, K) in the kernel's column order, padded: W0's features to F_PAD,
-    the skip layer's x-part to F_PAD, the output layer's rows to ``out_pad``."""
-    arch = weights.arch
-    H = arch.hidden[0]
-    nf = arch.n_features
-    mats = []
-    for l, w in enumerate(weights.weights):
-        w = np.asarray(w, np.float32)
-        if l == 0:
-            m = np.zeros((H, F_PAD), np.float32)
-            m[:, :nf] = w
-        elif l == arch.skip_layer:
-            m = np.zeros((H, H + F_PAD), np.float32)
-            m[:, : H + nf] = w
-        elif l == len(arch.hidden):
-            m = np.zeros((out_pad, H), np.float32)
-            m[: arch.outputs] = w
-        else:
-            m = w.copy()
-        mats.append(m)
-    return mats
+def layer_matrices(weights: IdfWeights, layout: MmaLayout) -> list[np.ndarray]:
+    """W0 .. WL as float32 (N, K) in the kernel's column order, padded as the tile kernel packs
+    them (:func:`~.layout.pack_weights`): W0's features and the skip layer's x-part to k_chunk, the
+    output rows to out_pad; the skip layer is [h | x], its A columns [0, H + F)."""
+    p = pack_weights(weights, layout)
+    F, H, L, s = layout.k_chunk, layout.hidden, layout.n_hidden, layout.skip_layer
+    hidden = [p.w_rows[F + (l - 1) * H : F + l * H].T for l in range(1, L)]
+    hidden[s - 1] = np.concatenate([hidden[s - 1], p.w_rows[F + (L - 1) * H :].T], axis=1)
+    return [p.w_rows[:F].T, *hidden, p.w_out.T]
 
 
 def half_bits(a: np.ndarray, bf16: bool) -> np.ndarray:
-    """uint16 bit patterns of ``a`` rounded to fp16 / bf16 (nearest even)."""
+    """uint16 bit patterns of ``a`` rounded to fp16 / bf16 the way Warp stores them (nearest even)."""
     a = np.ascontiguousarray(a, np.float32)
     if not bf16:
         return a.astype(np.float16).view(np.uint16)
-    u = a.view(np.uint32).astype(np.uint64)
-    rounded = (u + 0x7FFF + ((u >> 16) & 1)) >> 16  # round to nearest even (finite weights)
-    return rounded.astype(np.uint16)
+    return wp.array(a, dtype=wp.bfloat16, device="cpu").numpy().view(np.uint16)
 
 
 def bits_value(b: np.ndarray, bf16: bool) -> np.ndarray:
@@ -170,7 +145,7 @@ def pack_mma(weights: IdfWeights, layout: MmaLayout, precision: str) -> tuple[np
     one word) for :func:`mma_kernel`."""
     bf16 = precision.startswith("bf16")
     hi_parts, lo_parts = [], []
-    for m in layer_matrices(weights, layout.out_pad):
+    for m in layer_matrices(weights, layout):
         hb = half_bits(m, bf16)
         hi_parts.append(fragments(hb))
         if precision.endswith("x3"):
