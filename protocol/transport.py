@@ -26,28 +26,17 @@ PROTOBUF = "application/protobuf"
 _ALLOCATOR_TUNED: bool | None = None
 
 
-def tune_allocator(mmap_threshold: int = 64 << 20, trim_threshold: int = 256 << 20) -> bool:
-    """Keep freed large blocks in the process heap (glibc ``mallopt``; elsewhere a no-op, False).
-
-    Payloads of a few hundred kB (an MPPI rollout query: 15 000 configurations) are allocated and
-    freed several times per message (protobuf parse and serialize, numpy copies); by default glibc
-    gives such blocks back to the kernel at once and the next allocation faults every page in
-    again, which cost more than the copies themselves (15 000 × 9 reply: client encode 0.59 →
-    0.06 ms, decode 0.49 → 0.12 ms on the 2-core CI VM). Raising the mmap and trim thresholds keeps
-    up to ``trim_threshold`` bytes of freed memory for reuse. Applied once per process (the client
-    and the server helpers call it); returns whether it is in effect."""
+def tune_allocator() -> bool:
+    """:func:`idf.alloc.tune_allocator` once per process (the client and the server helpers call
+    it): payloads of a few hundred kB (an MPPI rollout query: 15 000 configurations) are allocated
+    and freed several times per message, and glibc's default gives such blocks back to the kernel
+    at once, so the next message faults every page in again (15 000 × 9 reply: client encode 0.59
+    → 0.06 ms, decode 0.49 → 0.12 ms on the 2-core CI VM). Returns whether it is in effect."""
     global _ALLOCATOR_TUNED
     if _ALLOCATOR_TUNED is None:
-        try:
-            import ctypes
+        from idf.alloc import tune_allocator as tune
 
-            libc = ctypes.CDLL("libc.so.6")
-            m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
-            _ALLOCATOR_TUNED = bool(libc.mallopt(m_mmap_threshold, int(mmap_threshold))) and bool(
-                libc.mallopt(m_trim_threshold, int(trim_threshold))
-            )
-        except (OSError, AttributeError):  # not glibc
-            _ALLOCATOR_TUNED = False
+        _ALLOCATOR_TUNED = tune()
     return _ALLOCATOR_TUNED
 
 

@@ -13,6 +13,7 @@ import importlib
 import sys
 
 from idf.alloc import tune_allocator
+from idf.cpus import add_cpu_args, apply_cpu_args
 from idf.errors import IdfError
 
 CONTROLLERS = {
@@ -49,9 +50,11 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(prog=f"idf-controller {name}", description=desc)
     module.add_arguments(parser)
+    add_cpu_args(parser)
     add_zenoh_args(parser)
     args = parser.parse_args(argv[1:])
     try:
+        apply_cpu_args(args)
         return int(module.run(args) or 0)
     except IdfError as exc:
         print(f"idf-controller {name}: {type(exc).__name__}: {exc}", file=sys.stderr)

@@ -124,6 +124,19 @@ class ExperimentConfig:
     time_budget_s: float = 0.0  # wall s after which no new trial starts (0: none)
     resume: bool = False  # continue from the checkpoint next to ``out``
     jobs: int = 1  # independent stacks running trials concurrently
+    # Pin each stack's services (sim, server, controller) to its own CPUs: stack j gets
+    # ``cpus_per_stack`` CPUs from 1 + j·cpus_per_stack on (CPU 0 left to the system; idf/cpus.py).
+    # 0: no pinning.
+    cpus_per_stack: int = 0
+
+    def stack_cpus(self, job: int) -> str:
+        """The CPU list of stack ``job`` ("" when not pinned)."""
+        if not self.cpus_per_stack:
+            return ""
+        from idf.cpus import format_cpus
+
+        lo = 1 + job * self.cpus_per_stack
+        return format_cpus(set(range(lo, lo + self.cpus_per_stack)))
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -132,6 +145,15 @@ class ExperimentConfig:
             raise ConfigError(f"trials: expected a positive integer, got {self.trials!r}")
         if isinstance(self.jobs, bool) or not isinstance(self.jobs, int) or self.jobs < 1:
             raise ConfigError(f"jobs: expected a positive integer (concurrent stacks), got {self.jobs!r}")
+        if isinstance(self.cpus_per_stack, bool) or not isinstance(self.cpus_per_stack, int) or self.cpus_per_stack < 0:
+            raise ConfigError(f"cpus_per_stack: expected an integer ≥ 0, got {self.cpus_per_stack!r}")
+        if self.cpus_per_stack:
+            from idf.cpus import online_cpus
+
+            need = set(range(1, 1 + self.jobs * self.cpus_per_stack))
+            if not need <= online_cpus():
+                raise ConfigError(f"cpus_per_stack: {self.jobs} stacks × {self.cpus_per_stack} CPUs from CPU 1 need "
+                                  f"CPUs 1-{max(need)}, this machine has {len(online_cpus())}")
         if self.seed < 0:
             raise ConfigError(f"seed: expected a non-negative integer, got {self.seed!r}")
         if self.particles < 2 or self.horizon < 1:
@@ -419,6 +441,9 @@ def run_stack(job: int, shared: _Shared) -> None:
     log_dir = cfg.log_dir if cfg.log_dir is None or jobs == 1 else str(Path(cfg.log_dir) / f"job{job}")
     sim_flags = ["--scenario", cfg.scenario, "--clock", "lockstep", "--control-period", str(cfg.period_s),
                  "--log-level", "WARNING"]
+    cpus = cfg.stack_cpus(job)
+    pin = ["--cpus", cpus] if cpus else []
+    sim_flags += pin
     with Stack(StackConfig(namespace=f"exp{os.getpid()}{tag}", log_dir=log_dir, echo=cfg.echo),
                progress=progress) as stack:
         with shared.lock:
@@ -428,7 +453,7 @@ def run_stack(job: int, shared: _Shared) -> None:
         while job > 0 and not shared.first_server_ready.wait(0.5):
             if shared.stop.is_set():
                 return
-        stack.start("idf-server", idf_server_argv(model=cfg.model, device=cfg.device))
+        stack.start("idf-server", idf_server_argv(*pin, model=cfg.model, device=cfg.device))
         try:
             status = stack.wait_server(timeout=cfg.server_timeout_s)
         finally:
@@ -466,7 +491,7 @@ def run_stack(job: int, shared: _Shared) -> None:
                     name = f"{arm.controller}-{arm.name}".replace("_", "-")
                     t0 = time.monotonic()
                     stack.start(name, controller_argv(arm.controller, *arm.flags, "--id", cid,
-                                                      "--report-interval", "0"), env=SINGLE_THREAD_ENV)
+                                                      "--report-interval", "0", *pin), env=SINGLE_THREAD_ENV)
                     current = arm
                     stack.wait_controller(cid, timeout=300.0)
                 trial = runner.run(seed, hold_s=cfg.hold_s, max_sim_s=cfg.max_sim_s, timeout_s=cfg.trial_timeout_s)
@@ -547,7 +572,8 @@ def run_experiment(cfg: ExperimentConfig, progress: Callable[[str], None]) -> di
                  f"{sum(t.collisions > 0 for t in res.trials)} collided ({res.wall_s:.0f} s of controller time this run)")
         results.append(res)
     status = shared.status
-    doc: dict = {"trials": cfg.trials, "seed": cfg.seed, "jobs": cfg.jobs}
+    doc: dict = {"trials": cfg.trials, "seed": cfg.seed, "jobs": cfg.jobs,
+                 "cpus_per_stack": cfg.cpus_per_stack}
     complete = all(len(r.trials) == cfg.trials for r in results)
     if complete:
         checkpoint.remove()
@@ -710,6 +736,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=1,
                    help="independent stacks (own rendezvous, idf-server, idf-sim, controller) running trials "
                         "concurrently; iterations are unaffected (lockstep), freq_hz is measured under contention")
+    p.add_argument("--cpus-per-stack", type=int, default=0,
+                   help="pin each stack's services to this many CPUs of their own, from CPU 1 on (0: no pinning)")
     return p
 
 
@@ -728,6 +756,7 @@ def main(argv: list[str] | None = None) -> int:
             particles=args.particles, horizon=args.horizon, controller_flags=tuple(args.controller_flags or ()),
             arms=tuple(args.arms or ()), log_dir=args.log_dir, echo=args.echo, plot=args.plot,
             time_budget_s=args.time_budget_s, resume=args.resume, jobs=args.jobs,
+            cpus_per_stack=args.cpus_per_stack,
         )
     except IdfError as exc:
         log(f"bad arguments: {exc}")

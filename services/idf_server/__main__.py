@@ -14,6 +14,7 @@ import sys
 import threading
 
 from idf.alloc import tune_allocator
+from idf.cpus import add_cpu_args, apply_cpu_args
 from idf.errors import IdfError
 from protocol.zenoh_config import add_zenoh_args, open_session
 from services.idf_server.server import DEFAULT_MODEL, IdfServer, ServerConfig
@@ -38,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--q-tolerance", type=float, default=d.q_tolerance, help="rad accepted beyond the joint limits")
     p.add_argument("--no-warmup", action="store_true", help="report ready before compiling the kernels")
     p.add_argument("--log-level", default="INFO")
+    add_cpu_args(p)
     add_zenoh_args(p)
     return p
 
@@ -51,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
+        apply_cpu_args(args)
         config = ServerConfig(
             model=args.model, device=args.device, precision=args.precision, namespace=args.namespace,
             server_id=args.server_id, max_batch=args.max_batch, batch_wait_s=args.batch_wait_ms / 1e3,

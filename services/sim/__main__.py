@@ -17,6 +17,7 @@ import sys
 import threading
 
 from idf.alloc import tune_allocator
+from idf.cpus import add_cpu_args, apply_cpu_args
 from idf.errors import IdfError
 from idf.sim import available_scenarios
 from protocol import add_zenoh_args, open_session
@@ -74,6 +75,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun-rate-hz", type=float, default=d.rerun_rate_hz, help="rerun frames per second of sim time")
     p.add_argument("--id", default="", dest="sim_id", help="liveliness id (default: host-pid)")
     p.add_argument("--log-level", default="INFO", help="python logging level")
+    add_cpu_args(p)
     return add_zenoh_args(p)
 
 
@@ -82,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     tune_allocator()  # megabyte messages without page-fault storms (idf/alloc.py)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
+        apply_cpu_args(args)
         config = SimServiceConfig(
             scenario=args.scenario, clock=args.clock, rate_hz=args.rate_hz, state_rate_hz=args.state_rate_hz,
             obstacle_rate_hz=args.obstacle_rate_hz, command_timeout=args.command_timeout,

@@ -1,0 +1,269 @@
+"""Where the end-to-end time of one distance query goes, hop by hop, across the client and server
+processes — for issue #5's 1 configuration × 1k points ``min`` query with gradients.
+
+    python -m bench.e2e_trace --device cuda [--out bench/results/e2e-trace-gpu.json]
+
+For each variant (the server's worker blocking or polling — ``--spin-ms`` — and the server and
+client processes pinned to CPUs or not: ``spin@2-3/4-5``) a real server
+process (:class:`~services.idf_server.server.IdfServer`, the shipped model, its default precision)
+is started with timestamps added around its steps (Zenoh callback entry, worker start, decode,
+handler, encode, reply sent), and the client records its own (build + encode, the reply's arrival
+on Zenoh's thread, the waiting thread's wake-up, decode + checks). ``time.perf_counter`` is
+CLOCK_MONOTONIC on Linux, one clock for both processes. Per variant: p50 of plain
+``IdfClient.query`` round trips (the number the issue's target is about), then the median of each
+segment over the traced queries, and a raw Zenoh get/reply of the same byte sizes from the same
+server process (the transport's floor in this run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import queue
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from idf.cpus import available_cpus, parse_cpus, pin_process
+
+EVERY_CPU = available_cpus()  # at start-up, before any variant pins this process
+ROOT = Path(__file__).resolve().parents[1]
+SEGMENTS = ("client_build_encode", "get_call", "to_server", "hand_over", "decode", "handler", "encode",
+            "reply_call", "to_client", "client_wake", "client_decode")
+VARIANTS = {"blocking": [], "spin": ["--spin-ms", "5"]}
+
+
+def parse_variant(text: str) -> tuple[list[str], str, str]:
+    """``name[@SERVER/CLIENT]`` → (server args, server CPU list, client CPU list), e.g. spin@2-3/4-5."""
+    name, _, cpus = text.partition("@")
+    if name not in VARIANTS:
+        raise SystemExit(f"unknown variant {name!r}, expected one of {', '.join(VARIANTS)}[@cpus/cpus]")
+    server_cpus, _, client_cpus = cpus.partition("/")
+    return VARIANTS[name], server_cpus, client_cpus
+
+
+def _serve(args: argparse.Namespace) -> int:
+    """The instrumented server process (``--serve``): an IdfServer, plus a raw queryable."""
+    import zenoh
+
+    import protocol.server as ps
+    from protocol.keys import Keys
+    from protocol.transport import QueryWorker
+    from protocol.zenoh_config import ZenohOptions, open_session
+    from services.idf_server.server import IdfServer, ServerConfig
+
+    if args.cpus:
+        pin_process(parse_cpus(args.cpus))
+    pc = time.perf_counter
+    trace: list[dict] = []
+
+    def wrap_function(mod, name, before: str | None, after: str | None):
+        fn = getattr(mod, name)
+
+        def wrapped(*a, **k):
+            if before:
+                trace[-1][before] = pc()
+            out = fn(*a, **k)
+            if after:
+                trace[-1][after] = pc()
+            return out
+
+        setattr(mod, name, wrapped)
+
+    on_query, handle = QueryWorker._on_query, ps.DistanceService._handle
+
+    def traced_on_query(self, query):
+        trace.append({"cb": pc()})
+        return on_query(self, query)
+
+    def traced_handle(self, queries):
+        record = trace[-1]  # (after the reply the client's next query may append the next one)
+        record["handle"] = pc()
+        out = handle(self, queries)
+        record["done"] = pc()
+        return out
+
+    QueryWorker._on_query, ps.DistanceService._handle = traced_on_query, traced_handle
+    wrap_function(ps, "decode_query", None, "decoded")
+    wrap_function(ps, "encode_reply", "enc0", "enc1")
+    stop = []
+    signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+    config = ServerConfig(device=args.device, spin_s=args.spin_ms / 1e3)
+    with open_session(ZenohOptions(rendezvous=args.rendezvous)) as session:
+        replies: dict[int, bytes] = {}
+
+        def raw(query: zenoh.Query) -> None:
+            n = int(query.parameters.get("n"))
+            query.payload.to_bytes()
+            query.reply(query.key_expr, replies.setdefault(n, bytes(n)))
+
+        raw_q = session.declare_queryable(f"{Keys().prefix}/raw", raw, complete=True)
+        server = IdfServer(session, config)
+        print(json.dumps({"event": "ready", "precision": server.engine.precision,
+                          "device": server.engine.device_name}), flush=True)
+        while not stop:
+            time.sleep(0.05)
+        server.close()
+        raw_q.undeclare()
+    Path(args.trace).write_text(json.dumps(trace))
+    return 0
+
+
+def _segments(c: dict, s: dict) -> dict:
+    return {
+        "client_build_encode": c["encoded"] - c["t0"],
+        "get_call": c["sent"] - c["encoded"],
+        "to_server": s["cb"] - c["encoded"],
+        "hand_over": s["handle"] - s["cb"],
+        "decode": s["decoded"] - s["handle"],
+        "handler": s["enc0"] - s["decoded"],
+        "encode": s["enc1"] - s["enc0"],
+        "reply_call": s["done"] - s["enc1"],
+        "to_client": c["arrived"] - s["enc1"],
+        "client_wake": c["woke"] - c["arrived"],
+        "client_decode": c["end"] - c["woke"],
+        "total": c["end"] - c["t0"],
+    }
+
+
+def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
+    import zenoh
+
+    from idf.robot import load_robot
+    from protocol import IdfClient
+    from protocol.client import _CONSOLIDATION, _QUERY_ENCODING, _TARGET
+    from protocol.codec import encode
+    from protocol.transport import ReplyData, spin_until
+    from protocol.zenoh_config import ZenohOptions, open_session
+    from services.orchestrate import free_port
+
+    extra, server_cpus, client_cpus = parse_variant(name)
+    pin_process(parse_cpus(client_cpus) if client_cpus else EVERY_CPU)
+    spin_s = 0.005 if "--spin-ms" in extra else 0.0
+    rdv = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen([sys.executable, "-m", "bench.e2e_trace", "--serve", "--device", args.device,
+                             "--rendezvous", rdv, "--trace", str(trace_path), "--cpus", server_cpus, *extra],
+                            cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    rng = np.random.default_rng(0)
+    q = load_robot(shared=True).random_configurations(1, rng)
+    y = rng.uniform(-0.8, 0.8, (args.points, 3))
+    pc = time.perf_counter
+    client_trace: list[dict] = []
+    try:
+        ready = None
+        for line in proc.stdout:  # Warp prints its banner on stdout too
+            if line.startswith('{"event": "ready"'):
+                ready = json.loads(line)
+                break
+        if ready is None:
+            raise RuntimeError(f"the {name} server exited (rc {proc.wait()}) before it was ready")
+        with open_session(ZenohOptions(rendezvous=rdv)) as session:
+            client = IdfClient(session, spin_s=spin_s)
+            client.wait_for_server(timeout=600)
+            key = client.keys.distance
+
+            def plain():
+                client.query(q, y, mode="min", gradients=True, timeout=5)
+
+            def traced():
+                c = {"t0": pc()}
+                dq = client._build(q, y, "min", True, None, None, 5.0, True)
+                payload = encode(dq)
+                box: queue.SimpleQueue = queue.SimpleQueue()
+
+                def on_reply(reply):
+                    c["arrived"] = pc()
+                    box.put(ReplyData.of(reply))
+
+                c["encoded"] = pc()
+                session.get(key, zenoh.handlers.Callback(on_reply, lambda: None, indirect=False), payload=payload,
+                            encoding=_QUERY_ENCODING, timeout=5.0, target=_TARGET, consolidation=_CONSOLIDATION)
+                c["sent"] = pc()
+                if spin_s:
+                    spin_until(box, spin_s)
+                first = box.get(timeout=6.0)
+                c["woke"] = pc()
+                client._finish(dq, first, c["t0"], 5.0, key)
+                c["end"] = pc()
+                client_trace.append(c)
+
+            request_bytes = len(encode(client._build(q, y, "min", True, None, None, 5.0, True)))
+            reply_bytes = 388
+
+            def raw():
+                for _ in session.get(f"{client.keys.prefix}/raw?n={reply_bytes}", payload=bytes(request_bytes),
+                                     timeout=5.0, target=_TARGET, consolidation=_CONSOLIDATION):
+                    break
+
+            out = {}
+            for label, fn in (("plain", plain), ("raw", raw)):
+                for _ in range(20):
+                    fn()
+                xs = []
+                for _ in range(args.queries):
+                    t0 = pc()
+                    fn()
+                    xs.append(pc() - t0)
+                out[label] = {"p50_ms": float(np.percentile(xs, 50) * 1e3), "p99_ms": float(np.percentile(xs, 99) * 1e3)}
+            for i in range(args.queries + 20):
+                traced()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    server_trace = json.loads(trace_path.read_text())
+    # The server saw the plain queries (warm-up + timed) first, then the traced ones.
+    server_trace = server_trace[-len(client_trace):]
+    keys = ("cb", "handle", "decoded", "enc0", "enc1", "done")
+    segs = [_segments(c, s) for c, s in zip(client_trace[20:], server_trace[20:]) if all(k in s for k in keys)]
+    med = {k: statistics.median(s[k] for s in segs) * 1e3 for k in (*SEGMENTS, "total")}
+    return {"variant": name, "server_args": extra, "server_cpus": server_cpus, "client_cpus": client_cpus, "precision": ready["precision"], "device": ready["device"],
+            "request_bytes": request_bytes, "queries": args.queries,
+            "plain": out["plain"], "raw": out["raw"], "traced_median_ms": med}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--points", type=int, default=1000)
+    p.add_argument("--queries", type=int, default=400)
+    p.add_argument("--variants", default=",".join(VARIANTS),
+                   help="comma list of NAME[@SERVER_CPUS/CLIENT_CPUS], e.g. spin@2-3/4-5 (default: all, unpinned)")
+    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--rendezvous", default="", help=argparse.SUPPRESS)
+    p.add_argument("--trace", default="", help=argparse.SUPPRESS)
+    p.add_argument("--spin-ms", type=float, default=0.0, help=argparse.SUPPRESS)
+    p.add_argument("--cpus", default="", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.serve:
+        return _serve(args)
+    import tempfile
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.variants.split(","):
+            row = _variant(name, args, Path(tmp) / f"{name.replace('/', '_')}.json")
+            rows.append(row)
+            t = row["traced_median_ms"]
+            print(f"{name:18s} plain p50 {row['plain']['p50_ms']:.3f} ms  raw p50 {row['raw']['p50_ms']:.3f} ms  "
+                  f"traced total {t['total']:.3f} ms  " + " ".join(f"{k}={t[k] * 1e3:.0f}µs" for k in SEGMENTS), flush=True)
+    result = {"bench": "e2e-trace", "host": platform.node(), "cpu_count": os.cpu_count(), "points": args.points,
+              "date": time.strftime("%Y-%m-%d"), "rows": rows}
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

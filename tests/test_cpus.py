@@ -1,0 +1,114 @@
+"""CPU pinning (idf/cpus.py): CPU-list parsing, every thread of the process pinned (those running
+before and those started after), clear errors for CPUs the machine lacks, the services' ``--cpus``
+flag on a real server process, and the experiment harness's per-stack CPU sets."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+from idf.cpus import add_cpu_args, apply_cpu_args, available_cpus, online_cpus, parse_cpus, pin_process
+from idf.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="CPU affinity: Linux only")
+
+
+def test_cpu_lists_parse_like_linux_and_bad_ones_are_named():
+    assert parse_cpus("3") == {3}
+    assert parse_cpus("2-4") == {2, 3, 4}
+    assert parse_cpus("0, 4-5,7") == {0, 4, 5, 7}
+    for bad in ("", "a", "3-1", "-1", "1-", "2,,3", "1.5"):
+        with pytest.raises(ConfigError, match="--cpus"):
+            parse_cpus(bad)
+
+
+def _affinity_of_every_thread() -> set[frozenset[int]]:
+    return {frozenset(os.sched_getaffinity(int(t))) for t in os.listdir("/proc/self/task")}
+
+
+def test_pinning_covers_running_and_later_threads_and_can_be_undone():
+    before = available_cpus()
+    target = frozenset({max(online_cpus() & before)})
+    started, stop = threading.Event(), threading.Event()
+    seen: list[frozenset[int]] = []
+
+    def idle():
+        started.set()
+        stop.wait(30)
+
+    early = threading.Thread(target=idle, daemon=True)
+    early.start()
+    assert started.wait(10)
+    try:
+        assert pin_process(target) == target
+        assert _affinity_of_every_thread() == {target}  # the thread that was already running too
+        later = threading.Thread(target=lambda: seen.append(frozenset(os.sched_getaffinity(0))))
+        later.start()
+        later.join(10)
+        assert seen == [target]  # inherited
+    finally:
+        stop.set()
+        early.join(10)
+        pin_process(before)
+    assert available_cpus() == before
+
+
+def test_cpus_the_machine_lacks_are_refused_clearly():
+    missing = max(online_cpus()) + 1
+    with pytest.raises(ConfigError, match=rf"CPU\(s\) {missing} not on this machine"):
+        pin_process({missing})
+    with pytest.raises(ConfigError, match="no CPU"):
+        pin_process(set())
+    import argparse
+
+    args = add_cpu_args(argparse.ArgumentParser()).parse_args([])
+    assert apply_cpu_args(args) is None  # not given: nothing pinned
+
+
+def test_server_process_runs_pinned_and_rejects_a_missing_cpu():
+    cpu = max(available_cpus())
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    bad = subprocess.run([sys.executable, "-m", "services.idf_server", "--device", "cpu", "--no-warmup",
+                          "--no-rendezvous", "--cpus", str(max(online_cpus()) + 1)],
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "not on this machine" in bad.stderr
+    proc = subprocess.Popen([sys.executable, "-m", "services.idf_server", "--device", "cpu", "--no-warmup",
+                             "--no-rendezvous", "--listen", "tcp/127.0.0.1:0", "--cpus", str(cpu),
+                             "--log-level", "WARNING"],
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stdout:
+            if line.startswith('{"event": "ready"'):
+                break
+        else:
+            pytest.fail(f"the server exited with {proc.wait()} before it was ready")
+        tasks = os.listdir(f"/proc/{proc.pid}/task")
+        assert len(tasks) > 2  # Zenoh's threads are there
+        for t in tasks:
+            assert os.sched_getaffinity(int(t)) == {cpu}
+    finally:
+        proc.terminate()
+        proc.wait(30)
+
+
+def test_experiment_stacks_get_disjoint_cpu_sets():
+    from services.controller.experiments import ExperimentConfig
+
+    n = len(online_cpus())
+    if n < 3:
+        cfg = ExperimentConfig(kind="mppi", jobs=1, cpus_per_stack=1)
+        assert cfg.stack_cpus(0) == "1"
+    else:
+        cfg = ExperimentConfig(kind="mppi", jobs=2, cpus_per_stack=1)
+        assert [cfg.stack_cpus(j) for j in range(2)] == ["1", "2"]
+    assert ExperimentConfig(kind="mppi").stack_cpus(0) == ""
+    with pytest.raises(ConfigError, match="cpus_per_stack"):
+        ExperimentConfig(kind="mppi", jobs=n, cpus_per_stack=2)
+    with pytest.raises(ConfigError, match="cpus_per_stack"):
+        ExperimentConfig(kind="mppi", cpus_per_stack=-1)

@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# The request-path latency measurements of issues #5 and #8 in one device call (after staging):
+#   source tools/device/env.sh && bash tools/device/latency_trip.sh "$OUT"
+# 1. bench.e2e_trace: hop-by-hop breakdown of the 1 × 1k min+grad query, unpinned and pinned;
+# 2. bench.server --e2e-only: the issue's e2e rows, default and pinned (server and client on one core);
+# 3. MPPI frequency (3 trials per arm, one stack), unpinned and with 2 CPUs per stack.
+set -u
+out=${1:?output folder}
+card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | tr ' ' '-' | tr -d '[:space:]')
+echo "card: $card  cpus: $(nproc)  $(lscpu | grep 'Model name' | sed 's/  */ /g')"
+quiet() { grep -v "^Module\|^Warp\|Devices:\|\"cuda:0\"\|\"cpu\"\|Kernel cache\|/tmp/idf-warp" || true; }
+python3 -m bench.e2e_trace --device cuda --queries 400 \
+  --variants "${TRACE_VARIANTS:-blocking,blocking@2/2,spin@2-3/4-5,blocking@2-3/2-3,blocking@2/3}" \
+  --out "$out/e2e-trace.json" 2>&1 | quiet | grep "plain p50"
+python3 -m bench.server --device cuda --e2e-only --e2e-cpus "${E2E_CPUS:-2/2}" --out "$out/server-e2e.jsonl" 2>&1 | quiet | tail -8
+if [[ "${MPPI:-1}" == 1 ]]; then
+  for pin in 0 2; do
+    python3 -m services.controller.experiments mppi --trials 3 --jobs 1 --device cuda --cpus-per-stack $pin \
+      --out "$out/exp-mppi-freq-pin$pin.json" 2>&1 | grep -i "freq\|Hz\|original\|modified" | tail -4
+  done
+fi
