@@ -92,6 +92,36 @@ def check_equivalence(weights, device: str, precision: str = "fp32") -> bool:
     return ok_all
 
 
+def check_graph_replays(weights, device: str, precision: str = "auto", calls: int = 5) -> bool:
+    """CUDA-graph replays (the upload, kernels and downloads captured together) give the same
+    bits as the same engine without graphs, call after call with new inputs, in every mode — and
+    the replays really happened."""
+    from services.idf_server.engine import EngineConfig, IdfEngine
+
+    graphs = IdfEngine(weights, device, precision)
+    plain = IdfEngine(weights, device, precision, config=EngineConfig(cuda_graphs=False))
+    rng = np.random.default_rng(7)
+    ok = True
+    for name, call in (
+        ("pairs+grad", lambda e, q, y: e.pairs(q, y[: len(q)], gradients=True)),
+        ("grid", lambda e, q, y: e.grid(q[:4], y[:50])),
+        ("min+grad 1x1k", lambda e, q, y: e.min(q[:1], y, gradients=True)),
+        ("min 300x1k", lambda e, q, y: e.min(q, y)),
+    ):
+        same = True
+        for _ in range(calls):
+            q = rng.uniform(-1.0, 1.0, (300, weights.arch.dof)).astype(np.float32)
+            y = rng.uniform(-0.8, 0.8, (1000, 3)).astype(np.float32)
+            a, b = call(graphs, q, y), call(plain, q, y)
+            for x, z in zip(a if isinstance(a, tuple) else (a,), b if isinstance(b, tuple) else (b,)):
+                same &= (x is None and z is None) or bool(np.array_equal(x, z))
+        print(f"  graph replays {graphs.precision} {name}: {_status(same)}")
+        ok &= same
+    ok &= graphs.graph_replays > 0 and plain.graph_replays == 0
+    print(f"graph replays ({graphs.graph_replays}): {_status(ok)}")
+    return ok
+
+
 def check_reduced_precision(weights, device: str, precisions, n: int = 65_536) -> list[dict]:
     from services.idf_server.engine import IdfEngine
 
@@ -233,6 +263,7 @@ def main(
     ok = check_equivalence(weights, device)
     # "auto" (the server's default on CUDA) is fp16x3 on the mma kernel: it must pass the fp32 bar too
     ok &= check_equivalence(weights, device, "fp16x3")
+    ok &= check_graph_replays(weights, device, "auto") & check_graph_replays(weights, device, "fp32")
     accuracy = check_reduced_precision(weights, device, precisions)
     if not bench:
         print(f"equivalence: {_status(ok)}")

@@ -620,6 +620,14 @@ class IdfEngine:
         if use_graph and plan.graph is None and plan.uses >= self.config.graph_after:
             plan.graph = self._capture(plan)
         with wp.ScopedDevice(self._dev):
+            if plan.graph is not None and self._events is None:
+                # One replay: the upload, the kernels and the downloads were captured together.
+                tk = time.perf_counter()
+                wp.capture_launch(plan.graph)
+                self.graph_replays += 1
+                wp.synchronize_device(self._dev)
+                self.last_timing = Timing((time.perf_counter() - tk) * 1e3, (time.perf_counter() - t0) * 1e3, False)
+                return
             self._in.upload(plan.n_in)
             if self._events is not None:
                 wp.record_event(self._events[0])
@@ -635,9 +643,7 @@ class IdfEngine:
             if not self.is_cuda:
                 wp.synchronize_device(self._dev)
             tk = time.perf_counter() - tk
-            self._out.download(plan.n_out)
-            if plan.n_outi:
-                self._outi.download(plan.n_outi)
+            self._download(plan)
             wp.synchronize_device(self._dev)
         if self._events is not None:
             kernel_ms = wp.get_event_elapsed_time(self._events[0], self._events[1])
@@ -645,12 +651,25 @@ class IdfEngine:
             kernel_ms = tk * 1e3
         self.last_timing = Timing(kernel_ms, (time.perf_counter() - t0) * 1e3, self._events is not None)
 
+    def _download(self, plan: _Plan) -> None:
+        self._out.download(plan.n_out)
+        if plan.n_outi:
+            self._outi.download(plan.n_outi)
+
     def _capture(self, plan: _Plan):
+        """The plan's launches as a CUDA graph; without GPU-event timing, with the input upload
+        before them and the result downloads after (pinned staging buffers: capturable copies),
+        so a replay is one driver call. Buffers that move (``_reserve``) drop every plan."""
+        copies = self._events is None
         with wp.ScopedDevice(self._dev):
             wp.capture_begin(device=self._dev)
             try:
+                if copies:
+                    self._in.upload(plan.n_in)
                 for cmd in plan.launches:
                     cmd.launch()
+                if copies:
+                    self._download(plan)
             finally:
                 graph = wp.capture_end(device=self._dev)
         return graph

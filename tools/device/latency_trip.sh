@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The request-path latency measurements of issues #5 and #8 in one device call (after staging):
 #   source tools/device/env.sh && bash tools/device/latency_trip.sh "$OUT"
+# 0. bench.check_gpu.check_graph_replays (graphs with their copies give the bits of plain launches);
 # 1. bench.e2e_trace: hop-by-hop breakdown of the 1 × 1k min+grad query, unpinned and pinned;
 # 2. bench.server --e2e-only: the issue's e2e rows, default and pinned (server and client on one core);
 # 3. MPPI frequency (3 trials per arm, one stack), unpinned and with 2 CPUs per stack.
@@ -9,6 +10,13 @@ out=${1:?output folder}
 card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | tr ' ' '-' | tr -d '[:space:]')
 echo "card: $card  cpus: $(nproc)  $(lscpu | grep 'Model name' | sed 's/  */ /g')"
 quiet() { grep -v "^Module\|^Warp\|Devices:\|\"cuda:0\"\|\"cpu\"\|Kernel cache\|/tmp/idf-warp" || true; }
+python3 -c "
+import sys
+from bench.check_gpu import check_graph_replays
+from idf.model.weights import load_weights
+w = load_weights('services/idf_server/models/panda.npz')
+sys.exit(0 if check_graph_replays(w, 'cuda:0', 'auto') else 1)
+" 2>&1 | quiet | grep -i "graph"
 python3 -m bench.e2e_trace --device cuda --queries 400 \
   --variants "${TRACE_VARIANTS:-blocking,blocking@2/2,spin@2-3/4-5,blocking@2-3/2-3,blocking@2/3}" \
   --out "$out/e2e-trace.json" 2>&1 | quiet | grep "plain p50"
