@@ -157,7 +157,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--points", type=int, default=16, help="P spheres per query of the sweep")
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--reps", type=int, default=400, help="queries per path, round and case (fewer for large B)")
+    parser.add_argument("--cpus", default="", metavar="LIST",
+                        help="pin the client and its server process to these CPUs (e.g. 1: one core for both; idf/cpus.py)")
     args = parser.parse_args(argv)
+    if args.cpus:
+        from idf.cpus import parse_cpus, pin_process
+
+        pin_process(parse_cpus(args.cpus))  # the spawned server process inherits it
 
     from protocol.client import IdfClient
     from protocol.zenoh_config import ZenohOptions, open_session
@@ -189,7 +195,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {"what": "MIN queries with gradients, zero-compute server, loopback TCP, separate processes; "
                       "raw = Zenoh get/reply of the same bytes, idf = IdfClient.query end to end; "
                       "medians over rounds of per-round percentiles",
-              "host": {"cpus": os.cpu_count(), "loadavg_1m_at_end": os.getloadavg()[0], "python": sys.version.split()[0]},
+              "host": {"cpus": os.cpu_count(), "loadavg_1m_at_end": os.getloadavg()[0], "python": sys.version.split()[0],
+                       "pinned_cpus": args.cpus or None, "date": time.strftime("%Y-%m-%d")},
               "rows": rows}
     args.out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
     _plot(rows, args.out.with_suffix(".png"))
