@@ -18,7 +18,7 @@ w = load_weights('services/idf_server/models/panda.npz')
 sys.exit(0 if check_graph_replays(w, 'cuda:0', 'auto') else 1)
 " 2>&1 | quiet | grep -i "graph"
 python3 -m bench.e2e_trace --device cuda --queries 400 \
-  --variants "${TRACE_VARIANTS:-blocking,blocking@2/2,spin@2-3/4-5,blocking@2-3/2-3,blocking@2/3}" \
+  --variants "${TRACE_VARIANTS:-blocking,blocking@2/2,blocking@2/3,spin@2/3,spin@2-3/4-5}" \
   --out "$out/e2e-trace.json" 2>&1 | quiet | grep "plain p50"
 python3 -m bench.server --device cuda --e2e-only --e2e-cpus "${E2E_CPUS:-2/2}" --out "$out/server-e2e.jsonl" 2>&1 | quiet | tail -8
 if [[ "${MPPI:-1}" == 1 ]]; then
