@@ -22,7 +22,7 @@ python3 -m bench.e2e_trace --device cuda --queries 400 \
   --out "$out/e2e-trace.json" 2>&1 | quiet | grep "plain p50"
 python3 -m bench.server --device cuda --e2e-only --e2e-cpus "${E2E_CPUS:-2/2}" --out "$out/server-e2e.jsonl" 2>&1 | quiet | tail -8
 if [[ "${MPPI:-1}" == 1 ]]; then
-  for pin in 0 2; do
+  for pin in 2 0; do
     python3 -m services.controller.experiments mppi --trials 3 --jobs 1 --device cuda --cpus-per-stack $pin \
       --out "$out/exp-mppi-freq-pin$pin.json" 2>&1 | grep -i "freq\|Hz\|original\|modified" | tail -4
   done
