@@ -65,7 +65,8 @@ def end_to_end(weights_path: str, device: str, device_name: str, queries: int, c
     q = robot.random_configurations(configs, rng)
     y = rng.uniform(-0.8, 0.8, (points, 3))
     engine = IdfEngine(load_weights(weights_path), device=device, precision="auto")  # the server's default
-    base = dict(bench="server-e2e", device=device_name, precision=engine.precision, mode="min", configs=configs,
+    name = engine.device_name if device_name == device else device_name  # (--e2e-only: no kernel rows named it)
+    base = dict(bench="server-e2e", device=name, precision=engine.precision, mode="min", configs=configs,
                 points=points, pairs=configs * points, gradients=True, spin_ms=spin_s * 1e3,
                 server_cpus=cpus[0], client_cpus=cpus[1])
     local, _ = _timed(lambda: engine.min(q, y, gradients=True), queries, warmup=5)
