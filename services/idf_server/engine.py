@@ -15,7 +15,8 @@ Jacobian launch at the B·K arg-min pairs only. ``links`` selects output columns
 
 Device buffers are allocated once and grown geometrically; each distinct call signature gets a
 cached plan (pre-recorded launches over views of those buffers), and on CUDA a plan that repeats
-is captured into a CUDA graph and replayed. :attr:`IdfEngine.last_timing` holds the kernel time of
+is captured into a CUDA graph — with the input upload and the result downloads, so a repeated
+query is one replay and one synchronization — and replayed. :attr:`IdfEngine.last_timing` holds the kernel time of
 the last call (CUDA events on the GPU, wall clock of the synchronous launches on the CPU).
 """
 
@@ -194,7 +195,8 @@ class EngineConfig:
 @dataclass(frozen=True)
 class Timing:
     """Timing of the last call: kernel_ms (GPU time by CUDA events on CUDA when timing is on,
-    else wall clock of the launches to completion), total_ms (the whole call, wall clock)."""
+    else wall clock of the launches to completion — for a CUDA-graph replay without timing, of the
+    replay with its captured upload and downloads), total_ms (the whole call, wall clock)."""
 
     kernel_ms: float
     total_ms: float
