@@ -26,6 +26,7 @@ import signal
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -164,6 +165,7 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
                 break
         if ready is None:
             raise RuntimeError(f"the {name} server exited (rc {proc.wait()}) before it was ready")
+        threading.Thread(target=proc.stdout.read, daemon=True).start()  # keep its pipe drained
         with open_session(ZenohOptions(rendezvous=rdv)) as session:
             client = IdfClient(session, spin_s=spin_s)
             client.wait_for_server(timeout=600)
@@ -194,8 +196,10 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
                 c["end"] = pc()
                 client_trace.append(c)
 
-            request_bytes = len(encode(client._build(q, y, "min", True, None, None, 5.0, True)))
-            reply_bytes = 388
+            from protocol.bench import _reply_bytes  # the zeros answer: the real reply's length
+
+            sample = client._build(q, y, "min", True, None, None, 5.0, True)
+            request_bytes, reply_bytes = len(encode(sample)), len(_reply_bytes(sample))
 
             def raw():
                 for _ in session.get(f"{client.keys.prefix}/raw?n={reply_bytes}", payload=bytes(request_bytes),
@@ -227,7 +231,7 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
     segs = [_segments(c, s) for c, s in zip(client_trace[20:], server_trace[20:]) if all(k in s for k in keys)]
     med = {k: statistics.median(s[k] for s in segs) * 1e3 for k in (*SEGMENTS, "total")}
     return {"variant": name, "server_args": extra, "server_cpus": server_cpus, "client_cpus": client_cpus, "precision": ready["precision"], "device": ready["device"],
-            "request_bytes": request_bytes, "queries": args.queries,
+            "request_bytes": request_bytes, "reply_bytes": reply_bytes, "queries": args.queries,
             "plain": out["plain"], "raw": out["raw"], "traced_median_ms": med}
 
 
