@@ -106,9 +106,17 @@ def _serve(args: argparse.Namespace) -> int:
             query.reply(query.key_expr, replies.setdefault(n, bytes(n)))
 
         raw_q = session.declare_queryable(f"{Keys().prefix}/raw", raw, complete=True)
-        server = IdfServer(session, config)
-        print(json.dumps({"event": "ready", "precision": server.engine.precision,
-                          "device": server.engine.device_name}), flush=True)
+        if args.zeros:  # the protocol path alone: protocol.bench's zero-compute answers
+            from idf.robot import load_robot
+            from protocol.bench import _zeros
+
+            server = ps.serve_distance(session, Keys(), _zeros, ps.ServerInfo(
+                "zeros0", "zeros", link_names=tuple(load_robot(shared=True).link_names)), spin_s=config.spin_s)
+            ready = {"event": "ready", "precision": "none", "device": "zero-compute handler"}
+        else:
+            server = IdfServer(session, config)
+            ready = {"event": "ready", "precision": server.engine.precision, "device": server.engine.device_name}
+        print(json.dumps(ready), flush=True)
         while not stop:
             time.sleep(0.05)
         server.close()
@@ -150,7 +158,8 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
     spin_s = 0.005 if "--spin-ms" in extra else 0.0
     rdv = f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen([sys.executable, "-m", "bench.e2e_trace", "--serve", "--device", args.device,
-                             "--rendezvous", rdv, "--trace", str(trace_path), "--cpus", server_cpus, *extra],
+                             "--rendezvous", rdv, "--trace", str(trace_path), "--cpus", server_cpus, *extra,
+                             *(["--zeros"] if args.zeros else [])],
                             cwd=ROOT, stdout=subprocess.PIPE, text=True)
     rng = np.random.default_rng(0)
     q = load_robot(shared=True).random_configurations(1, rng)
@@ -243,6 +252,8 @@ def main() -> int:
     p.add_argument("--variants", default=",".join(VARIANTS),
                    help="comma list of NAME[@SERVER_CPUS/CLIENT_CPUS], e.g. spin@2-3/4-5 (default: all, unpinned)")
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--zeros", action="store_true",
+                   help="a zero-compute handler instead of the model (the protocol path alone)")
     p.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--rendezvous", default="", help=argparse.SUPPRESS)
     p.add_argument("--trace", default="", help=argparse.SUPPRESS)

@@ -14,9 +14,25 @@ usual real-time practice (taskset, isolcpus); the CPUs are the operator's choice
 from __future__ import annotations
 
 import argparse
+import atexit
 import os
+import subprocess
+import sys
 
 from idf.errors import ConfigError
+
+# One spinner process per CPU: idle priority (any other thread preempts it at once), pinned, and
+# killed by the kernel when its parent dies (PR_SET_PDEATHSIG = 1, SIGKILL = 9).
+_SPINNER = """import ctypes, os, sys
+libc = ctypes.CDLL(None)
+libc.prctl(1, 9)
+if os.getppid() != int(sys.argv[2]):
+    sys.exit(0)
+os.sched_setaffinity(0, {int(sys.argv[1])})
+os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+while True:
+    pass
+"""
 
 
 def parse_cpus(text: str) -> frozenset[int]:
@@ -73,18 +89,64 @@ def pin_process(cpus: frozenset[int] | set[int]) -> frozenset[int]:
     return cpus
 
 
+class KeepWarm:
+    """Idle-priority spinners keeping ``cpus`` busy, so they never halt between queries.
+
+    A core that halts (even for 1 ms) runs the next query's Python from cold caches: on the 2-core
+    CPU VM a query decode took 117 µs after a 1 ms sleep against 21 µs back to back, 31 µs with a
+    spinner on the core; a zero-compute server and its client on two cores answered a 1 × 1k
+    query in 0.65 ms p50 back to back, 0.37 ms with spinners on both (5 ms gaps between queries:
+    1.02 → 0.80 ms). The spinners die with the thread that started them (PR_SET_PDEATHSIG): start
+    them from the main thread.
+    Each spinner is a ``SCHED_IDLE`` process (any normal thread preempts it at once) pinned to one
+    CPU; the price is those cores at 100 % (power, heat), as with the kernel's ``idle=poll``."""
+
+    def __init__(self, cpus: frozenset[int] | set[int]):
+        self.cpus = frozenset(cpus)
+        self.procs = [subprocess.Popen([sys.executable, "-c", _SPINNER, str(cpu), str(os.getpid())],
+                                       stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                       stderr=subprocess.DEVNULL) for cpu in sorted(self.cpus)]
+        atexit.register(self.close)
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait(5)
+
+    def __enter__(self) -> "KeepWarm":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+_KEEP_WARM: list[KeepWarm] = []
+
+
 def add_cpu_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """The ``--cpus LIST`` flag (default: no pinning)."""
+    """The ``--cpus LIST`` and ``--keep-warm`` flags (default: no pinning)."""
     parser.add_argument("--cpus", default="", metavar="LIST",
                         help="run this process's threads on these CPUs only, e.g. 2-3 (lower, steadier "
                              "latency; see idf/cpus.py); default: any CPU")
+    parser.add_argument("--keep-warm", action="store_true",
+                        help="with --cpus: keep those CPUs busy with an idle-priority spinner each, so they "
+                             "never halt between queries (lower latency; those cores run at 100 %%)")
     return parser
 
 
 def apply_cpu_args(args: argparse.Namespace) -> frozenset[int] | None:
-    """Pin this process as ``--cpus`` says (None when not given)."""
+    """Pin this process as ``--cpus`` says (None when not given); ``--keep-warm`` starts a
+    :class:`KeepWarm` on those CPUs for the life of the process."""
     text = getattr(args, "cpus", "") or ""
-    return pin_process(parse_cpus(text)) if text.strip() else None
+    if getattr(args, "keep_warm", False) and not text.strip():
+        raise ConfigError("--keep-warm needs --cpus (the CPUs to keep busy)")
+    if not text.strip():
+        return None
+    cpus = pin_process(parse_cpus(text))
+    if getattr(args, "keep_warm", False):
+        _KEEP_WARM.append(KeepWarm(cpus))
+    return cpus
 
 
 def format_cpus(cpus: frozenset[int] | set[int]) -> str:

@@ -112,3 +112,40 @@ def test_experiment_stacks_get_disjoint_cpu_sets():
         ExperimentConfig(kind="mppi", jobs=n, cpus_per_stack=2)
     with pytest.raises(ConfigError, match="cpus_per_stack"):
         ExperimentConfig(kind="mppi", cpus_per_stack=-1)
+
+
+def test_keep_warm_spinners_are_idle_priority_pinned_and_die_with_their_parent():
+    import time
+
+    from idf.cpus import KeepWarm
+
+    cpu = max(available_cpus())
+    with KeepWarm({cpu}) as warm:
+        (proc,) = warm.procs
+        deadline = time.monotonic() + 10
+        while os.sched_getaffinity(proc.pid) != {cpu} or os.sched_getscheduler(proc.pid) != os.SCHED_IDLE:
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.01)
+    assert proc.poll() is not None  # closed with the block
+    # a parent that dies without cleaning up (no atexit) takes its spinners along
+    code = ("import os, sys, time\nfrom idf.cpus import KeepWarm\nk = KeepWarm({%d})\n"
+            "print(k.procs[0].pid, flush=True)\ntime.sleep(0.5)\nos._exit(0)\n" % cpu)
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                         env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    pid = int(out.stdout.split()[0])
+    deadline = time.monotonic() + 10
+    while os.path.exists(f"/proc/{pid}") and _state(pid) != "Z":
+        assert time.monotonic() < deadline, "the spinner outlived its parent"
+        time.sleep(0.05)
+    with pytest.raises(ConfigError, match="--keep-warm needs --cpus"):
+        import argparse
+
+        apply_cpu_args(add_cpu_args(argparse.ArgumentParser()).parse_args(["--keep-warm"]))
+
+
+def _state(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return "gone"
