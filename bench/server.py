@@ -47,12 +47,14 @@ def _timed(call, queries: int, warmup: int) -> tuple[list[float], list[float]]:
 
 
 def end_to_end(weights_path: str, device: str, device_name: str, queries: int, configs: int = 1,
-               points: int = 1000, spin_s: float = 0.0, cpus: tuple[str, str] = ("", "")) -> list[dict]:
+               points: int = 1000, spin_s: float = 0.0, cpus: tuple[str, str] = ("", ""),
+               keep_warm: bool = False) -> list[dict]:
     """Round trips of a min+gradients query through a real server process, and the in-process
     baseline; plus the same server answering a 1 × 1-point query without gradients (``tiny``:
     the fixed cost of Zenoh, encoding and the server's queue, next to its compute time).
     ``cpus`` = (server, client) CPU lists ("" = any CPU): the server's ``--cpus``, and this
-    process pinned the same way while its client queries (idf/cpus.py)."""
+    process pinned the same way while its client queries (idf/cpus.py); ``keep_warm`` adds
+    idle-priority spinners on both sets (the server's ``--keep-warm``)."""
     from idf.cpus import available_cpus, parse_cpus, pin_process  # noqa: F401
     from idf.model.weights import load_weights
     from idf.robot import load_robot
@@ -68,7 +70,7 @@ def end_to_end(weights_path: str, device: str, device_name: str, queries: int, c
     name = engine.device_name if device_name == device else device_name  # (--e2e-only: no kernel rows named it)
     base = dict(bench="server-e2e", device=name, precision=engine.precision, mode="min", configs=configs,
                 points=points, pairs=configs * points, gradients=True, spin_ms=spin_s * 1e3,
-                server_cpus=cpus[0], client_cpus=cpus[1])
+                server_cpus=cpus[0], client_cpus=cpus[1], keep_warm=keep_warm)
     local, _ = _timed(lambda: engine.min(q, y, gradients=True), queries, warmup=5)
     del engine
 
@@ -76,19 +78,26 @@ def end_to_end(weights_path: str, device: str, device_name: str, queries: int, c
     env = dict(os.environ, IDF_ZENOH_RENDEZVOUS=rdv)
     proc = subprocess.Popen([sys.executable, "-m", "services.idf_server", "--model", weights_path,
                              "--device", device, "--log-level", "WARNING", "--spin-ms", str(spin_s * 1e3),
-                             "--cpus", cpus[0]],
+                             "--cpus", cpus[0], *(["--keep-warm"] if keep_warm else [])],
                             cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL)
     every_cpu = available_cpus()
+    warm = None
     try:
         if cpus[1]:
             pin_process(parse_cpus(cpus[1]))
+            if keep_warm:
+                from idf.cpus import KeepWarm
+
+                warm = KeepWarm(parse_cpus(cpus[1]))
         with open_session(ZenohOptions(rendezvous=rdv)) as session:
             client = IdfClient(session, spin_s=spin_s)
             client.wait_for_server(timeout=600)
             remote, compute = _timed(lambda: client.query(q, y, mode="min", gradients=True, timeout=30), queries, 10)
             tiny, tiny_compute = _timed(lambda: client.query(q, y[:1], mode="min", timeout=30), queries, 10)
     finally:
+        if warm is not None:
+            warm.close()
         pin_process(every_cpu)
         proc.send_signal(signal.SIGINT)
         try:
@@ -121,6 +130,8 @@ def main() -> int:
     p.add_argument("--e2e-cpus", default="", metavar="SERVER/CLIENT",
                    help="also end to end with the server pinned to SERVER CPUs and the client to CLIENT CPUs "
                         "(e.g. 2/2: one core for both; idf/cpus.py)")
+    p.add_argument("--keep-warm", action="store_true", help="with --e2e-cpus: also rows with idle-priority spinners "
+                   "keeping those CPUs from halting (idf/cpus.py KeepWarm)")
     args = p.parse_args()
 
     import torch
@@ -156,6 +167,10 @@ def main() -> int:
         server_cpus, _, client_cpus = args.e2e_cpus.partition("/")
         e2e += [{**r, "impl": r["impl"] + "-pinned"} for r in end_to_end(args.model, args.device, device_name,
                 50 if args.quick else args.queries, cpus=(server_cpus, client_cpus)) if r["impl"] != "warp-inprocess"]  # fmt: skip
+        if args.keep_warm:
+            e2e += [{**r, "impl": r["impl"] + "-pinned-warm"} for r in end_to_end(args.model, args.device, device_name,
+                    50 if args.quick else args.queries, cpus=(server_cpus, client_cpus), keep_warm=True)
+                    if r["impl"] != "warp-inprocess"]  # fmt: skip
     with open(out, "a") as f:
         for r in e2e:
             f.write(json.dumps({**r, **stamp}) + "\n")
