@@ -3,8 +3,9 @@ processes — for issue #5's 1 configuration × 1k points ``min`` query with gra
 
     python -m bench.e2e_trace --device cuda [--out bench/results/e2e-trace-gpu.json]
 
-For each variant (the server's worker blocking or polling — ``--spin-ms`` — and the server and
-client processes pinned to CPUs or not: ``spin@2-3/4-5``) a real server
+For each variant (the server's worker blocking or polling — ``--spin-ms`` —, or blocking with
+idle-priority spinners keeping both sides' CPUs awake — ``warm``, idf/cpus.py —, and the server
+and client processes pinned to CPUs or not: ``spin@2-3/4-5``, ``warm@2/3``) a real server
 process (:class:`~services.idf_server.server.IdfServer`, the shipped model, its default precision)
 is started with timestamps added around its steps (Zenoh callback entry, worker start, decode,
 handler, encode, reply sent), and the client records its own (build + encode, the reply's arrival
@@ -32,13 +33,13 @@ from pathlib import Path
 
 import numpy as np
 
-from idf.cpus import available_cpus, parse_cpus, pin_process
+from idf.cpus import KeepWarm, available_cpus, parse_cpus, pin_process
 
 EVERY_CPU = available_cpus()  # at start-up, before any variant pins this process
 ROOT = Path(__file__).resolve().parents[1]
 SEGMENTS = ("client_build_encode", "get_call", "to_server", "hand_over", "decode", "handler", "encode",
             "reply_call", "to_client", "client_wake", "client_decode")
-VARIANTS = {"blocking": [], "spin": ["--spin-ms", "5"]}
+VARIANTS = {"blocking": [], "spin": ["--spin-ms", "5"], "warm": ["--keep-warm"]}  # warm: needs CPUs
 
 
 def parse_variant(text: str) -> tuple[list[str], str, str]:
@@ -62,6 +63,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     if args.cpus:
         pin_process(parse_cpus(args.cpus))
+    warm = KeepWarm(parse_cpus(args.cpus)) if args.keep_warm and args.cpus else None
     pc = time.perf_counter
     trace: list[dict] = []
 
@@ -121,6 +123,8 @@ def _serve(args: argparse.Namespace) -> int:
             time.sleep(0.05)
         server.close()
         raw_q.undeclare()
+    if warm is not None:
+        warm.close()
     Path(args.trace).write_text(json.dumps(trace))
     return 0
 
@@ -154,7 +158,10 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
     from services.orchestrate import free_port
 
     extra, server_cpus, client_cpus = parse_variant(name)
+    if "--keep-warm" in extra and not (server_cpus and client_cpus):
+        raise SystemExit(f"{name}: keep-warm variants need CPUs for both sides, e.g. warm@2/3")
     pin_process(parse_cpus(client_cpus) if client_cpus else EVERY_CPU)
+    warm = KeepWarm(parse_cpus(client_cpus)) if "--keep-warm" in extra else None
     spin_s = 0.005 if "--spin-ms" in extra else 0.0
     rdv = f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen([sys.executable, "-m", "bench.e2e_trace", "--serve", "--device", args.device,
@@ -228,6 +235,8 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
             for i in range(args.queries + 20):
                 traced()
     finally:
+        if warm is not None:
+            warm.close()
         proc.send_signal(signal.SIGINT)
         try:
             proc.wait(30)
@@ -259,6 +268,7 @@ def main() -> int:
     p.add_argument("--trace", default="", help=argparse.SUPPRESS)
     p.add_argument("--spin-ms", type=float, default=0.0, help=argparse.SUPPRESS)
     p.add_argument("--cpus", default="", help=argparse.SUPPRESS)
+    p.add_argument("--keep-warm", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.serve:
         return _serve(args)
