@@ -112,6 +112,9 @@ def test_experiment_stacks_get_disjoint_cpu_sets():
         ExperimentConfig(kind="mppi", jobs=n, cpus_per_stack=2)
     with pytest.raises(ConfigError, match="cpus_per_stack"):
         ExperimentConfig(kind="mppi", cpus_per_stack=-1)
+    with pytest.raises(ConfigError, match="keep_warm: needs cpus_per_stack"):
+        ExperimentConfig(kind="mppi", keep_warm=True)
+    assert ExperimentConfig(kind="mppi", cpus_per_stack=1, keep_warm=True).keep_warm
 
 
 def test_keep_warm_spinners_are_idle_priority_pinned_and_die_with_their_parent():

@@ -128,6 +128,9 @@ class ExperimentConfig:
     # ``cpus_per_stack`` CPUs from 1 + j·cpus_per_stack on (CPU 0 left to the system; idf/cpus.py).
     # 0: no pinning.
     cpus_per_stack: int = 0
+    # With cpus_per_stack: each stack's server keeps its CPUs from halting (idle-priority
+    # spinners, ``idf-server --keep-warm``), which the stack's sim and controller share.
+    keep_warm: bool = False
 
     def stack_cpus(self, job: int) -> str:
         """The CPU list of stack ``job`` ("" when not pinned)."""
@@ -147,6 +150,8 @@ class ExperimentConfig:
             raise ConfigError(f"jobs: expected a positive integer (concurrent stacks), got {self.jobs!r}")
         if isinstance(self.cpus_per_stack, bool) or not isinstance(self.cpus_per_stack, int) or self.cpus_per_stack < 0:
             raise ConfigError(f"cpus_per_stack: expected an integer ≥ 0, got {self.cpus_per_stack!r}")
+        if self.keep_warm and not self.cpus_per_stack:
+            raise ConfigError("keep_warm: needs cpus_per_stack (the CPUs to keep busy)")
         if self.cpus_per_stack:
             from idf.cpus import online_cpus
 
@@ -453,7 +458,8 @@ def run_stack(job: int, shared: _Shared) -> None:
         while job > 0 and not shared.first_server_ready.wait(0.5):
             if shared.stop.is_set():
                 return
-        stack.start("idf-server", idf_server_argv(*pin, model=cfg.model, device=cfg.device))
+        warm = ["--keep-warm"] if cfg.keep_warm else []
+        stack.start("idf-server", idf_server_argv(*pin, *warm, model=cfg.model, device=cfg.device))
         try:
             status = stack.wait_server(timeout=cfg.server_timeout_s)
         finally:
@@ -573,7 +579,7 @@ def run_experiment(cfg: ExperimentConfig, progress: Callable[[str], None]) -> di
         results.append(res)
     status = shared.status
     doc: dict = {"trials": cfg.trials, "seed": cfg.seed, "jobs": cfg.jobs,
-                 "cpus_per_stack": cfg.cpus_per_stack}
+                 "cpus_per_stack": cfg.cpus_per_stack, "keep_warm": cfg.keep_warm}
     complete = all(len(r.trials) == cfg.trials for r in results)
     if complete:
         checkpoint.remove()
@@ -738,6 +744,8 @@ def parser() -> argparse.ArgumentParser:
                         "concurrently; iterations are unaffected (lockstep), freq_hz is measured under contention")
     p.add_argument("--cpus-per-stack", type=int, default=0,
                    help="pin each stack's services to this many CPUs of their own, from CPU 1 on (0: no pinning)")
+    p.add_argument("--keep-warm", action="store_true",
+                   help="with --cpus-per-stack: each stack's server keeps its CPUs from halting (idf/cpus.py)")
     return p
 
 
@@ -756,7 +764,7 @@ def main(argv: list[str] | None = None) -> int:
             particles=args.particles, horizon=args.horizon, controller_flags=tuple(args.controller_flags or ()),
             arms=tuple(args.arms or ()), log_dir=args.log_dir, echo=args.echo, plot=args.plot,
             time_budget_s=args.time_budget_s, resume=args.resume, jobs=args.jobs,
-            cpus_per_stack=args.cpus_per_stack,
+            cpus_per_stack=args.cpus_per_stack, keep_warm=args.keep_warm,
         )
     except IdfError as exc:
         log(f"bad arguments: {exc}")

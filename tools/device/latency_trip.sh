@@ -4,7 +4,7 @@
 # 0. bench.check_gpu.check_graph_replays (graphs with their copies give the bits of plain launches);
 # 1. bench.e2e_trace: hop-by-hop breakdown of the 1 × 1k min+grad query, unpinned and pinned;
 # 2. bench.server --e2e-only: the issue's e2e rows, default, pinned (server and client on a core each) and kept warm;
-# 3. MPPI frequency (3 trials per arm, one stack), with 3 CPUs per stack and unpinned.
+# 3. MPPI frequency (3 trials per arm, one stack): 3 CPUs per stack kept warm, pinned only, unpinned.
 set -u
 out=${1:?output folder}
 card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | tr ' ' '-' | tr -d '[:space:]')
@@ -18,12 +18,17 @@ w = load_weights('services/idf_server/models/panda.npz')
 sys.exit(0 if check_graph_replays(w, 'cuda:0', 'auto') else 1)
 " 2>&1 | quiet | grep -i "graph"
 python3 -m bench.e2e_trace --device cuda --queries 400 \
-  --variants "${TRACE_VARIANTS:-blocking,blocking@2/2,blocking@2/3,spin@2/3,spin@2-3/4-5}" \
+  --variants "${TRACE_VARIANTS:-blocking,blocking@2/2,warm@2/2,blocking@2/3,warm@2/3,spin@2/3}" \
   --out "$out/e2e-trace.json" 2>&1 | quiet | grep "plain p50"
 python3 -m bench.server --device cuda --e2e-only --e2e-cpus "${E2E_CPUS:-2/3}" --keep-warm --out "$out/server-e2e.jsonl" 2>&1 | quiet | tail -8
 if [[ "${MPPI:-1}" == 1 ]]; then
-  for pin in ${MPPI_PINS:-3 0}; do
-    python3 -m services.controller.experiments mppi --trials 3 --jobs 1 --device cuda --cpus-per-stack $pin \
-      --out "$out/exp-mppi-freq-pin$pin.json" 2>&1 | grep -i "freq\|Hz\|original\|modified" | tail -4
+  for setting in ${MPPI_SETTINGS:-warm3 pin3 none}; do
+    case $setting in
+      warm3) flags="--cpus-per-stack 3 --keep-warm" ;;
+      pin3) flags="--cpus-per-stack 3" ;;
+      *) flags="" ;;
+    esac
+    python3 -m services.controller.experiments mppi --trials 3 --jobs 1 --device cuda $flags \
+      --out "$out/exp-mppi-freq-$setting.json" 2>&1 | tail -1 | cut -c1-900
   done
 fi
