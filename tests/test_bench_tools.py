@@ -1,0 +1,41 @@
+"""The latency tracer the closing notes rely on (bench/e2e_trace.py), run for real: a zero-compute
+server process and a client over loopback Zenoh, unpinned and kept warm on one CPU. Its hops must
+be causally ordered (every segment ≥ 0 but the single-core overlap of the get call) and account
+for the round trip."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from idf.cpus import available_cpus
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = [pytest.mark.timeout(300), pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux")]
+
+
+def test_e2e_trace_segments_are_ordered_and_add_up(tmp_path):
+    cpu = max(available_cpus())
+    out = tmp_path / "trace.json"
+    proc = subprocess.run([sys.executable, "-m", "bench.e2e_trace", "--zeros", "--queries", "60", "--points", "100",
+                           "--variants", f"blocking,warm@{cpu}/{cpu}", "--out", str(out)],
+                          cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True,
+                          timeout=280)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    doc = json.loads(out.read_text())
+    assert [r["variant"] for r in doc["rows"]] == ["blocking", f"warm@{cpu}/{cpu}"]
+    for row in doc["rows"]:
+        seg = row["traced_median_ms"]
+        for name in ("client_build_encode", "to_server", "hand_over", "decode", "handler", "encode",
+                     "to_client", "client_wake", "client_decode"):
+            assert seg[name] >= 0, (row["variant"], name, seg[name])
+        chain = sum(seg[k] for k in ("client_build_encode", "to_server", "hand_over", "decode", "handler",
+                                     "encode", "to_client", "client_wake", "client_decode"))
+        assert 0.5 * seg["total"] < chain < 1.5 * seg["total"]  # medians of a per-query identity
+        assert row["plain"]["p50_ms"] > 0 and row["raw"]["p50_ms"] > 0
+        assert row["request_bytes"] > 100 * 12 and row["reply_bytes"] > 0
