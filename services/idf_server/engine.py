@@ -16,8 +16,9 @@ Jacobian launch at the B·K arg-min pairs only. ``links`` selects output columns
 Device buffers are allocated once and grown geometrically; each distinct call signature gets a
 cached plan (pre-recorded launches over views of those buffers), and on CUDA a plan that repeats
 is captured into a CUDA graph — with the input upload and the result downloads, so a repeated
-query is one replay and one synchronization — and replayed. :attr:`IdfEngine.last_timing` holds the kernel time of
-the last call (CUDA events on the GPU, wall clock of the synchronous launches on the CPU).
+query is one replay and one synchronization — and replayed. :attr:`IdfEngine.last_timing` holds
+the kernel time of the last call (CUDA events on the GPU, wall clock of the synchronous launches
+on the CPU).
 """
 
 from __future__ import annotations
