@@ -18,6 +18,7 @@ import atexit
 import os
 import subprocess
 import sys
+import time
 
 from idf.errors import ConfigError
 
@@ -101,18 +102,44 @@ class KeepWarm:
     Each spinner is a ``SCHED_IDLE`` process (any normal thread preempts it at once) pinned to one
     CPU; the price is those cores at 100 % (power, heat), as with the kernel's ``idle=poll``."""
 
-    def __init__(self, cpus: frozenset[int] | set[int]):
+    def __init__(self, cpus: frozenset[int] | set[int], start_timeout_s: float = 10.0):
+        """Start the spinners and wait until each runs at idle priority on its CPU; ConfigError
+        (and none left running) if one cannot."""
         self.cpus = frozenset(cpus)
         self.procs = [subprocess.Popen([sys.executable, "-c", _SPINNER, str(cpu), str(os.getpid())],
                                        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                       stderr=subprocess.DEVNULL) for cpu in sorted(self.cpus)]
+                                       stderr=subprocess.PIPE) for cpu in sorted(self.cpus)]
         atexit.register(self.close)
+        try:
+            for cpu, proc in zip(sorted(self.cpus), self.procs):
+                self._wait_ready(cpu, proc, start_timeout_s)
+        except BaseException:
+            self.close()
+            raise
+
+    @staticmethod
+    def _wait_ready(cpu: int, proc: subprocess.Popen, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if proc.poll() is not None:
+                err = proc.stderr.read().decode(errors="replace").strip().splitlines() if proc.stderr else []
+                raise ConfigError(f"--keep-warm: the spinner for CPU {cpu} exited ({err[-1] if err else proc.returncode})")
+            try:
+                if os.sched_getscheduler(proc.pid) == os.SCHED_IDLE and os.sched_getaffinity(proc.pid) == {cpu}:
+                    return
+            except OSError:  # exiting meanwhile: the next turn reports it
+                pass
+            if time.monotonic() > deadline:
+                raise ConfigError(f"--keep-warm: the spinner for CPU {cpu} did not start within {timeout_s} s")
+            time.sleep(0.005)
 
     def close(self) -> None:
         for p in self.procs:
             if p.poll() is None:
                 p.kill()
                 p.wait(5)
+            if p.stderr is not None:
+                p.stderr.close()
 
     def __enter__(self) -> "KeepWarm":
         return self

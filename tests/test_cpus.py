@@ -152,3 +152,11 @@ def _state(pid: int) -> str:
             return f.read().rsplit(")", 1)[1].split()[0]
     except OSError:
         return "gone"
+
+
+def test_keep_warm_reports_a_spinner_that_cannot_start():
+    from idf.cpus import KeepWarm
+
+    missing = max(online_cpus()) + 1  # the spinner's own sched_setaffinity fails
+    with pytest.raises(ConfigError, match=f"spinner for CPU {missing} exited"):
+        KeepWarm({missing})
