@@ -1,14 +1,18 @@
-"""CPU affinity for latency-critical processes (``--cpus`` of the server, controllers, simulator).
+"""CPU affinity for latency-critical processes (``--cpus`` / ``--keep-warm`` of the server,
+controllers and simulator; docs/latency.md).
 
 A query's round trip crosses a handful of threads (the client's, Zenoh's receive and send tasks
 on both sides, the server's worker). On a multi-core host, every hand-over to a thread that
 sleeps on another, idle core costs a wake-up of that core, and Python then runs on cold caches:
-on a 16-core H200 host (bench/results/e2e-trace-gpu-h200.json) the server's decode of a 1 × 1k
-query took 150 µs between queries against 17 µs back to back. Keeping a process's threads on one
-or two cores (``--cpus 2-3``) turns those hand-overs into switches on a warm core. This is the
-usual real-time practice (taskset, isolcpus); the CPUs are the operator's choice.
+on a 16-vCPU H200 host (bench/results/e2e-trace-gpu-h200-unpinned.json) the server's decode of a
+1 × 1k query took 150 µs inside the round trip against 17 µs back to back. Keeping a process's
+threads on one or two cores (``--cpus 2-3``) turns those hand-overs into switches on a warm core
+(raw Zenoh round trip 0.36 → 0.15 ms there); :class:`KeepWarm` keeps the cores from halting at
+all. This is the usual real-time practice (taskset, isolcpus, idle=poll); the CPUs are the
+operator's choice.
 
     pin_process(parse_cpus("2-3"))   # every thread of this process, and those started later
+    KeepWarm({2, 3})                 # idle-priority spinners: the cores never halt
 """
 
 from __future__ import annotations
