@@ -156,19 +156,30 @@ _KEEP_WARM: list[KeepWarm] = []
 
 
 def add_cpu_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """The ``--cpus LIST`` and ``--keep-warm`` flags (default: no pinning)."""
+    """The process latency flags: ``--cpus LIST``, ``--keep-warm``, ``--switch-interval-ms``
+    (defaults: no pinning, Python's own switch interval)."""
     parser.add_argument("--cpus", default="", metavar="LIST",
                         help="run this process's threads on these CPUs only, e.g. 2-3 (lower, steadier "
                              "latency; see idf/cpus.py); default: any CPU")
     parser.add_argument("--keep-warm", action="store_true",
                         help="with --cpus: keep those CPUs busy with an idle-priority spinner each, so they "
                              "never halt between queries (lower latency; those cores run at 100 %%)")
+    parser.add_argument("--switch-interval-ms", type=float, default=None, metavar="MS",
+                        help="Python's GIL switch interval (Python's default 5 ms; idf-controller: 0.5 ms): how "
+                             "long a thread whose reply arrived may wait for the GIL while another thread runs "
+                             "Python (bench/gil_contention.py)")
     return parser
 
 
 def apply_cpu_args(args: argparse.Namespace) -> frozenset[int] | None:
     """Pin this process as ``--cpus`` says (None when not given); ``--keep-warm`` starts a
-    :class:`KeepWarm` on those CPUs for the life of the process."""
+    :class:`KeepWarm` on those CPUs for the life of the process; ``--switch-interval-ms`` sets
+    :func:`sys.setswitchinterval`."""
+    interval = getattr(args, "switch_interval_ms", None)
+    if interval is not None:
+        if not (0.001 <= interval <= 1000.0):
+            raise ConfigError(f"--switch-interval-ms: expected 0.001 to 1000 ms, got {interval}")
+        sys.setswitchinterval(interval / 1e3)
     text = getattr(args, "cpus", "") or ""
     if getattr(args, "keep_warm", False) and not text.strip():
         raise ConfigError("--keep-warm needs --cpus (the CPUs to keep busy)")

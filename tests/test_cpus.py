@@ -69,6 +69,14 @@ def test_cpus_the_machine_lacks_are_refused_clearly():
 
     args = add_cpu_args(argparse.ArgumentParser()).parse_args([])
     assert apply_cpu_args(args) is None  # not given: nothing pinned
+    before = sys.getswitchinterval()
+    try:
+        apply_cpu_args(add_cpu_args(argparse.ArgumentParser()).parse_args(["--switch-interval-ms", "0.5"]))
+        assert sys.getswitchinterval() == pytest.approx(0.0005)
+        with pytest.raises(ConfigError, match="switch-interval-ms"):
+            apply_cpu_args(add_cpu_args(argparse.ArgumentParser()).parse_args(["--switch-interval-ms", "0"]))
+    finally:
+        sys.setswitchinterval(before)
 
 
 def test_server_process_runs_pinned_and_rejects_a_missing_cpu():
