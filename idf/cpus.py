@@ -165,9 +165,10 @@ def add_cpu_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                         help="with --cpus: keep those CPUs busy with an idle-priority spinner each, so they "
                              "never halt between queries (lower latency; those cores run at 100 %%)")
     parser.add_argument("--switch-interval-ms", type=float, default=None, metavar="MS",
-                        help="Python's GIL switch interval (Python's default 5 ms; idf-controller: 0.5 ms): how "
-                             "long a thread whose reply arrived may wait for the GIL while another thread runs "
-                             "Python (bench/gil_contention.py)")
+                        help="Python's GIL switch interval (default: Python's 5 ms): how long a thread whose reply "
+                             "arrived may wait for the GIL while another thread runs Python; shorter helps a "
+                             "query thread beside a busy main thread, costs switches otherwise "
+                             "(bench/gil_contention.py)")
     return parser
 
 

@@ -51,11 +51,6 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=f"idf-controller {name}", description=desc)
     module.add_arguments(parser)
     add_cpu_args(parser)
-    # Controllers overlap their distance query (a worker thread) with Python work on the main
-    # thread; at Python's 5 ms switch interval the worker waited that long for the GIL to send or
-    # decode: a zero-compute 1 × 1k query took 6.2 ms p50 beside a busy main thread, 1.3 ms at
-    # 0.5 ms (2-core VM, bench/results/gil-contention-cpu.json).
-    parser.set_defaults(switch_interval_ms=0.5)
     add_zenoh_args(parser)
     args = parser.parse_args(argv[1:])
     try:

@@ -5,7 +5,7 @@
 # 1. bench.e2e_trace: hop-by-hop breakdown of the 1 × 1k min+grad query, unpinned and pinned;
 # 2. bench.server --e2e-only: the e2e rows, default, pinned (server and client on a core each) and kept warm;
 # 3. MPPI frequency (3 trials per arm, one stack): 3 CPUs per stack kept warm (controller GIL switch
-#    interval 0.5 ms, its default, and Python's 5 ms), pinned only, unpinned.
+#    interval Python's 5 ms and 0.5 ms), pinned only, unpinned.
 set -u
 out=${1:?output folder}
 card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | tr ' ' '-' | tr -d '[:space:]')
@@ -23,10 +23,10 @@ python3 -m bench.e2e_trace --device cuda --queries 400 \
   --out "$out/e2e-trace.json" 2>&1 | quiet | grep "plain p50"
 python3 -m bench.server --device cuda --e2e-only --e2e-cpus "${E2E_CPUS:-2/3}" --keep-warm --out "$out/server-e2e.jsonl" 2>&1 | quiet | tail -8
 if [[ "${MPPI:-1}" == 1 ]]; then
-  for setting in ${MPPI_SETTINGS:-warm3 warm3-gil5 pin3 none}; do
+  for setting in ${MPPI_SETTINGS:-warm3 warm3-gil05 pin3 none}; do
     case $setting in
       warm3) flags="--cpus-per-stack 3 --keep-warm" ;;
-      warm3-gil5) flags="--cpus-per-stack 3 --keep-warm --controller-flag=--switch-interval-ms --controller-flag=5" ;;
+      warm3-gil05) flags="--cpus-per-stack 3 --keep-warm --controller-flag=--switch-interval-ms --controller-flag=0.5" ;;
       pin3) flags="--cpus-per-stack 3" ;;
       *) flags="" ;;
     esac
