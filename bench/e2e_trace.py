@@ -33,9 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-from idf.cpus import KeepWarm, available_cpus, parse_cpus, pin_process
+from bench.kernels import timed_calls
+from bench.server import latency_percentiles
+from idf.cpus import add_cpu_args, apply_cpu_args, pinned
 
-EVERY_CPU = available_cpus()  # at start-up, before any variant pins this process
 ROOT = Path(__file__).resolve().parents[1]
 SEGMENTS = ("client_build_encode", "get_call", "to_server", "hand_over", "decode", "handler", "encode",
             "reply_call", "to_client", "client_wake", "client_decode")
@@ -53,17 +54,14 @@ def parse_variant(text: str) -> tuple[list[str], str, str]:
 
 def _serve(args: argparse.Namespace) -> int:
     """The instrumented server process (``--serve``): an IdfServer, plus a raw queryable."""
-    import zenoh
-
     import protocol.server as ps
+    from protocol.bench import raw_answer
     from protocol.keys import Keys
     from protocol.transport import QueryWorker
     from protocol.zenoh_config import ZenohOptions, open_session
     from services.idf_server.server import IdfServer, ServerConfig
 
-    if args.cpus:
-        pin_process(parse_cpus(args.cpus))
-    warm = KeepWarm(parse_cpus(args.cpus)) if args.keep_warm and args.cpus else None
+    apply_cpu_args(args)  # --cpus / --keep-warm as the services take them
     pc = time.perf_counter
     trace: list[dict] = []
 
@@ -100,14 +98,7 @@ def _serve(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
     config = ServerConfig(device=args.device, spin_s=args.spin_ms / 1e3)
     with open_session(ZenohOptions(rendezvous=args.rendezvous)) as session:
-        replies: dict[int, bytes] = {}
-
-        def raw(query: zenoh.Query) -> None:
-            n = int(query.parameters.get("n"))
-            query.payload.to_bytes()
-            query.reply(query.key_expr, replies.setdefault(n, bytes(n)))
-
-        raw_q = session.declare_queryable(f"{Keys().prefix}/raw", raw, complete=True)
+        raw_q = session.declare_queryable(f"{Keys().prefix}/raw", raw_answer(), complete=True)
         if args.zeros:  # the protocol path alone: protocol.bench's zero-compute answers
             from idf.robot import load_robot
             from protocol.bench import _zeros
@@ -123,8 +114,6 @@ def _serve(args: argparse.Namespace) -> int:
             time.sleep(0.05)
         server.close()
         raw_q.undeclare()
-    if warm is not None:
-        warm.close()
     Path(args.trace).write_text(json.dumps(trace))
     return 0
 
@@ -158,10 +147,9 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
     from services.orchestrate import free_port
 
     extra, server_cpus, client_cpus = parse_variant(name)
-    if "--keep-warm" in extra and not (server_cpus and client_cpus):
+    keep_warm = "--keep-warm" in extra
+    if keep_warm and not (server_cpus and client_cpus):
         raise SystemExit(f"{name}: keep-warm variants need CPUs for both sides, e.g. warm@2/3")
-    pin_process(parse_cpus(client_cpus) if client_cpus else EVERY_CPU)
-    warm = KeepWarm(parse_cpus(client_cpus)) if "--keep-warm" in extra else None
     spin_s = 0.005 if "--spin-ms" in extra else 0.0
     rdv = f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen([sys.executable, "-m", "bench.e2e_trace", "--serve", "--device", args.device,
@@ -182,7 +170,7 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
         if ready is None:
             raise RuntimeError(f"the {name} server exited (rc {proc.wait()}) before it was ready")
         threading.Thread(target=proc.stdout.read, daemon=True).start()  # keep its pipe drained
-        with open_session(ZenohOptions(rendezvous=rdv)) as session:
+        with pinned(client_cpus, keep_warm), open_session(ZenohOptions(rendezvous=rdv)) as session:
             client = IdfClient(session, spin_s=spin_s)
             client.wait_for_server(timeout=600)
             key = client.keys.distance
@@ -222,21 +210,11 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
                                      timeout=5.0, target=_TARGET, consolidation=_CONSOLIDATION):
                     break
 
-            out = {}
-            for label, fn in (("plain", plain), ("raw", raw)):
-                for _ in range(20):
-                    fn()
-                xs = []
-                for _ in range(args.queries):
-                    t0 = pc()
-                    fn()
-                    xs.append(pc() - t0)
-                out[label] = {"p50_ms": float(np.percentile(xs, 50) * 1e3), "p99_ms": float(np.percentile(xs, 99) * 1e3)}
-            for i in range(args.queries + 20):
+            out = {label: latency_percentiles(timed_calls(fn, args.queries, warmup=20)[0])
+                   for label, fn in (("plain", plain), ("raw", raw))}
+            for _ in range(args.queries + 20):
                 traced()
     finally:
-        if warm is not None:
-            warm.close()
         proc.send_signal(signal.SIGINT)
         try:
             proc.wait(30)
@@ -248,7 +226,8 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
     keys = ("cb", "handle", "decoded", "enc0", "enc1", "done")
     segs = [_segments(c, s) for c, s in zip(client_trace[20:], server_trace[20:]) if all(k in s for k in keys)]
     med = {k: statistics.median(s[k] for s in segs) * 1e3 for k in (*SEGMENTS, "total")}
-    return {"variant": name, "server_args": extra, "server_cpus": server_cpus, "client_cpus": client_cpus, "precision": ready["precision"], "device": ready["device"],
+    return {"variant": name, "server_args": extra, "server_cpus": server_cpus, "client_cpus": client_cpus,
+            "precision": ready["precision"], "device": ready["device"],
             "request_bytes": request_bytes, "reply_bytes": reply_bytes, "queries": args.queries,
             "plain": out["plain"], "raw": out["raw"], "traced_median_ms": med}
 
@@ -267,8 +246,7 @@ def main() -> int:
     p.add_argument("--rendezvous", default="", help=argparse.SUPPRESS)
     p.add_argument("--trace", default="", help=argparse.SUPPRESS)
     p.add_argument("--spin-ms", type=float, default=0.0, help=argparse.SUPPRESS)
-    p.add_argument("--cpus", default="", help=argparse.SUPPRESS)
-    p.add_argument("--keep-warm", action="store_true", help=argparse.SUPPRESS)
+    add_cpu_args(p.add_argument_group("the --serve process (set by the variants)"))
     args = p.parse_args()
     if args.serve:
         return _serve(args)

@@ -17,7 +17,7 @@ import argparse
 import json
 import os
 import platform
-import subprocess
+import multiprocessing as mp
 import sys
 import threading
 import time
@@ -25,21 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
 NS = "gilbench"
-
-
-def _serve(port: int) -> int:
-    from idf.robot import load_robot
-    from protocol import Keys, ServerInfo, ZenohOptions, open_session, serve_distance
-    from protocol.bench import _zeros
-
-    with open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), rendezvous="")) as s:
-        serve_distance(s, Keys("panda", NS), _zeros,
-                       ServerInfo("zeros0", "zeros", link_names=tuple(load_robot(shared=True).link_names)))
-        print("ready", flush=True)
-        while True:
-            time.sleep(1.0)
 
 
 def _busy(stop: threading.Event) -> None:
@@ -55,23 +41,24 @@ def main() -> int:
     p.add_argument("--intervals-ms", default="5,1,0.5,0.2")
     p.add_argument("--queries", type=int, default=200)
     p.add_argument("--out", type=Path, default=None)
-    p.add_argument("--serve", type=int, default=0, help=argparse.SUPPRESS)
     args = p.parse_args()
-    if args.serve:
-        return _serve(args.serve)
     from protocol import IdfClient, Keys, ZenohOptions, open_session
+    from protocol.bench import _serve  # protocol.bench's zero-compute server process
     from services.orchestrate import free_port
 
     port = free_port()
-    srv = subprocess.Popen([sys.executable, "-m", "bench.gil_contention", "--serve", str(port)], cwd=ROOT,
-                           stdout=subprocess.PIPE, text=True)
+    ctx = mp.get_context("spawn")
+    ready, stop_server = ctx.Event(), ctx.Event()
+    srv = ctx.Process(target=_serve, args=(port, NS, ready, stop_server), daemon=True)
+    srv.start()
     rng = np.random.default_rng(0)
     q = rng.uniform(-1, 1, (1, 7)).astype(np.float32)
     y = rng.uniform(-0.8, 0.8, (1000, 3)).astype(np.float32)
     rows = []
     default = sys.getswitchinterval()
     try:
-        assert srv.stdout.readline().strip() == "ready"
+        if not ready.wait(60):
+            raise RuntimeError("the zero-compute server did not start")
         with open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",), rendezvous="")) as s:
             client = IdfClient(s, keys=Keys("panda", NS))
             client.wait_for_server(30)
@@ -102,8 +89,8 @@ def main() -> int:
                           f"query p50 {r['p50_ms']:.3f} ms  p90 {r['p90_ms']:.3f} ms", flush=True)
     finally:
         sys.setswitchinterval(default)
-        srv.kill()
-        srv.wait(10)
+        stop_server.set()
+        srv.join(10)
     doc = {"bench": "gil-contention", "host": platform.node(), "cpus": os.cpu_count(),
            "date": time.strftime("%Y-%m-%d"), "what": __doc__.split("\n\n")[1].replace("\n", " "), "rows": rows}
     if args.out:

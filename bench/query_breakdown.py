@@ -40,7 +40,7 @@ def main() -> None:
     from idf.robot import load_robot
     from protocol.codec import decode_query, encode, encode_reply
     from protocol.messages import DistanceQuery
-    from protocol.transport import tune_allocator
+    from idf.alloc import tune_allocator
     from services.idf_server.engine import IdfEngine
     from services.idf_server.server import DistanceHandler
 

@@ -34,7 +34,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 
-def _percentiles(samples: list[float]) -> dict:
+def latency_percentiles(samples: list[float]) -> dict:
+    """p50/p99/mean in ms of wall seconds."""
     a = np.asarray(samples) * 1e3
     return dict(p50_ms=float(np.percentile(a, 50)), p99_ms=float(np.percentile(a, 99)), mean_ms=float(a.mean()))
 
@@ -55,7 +56,7 @@ def end_to_end(weights_path: str, device: str, device_name: str, queries: int, c
     ``cpus`` = (server, client) CPU lists ("" = any CPU): the server's ``--cpus``, and this
     process pinned the same way while its client queries (idf/cpus.py); ``keep_warm`` adds
     idle-priority spinners on both sets (the server's ``--keep-warm``)."""
-    from idf.cpus import available_cpus, parse_cpus, pin_process  # noqa: F401
+    from idf.cpus import pinned
     from idf.model.weights import load_weights
     from idf.robot import load_robot
     from protocol import IdfClient
@@ -81,30 +82,19 @@ def end_to_end(weights_path: str, device: str, device_name: str, queries: int, c
                              "--cpus", cpus[0], *(["--keep-warm"] if keep_warm else [])],
                             cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL)
-    every_cpu = available_cpus()
-    warm = None
     try:
-        if cpus[1]:
-            pin_process(parse_cpus(cpus[1]))
-            if keep_warm:
-                from idf.cpus import KeepWarm
-
-                warm = KeepWarm(parse_cpus(cpus[1]))
-        with open_session(ZenohOptions(rendezvous=rdv)) as session:
+        with pinned(cpus[1], keep_warm), open_session(ZenohOptions(rendezvous=rdv)) as session:
             client = IdfClient(session, spin_s=spin_s)
             client.wait_for_server(timeout=600)
             remote, compute = _timed(lambda: client.query(q, y, mode="min", gradients=True, timeout=30), queries, 10)
             tiny, tiny_compute = _timed(lambda: client.query(q, y[:1], mode="min", timeout=30), queries, 10)
     finally:
-        if warm is not None:
-            warm.close()
-        pin_process(every_cpu)
         proc.send_signal(signal.SIGINT)
         try:
             proc.wait(20)
         except subprocess.TimeoutExpired:
             proc.kill()
-    lp, rp, tp = _percentiles(local), _percentiles(remote), _percentiles(tiny)
+    lp, rp, tp = latency_percentiles(local), latency_percentiles(remote), latency_percentiles(tiny)
     return [
         {**base, "impl": "warp-inprocess", **lp, "pairs_per_s": configs * points / np.median(local), "x_baseline": 1.0},
         {**base, "impl": "warp-zenoh", **rp, "pairs_per_s": configs * points / np.median(remote),
@@ -159,18 +149,16 @@ def main() -> int:
     if not args.e2e:
         print(f"wrote {out}")
         return 0
-    e2e = end_to_end(args.model, args.device, device_name, 50 if args.quick else args.queries)
-    if args.spin_ms > 0:
-        e2e += [{**r, "impl": r["impl"] + "-spin"} for r in end_to_end(args.model, args.device, device_name,
-                50 if args.quick else args.queries, spin_s=args.spin_ms / 1e3) if r["impl"] != "warp-inprocess"]  # fmt: skip
-    if args.e2e_cpus:
-        server_cpus, _, client_cpus = args.e2e_cpus.partition("/")
-        e2e += [{**r, "impl": r["impl"] + "-pinned"} for r in end_to_end(args.model, args.device, device_name,
-                50 if args.quick else args.queries, cpus=(server_cpus, client_cpus)) if r["impl"] != "warp-inprocess"]  # fmt: skip
-        if args.keep_warm:
-            e2e += [{**r, "impl": r["impl"] + "-pinned-warm"} for r in end_to_end(args.model, args.device, device_name,
-                    50 if args.quick else args.queries, cpus=(server_cpus, client_cpus), keep_warm=True)
-                    if r["impl"] != "warp-inprocess"]  # fmt: skip
+    n = 50 if args.quick else args.queries
+    e2e = end_to_end(args.model, args.device, device_name, n)
+    server_cpus, _, client_cpus = args.e2e_cpus.partition("/")
+    extra = [("-spin", dict(spin_s=args.spin_ms / 1e3), args.spin_ms > 0),
+             ("-pinned", dict(cpus=(server_cpus, client_cpus)), bool(args.e2e_cpus)),
+             ("-pinned-warm", dict(cpus=(server_cpus, client_cpus), keep_warm=True), bool(args.e2e_cpus and args.keep_warm))]
+    for suffix, kwargs, wanted in extra:
+        if wanted:  # (each run repeats the in-process row: kept from the first only)
+            e2e += [{**r, "impl": r["impl"] + suffix} for r in end_to_end(args.model, args.device, device_name, n, **kwargs)
+                    if r["impl"] != "warp-inprocess"]
     with open(out, "a") as f:
         for r in e2e:
             f.write(json.dumps({**r, **stamp}) + "\n")

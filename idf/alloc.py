@@ -15,12 +15,14 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import os
 import sys
 
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
 
 
+@functools.cache  # once per process and settings: the services and the protocol helpers all call it
 def tune_allocator(mmap_threshold_mb: int = 32, trim_mb: int = 256, top_pad_mb: int = 16) -> bool:
     """Apply the settings; True if glibc took them (False: not glibc, or turned off by env)."""
     if os.environ.get("IDF_MALLOC_TUNE", "1").strip().lower() in ("0", "false", "no", "off"):

@@ -19,10 +19,12 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import contextlib
 import os
 import subprocess
 import sys
 import time
+from typing import Iterator
 
 from idf.errors import ConfigError
 
@@ -101,10 +103,12 @@ class KeepWarm:
     CPU VM a query decode took 117 µs after a 1 ms sleep against 21 µs back to back, 31 µs with a
     spinner on the core; a zero-compute server and its client on two cores answered a 1 × 1k
     query in 0.65 ms p50 back to back, 0.37 ms with spinners on both (5 ms gaps between queries:
-    1.02 → 0.80 ms). The spinners die with the thread that started them (PR_SET_PDEATHSIG): start
-    them from the main thread.
+    1.02 → 0.80 ms).
+
     Each spinner is a ``SCHED_IDLE`` process (any normal thread preempts it at once) pinned to one
-    CPU; the price is those cores at 100 % (power, heat), as with the kernel's ``idle=poll``."""
+    CPU; the price is those cores at 100 % (power, heat), as with the kernel's ``idle=poll``. The
+    spinners stop with :meth:`close`, at exit, or when the thread that started them dies
+    (PR_SET_PDEATHSIG): start them from the main thread."""
 
     def __init__(self, cpus: frozenset[int] | set[int], start_timeout_s: float = 10.0):
         """Start the spinners and wait until each runs at idle priority on its CPU; ConfigError
@@ -138,6 +142,7 @@ class KeepWarm:
             time.sleep(0.005)
 
     def close(self) -> None:
+        atexit.unregister(self.close)
         for p in self.procs:
             if p.poll() is None:
                 p.kill()
@@ -152,7 +157,22 @@ class KeepWarm:
         self.close()
 
 
-_KEEP_WARM: list[KeepWarm] = []
+@contextlib.contextmanager
+def pinned(cpus: str, keep_warm: bool = False) -> Iterator[frozenset[int] | None]:
+    """This process pinned to the CPU list ``cpus`` (and kept warm) inside the block, its
+    affinity as before afterwards; "" pins nothing (keep_warm needs CPUs)."""
+    if not cpus.strip():
+        if keep_warm:
+            raise ConfigError("--keep-warm needs --cpus (the CPUs to keep busy)")
+        yield None
+        return
+    before = available_cpus()
+    applied = pin_process(parse_cpus(cpus))
+    try:
+        with KeepWarm(applied) if keep_warm else contextlib.nullcontext():
+            yield applied
+    finally:
+        pin_process(before)
 
 
 def add_cpu_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -188,7 +208,7 @@ def apply_cpu_args(args: argparse.Namespace) -> frozenset[int] | None:
         return None
     cpus = pin_process(parse_cpus(text))
     if getattr(args, "keep_warm", False):
-        _KEEP_WARM.append(KeepWarm(cpus))
+        KeepWarm(cpus)  # lives until exit (its atexit hook holds it)
     return cpus
 
 

@@ -53,18 +53,24 @@ def _reply_bytes(query: DistanceQuery) -> bytes:
     return encode_reply(query, *_zeros(query), compute_time_s=1e-4, model_id="zeros", server_id="bench0")
 
 
-def _serve(port: int, ns: str, ready, stop) -> None:
-    import zenoh
+def raw_answer():
+    """A raw Zenoh query callback: copies the payload out (as our server does) and replies with
+    zeros of the length the selector parameter ``n`` asks for (the real reply's length)."""
+    replies: dict[int, bytes] = {}
 
-    from protocol.server import ServerInfo, serve_distance
-    from protocol.zenoh_config import ZenohOptions, open_session
-
-    replies: dict[int, bytes] = {}  # reply length (selector parameter "n") -> zeros of that length
-
-    def raw(query: zenoh.Query) -> None:
+    def raw(query) -> None:
         n = int(query.parameters.get("n"))
         query.payload.to_bytes()  # the same payload copy our server makes
         query.reply(query.key_expr, replies.setdefault(n, bytes(n)))
+
+    return raw
+
+
+def _serve(port: int, ns: str, ready, stop) -> None:
+    from protocol.server import ServerInfo, serve_distance
+    from protocol.zenoh_config import ZenohOptions, open_session
+
+    raw = raw_answer()
 
     pending: queue.SimpleQueue = queue.SimpleQueue()
 

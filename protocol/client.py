@@ -25,12 +25,13 @@ from typing import Callable, Sequence
 import numpy as np
 import zenoh
 
+from idf.alloc import tune_allocator
 from protocol.codec import decode, decode_reply, encode
 from protocol.errors import InternalError, InvalidArgumentError, MalformedError, ProtocolError, UnavailableError, error_for
 from protocol.keys import DEFAULT_NAMESPACE, DEFAULT_ROBOT, Keys
 from protocol.liveliness import live
 from protocol.messages import DistanceQuery, QueryMode, ServerStatus
-from protocol.transport import ReplyData, check_first_reply, encoding_for, spin_until, tune_allocator
+from protocol.transport import ReplyData, check_first_reply, encoding_for, spin_until
 
 _QUERY_ENCODING = encoding_for(DistanceQuery)
 _UINT64 = (1 << 64) - 1
@@ -70,7 +71,7 @@ class IdfClient:
         before it blocks, so the calling core stays awake for the decode (see
         :class:`~protocol.transport.QueryWorker`'s ``spin_s``); 0 (default): block in Zenoh."""
         self.spin_s = max(0.0, float(spin_s))
-        tune_allocator()  # large payloads: no page faults per message (see transport.tune_allocator)
+        tune_allocator()  # large payloads: no page faults per message (idf/alloc.py)
         self.session = session
         self.keys = keys or Keys(robot, namespace)
         self._ids = itertools.count(random.getrandbits(32) << 16)  # distinct across clients, +1 per query

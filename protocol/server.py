@@ -32,13 +32,14 @@ import numpy as np
 import zenoh
 
 import idf
+from idf.alloc import tune_allocator
 from protocol.codec import DEFAULT_DOF, DEFAULT_LINKS, decode_query, encode, encode_error, encode_reply
 from protocol.errors import ErrorCode, ProtocolError, code_of
 from protocol.keys import Keys, check_chunk
 from protocol.limits import DEFAULT_LIMITS, Limits
 from protocol.liveliness import declare_alive
 from protocol.messages import DistanceQuery, DistanceReply, LatencyStats, ServerStatus
-from protocol.transport import QueryWorker, encoding_for, payload_bytes, tune_allocator
+from protocol.transport import QueryWorker, encoding_for, payload_bytes
 
 log = logging.getLogger("protocol.server")
 
@@ -117,7 +118,7 @@ class DistanceService:
         ready: bool = True,
         spin_s: float = 0.0,
     ):
-        tune_allocator()  # large payloads: no page faults per message (see transport.tune_allocator)
+        tune_allocator()  # large payloads: no page faults per message (idf/alloc.py)
         self.keys, self.info, self.limits = keys, info, limits
         self._handler, self._batch_handler = handler, batch_handler
         self._started = time.monotonic()

@@ -23,23 +23,6 @@ log = logging.getLogger("protocol")
 PROTOBUF = "application/protobuf"
 
 
-_ALLOCATOR_TUNED: bool | None = None
-
-
-def tune_allocator() -> bool:
-    """:func:`idf.alloc.tune_allocator` once per process (the client and the server helpers call
-    it): payloads of a few hundred kB (an MPPI rollout query: 15 000 configurations) are allocated
-    and freed several times per message, and glibc's default gives such blocks back to the kernel
-    at once, so the next message faults every page in again (15 000 × 9 reply: client encode 0.59
-    → 0.06 ms, decode 0.49 → 0.12 ms on the 2-core CI VM). Returns whether it is in effect."""
-    global _ALLOCATOR_TUNED
-    if _ALLOCATOR_TUNED is None:
-        from idf.alloc import tune_allocator as tune
-
-        _ALLOCATOR_TUNED = tune()
-    return _ALLOCATOR_TUNED
-
-
 def encoding_for(cls: type) -> zenoh.Encoding:
     """``application/protobuf;idf.v1.<Message>`` for a top-level message dataclass."""
     return zenoh.Encoding(PROTOBUF).with_schema(CODECS[cls].pb_class.DESCRIPTOR.full_name)

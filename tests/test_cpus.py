@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from idf.cpus import add_cpu_args, apply_cpu_args, available_cpus, online_cpus, parse_cpus, pin_process
+from idf.cpus import add_cpu_args, apply_cpu_args, available_cpus, online_cpus, parse_cpus, pin_process, pinned
 from idf.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -131,12 +131,10 @@ def test_keep_warm_spinners_are_idle_priority_pinned_and_die_with_their_parent()
     from idf.cpus import KeepWarm
 
     cpu = max(available_cpus())
-    with KeepWarm({cpu}) as warm:
+    with KeepWarm({cpu}) as warm:  # ready when constructed: idle priority, on its CPU, spinning
         (proc,) = warm.procs
-        deadline = time.monotonic() + 10
-        while os.sched_getaffinity(proc.pid) != {cpu} or os.sched_getscheduler(proc.pid) != os.SCHED_IDLE:
-            assert proc.poll() is None and time.monotonic() < deadline
-            time.sleep(0.01)
+        assert proc.poll() is None
+        assert os.sched_getaffinity(proc.pid) == {cpu} and os.sched_getscheduler(proc.pid) == os.SCHED_IDLE
     assert proc.poll() is not None  # closed with the block
     # a parent that dies without cleaning up (no atexit) takes its spinners along
     code = ("import os, sys, time\nfrom idf.cpus import KeepWarm\nk = KeepWarm({%d})\n"
@@ -152,6 +150,30 @@ def test_keep_warm_spinners_are_idle_priority_pinned_and_die_with_their_parent()
         import argparse
 
         apply_cpu_args(add_cpu_args(argparse.ArgumentParser()).parse_args(["--keep-warm"]))
+    with pytest.raises(ConfigError, match="--keep-warm needs --cpus"):
+        with pinned("", keep_warm=True):
+            pass
+
+
+def test_pinned_block_restores_the_affinity_and_stops_its_spinners():
+    before = available_cpus()
+    cpu = max(before)
+    with pinned(str(cpu), keep_warm=True) as applied:
+        assert applied == {cpu} and _affinity_of_every_thread() == {frozenset({cpu})}
+        spinners = [p for p in os.listdir("/proc") if p.isdigit() and _is_spinner(int(p))]
+        assert len(spinners) == 1
+    assert available_cpus() == before
+    assert not [p for p in os.listdir("/proc") if p.isdigit() and _is_spinner(int(p)) and _state(int(p)) != "Z"]
+
+
+def _is_spinner(pid: int) -> bool:
+    """A KeepWarm spinner of this process (argv: python -c CODE CPU PARENT_PID)."""
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            cmd = f.read().rstrip(b"\0").split(b"\0")
+    except OSError:
+        return False
+    return len(cmd) == 5 and b"SCHED_IDLE" in cmd[2] and cmd[4] == str(os.getpid()).encode()
 
 
 def _state(pid: int) -> str:

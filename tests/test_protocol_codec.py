@@ -355,10 +355,10 @@ def test_fast_answer_encoding_is_byte_identical_to_protobuf():
     assert _encode_answer(r) == encode(r) and n == 48
 
 
-def test_allocator_tuning_applies_once_on_glibc():
+def test_allocator_tuning_the_protocol_helpers_apply_is_idempotent_on_glibc():
     import platform
 
-    from protocol.transport import tune_allocator
+    from idf.alloc import tune_allocator
 
     assert tune_allocator() is tune_allocator()
     if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":

@@ -66,6 +66,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from idf.cpus import format_cpus, online_cpus
 from idf.errors import ConfigError, IdfError
 from services.orchestrate import (
     DEFAULT_MODEL,
@@ -136,8 +137,6 @@ class ExperimentConfig:
         """The CPU list of stack ``job`` ("" when not pinned)."""
         if not self.cpus_per_stack:
             return ""
-        from idf.cpus import format_cpus
-
         lo = 1 + job * self.cpus_per_stack
         return format_cpus(set(range(lo, lo + self.cpus_per_stack)))
 
@@ -153,8 +152,6 @@ class ExperimentConfig:
         if self.keep_warm and not self.cpus_per_stack:
             raise ConfigError("keep_warm: needs cpus_per_stack (the CPUs to keep busy)")
         if self.cpus_per_stack:
-            from idf.cpus import online_cpus
-
             need = set(range(1, 1 + self.jobs * self.cpus_per_stack))
             if not need <= online_cpus():
                 raise ConfigError(f"cpus_per_stack: {self.jobs} stacks × {self.cpus_per_stack} CPUs from CPU 1 need "
