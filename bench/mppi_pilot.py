@@ -59,6 +59,21 @@ def parse_variant(spec: str) -> tuple[str, dict]:
     return spec, kw
 
 
+def parse_overrides(text: str) -> dict:
+    """'field=value,...' → MppiConfig keyword arguments, typed like the fields' defaults."""
+    from idf.control.mppi import MppiConfig
+
+    defaults = MppiConfig()
+    out: dict = {}
+    for item in filter(None, text.split(",")):
+        k, _, v = item.partition("=")
+        if not hasattr(defaults, k) or k in ("cost", "heuristic"):
+            raise SystemExit(f"--mppi {item!r}: not an MppiConfig field")
+        kind = type(getattr(defaults, k))
+        out[k] = v.lower() in ("1", "true", "on") if kind is bool else kind(v)
+    return out
+
+
 def _obstacle_arrays(obs) -> tuple[np.ndarray, np.ndarray]:
     pts = [np.asarray(obs.sphere_centers, np.float64).reshape(-1, 3)]
     rad = [np.asarray(obs.sphere_radii, np.float64).reshape(-1)]
@@ -100,7 +115,7 @@ def run_trial(args: dict) -> dict:
     period = args["period"]
     heur = HeuristicConfig(**args["heuristic"])
     cfg = MppiConfig(particles=args["particles"], horizon=args["horizon"], control_dt=period,
-                     overlap_query=False, seed=args["seed"], heuristic=heur)
+                     overlap_query=False, seed=args["seed"], heuristic=heur, **args.get("mppi", {}))
     mppi = Mppi(robot, provider, cfg, device="cpu")
     sim = Simulator(robot, c["scenario"], SimConfig(control_period=period), seed=args["seed"])
     g = sim.scenario.goal
@@ -276,6 +291,8 @@ def main() -> int:
     p.add_argument("--variants", nargs="+", default=["off", "on"], help="the first is the paired baseline")
     p.add_argument("--scenario", default="fig2", help="scenario name or TOML path")
     p.add_argument("--jobs", type=int, default=2, help="worker processes (each torch single-threaded)")
+    p.add_argument("--mppi", default="", help="MppiConfig overrides for every variant: field=value,... "
+                   "(e.g. fixed_samples=1,init_std=0.1)")
     p.add_argument("--out", default=None,
                    help="default bench/results/mppi-pilot-cpu.json (fig2), else mppi-pilot-cpu-<scenario>.json")
     p.add_argument("--png", default=None, help="default: --out with .png")
@@ -285,8 +302,9 @@ def main() -> int:
     from tqdm import tqdm
 
     variants = [parse_variant(v) for v in a.variants]
+    mppi_kw = parse_overrides(a.mppi)
     jobs = [{"variant": label, "heuristic": kw, "seed": s, "particles": a.particles, "horizon": a.horizon,
-             "period": a.control_period, "max_sim_s": a.max_sim}
+             "period": a.control_period, "max_sim_s": a.max_sim, "mppi": mppi_kw}
             for s in range(a.first_seed, a.first_seed + a.trials) for label, kw in variants]
     t0 = time.perf_counter()
     results = []
@@ -313,7 +331,7 @@ def main() -> int:
                    "control_period_s": a.control_period, "max_sim_s": a.max_sim,
                    "seeds": list(range(a.first_seed, a.first_seed + a.trials)),
                    "variants": {label: kw for label, kw in variants}, "device": "cpu", "torch_threads": 1,
-                   "jobs": a.jobs, "model": str(MODEL.relative_to(ROOT)), "overlap_query": False},
+                   "mppi": mppi_kw, "jobs": a.jobs, "model": str(MODEL.relative_to(ROOT)), "overlap_query": False},
         "wall_s": wall,
         "summary": {label: summarize([r for r in results if r["variant"] == label]) for label, _ in variants},
     }

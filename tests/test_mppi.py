@@ -318,6 +318,24 @@ def test_step_durations_and_shift(robot):
     assert torch.allclose(m2.mean[:, 0], torch.tensor([1.0, 1, 1, 0, 0]))
 
 
+def test_fixed_samples_reuse_the_noise_and_reset_redraws_it(robot):
+    """STORM's fixed_samples: u − μ = σ ⊙ ε with the same ε every iteration (and after reset);
+    by default every iteration draws new noise."""
+    cfg = MppiConfig(particles=16, horizon=6, brake_particle=False, null_fraction=0.0)
+    qd0 = torch.zeros(7)
+    fixed = Mppi(robot, config=replace(cfg, fixed_samples=True))
+    a = fixed._sample(qd0)
+    fixed.mean, fixed.std = fixed.mean + 0.5, fixed.std * 2.0
+    b = fixed._sample(qd0)
+    assert torch.allclose((b - fixed.mean) / fixed.std, a / cfg.init_std, atol=1e-5)
+    assert torch.allclose(b[0], fixed.mean[0]) and not torch.allclose(a[1:], 0 * a[1:])
+    fixed.reset()
+    assert torch.allclose(fixed._sample(qd0), a)
+    fresh = Mppi(robot, config=cfg)
+    assert torch.allclose(fresh._sample(qd0), a)  # same seed, same first draw
+    assert not torch.allclose(fresh._sample(qd0), a)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_mppi_converges_on_an_obstacle_free_reach(robot, device):
     """EE within 2 cm (and 0.1 rad) of a reachable goal in ≤ 200 iterations of 20 ms."""
@@ -546,5 +564,6 @@ def test_service_flags_build_the_config():
     assert config_from_args(p.parse_args([])).mppi == MppiConfig()
     rolled = config_from_args(p.parse_args(["--heuristic-evaluation", "rollout", "--heuristic-fraction", "0.5"]))
     assert (rolled.mppi.heuristic.evaluation, rolled.mppi.heuristic.fraction) == ("rollout", 0.5)
+    assert config_from_args(p.parse_args(["--fixed-samples"])).mppi.fixed_samples is True
     with pytest.raises(SystemExit):
         p.parse_args(["--heuristic", "maybe"])

@@ -116,6 +116,9 @@ class MppiConfig:
     min_std: float = 0.1  # [rad/s²]
     max_std: float = 3.0  # [rad/s²]
     knots: int = 8  # noise knots over the horizon, at most H used (0: independent noise per step)
+    # Draw the knot noise ε once (at reset) and reuse it every iteration, u = μ + σ ⊙ ε: STORM's
+    # ``fixed_samples`` (its Franka default, with Halton knots); False draws new noise each step.
+    fixed_samples: bool = False
     null_fraction: float = 0.01  # share of zero-acceleration particles
     brake_particle: bool = True  # include a full-braking sequence
     max_acceleration: float = 5.0  # [rad/s²] sampling bound, capped by the robot's limits
@@ -307,6 +310,12 @@ class Mppi:
         self.std = torch.full((H, n), self.cfg.init_std, device=self.device)
         self.iteration = 0
         self.gen.manual_seed(self.cfg.seed)
+        self._fixed_eps = self._noise() if self.cfg.fixed_samples else None
+
+    def _noise(self) -> torch.Tensor:
+        """ε (N, H, dof): white noise at the knots, interpolated over the horizon."""
+        eps = torch.randn(self.cfg.particles, self.n_noise, self.dof, generator=self.gen, device=self.device)
+        return torch.einsum("hk,nkj->nhj", self.interp, eps)
 
     def shift(self, elapsed: float) -> None:
         """Advance the policy by ``elapsed`` s: μ_h, σ_h become their values at t_h + elapsed,
@@ -330,9 +339,7 @@ class Mppi:
         self.mean, self.std = mean, std
 
     def _sample(self, qd0: torch.Tensor) -> torch.Tensor:
-        N, H = self.cfg.particles, self.cfg.horizon
-        eps = torch.randn(N, self.n_noise, self.dof, generator=self.gen, device=self.device)
-        eps = torch.einsum("hk,nkj->nhj", self.interp, eps)
+        eps = self._fixed_eps if self._fixed_eps is not None else self._noise()
         u = self.mean + self.std * eps
         u[0] = self.mean
         first = 1
