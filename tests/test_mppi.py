@@ -279,24 +279,49 @@ def test_rollout_is_a_double_integrator_with_velocity_limits(device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_warp_rollout_equals_the_torch_loop(device):
-    """The one-launch Warp rollout (the default on CUDA) against the reference loop: random
-    controls that saturate some joints' velocity limits, a growing step schedule."""
-    from idf.control.rollout_warp import rollout_warp
+@pytest.mark.parametrize("case", ["plain", "project", "reflect-steps-fraction", "no-brake"])
+def test_warp_sample_rollout_equals_the_torch_path(robot, device, case):
+    """The one-launch Warp particles + eq. (4) + clamp + rollout (the default on CUDA) against the
+    torch path (Mppi._sample, reprojection.reproject, the clamp, the reference rollout loop): random
+    policy statistics and a fast initial velocity, so accelerations clamp, the brake acts and
+    velocities saturate; a growing step schedule."""
+    from idf.control.reprojection import HeuristicConfig
+    from idf.control.rollout_warp import Reprojection, sample_rollout_warp
 
+    hc = {"plain": HeuristicConfig(), "project": HeuristicConfig(repulsion=0.3),
+          "reflect-steps-fraction": HeuristicConfig(mode="reflect", steps=7, fraction=0.5, repulsion=0.5),
+          "no-brake": HeuristicConfig()}[case]  # fmt: skip
+    cfg = MppiConfig(particles=101, horizon=30, dt=0.02, base_ratio=0.5, max_dt=0.2, null_fraction=0.05,
+                     brake_particle=case != "no-brake", rollout_impl="torch", heuristic=hc)  # fmt: skip
+    m = Mppi(robot, config=cfg, device=device)
     g = torch.Generator().manual_seed(4)
-    N, H = 37, 30
-    u = (torch.randn(N, H, 7, generator=g) * 4.0).to(device)
-    dt = torch.tensor(MppiConfig(horizon=H, dt=0.02, base_ratio=0.5, max_dt=0.2).step_durations(),
-                      dtype=torch.float32).to(device)  # fmt: skip
-    q0, qd0 = torch.linspace(-1, 1, 7).to(device), torch.linspace(1.0, -1.0, 7).to(device)
-    v_max = torch.tensor([2.0, 2.0, 2.0, 2.0, 2.5, 2.5, 2.5]).to(device)
-    q_ref, v_ref = rollout(q0, qd0, u.clone(), dt, v_max)
-    q, v = rollout_warp(q0, qd0, u, dt, v_max)
-    assert q.shape == v.shape == (N, H, 7) and q.device == u.device
-    assert (v_ref.abs() >= v_max - 1e-6).any()  # the limits are active somewhere
+    m.mean = (torch.randn(30, 7, generator=g) * 3.0).to(m.device)
+    m.std = (torch.rand(30, 7, generator=g) * 2.0 + 0.1).to(m.device)
+    q0 = torch.linspace(-1, 1, 7).to(m.device)
+    qd0 = torch.tensor([2.0, -1.5, 1.0, -2.0, 0.0, 2.4, -0.5]).to(m.device)
+    eps = m._eps()
+    u_ref = m._sample(qd0, eps)
+    rep = None
+    if case != "plain":
+        grad = torch.tensor([0.3, -0.2, 0.5, 0.1, -0.4, 0.2, 0.05])
+        rows = m._reprojected_rows()
+        steps = 30 if hc.steps is None else hc.steps
+        rep = Reprojection((grad / grad.norm()).to(m.device), 0.7, rows.start, steps, hc.mode == "reflect", hc.repulsion)
+        u_ref[rows] = reproject(u_ref[rows], grad.to(m.device), 0.7, hc)
+    u_ref = torch.maximum(torch.minimum(u_ref, m.a_max), -m.a_max)
+    q_ref, v_ref = rollout(q0, qd0, u_ref.clone(), m.dt, m.v_max)
+    u, q, v = sample_rollout_warp(q0, qd0, m.mean, m.std, eps, m.a_max, m.t_start, m.dt, m.v_max,
+                                  brake=cfg.brake_particle, first_sampled=m._first_sampled, reprojection=rep)
+    assert u.shape == q.shape == v.shape == (101, 30, 7) and q.device == eps.device
+    assert (u_ref.abs() >= m.a_max - 1e-6).any() and (v_ref.abs() >= m.v_max - 1e-6).any()  # limits active
+    assert torch.allclose(u, u_ref, atol=1e-5, rtol=1e-6)
     assert torch.allclose(v, v_ref, atol=1e-5, rtol=0) and torch.allclose(q, q_ref, atol=1e-5, rtol=0)
-    assert not torch.allclose(q[:, 1:], q_ref[:, :-1], atol=1e-3)  # the check can fail: steps differ
+    assert torch.equal(u[0], torch.maximum(torch.minimum(m.mean, m.a_max), -m.a_max))
+    if rep is not None:  # the check can fail: eq. (4) changed the reprojected rows only
+        assert not torch.allclose(u[rep.first_row:, :rep.steps], (m.mean + m.std * eps)[rep.first_row:, :rep.steps]
+                                  .clamp(-5, 5), atol=1e-3)  # fmt: skip
+        assert torch.allclose(u[: rep.first_row], u_ref[: rep.first_row])
+    assert not torch.allclose(q[:, 1:], q_ref[:, :-1], atol=1e-3)  # steps differ
     with pytest.raises(ConfigError, match="rollout_impl"):
         MppiConfig(rollout_impl="numba")
 

@@ -53,7 +53,7 @@ from idf.model.torch_model import resolve_device  # noqa: F401 - re-exported: de
 from idf import validate
 from idf.control.batched_fk import BatchedFK, rotation_error
 from idf.control.provider import DistanceProvider, MinDistances
-from idf.control.rollout_warp import rollout_warp
+from idf.control.rollout_warp import Reprojection, sample_rollout_warp
 from idf.control.tasks import PoseGoal
 from idf.control.reprojection import (
     ClosestPair,
@@ -338,9 +338,16 @@ class Mppi:
             mean = torch.where(beyond[:, None], torch.zeros_like(mean), mean)
         self.mean, self.std = mean, std
 
-    def _sample(self, qd0: torch.Tensor) -> torch.Tensor:
-        eps = self._fixed_eps if self._fixed_eps is not None else self._noise()
-        u = self.mean + self.std * eps
+    def _eps(self) -> torch.Tensor:
+        return self._fixed_eps if self._fixed_eps is not None else self._noise()
+
+    @property
+    def _first_sampled(self) -> int:
+        """Particles before this one are nominal: the mean, the brake, the coasting ones."""
+        return 1 + int(self.cfg.brake_particle) + self.n_zero
+
+    def _sample(self, qd0: torch.Tensor, eps: torch.Tensor | None = None) -> torch.Tensor:
+        u = self.mean + self.std * (self._eps() if eps is None else eps)
         u[0] = self.mean
         first = 1
         if self.cfg.brake_particle:
@@ -359,8 +366,7 @@ class Mppi:
         nominal particles (the mean, the brake and the coasting sequences), which keep the plan
         itself (and the stop) available to the update — reprojecting the mean too left the robot
         unable to approach a goal next to an obstacle (fig2 seed 58: stalled 1.7 cm short for 15 s)."""
-        N = self.cfg.particles
-        first = 1 + int(self.cfg.brake_particle) + self.n_zero
+        N, first = self.cfg.particles, self._first_sampled
         n_mod = int(round(self.cfg.heuristic.fraction * (N - first)))
         return slice(N - n_mod, N)  # the sampled particles are exchangeable: take the last n_mod
 
@@ -501,10 +507,10 @@ class Mppi:
         sw.lap("shift")
         q0 = torch.as_tensor(q_np, dtype=torch.float32, device=dev)
         qd0 = torch.as_tensor(qd_np, dtype=torch.float32, device=dev)
-        u = self._sample(qd0)
+        eps = self._eps()
         sw.lap("sampling")
 
-        closest, fc, correct = None, 0.0, None
+        closest, fc, correct, reprojection = None, 0.0, None, None
         if state_pending is not None:
             md, _, _ = state_pending()
             closest = closest_pair(md)
@@ -516,14 +522,23 @@ class Mppi:
             if hc.evaluation == "current":
                 rows = self._reprojected_rows()
                 if fc > 0 and rows.stop > rows.start:
-                    u[rows] = reproject(u[rows], g_host.to(dev), fc, hc)
+                    g_hat = g_host / g_host.norm().clamp_min(1e-12)  # as reprojection.decompose
+                    steps = cfg.horizon if hc.steps is None else min(hc.steps, cfg.horizon)
+                    reprojection = Reprojection(g_hat.to(dev), fc, rows.start, steps, hc.mode == "reflect",
+                                                hc.repulsion)
             else:
                 correct = self._corrector(q0, d_host.to(dev), g_host.to(dev))
             sw.lap("heuristic")
-        u = torch.maximum(torch.minimum(u, self.a_max), -self.a_max)
-        if correct is None and self._warp_rollout:
-            qs, qds = rollout_warp(q0, qd0, u, self.dt, self.v_max)
+        if correct is None and self._warp_rollout:  # particles, eq. (4), clamp, rollout: one launch
+            u, qs, qds = sample_rollout_warp(q0, qd0, self.mean, self.std, eps, self.a_max, self.t_start, self.dt,
+                                             self.v_max, brake=cfg.brake_particle, first_sampled=self._first_sampled,
+                                             reprojection=reprojection)  # fmt: skip
         else:
+            u = self._sample(qd0, eps)
+            if reprojection is not None:
+                rows = slice(reprojection.first_row, cfg.particles)
+                u[rows] = reproject(u[rows], g_host.to(dev), fc, hc)
+            u = torch.maximum(torch.minimum(u, self.a_max), -self.a_max)
             qs, qds = rollout(q0, qd0, u, self.dt, self.v_max, correct)
         self.last_controls = u  # (N, H, dof) the rolled-out samples (as corrected), for inspection
         fc_mean = self._fc_sum / max(self._fc_count, 1) if correct is not None else fc
