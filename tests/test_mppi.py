@@ -384,8 +384,8 @@ def test_mppi_converges_on_an_obstacle_free_reach(robot, device):
     assert step.fc == 0.0 and step.closest is None and step.min_rollout_distance == np.inf
 
 
-@pytest.mark.parametrize("evaluation", ["current", "rollout"])
-def test_heuristic_reprojects_the_samples_moving_into_an_obstacle(robot, provider, evaluation):
+@pytest.mark.parametrize("evaluation,impl", [("current", "torch"), ("current", "warp"), ("rollout", "torch")])
+def test_heuristic_reprojects_the_samples_moving_into_an_obstacle(robot, provider, evaluation, impl):
     """Same seed with the heuristic on and off: inward normal components shrink, f_c > 0; the
     nominal particles (the mean first) and, with ``fraction`` < 1, the remaining samples are left
     as sampled."""
@@ -396,7 +396,7 @@ def test_heuristic_reprojects_the_samples_moving_into_an_obstacle(robot, provide
     cp = closest_pair(md)
     qd = -0.5 * cp.gradient / np.linalg.norm(cp.gradient)  # moving straight into it
     goal = robot.ee_pose(Q_HOME + 0.3)
-    cfg = MppiConfig(particles=64, horizon=10)
+    cfg = MppiConfig(particles=64, horizon=10, rollout_impl=impl)  # warp: the one-launch path
     runs = {}
     for on in (False, True):
         heur = HeuristicConfig(enabled=on, evaluation=evaluation, fraction=0.5 if evaluation == "rollout" else 1.0)

@@ -17,7 +17,9 @@ horizon step, mean μ_h and standard deviation σ_h (H, dof). One :meth:`Mppi.st
    the measured state (``evaluation="current"``), or per sample and step inside the rollout from
    the predicted velocities (``"rollout"``, for a ``fraction`` of the samples);
 4. clamp u to the acceleration limits and **roll out** the double integrator with velocity limits
-   over the step durations dt_h: q̇_{h+1} = clip(q̇_h + u_h dt_h), q_{h+1} = q_h + ½(q̇_h + q̇_{h+1}) dt_h;
+   over the step durations dt_h: q̇_{h+1} = clip(q̇_h + u_h dt_h), q_{h+1} = q_h + ½(q̇_h + q̇_{h+1}) dt_h
+   (with ``rollout_impl`` "warp", the default on CUDA, steps 2–4 after the noise draw are one
+   launch, :mod:`idf.control.rollout_warp`; the "rollout" evaluation of eq. (4) stays in torch);
 5. **FK** of the end effector for all N·H states (:class:`~idf.control.batched_fk.BatchedFK`);
 6. **collision** query: per state and link, min over obstacle spheres of Γ − r (no gradients),
    on a worker thread while FK and the goal costs are computed (``overlap_query``); obstacles
