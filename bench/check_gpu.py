@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+ROOT = Path(__file__).resolve().parents[1]
 PRECISIONS = ("fp32", "tf32", "fp16", "bf16", "fp16x2", "fp16x3", "bf16x3")
 TENSOR_CORE = PRECISIONS[1:]
 
@@ -119,6 +120,38 @@ def check_graph_replays(weights, device: str, precision: str = "auto", calls: in
         ok &= same
     ok &= graphs.graph_replays > 0 and plain.graph_replays == 0
     print(f"graph replays ({graphs.graph_replays}): {_status(ok)}")
+    return ok
+
+
+def check_mppi_launch(device: str, model: str | None = None) -> bool:
+    """One MPPI step with eq. (4) active, the one-launch Warp path (the default on CUDA) against the
+    torch path on ``device``, same seed: the rolled-out controls and the action must agree."""
+    import torch
+
+    from idf.control.mppi import Mppi, MppiConfig
+    from idf.control.provider import TorchProvider
+    from idf.control.reprojection import closest_pair
+    from idf.model.weights import load_weights
+    from idf.robot import load_robot
+
+    robot = load_robot()
+    provider = TorchProvider(load_weights(model or ROOT / "services/idf_server/models/panda.npz"), device)
+    q = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+    obstacle = (robot.ee_pose(q)[:3, 3] + [0.0, 0.12, 0.0])[None]
+    radius = np.array([0.03])
+    g = closest_pair(provider.min_distances(q[None], obstacle, radius)).gradient
+    qd = -0.5 * g / np.linalg.norm(g)  # moving straight into it: f_c > 0
+    out = {}
+    for impl in ("torch", "warp"):
+        m = Mppi(robot, provider, MppiConfig(rollout_impl=impl, overlap_query=False), device=device)
+        m.mean[:] = torch.as_tensor(qd, dtype=torch.float32)
+        step = m.step(q, qd, robot.ee_pose(q + 0.3), obstacle, radius)
+        out[impl] = (step, m.last_controls.cpu())
+    (s_t, u_t), (s_w, u_w) = out["torch"], out["warp"]
+    err = float((u_t - u_w).abs().max())
+    ok = s_w.fc > 0 and err < 1e-4 and np.allclose(s_t.action, s_w.action, atol=1e-4)
+    print(f"MPPI one-launch sampling/eq. (4)/rollout vs torch on {device}: f_c {s_w.fc:.3f}, "
+          f"max |Δu| {err:.2e} rad/s²: {_status(ok)}")
     return ok
 
 
@@ -264,6 +297,7 @@ def main(
     # "auto" (the server's default on CUDA) is fp16x3 on the mma kernel: it must pass the fp32 bar too
     ok &= check_equivalence(weights, device, "fp16x3")
     ok &= check_graph_replays(weights, device, "auto") & check_graph_replays(weights, device, "fp32")
+    ok &= check_mppi_launch(device)
     accuracy = check_reduced_precision(weights, device, precisions)
     if not bench:
         print(f"equivalence: {_status(ok)}")
