@@ -12,6 +12,7 @@ out=${1:?output folder}
 card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | tr ' ' '-' | tr -d '[:space:]')
 echo "card: $card  cpus: $(nproc)  $(lscpu | grep 'Model name' | sed 's/  */ /g')"
 quiet() { grep -v "^Module\|^Warp\|Devices:\|\"cuda:0\"\|\"cpu\"\|Kernel cache\|/tmp/idf-warp" || true; }
+if [[ "${GRAPH:-1}" == 1 ]]; then
 python3 -c "
 import sys
 from bench.check_gpu import check_graph_replays
@@ -19,11 +20,12 @@ from idf.model.weights import load_weights
 w = load_weights('services/idf_server/models/panda.npz')
 sys.exit(0 if check_graph_replays(w, 'cuda:0', 'auto') else 1)
 " 2>&1 | quiet | grep -i "graph"
+fi
 python3 -c "from bench.check_gpu import check_mppi_launch; check_mppi_launch('cuda:0')" 2>&1 | quiet | grep MPPI
+python3 -m bench.server --device cuda --e2e-only --e2e-cpus "${E2E_CPUS:-2/3}" --keep-warm --out "$out/server-e2e.jsonl" 2>&1 | quiet | tail -8
 python3 -m bench.e2e_trace --device cuda --queries 400 \
   --variants "${TRACE_VARIANTS:-blocking,blocking@2/2,warm@2/2,blocking@2/3,warm@2/3,spin@2/3}" \
   --out "$out/e2e-trace.json" 2>&1 | quiet | grep "plain p50"
-python3 -m bench.server --device cuda --e2e-only --e2e-cpus "${E2E_CPUS:-2/3}" --keep-warm --out "$out/server-e2e.jsonl" 2>&1 | quiet | tail -8
 if [[ "${MPPI:-1}" == 1 ]]; then
   for setting in ${MPPI_SETTINGS:-warm3 warm3-gil05 pin3 none}; do
     case $setting in
