@@ -52,6 +52,7 @@ def main() -> None:
     from services.idf_server.engine import EngineConfig, engine_kernels
     from services.idf_server.kernels import mlp as mlp_module
     from services.idf_server.kernels import reduce as reduce_module
+    import idf.control.rollout_warp  # noqa: F401 - registers MPPI's kernel module
 
     weights = load_weights(ROOT / "services/idf_server/models/panda.npz")
     kernels = []
@@ -66,6 +67,7 @@ def main() -> None:
     modules = {id(k.module): k.module for k in kernels}
     modules[id(mlp_module)] = mlp_module.__name__  # min_finish
     modules[id(reduce_module)] = reduce_module.__name__  # dense_min
+    modules["mppi"] = "idf.control.rollout_warp"  # MPPI's one-launch sampling/eq. (4)/rollout
     print(f"compiling {len(modules)} modules for sm_{a.arch} with {a.workers} workers into {cache}")
 
     def build(mod):
