@@ -275,7 +275,9 @@ def plot(doc: dict, path: Path) -> None:
               title="end-effector paths, side view (y–z)")
     ax[2].legend(fontsize=8)
     c = doc["config"]
-    fig.suptitle(f"MPPI pilot on {c['scenario']}, CPU, N={c['particles']} H={c['horizon']}, period {c['control_period_s']*1e3:g} ms")
+    extra = ", ".join(f"{k}={v}" for k, v in c.get("mppi", {}).items())
+    fig.suptitle(f"MPPI pilot on {c['scenario']}, CPU, N={c['particles']} H={c['horizon']}, period "
+                 f"{c['control_period_s']*1e3:g} ms" + (f" ({extra})" if extra else ""))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
