@@ -64,6 +64,13 @@ reached). 24 seeds, off vs on (bench/results/mppi-pilot-cpu-fig2-slow.json): suc
 reached 514 vs 529, paired speed-up 0.94 [0.83, 1.04], wins/losses 9/14, time nearly at rest far
 from the goal 2.6 vs 3.1 s per trial. The gate on cos(q̇, ∇Γ) and a gradient of the closest pair
 at the current state cannot see a local minimum at rest; the paper's claim is not reproduced here.
+
+With STORM's own sampler settings instead of ours (``fixed_samples``: one noise draw reused every
+iteration, σ₀ = 0.1 rad/s², α_μ = 0.98, α_Σ = 0.7; N = 500, H = 30, fig2, 12 seeds, 12 s cap;
+bench/results/mppi-pilot-cpu-fig2-storm-sampler-n500.json) the baseline comes closer to the paper's
+"original" row (mean 629 iterations among the reached, paper 663) but reaches in only 5 of 12
+trials — it wanders around the goal, the fixed samples cannot settle it — and the heuristic does
+not change that: 5 of 12 reached, 598 iterations, paired speed-up 1.01 [0.85, 1.24].
 """
 
 from __future__ import annotations
