@@ -590,5 +590,6 @@ def test_service_flags_build_the_config():
     rolled = config_from_args(p.parse_args(["--heuristic-evaluation", "rollout", "--heuristic-fraction", "0.5"]))
     assert (rolled.mppi.heuristic.evaluation, rolled.mppi.heuristic.fraction) == ("rollout", 0.5)
     assert config_from_args(p.parse_args(["--fixed-samples"])).mppi.fixed_samples is True
+    assert config_from_args(p.parse_args(["--rollout-impl", "torch"])).mppi.rollout_impl == "torch"
     with pytest.raises(SystemExit):
         p.parse_args(["--heuristic", "maybe"])
