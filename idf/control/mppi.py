@@ -68,6 +68,8 @@ from idf.control.reprojection import (
 from idf.errors import ConfigError, ValidationError
 from idf.robot import Robot
 
+# Per-step timing (MppiStep.timing). With the one-launch path (rollout_impl "warp") "sampling" is the
+# noise draw only and "rollout" holds the particles, eq. (4) and the clamp too; "heuristic" is f_c.
 STAGES = ("shift", "sampling", "state_query", "heuristic", "rollout", "fk", "collision", "cost", "update")
 
 
