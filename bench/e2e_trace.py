@@ -25,9 +25,7 @@ import platform
 import queue
 import signal
 import statistics
-import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -37,7 +35,6 @@ from bench.kernels import timed_calls
 from bench.server import latency_percentiles
 from idf.cpus import add_cpu_args, apply_cpu_args, pinned
 
-ROOT = Path(__file__).resolve().parents[1]
 SEGMENTS = ("client_build_encode", "get_call", "to_server", "hand_over", "decode", "handler", "encode",
             "reply_call", "to_client", "client_wake", "client_decode")
 VARIANTS = {"blocking": [], "spin": ["--spin-ms", "5"], "warm": ["--keep-warm"]}  # warm: needs CPUs
@@ -144,7 +141,7 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
     from protocol.codec import encode
     from protocol.transport import ReplyData, spin_until
     from protocol.zenoh_config import ZenohOptions, open_session
-    from services.orchestrate import free_port
+    from services.orchestrate import ServiceProcess, free_port, module_argv
 
     extra, server_cpus, client_cpus = parse_variant(name)
     keep_warm = "--keep-warm" in extra
@@ -152,10 +149,9 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
         raise SystemExit(f"{name}: keep-warm variants need CPUs for both sides, e.g. warm@2/3")
     spin_s = 0.005 if "--spin-ms" in extra else 0.0
     rdv = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen([sys.executable, "-m", "bench.e2e_trace", "--serve", "--device", args.device,
-                             "--rendezvous", rdv, "--trace", str(trace_path), "--cpus", server_cpus, *extra,
-                             *(["--zeros"] if args.zeros else [])],
-                            cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    proc = ServiceProcess("trace-server", module_argv("bench.e2e_trace", "--serve", "--device", args.device,
+                          "--rendezvous", rdv, "--trace", str(trace_path), "--cpus", server_cpus, *extra,
+                          *(["--zeros"] if args.zeros else [])), trace_path.parent)  # fmt: skip
     rng = np.random.default_rng(0)
     q = load_robot(shared=True).random_configurations(1, rng)
     y = rng.uniform(-0.8, 0.8, (args.points, 3))
@@ -163,13 +159,10 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
     client_trace: list[dict] = []
     try:
         ready = None
-        for line in proc.stdout:  # Warp prints its banner on stdout too
-            if line.startswith('{"event": "ready"'):
-                ready = json.loads(line)
-                break
-        if ready is None:
-            raise RuntimeError(f"the {name} server exited (rc {proc.wait()}) before it was ready")
-        threading.Thread(target=proc.stdout.read, daemon=True).start()  # keep its pipe drained
+        while ready is None:  # Warp prints its banner on stdout too
+            proc.check_alive()
+            ready = next((json.loads(x) for x in proc.stdout_lines() if x.startswith('{"event": "ready"')), None)
+            time.sleep(0.05)
         with pinned(client_cpus, keep_warm), open_session(ZenohOptions(rendezvous=rdv)) as session:
             client = IdfClient(session, spin_s=spin_s)
             client.wait_for_server(timeout=600)
@@ -215,11 +208,7 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
             for _ in range(args.queries + 20):
                 traced()
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        proc.stop(grace_s=30)  # SIGINT: the server writes its trace file
     server_trace = json.loads(trace_path.read_text())
     # The server saw the plain queries (warm-up + timed) first, then the traced ones.
     server_trace = server_trace[-len(client_trace):]

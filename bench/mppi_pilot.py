@@ -59,21 +59,6 @@ def parse_variant(spec: str) -> tuple[str, dict]:
     return spec, kw
 
 
-def parse_overrides(text: str) -> dict:
-    """'field=value,...' → MppiConfig keyword arguments, typed like the fields' defaults."""
-    from idf.control.mppi import MppiConfig
-
-    defaults = MppiConfig()
-    out: dict = {}
-    for item in filter(None, text.split(",")):
-        k, _, v = item.partition("=")
-        if not hasattr(defaults, k) or k in ("cost", "heuristic"):
-            raise SystemExit(f"--mppi {item!r}: not an MppiConfig field")
-        kind = type(getattr(defaults, k))
-        out[k] = v.lower() in ("1", "true", "on") if kind is bool else kind(v)
-    return out
-
-
 def _obstacle_arrays(obs) -> tuple[np.ndarray, np.ndarray]:
     pts = [np.asarray(obs.sphere_centers, np.float64).reshape(-1, 3)]
     rad = [np.asarray(obs.sphere_radii, np.float64).reshape(-1)]
@@ -304,7 +289,15 @@ def main() -> int:
     from tqdm import tqdm
 
     variants = [parse_variant(v) for v in a.variants]
-    mppi_kw = parse_overrides(a.mppi)
+    from idf.control.mppi import MppiConfig
+    from idf.errors import ConfigError
+    from idf.overrides import parse_fields
+
+    try:
+        mppi_kw = parse_fields(MppiConfig, a.mppi, "--mppi")
+        MppiConfig(**mppi_kw)  # its own checks, before any trial runs
+    except ConfigError as exc:
+        raise SystemExit(str(exc)) from None
     jobs = [{"variant": label, "heuristic": kw, "seed": s, "particles": a.particles, "horizon": a.horizon,
              "period": a.control_period, "max_sim_s": a.max_sim, "mppi": mppi_kw}
             for s in range(a.first_seed, a.first_seed + a.trials) for label, kw in variants]

@@ -19,8 +19,7 @@ import argparse
 import json
 import os
 import platform
-import signal
-import subprocess
+import tempfile
 import sys
 import time
 from pathlib import Path
@@ -28,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.kernels import RESULTS, plot, print_table, run_kernel_benchmarks, timed_calls
-from services.orchestrate import free_port
+from services.orchestrate import ServiceProcess, free_port, idf_server_argv
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -76,12 +75,10 @@ def end_to_end(weights_path: str, device: str, device_name: str, queries: int, c
     del engine
 
     rdv = f"tcp/127.0.0.1:{free_port()}"
-    env = dict(os.environ, IDF_ZENOH_RENDEZVOUS=rdv)
-    proc = subprocess.Popen([sys.executable, "-m", "services.idf_server", "--model", weights_path,
-                             "--device", device, "--log-level", "WARNING", "--spin-ms", str(spin_s * 1e3),
-                             "--cpus", cpus[0], *(["--keep-warm"] if keep_warm else [])],
-                            cwd=ROOT, env=env,
-                            stdout=subprocess.DEVNULL)
+    logs = tempfile.TemporaryDirectory(prefix="idf-bench-e2e-")
+    proc = ServiceProcess("idf-server", idf_server_argv("--log-level", "WARNING", "--spin-ms", spin_s * 1e3,
+                          "--cpus", cpus[0], *(["--keep-warm"] if keep_warm else []), model=weights_path, device=device),
+                          Path(logs.name), env={"IDF_ZENOH_RENDEZVOUS": rdv})  # fmt: skip
     try:
         with pinned(cpus[1], keep_warm), open_session(ZenohOptions(rendezvous=rdv)) as session:
             client = IdfClient(session, spin_s=spin_s)
@@ -89,11 +86,8 @@ def end_to_end(weights_path: str, device: str, device_name: str, queries: int, c
             remote, compute = _timed(lambda: client.query(q, y, mode="min", gradients=True, timeout=30), queries, 10)
             tiny, tiny_compute = _timed(lambda: client.query(q, y[:1], mode="min", timeout=30), queries, 10)
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        proc.stop(grace_s=20)
+        logs.cleanup()
     lp, rp, tp = latency_percentiles(local), latency_percentiles(remote), latency_percentiles(tiny)
     return [
         {**base, "impl": "warp-inprocess", **lp, "pairs_per_s": configs * points / np.median(local), "x_baseline": 1.0},

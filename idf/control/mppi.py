@@ -64,6 +64,7 @@ from idf.control.reprojection import (
     correction_coefficient,
     reproject,
     reproject_step,
+    unit,
 )
 from idf.errors import ConfigError, ValidationError
 from idf.robot import Robot
@@ -381,7 +382,7 @@ class Mppi:
         hc = self.cfg.heuristic
         rows = self._reprojected_rows()
         n_mod = rows.stop - rows.start
-        steps = self.cfg.horizon if hc.steps is None else hc.steps
+        steps = hc.horizon_steps(self.cfg.horizon)
         self._fc_sum, self._fc_count = 0.0, 0
         sums = []
 
@@ -526,10 +527,8 @@ class Mppi:
             if hc.evaluation == "current":
                 rows = self._reprojected_rows()
                 if fc > 0 and rows.stop > rows.start:
-                    g_hat = g_host / g_host.norm().clamp_min(1e-12)  # as reprojection.decompose
-                    steps = cfg.horizon if hc.steps is None else min(hc.steps, cfg.horizon)
-                    reprojection = Reprojection(g_hat.to(dev), fc, rows.start, steps, hc.mode == "reflect",
-                                                hc.repulsion)
+                    reprojection = Reprojection(unit(g_host).to(dev), fc, rows.start, hc.horizon_steps(cfg.horizon),
+                                                hc.mode == "reflect", hc.repulsion)
             else:
                 correct = self._corrector(q0, d_host.to(dev), g_host.to(dev))
             sw.lap("heuristic")
@@ -539,8 +538,7 @@ class Mppi:
                                              reprojection=reprojection)  # fmt: skip
         else:
             u = self._sample(qd0, eps)
-            if reprojection is not None:
-                rows = slice(reprojection.first_row, cfg.particles)
+            if reprojection is not None:  # (rows: the reprojected particles, set with it)
                 u[rows] = reproject(u[rows], g_host.to(dev), fc, hc)
             u = torch.maximum(torch.minimum(u, self.a_max), -self.a_max)
             qs, qds = rollout(q0, qd0, u, self.dt, self.v_max, correct)

@@ -130,6 +130,11 @@ class HeuristicConfig:
             raise ConfigError(f"heuristic.steps: {self.steps}, expected ≥ 1 or None (all)")
 
 
+    def horizon_steps(self, horizon: int) -> int:
+        """How many of ``horizon`` steps (from the first) eq. (4) changes."""
+        return horizon if self.steps is None else min(self.steps, horizon)
+
+
 @dataclass(frozen=True)
 class ClosestPair:
     """The closest link/obstacle pair at one configuration."""
@@ -181,13 +186,18 @@ def correction_coefficient(
     return torch.where(gnorm > 1e-9, fc, torch.zeros_like(fc)).clamp(0.0, 1.0)
 
 
+def unit(g: torch.Tensor) -> torch.Tensor:
+    """ĝ = g / ‖g‖ along the last axis (a zero g stays zero)."""
+    return g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
 def decompose(u: torch.Tensor, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Split controls u (..., dof) along the direction of g (dof,) or (..., dof).
 
     Returns (n, u_τ, ĝ): the normal component n = u·ĝ (...,), the tangent u_τ = u − n ĝ
     (orthogonal to g) and the unit direction ĝ.
     """
-    g_hat = g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    g_hat = unit(g)
     n = (u * g_hat).sum(-1)
     return n, u - n[..., None] * g_hat, g_hat
 
@@ -209,7 +219,7 @@ def reproject(u: torch.Tensor, g: torch.Tensor, fc: torch.Tensor | float, cfg: H
             f"reproject: expected u (N, H, dof) and g (dof,), got {tuple(u.shape)} and {tuple(g.shape)}"
         )
     fc = torch.as_tensor(fc, dtype=u.dtype, device=u.device)
-    steps = u.shape[1] if cfg.steps is None else min(cfg.steps, u.shape[1])
+    steps = cfg.horizon_steps(u.shape[1])
     head = u[:, :steps]
     n, u_tau, g_hat = decompose(head, g)
     fcb = torch.broadcast_to(fc, u.shape[:2])[:, :steps, None]

@@ -142,7 +142,7 @@ def sample_rollout_warp(
     if N == 0 or H == 0:
         return us, qs, vs
     r = reprojection
-    g_hat = r.g_hat if r is not None else torch.zeros(dof, device=eps.device)
+    g_hat = r.g_hat if r is not None else qd0  # unused without a reprojection (no allocation per call)
     inputs = [_wp(q0.reshape(dof)), _wp(qd0.reshape(dof)), _wp(mean), _wp(std), _wp(eps), _wp(a_max.reshape(dof)),
               _wp(t_start.reshape(H)), _wp(dt.reshape(H)), _wp(v_max.reshape(dof)), int(brake), int(first_sampled),
               _wp(g_hat.reshape(dof)), float(r.fc) if r else 0.0, int(r.first_row) if r else N,

@@ -23,7 +23,6 @@ on the CPU).
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import threading
 import time
@@ -37,6 +36,7 @@ import warp as wp
 from idf import validate
 from idf.errors import ConfigError, ModelFormatError, ValidationError
 from idf.model.weights import IdfWeights
+from idf.overrides import replace_from_text
 from services.idf_server.kernels.buffers import FlatBuffer
 from services.idf_server.kernels.layout import STORAGE_BYTES, KernelLayout, layout_for, pack_weights
 from services.idf_server.kernels.mma import (
@@ -160,31 +160,8 @@ class EngineConfig:
     def parse(cls, text: str, base: "EngineConfig | None" = None) -> "EngineConfig":
         """``base`` (default: the defaults) with overrides "name=value,name=value", e.g.
         "rows_cuda_large=128,epilogue=layer" (ints, booleans true/false, strings; ``ablate``
-        as "load+matmul")."""
-        base = base or cls()
-        kw: dict = {}
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        for item in filter(None, (t.strip() for t in text.split(","))):
-            name, sep, value = item.partition("=")
-            name = name.strip()
-            if not sep or name not in fields:
-                raise ConfigError(f"engine override {item!r}: expected name=value with name one of {sorted(fields)}")
-            current = getattr(base, name)
-            value = value.strip()
-            if name == "ablate":
-                kw[name] = tuple(v for v in value.split("+") if v)
-            elif isinstance(current, bool):
-                if value.lower() not in ("true", "false", "1", "0"):
-                    raise ConfigError(f"engine override {item!r}: expected true or false")
-                kw[name] = value.lower() in ("true", "1")
-            elif name in ("n_chunk_cuda", "rows_cuda_large", "k_split_cuda") or isinstance(current, int):
-                try:
-                    kw[name] = int(value)
-                except ValueError:
-                    raise ConfigError(f"engine override {item!r}: expected an integer") from None
-            else:
-                kw[name] = value
-        return dataclasses.replace(base, **kw)
+        as "load+matmul"; :func:`idf.overrides.replace_from_text`)."""
+        return replace_from_text(base or cls(), text, "engine override")
 
     @classmethod
     def from_env(cls) -> "EngineConfig":
