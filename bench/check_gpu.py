@@ -37,14 +37,15 @@ def _status(ok: bool) -> str:
     return "PASS" if ok else "FAIL"
 
 
-def check_equivalence(weights, device: str, precision: str = "fp32") -> bool:
+def check_equivalence(weights, device: str, precision: str = "fp32", config=None) -> bool:
     """The ``precision`` engine (fp32; fp16x3, which claims fp32 accuracy) on ``device`` against
-    the float64 reference, all modes, odd sizes, with the fp32 criteria."""
+    the float64 reference, all modes, odd sizes, with the fp32 criteria (``config``: an
+    EngineConfig, e.g. another kernel)."""
     from idf.model.torch_model import reference
     from services.idf_server.engine import IdfEngine
     from tests.test_kernels import DIST_TOL, GRAD_FLOOR, GRAD_RTOL, RELU_MARGIN, relu_margin
 
-    eng = IdfEngine(weights, device, precision)
+    eng = IdfEngine(weights, device, precision, config)
     rng = np.random.default_rng(0)
     dof, K = weights.arch.dof, weights.arch.outputs
     ok_all = True

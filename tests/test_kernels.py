@@ -49,6 +49,9 @@ DESIGNS = {e: dict(epilogue=e) for e in EPILOGUES} | {
     # the warp-level MMA kernel in its compensated precision, held to the fp32 criteria (on the CPU
     # its scalar branch: the fragment packing, features, masks and result stages)
     "mma-fp16x3": dict(kernel="mma", precision="fp16x3"),
+    # the register-blocked fp32 SIMT kernel (on the CPU its scalar branch: packing, row order,
+    # masks and result stages)
+    "simt": dict(kernel="simt"),
 }
 
 
@@ -271,7 +274,7 @@ def test_bad_configuration_is_a_config_error(weights):
 
 
 # ------------------------------------------------------------------------------ generality
-@pytest.mark.parametrize("device,kernel", [(d, k) for d in DEVICES for k in ("tile", "mma")])
+@pytest.mark.parametrize("device,kernel", [(d, k) for d in DEVICES for k in ("tile", "mma", "simt")])
 def test_other_architecture(device, kernel):
     """Another joint count, width, depth, skip layer and output count (the mma kernel in fp16x3,
     held to the fp32 criteria like the tile kernel in fp32)."""

@@ -49,6 +49,7 @@ from services.idf_server.kernels.mma import (
     pack_mma,
 )
 from services.idf_server.kernels.reduce import REDUCE_BLOCK, dense_min
+from services.idf_server.kernels.simt import SIMT_PRECISIONS, SimtLayout, pack_simt, simt_kernel, simt_layout_for
 from services.idf_server.kernels.mlp import (
     MODE_GRID,
     MODE_MIN_GRAD,
@@ -93,10 +94,12 @@ class EngineConfig:
     k_split_cpu: K tile rows on the CPU (0: whole).
     ablate: profiling only (wrong results): kernel stages to skip (see ``mlp_kernel``).
     gemm_cuda: "mathdx" (cuBLASDx tile products) or "scalar" (Warp's cooperative GEMM) on CUDA.
-    kernel: "tile" (:mod:`~services.idf_server.kernels.mlp`, every precision) or "mma" (warp-level
-        tensor-core MMA, :mod:`~services.idf_server.kernels.mma`, the half-precision storage types);
-        None: "mma" on CUDA for those precisions, "tile" otherwise and on the CPU (where the mma
-        kernel runs scalar code, for tests).
+    kernel: "tile" (:mod:`~services.idf_server.kernels.mlp`, every precision), "mma" (warp-level
+        tensor-core MMA, :mod:`~services.idf_server.kernels.mma`, the half-precision storage types)
+        or "simt" (register-blocked CUDA-core products, :mod:`~services.idf_server.kernels.simt`,
+        fp32); None: "mma" on CUDA for those precisions, "tile" otherwise and on the CPU (where
+        the mma and simt kernels run scalar code, for tests).
+    simt_prefetch: K steps of weights the simt kernel keeps in flight (1 or 3).
     min_dense_max_pairs: ``min`` with gradients for at most this many pairs (B·P) runs as one
         dense launch (every pair with its Jacobian) plus an on-device reduction, instead of the
         two dependent waves of min mode (latency-bound small queries); 0: only where the dense
@@ -121,6 +124,7 @@ class EngineConfig:
     ablate: tuple[str, ...] = ()
     gemm_cuda: str = "mathdx"
     kernel: str | None = None
+    simt_prefetch: int = 3
     min_dense_max_pairs: int = 0
     cuda_graphs: bool = True
     graph_after: int = 2
@@ -154,6 +158,8 @@ class EngineConfig:
             raise ConfigError(f"EngineConfig.ablate: {self.ablate!r}, expected a subset of {list(ABLATIONS)}")
         if self.kernel is not None and self.kernel not in KERNELS:
             raise ConfigError(f"EngineConfig.kernel: {self.kernel!r}, expected one of {list(KERNELS)}")
+        if self.simt_prefetch not in (1, 3) or isinstance(self.simt_prefetch, bool):
+            raise ConfigError(f"EngineConfig.simt_prefetch: expected 1 or 3, got {self.simt_prefetch!r}")
 
 
     @classmethod
@@ -232,7 +238,7 @@ class IdfEngine:
 
         self._layouts = engine_layouts(weights, precision, self.config, self.is_cuda)
         any_layout = next(iter(self._layouts.values()))  # packing is independent of rows
-        self.kernel = "mma" if isinstance(any_layout, MmaLayout) else "tile"
+        self.kernel = {MmaLayout: "mma", SimtLayout: "simt"}.get(type(any_layout), "tile")
         packed = pack_weights(weights, any_layout)  # (MmaLayout has the network fields packing reads)
         dt = STORAGE[precision]
         with wp.ScopedDevice(self._dev):
@@ -240,6 +246,9 @@ class IdfEngine:
                 hi, lo = pack_mma(weights, any_layout, precision)
                 self._w_frag = wp.array(hi, dtype=wp.uint32, device=self._dev)
                 self._w_frag_lo = wp.array(lo, dtype=wp.uint32, device=self._dev)
+            elif self.kernel == "simt":  # fp32 weights in thread order (as words); biases as for the tile kernel
+                self._w_frag = wp.array(pack_simt(weights, any_layout), dtype=wp.uint32, device=self._dev)
+                self._w_frag_lo = wp.zeros(2, dtype=wp.uint32, device=self._dev)
             else:
                 self._w_rows = wp.array(packed.w_rows, dtype=dt, device=self._dev)
                 self._w_x = wp.array(packed.w_x, dtype=wp.float32, device=self._dev)
@@ -363,8 +372,11 @@ class IdfEngine:
         server calls this before it declares itself ready."""
         t0 = time.perf_counter()
         workers = max_workers if max_workers is not None else min(os.cpu_count() or 1, 8)
-        block_dim = next(iter(self._layouts.values())).block_dim
-        wp.force_load(device=self._dev, modules=self.kernel_modules(), block_dim=block_dim, max_workers=workers)
+        by_block: dict[int, list] = {}  # (the simt layouts' thread counts differ by rows)
+        for lay in self._layouts.values():
+            by_block.setdefault(lay.block_dim, []).extend(self._kernel(lay, t).module for t in (0, self.dof) if lay.holds(t))
+        for block_dim, modules in by_block.items():
+            wp.force_load(device=self._dev, modules=modules, block_dim=block_dim, max_workers=workers)
         q = np.zeros((1, self.dof), np.float32)
         y = np.zeros((1, 3), np.float32)
         self.pairs(q, y, gradients=False)
@@ -499,7 +511,7 @@ class IdfEngine:
         )
 
     def _weights_args(self):
-        if self.kernel == "mma":
+        if self.kernel in ("mma", "simt"):
             return [self._w_frag, self._w_frag_lo, self._b_hid, self._b_out]
         return [self._w_rows, self._w_x, self._w_out, self._w_rows_lo, self._w_out_lo, self._b_hid, self._b_out]
 
@@ -738,6 +750,13 @@ def engine_layouts(weights: IdfWeights, precision: str, config: EngineConfig, cu
     """The kernel layouts (by rows) an engine with ``config`` uses on a CUDA device or the CPU,
     checked to fit; no device needed (ahead-of-time compilation uses it too)."""
     c = config
+    if kernel_choice(precision, config, cuda) == "simt":
+        rows = (c.rows_cuda_small, c.rows_cuda_large or SIMT_ROWS_CUDA[1]) if cuda else (c.rows_cpu,)
+        layouts = {r: simt_layout_for(weights, cuda, r, c.simt_prefetch) for r in rows}
+        for lay in layouts.values():
+            lay.check(weights.arch.dof, precision, cuda)
+            lay.check(0, precision, cuda)
+        return layouts
     if kernel_choice(precision, config, cuda) == "mma":
         rows = MMA_ROWS_CUDA if cuda else (c.rows_cpu,)
         layouts = {r: mma_layout_for(weights, cuda, r) for r in rows}
@@ -765,7 +784,11 @@ def engine_kernels(weights: IdfWeights, precision: str, config: EngineConfig, cu
     return [variant_kernel(l, t, precision, config, cuda) for l in lays for t in (0, weights.arch.dof) if l.holds(t)]
 
 
-KERNELS = ("tile", "mma")
+KERNELS = ("tile", "mma", "simt")
+# Rows per block of the simt kernel on CUDA (rows_cuda_small / rows_cuda_large override them):
+# 16 (32 threads) for forward waves of small min queries, 64 (128 threads, 8 pairs with their
+# Jacobians, 83 KB of shared memory: two blocks an SM)
+SIMT_ROWS_CUDA = (16, 64)
 # Rows per block of the mma kernel on CUDA: 16 (forward waves of small min queries) and 64 (8 pairs
 # with their Jacobians). 128-row blocks (166 registers a thread: one block per SM) were slower in
 # every case measured (H200, bench/results/mma-probe-gpu-h200.jsonl): 1M pairs + ∂Γ/∂q fp16
@@ -802,6 +825,8 @@ def kernel_choice(precision: str, config: EngineConfig, cuda: bool) -> str:
     if config.kernel is not None:
         if config.kernel == "mma" and precision not in MMA_PRECISIONS:
             raise ConfigError(f"EngineConfig.kernel 'mma' runs {list(MMA_PRECISIONS)}, not {precision!r}")
+        if config.kernel == "simt" and precision not in SIMT_PRECISIONS:
+            raise ConfigError(f"EngineConfig.kernel 'simt' runs {list(SIMT_PRECISIONS)}, not {precision!r}")
         return config.kernel
     defaults = EngineConfig()
     if any(getattr(config, f) != getattr(defaults, f) for f in TILE_FIELDS):
@@ -813,6 +838,8 @@ def variant_kernel(layout, tangents: int, precision: str, config: EngineConfig, 
     """The fused kernel ``config`` asks for with ``layout`` (the GEMM choice applies to CUDA only)."""
     if isinstance(layout, MmaLayout):
         return mma_kernel(layout, tangents, precision)
+    if isinstance(layout, SimtLayout):
+        return simt_kernel(layout, tangents, precision)
     return mlp_kernel(layout, tangents, precision, tuple(config.ablate), config.gemm_cuda if cuda else "mathdx")
 
 

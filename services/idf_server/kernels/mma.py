@@ -48,6 +48,7 @@ import warp as wp
 from idf.errors import ConfigError
 from idf.model.weights import IdfWeights
 from services.idf_server.kernels.layout import layout_for, pack_weights
+from services.idf_server.kernels.native import RESULTS, SAMPLE_FEATURE
 
 MMA_PRECISIONS = ("fp16", "bf16", "fp16x2", "fp16x3", "bf16x3")
 CUDA_SHARED_BYTES = 227 * 1024
@@ -184,38 +185,7 @@ auto woff = [&](int l) -> int {  // uint2 offset of layer l's fragments
     for (int i = 0; i < l; ++i) off += (H / 8) * ks_of(i) * 32;
     return off;
 };
-auto sample = [&](int s, int& qi, int& yi) -> bool {
-    qi = 0; yi = 0;
-    if (mode == 2) {
-        if (n_group > 1) {
-            int gq = s / n_points;
-            qi = blk_ * n_group + gq; yi = s % n_points;
-            return gq < n_group && qi < n_samples;
-        }
-        qi = blk_ / n_chunks; yi = (blk_ % n_chunks) * S + s;
-        return yi < n_points;
-    }
-    int n = blk_ * S + s;
-    if (n >= n_samples) return false;
-    if (mode == 0) { qi = n; yi = n; }
-    else if (mode == 1) { qi = n / n_points; yi = n % n_points; }
-    else { qi = n / n_links; yi = wp::index(argmin, qi, n % n_links); }
-    return true;
-};
-auto feature = [&](int qi, int yi, int j, int c) -> float {
-    if (j == 0) {
-        if (c < DOF) return wp::index(q, qi, c);
-        if (c < 2 * DOF) return wp::cos(wp::index(q, qi, c - DOF));
-        if (c < 3 * DOF) return wp::sin(wp::index(q, qi, c - 2 * DOF));
-        if (c < 3 * DOF + 3) return wp::index(y, yi, c - 3 * DOF);
-        return 0.0f;
-    }
-    const int jj = j - 1;
-    if (c == jj) return 1.0f;
-    if (c == DOF + jj) return -wp::sin(wp::index(q, qi, jj));
-    if (c == 2 * DOF + jj) return wp::cos(wp::index(q, qi, jj));
-    return 0.0f;
-};
+@SAMPLE_FEATURE@
 
 // ---- input features x and their tangents, into columns [H, H + F) of every row ----
 for (int e = lane_; e < R * F; e += NTH) {
@@ -421,57 +391,9 @@ for (int r = 0; r < R; ++r) {
 }
 #endif
 
-// ---- results (SIMT over the block's threads) ----
-if (mode == 2) {
-    if (n_group > 1) {  // configuration blk·G + gq: rows [gq·P, (gq + 1)·P)
-        for (int e = lane_; e < n_group * n_links; e += NTH) {
-            const int gq = e / n_links, kk = e % n_links, bq = blk_ * n_group + gq;
-            if (bq < n_samples) {
-                const int k = wp::index(links, kk);
-                float best = 3.4e38f; int arg = -1;
-                for (int p = 0; p < n_points; ++p) {
-                    const float d = Zo[(gq * n_points + p) * ZS + k] + wp::index(b_out, k) - wp::index(radii, p);
-                    if (d < best) { best = d; arg = p; }
-                }
-                wp::index(part_d, bq, kk) = best;
-                wp::index(part_i, bq, kk) = arg;
-            }
-        }
-    } else {
-        const int p0 = (blk_ % n_chunks) * S;
-        for (int kk = lane_; kk < n_links; kk += NTH) {
-            const int k = wp::index(links, kk);
-            float best = 3.4e38f; int arg = -1;
-            for (int s = 0; s < S; ++s) {
-                const int p = p0 + s;
-                if (p < n_points) {
-                    const float d = Zo[s * ZS + k] + wp::index(b_out, k) - wp::index(radii, p);
-                    if (d < best) { best = d; arg = p; }
-                }
-            }
-            wp::index(part_d, blk_, kk) = best;
-            wp::index(part_i, blk_, kk) = arg;
-        }
-    }
-} else if (mode == 3) {
-    for (int e = lane_; e < S * DOF; e += NTH) {
-        const int s = e / DOF, j = e % DOF, n = blk_ * S + s;
-        if (n < n_samples) {
-            const int bq = n / n_links, kk = n % n_links;
-            wp::index(out_g, bq, kk, j) = Zo[((j + 1) * S + s) * ZS + wp::index(links, kk)];
-        }
-    }
-} else {
-    for (int e = lane_; e < S * n_links; e += NTH) {
-        const int s = e / n_links, kk = e % n_links, n = blk_ * S + s;
-        if (n < n_samples) {
-            const int k = wp::index(links, kk);
-            const int yi = mode == 1 ? n % n_points : n;
-            wp::index(out_d, n, kk) = Zo[s * ZS + k] + wp::index(b_out, k) - wp::index(radii, yi);
-            for (int j = 0; j < NT; ++j) wp::index(out_g, n, kk, j) = Zo[((j + 1) * S + s) * ZS + k];
-        }
-    }
-}
+#define IDF_ROW(s, j) ((j) * S + (s))
+@RESULTS@
+#undef IDF_ROW
 """
 
 
@@ -495,7 +417,7 @@ def mma_kernel(layout: MmaLayout, tangents: int, precision: str) -> wp.Kernel:
         COMP=str(precision.endswith(("x2", "x3"))).lower(), COMP_W=str(precision.endswith("x3")).lower(),
         BF16=str(precision.startswith("bf16")).lower(), MMA_T="bf16" if precision.startswith("bf16") else "f16",
     )  # fmt: skip
-    src = _SNIPPET
+    src = _SNIPPET.replace("@SAMPLE_FEATURE@", SAMPLE_FEATURE).replace("@RESULTS@", RESULTS)
     for k, v in subs.items():
         src = src.replace(f"@{k}@", str(v))
 

@@ -1,0 +1,391 @@
+"""The fused IDF kernel in exact fp32 on the CUDA cores: a register-blocked SIMT product per layer
+(a Warp kernel whose body is a native snippet, ``wp.func_native``), for precision "fp32" on CUDA.
+
+Why a third kernel: fp32 has no tensor-core path, and the tile kernel's cuBLASDx products reach
+about a third of the FFMA peak (5.3 M pairs/s with ∂Γ/∂q on an H100/H200, the same as torch);
+the issue's 2× needs ~70 %. Here each thread keeps an 8-row × H/16-column slice of a layer's
+output in registers for the whole K loop (128 accumulators at H = 256) and per K step reads 8
+activations (two 128-bit shared loads) and H/16 weights (128-bit read-only global loads, the next
+steps' weights in flight while this one multiplies): 128 FFMA per 6 loads.
+
+Rows: a pair's primal and its tangent rows are the 8 consecutive rows of one thread
+(``IDF_ROW(s, j) = 8 s + j``; rows j > dof are zero), so the tangents' ReLU masks are
+thread-local; without tangents a thread's 8 rows are 8 pairs. A block of ``16 · G`` threads holds
+``8 · G`` rows (thread t: rows [8 ⌊t/16⌋, +8), columns c ≡ t mod 16). Shared memory: the
+activations column-major, ``At[c · RS + r]`` for c in [0, H + F) (columns [H, H + F) the input
+features and their tangents, kept for the skip layer), RS = rows + 4 (conflict-free stores of
+the epilogue), then the fp32 output rows ``Zo`` (rows × (OP + 1)).
+
+Weights (one fp32 array, passed as uint32 words): per layer, K rows of H words in thread order
+(word ``k · H + cg · H/16 + i`` holds W[cg + 16 i, k], so a thread's H/16 weights of a K step are
+contiguous), then the output layer (word ``k · OP + n`` holds W_L[n, k]).
+
+The CPU branch (Warp runs a CPU block on one lane) evaluates the same products row group by row
+group with scalar loops from the same packed arrays, so CI tests the packing, row order, masks
+and result stages; the CUDA loop itself is verified on the GPU (``bench.check_gpu``).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from idf.errors import ConfigError
+from idf.model.weights import IdfWeights
+from services.idf_server.kernels.layout import layout_for, pack_weights
+from services.idf_server.kernels.native import RESULTS, SAMPLE_FEATURE
+
+SIMT_PRECISIONS = ("fp32",)
+CUDA_SHARED_BYTES = 227 * 1024
+CPU_SHARED_BYTES = 256 * 1024
+ROWS_PER_THREAD = 8
+COLUMN_GROUPS = 16
+MAX_HIDDEN = 256  # 8 × H/16 accumulators a thread: 128 at 256
+
+
+@dataclass(frozen=True)
+class SimtLayout:
+    """Compile-time extents of one SIMT kernel variant: ``rows`` activation rows per block (a
+    multiple of 8: ``rows / 8`` row groups of 16 threads on CUDA, one lane on the CPU),
+    ``prefetch`` K steps of weights in flight (1 or 3), and the network."""
+
+    rows: int
+    block_dim: int
+    hidden: int
+    n_hidden: int
+    skip_layer: int
+    dof: int
+    out_pad: int
+    k_chunk: int = 32  # the padded feature count F (the tile kernel's name for it)
+    prefetch: int = 3
+
+    @property
+    def row_stride(self) -> int:
+        return self.rows + 4
+
+    def pairs(self, tangents: int) -> int:
+        """Pairs per block with ``tangents`` tangent rows each (0: this layout cannot hold them)."""
+        if tangents == 0:
+            return self.rows
+        return self.rows // ROWS_PER_THREAD if tangents + 1 <= ROWS_PER_THREAD else 0
+
+    def holds(self, tangents: int) -> bool:
+        return self.pairs(tangents) >= 1
+
+    def shared_bytes(self, precision: str = "fp32") -> int:
+        return 4 * ((self.hidden + self.k_chunk) * self.row_stride + self.rows * (self.out_pad + 1))
+
+    def check(self, tangents: int, precision: str, device_is_cuda: bool) -> None:
+        if precision not in SIMT_PRECISIONS:
+            raise ConfigError(f"the simt kernel runs {list(SIMT_PRECISIONS)}, not {precision!r}")
+        if self.rows % ROWS_PER_THREAD or self.rows < ROWS_PER_THREAD:
+            raise ConfigError(f"simt layout rows {self.rows}: expected a positive multiple of {ROWS_PER_THREAD}")
+        want = COLUMN_GROUPS * self.rows // ROWS_PER_THREAD if device_is_cuda else 1
+        if self.block_dim != want:
+            raise ConfigError(f"simt layout block_dim {self.block_dim}: {self.rows} rows run {want} threads")
+        if self.hidden % (4 * COLUMN_GROUPS) or self.hidden > MAX_HIDDEN:
+            raise ConfigError(
+                f"simt kernel: hidden width {self.hidden} must be a multiple of {4 * COLUMN_GROUPS} "
+                f"and at most {MAX_HIDDEN}"
+            )
+        if self.out_pad % COLUMN_GROUPS:
+            raise ConfigError(f"simt kernel: padded outputs {self.out_pad} must be a multiple of {COLUMN_GROUPS}")
+        if self.prefetch not in (1, 3):
+            raise ConfigError(f"simt layout prefetch {self.prefetch}: expected 1 or 3")
+        if tangents and tangents + 1 > ROWS_PER_THREAD:
+            raise ConfigError(f"simt kernel: {tangents} tangents and the primal exceed a thread's {ROWS_PER_THREAD} rows")
+        limit = CUDA_SHARED_BYTES if device_is_cuda else CPU_SHARED_BYTES
+        if self.shared_bytes() > limit:
+            raise ConfigError(f"simt layout {self} needs {self.shared_bytes()} B of shared memory")
+
+
+def simt_layout_for(weights: IdfWeights, device_is_cuda: bool, rows: int, prefetch: int = 3) -> SimtLayout:
+    """The simt layout of ``rows`` rows for ``weights`` (:func:`~.layout.layout_for` validates the
+    architecture)."""
+    t = layout_for(weights, device_is_cuda, rows)
+    block_dim = COLUMN_GROUPS * rows // ROWS_PER_THREAD if device_is_cuda else 1
+    return SimtLayout(rows=rows, block_dim=block_dim, hidden=t.hidden, n_hidden=t.n_hidden,
+                      skip_layer=t.skip_layer, dof=t.dof, out_pad=t.out_pad, k_chunk=t.k_chunk,
+                      prefetch=prefetch)  # fmt: skip
+
+
+# ------------------------------------------------------------------------------------ weights
+def pack_simt(weights: IdfWeights, layout: SimtLayout) -> np.ndarray:
+    """The weights of every layer in the kernel's order (see the module doc), as uint32 words of
+    the fp32 values."""
+    p = pack_weights(weights, layout)
+    F, H, L, s = layout.k_chunk, layout.hidden, layout.n_hidden, layout.skip_layer
+    cpt = H // COLUMN_GROUPS
+    parts = []
+    for l in range(L):
+        # (K_l, H): row k holds W_l[:, k] in the model's output order
+        if l == 0:
+            wk = p.w_rows[:F]
+        else:
+            wk = p.w_rows[F + (l - 1) * H : F + l * H]
+            if l == s:
+                wk = np.concatenate([wk, p.w_rows[F + (L - 1) * H :]], axis=0)  # [h | x]
+        # output c = cg + 16 i goes to position cg · cpt + i
+        parts.append(wk.reshape(len(wk), cpt, COLUMN_GROUPS).transpose(0, 2, 1).reshape(-1))
+    parts.append(p.w_out.reshape(-1))  # (H, OP): k · OP + n
+    return np.ascontiguousarray(np.concatenate(parts), np.float32).view(np.uint32)
+
+
+# ------------------------------------------------------------------------------------ kernel
+_SNIPPET = r"""
+constexpr int R = @R@, S = @S@, TPR = @TPR@, NT = @NT@, DOF = @DOF@, H = @H@, F = @F@, OP = @OP@;
+constexpr int L = @L@, SKIP = @SKIP@, NTH = @NTH@, RS = R + 4, ZS = OP + 1, CG = 16, CPT = H / CG;
+constexpr int PF = @PF@;
+const int lane_ = lane;
+const int blk_ = blk;
+float* At = reinterpret_cast<float*>(smem.data.ptr);
+float* Zo = At + (H + F) * RS;
+const float* W = reinterpret_cast<const float*>(wf.data);
+const int n_links = links.shape[0];
+#define IDF_ROW(s, j) ((s) * TPR + (j))
+
+@SAMPLE_FEATURE@
+
+auto k_of = [](int l) -> int { return l == 0 ? F : (l == SKIP ? H + F : H); };
+auto woff = [&](int l) -> int {  // float offset of layer l's weights (l = L: the output layer)
+    int off = 0;
+    for (int i = 0; i < l; ++i) off += k_of(i) * H;
+    return off;
+};
+
+// ---- input features x and their tangents, into columns [H, H + F) of every row ----
+for (int e = lane_; e < R * F; e += NTH) {
+    const int c = e / R, r = e % R;
+    float v = 0.0f;
+    const int s = r / TPR, j = r % TPR;
+    if (j <= NT) {
+        int qi, yi;
+        if (sample(s, qi, yi)) v = feature(qi, yi, j, c);
+    }
+    At[(H + c) * RS + r] = v;
+}
+
+#if defined(__CUDA_ARCH__)
+static_assert(NTH == CG * (R / 8), "the simt kernel runs 16 threads per 8 rows");
+static_assert(CPT % 4 == 0, "hidden width: a multiple of 64");
+__syncthreads();
+const int rg = lane_ / CG, cg = lane_ % CG;
+const float* arow = At + 8 * rg;
+
+#define IDF_LDW(dst, k) \
+    { const float4* src_ = reinterpret_cast<const float4*>(wl + (k) * H); \
+      _Pragma("unroll") for (int v_ = 0; v_ < CPT / 4; ++v_) dst[v_] = __ldg(src_ + v_); }
+#define IDF_STEP(wv, k) \
+    { const float4 a0_ = *reinterpret_cast<const float4*>(arow + (c0 + (k)) * RS); \
+      const float4 a1_ = *reinterpret_cast<const float4*>(arow + (c0 + (k)) * RS + 4); \
+      const float a_[8] = {a0_.x, a0_.y, a0_.z, a0_.w, a1_.x, a1_.y, a1_.z, a1_.w}; \
+      _Pragma("unroll") for (int v_ = 0; v_ < CPT / 4; ++v_) { \
+          const float w_[4] = {wv[v_].x, wv[v_].y, wv[v_].z, wv[v_].w}; \
+          _Pragma("unroll") for (int u_ = 0; u_ < 4; ++u_) \
+              _Pragma("unroll") for (int i_ = 0; i_ < 8; ++i_) acc[i_][4 * v_ + u_] = fmaf(a_[i_], w_[u_], acc[i_][4 * v_ + u_]); } }
+
+// ---- hidden layers: thread (rg, cg) owns rows [8 rg, 8 rg + 8) × columns cg + 16 i ----
+for (int l = 0; l < L; ++l) {
+    const int K = k_of(l), c0 = l == 0 ? H : 0;
+    const float* wl = W + woff(l) + cg * CPT;
+    float acc[8][CPT];
+#pragma unroll
+    for (int i = 0; i < 8; ++i)
+#pragma unroll
+        for (int j = 0; j < CPT; ++j) acc[i][j] = 0.0f;
+    if (PF == 3) {  // ring of 4 weight steps, 3 in flight (K is a multiple of 16)
+        float4 w0[CPT / 4], w1[CPT / 4], w2[CPT / 4], w3[CPT / 4];
+        IDF_LDW(w0, 0); IDF_LDW(w1, 1); IDF_LDW(w2, 2);
+        for (int k = 0; k < K; k += 4) {
+            if (k + 3 < K) IDF_LDW(w3, k + 3);
+            IDF_STEP(w0, k);
+            if (k + 4 < K) IDF_LDW(w0, k + 4);
+            IDF_STEP(w1, k + 1);
+            if (k + 5 < K) IDF_LDW(w1, k + 5);
+            IDF_STEP(w2, k + 2);
+            if (k + 6 < K) IDF_LDW(w2, k + 6);
+            IDF_STEP(w3, k + 3);
+        }
+    } else {  // two weight steps, one in flight
+        float4 w0[CPT / 4], w1[CPT / 4];
+        IDF_LDW(w0, 0);
+        for (int k = 0; k < K; k += 2) {
+            IDF_LDW(w1, k + 1);
+            IDF_STEP(w0, k);
+            if (k + 2 < K) IDF_LDW(w0, k + 2);
+            IDF_STEP(w1, k + 1);
+        }
+    }
+    __syncthreads();  // every thread has read At: overwrite the hidden columns
+    const float* bias = &wp::index(b_hid, l, 0);
+#pragma unroll
+    for (int j = 0; j < CPT; ++j) {
+        const int c = cg + CG * j;
+        const float bb = bias[c];
+        float v[8];
+        if (NT > 0) {
+            const float zp = acc[0][j] + bb;
+            const bool on = zp > 0.0f;
+            v[0] = on ? zp : 0.0f;
+#pragma unroll
+            for (int i = 1; i < 8; ++i) v[i] = on ? acc[i][j] : 0.0f;
+        } else {
+#pragma unroll
+            for (int i = 0; i < 8; ++i) v[i] = fmaxf(acc[i][j] + bb, 0.0f);
+        }
+        float4* dst = reinterpret_cast<float4*>(At + c * RS + 8 * rg);
+        dst[0] = make_float4(v[0], v[1], v[2], v[3]);
+        dst[1] = make_float4(v[4], v[5], v[6], v[7]);
+    }
+    __syncthreads();
+}
+
+// ---- output layer: thread (rg, cg) computes rows [8 rg, +8) of outputs cg, cg + 16, …; Zo = h W_Lᵀ ----
+{
+    const float* wo = W + woff(L);
+    for (int n = cg; n < OP; n += CG) {
+        float o[8];
+#pragma unroll
+        for (int i = 0; i < 8; ++i) o[i] = 0.0f;
+        for (int k = 0; k < H; ++k) {
+            const float w = __ldg(wo + k * OP + n);
+            const float4 a0 = *reinterpret_cast<const float4*>(arow + k * RS);
+            const float4 a1 = *reinterpret_cast<const float4*>(arow + k * RS + 4);
+            o[0] = fmaf(a0.x, w, o[0]); o[1] = fmaf(a0.y, w, o[1]); o[2] = fmaf(a0.z, w, o[2]); o[3] = fmaf(a0.w, w, o[3]);
+            o[4] = fmaf(a1.x, w, o[4]); o[5] = fmaf(a1.y, w, o[5]); o[6] = fmaf(a1.z, w, o[6]); o[7] = fmaf(a1.w, w, o[7]);
+        }
+#pragma unroll
+        for (int i = 0; i < 8; ++i) Zo[(8 * rg + i) * ZS + n] = o[i];
+    }
+}
+__syncthreads();
+#undef IDF_LDW
+#undef IDF_STEP
+#else
+// ---- CPU: the same products with scalar loops, one row group at a time (a group's rows are read
+// and written by it alone; the input columns [H, H + F) are never overwritten) ----
+auto wval = [&](int l, int k, int n) -> float {  // W_l[n, k]
+    return W[woff(l) + k * H + (n % CG) * CPT + n / CG];
+};
+float z[8][H];
+for (int l = 0; l < L; ++l) {
+    const int K = k_of(l), c0 = l == 0 ? H : 0;
+    const float* bias = &wp::index(b_hid, l, 0);
+    for (int g = 0; g < R / 8; ++g) {
+        for (int i = 0; i < 8; ++i)
+            for (int n = 0; n < H; ++n) {
+                float s = 0.0f;
+                for (int k = 0; k < K; ++k) s += At[(c0 + k) * RS + 8 * g + i] * wval(l, k, n);
+                z[i][n] = s;
+            }
+        for (int n = 0; n < H; ++n) {
+            if (NT > 0) {
+                const float zp = z[0][n] + bias[n];
+                At[n * RS + 8 * g] = zp > 0.0f ? zp : 0.0f;
+                for (int i = 1; i < 8; ++i) At[n * RS + 8 * g + i] = zp > 0.0f ? z[i][n] : 0.0f;
+            } else {
+                for (int i = 0; i < 8; ++i) {
+                    const float v = z[i][n] + bias[n];
+                    At[n * RS + 8 * g + i] = v > 0.0f ? v : 0.0f;
+                }
+            }
+        }
+    }
+}
+for (int r = 0; r < R; ++r)
+    for (int n = 0; n < OP; ++n) {
+        float s = 0.0f;
+        for (int k = 0; k < H; ++k) s += At[k * RS + r] * W[woff(L) + k * OP + n];
+        Zo[r * ZS + n] = s;
+    }
+#endif
+
+@RESULTS@
+#undef IDF_ROW
+"""
+
+
+@functools.cache
+def simt_kernel(layout: SimtLayout, tangents: int, precision: str = "fp32") -> wp.Kernel:
+    """The SIMT kernel for ``layout`` and ``tangents`` (0 or dof); the arguments are those of
+    :func:`.mma.mma_kernel` (``wf``: :func:`pack_simt`'s words, ``wf_lo`` unused)."""
+    if precision not in SIMT_PRECISIONS:
+        raise ValueError(f"precision {precision!r}; the simt kernel runs {list(SIMT_PRECISIONS)}")
+    if tangents not in (0, layout.dof):
+        raise ValueError(f"tangents {tangents}; expected 0 or dof={layout.dof}")
+    if not layout.holds(tangents):
+        raise ValueError(f"simt layout rows {layout.rows} cannot hold a pair with {tangents} tangents")
+    S = layout.pairs(tangents)
+    R = layout.rows
+    words = layout.shared_bytes() // 4
+    subs = dict(
+        R=R, S=S, TPR=ROWS_PER_THREAD if tangents else 1, NT=tangents, DOF=layout.dof, H=layout.hidden,
+        F=layout.k_chunk, OP=layout.out_pad, L=layout.n_hidden, SKIP=layout.skip_layer, NTH=layout.block_dim,
+        PF=layout.prefetch,
+    )  # fmt: skip
+    src = _SNIPPET.replace("@SAMPLE_FEATURE@", SAMPLE_FEATURE).replace("@RESULTS@", RESULTS)
+    for k, v in subs.items():
+        src = src.replace(f"@{k}@", str(v))
+
+    def core(
+        smem: "SMEM",  # the shared-memory tile, annotated below (its size is a closure value)
+        q: wp.array2d[float],
+        y: wp.array2d[float],
+        radii: wp.array[float],
+        wf: wp.array[wp.uint32],
+        wf_lo: wp.array[wp.uint32],
+        b_hid: wp.array2d[float],
+        b_out: wp.array[float],
+        links: wp.array[wp.int32],
+        argmin: wp.array2d[wp.int32],
+        mode: int,
+        n_samples: int,
+        n_points: int,
+        n_chunks: int,
+        n_group: int,
+        out_d: wp.array2d[float],
+        out_g: wp.array3d[float],
+        part_d: wp.array2d[float],
+        part_i: wp.array2d[wp.int32],
+        blk: int,
+        lane: int,
+    ): ...
+
+    core.__annotations__["smem"] = wp.tile[wp.float32, words]
+    key = f"idf_simt_{precision}_t{tangents}_r{R}_p{layout.prefetch}_b{layout.block_dim}"
+    core.__name__ = key + "_core"
+    core.__qualname__ = key + "_core"
+    native = wp.func_native(src)(core)
+
+    def simt(
+        q: wp.array2d[float],
+        y: wp.array2d[float],
+        radii: wp.array[float],
+        wf: wp.array[wp.uint32],
+        wf_lo: wp.array[wp.uint32],
+        b_hid: wp.array2d[float],
+        b_out: wp.array[float],
+        links: wp.array[wp.int32],
+        argmin: wp.array2d[wp.int32],
+        mode: int,
+        n_samples: int,
+        n_points: int,
+        n_chunks: int,
+        n_group: int,
+        out_d: wp.array2d[float],
+        out_g: wp.array3d[float],
+        part_d: wp.array2d[float],
+        part_i: wp.array2d[wp.int32],
+    ):
+        blk, lane = wp.tid()
+        smem = wp.tile_empty(shape=(words,), dtype=wp.float32, storage="shared")
+        native(smem, q, y, radii, wf, wf_lo, b_hid, b_out, links, argmin, mode, n_samples, n_points, n_chunks,
+               n_group, out_d, out_g, part_d, part_i, blk, lane)  # fmt: skip
+
+    simt.__name__ = key
+    simt.__qualname__ = key
+    options = {"enable_backward": False, "max_unroll": 1, "block_dim": layout.block_dim}
+    return wp.kernel(simt, module="unique", module_options=options)
