@@ -493,3 +493,54 @@ def test_auto_precision_falls_back_to_fp32_where_the_mma_kernel_cannot_run():
     for arch in (Architecture(hidden=(96, 96, 96, 96), skip_layer=2), Architecture(dof=9)):
         assert resolve_precision("auto", IdfWeights.random(arch, seed=0), cfg, cuda=True) == "fp32"
     assert resolve_precision("bf16", IdfWeights.random(seed=0), cfg, cuda=True) == "bf16"
+
+
+# ------------------------------------------------------------------------------ the simt kernel
+def test_simt_packing_holds_every_weight_once_in_thread_order(weights):
+    """Word k·H + cg·H/16 + i of a hidden layer is W[cg + 16 i, k] (a thread's weights of one K
+    step contiguous), the skip layer's K rows are [h | x], the output layer follows as k·OP + n:
+    every fp32 weight once, bit for bit."""
+    from services.idf_server.kernels.mma import layer_matrices
+    from services.idf_server.kernels.simt import COLUMN_GROUPS, pack_simt, simt_layout_for
+
+    lay = simt_layout_for(weights, False, 64)
+    words = pack_simt(weights, lay).view(np.float32)
+    mats = layer_matrices(weights, lay)  # (N, K) per layer in the A-column order, padded
+    H, off = lay.hidden, 0
+    cpt = H // COLUMN_GROUPS
+    for m in mats[:-1]:
+        N, K = m.shape
+        n_idx, k_idx = np.meshgrid(np.arange(N), np.arange(K), indexing="ij")
+        pos = off + k_idx * H + (n_idx % COLUMN_GROUPS) * cpt + n_idx // COLUMN_GROUPS
+        np.testing.assert_array_equal(words[pos], m)
+        off += N * K
+    out = mats[-1]  # (OP, H)
+    np.testing.assert_array_equal(words[off:].reshape(H, lay.out_pad), out.T)
+    assert off + out.size == words.size
+
+
+def test_simt_kernel_choice_layouts_and_bad_configurations(weights):
+    """The simt kernel is opt-in (fp32 only) with 16 threads per 8 rows on CUDA; it refuses other
+    precisions, prefetch depths other than 1 and 3, hidden widths it cannot hold in registers and
+    layouts beyond shared memory."""
+    from services.idf_server.engine import SIMT_ROWS_CUDA, engine_kernels, engine_layouts, kernel_choice
+    from services.idf_server.kernels.simt import SimtLayout, simt_kernel, simt_layout_for
+
+    cfg = EngineConfig(kernel="simt")
+    assert kernel_choice("fp32", cfg, cuda=True) == "simt"
+    lays = engine_layouts(weights, "fp32", cfg, cuda=True)
+    assert tuple(sorted(lays)) == SIMT_ROWS_CUDA and all(isinstance(l, SimtLayout) for l in lays.values())
+    assert [(l.block_dim, l.pairs(0), l.pairs(7)) for _, l in sorted(lays.items())] == [(32, 16, 2), (128, 64, 8)]
+    assert len(engine_kernels(weights, "fp32", cfg, cuda=True)) == 4
+    assert IdfEngine(weights, config=cfg).kernel == "simt"
+    with pytest.raises(ConfigError, match="simt"):
+        IdfEngine(weights, precision="fp16", config=cfg)
+    with pytest.raises(ConfigError, match="simt_prefetch"):
+        EngineConfig(kernel="simt", simt_prefetch=2)
+    wide = IdfWeights.random(Architecture(hidden=(320, 320, 320, 320), skip_layer=2), seed=0)
+    with pytest.raises(ConfigError, match="hidden width"):
+        IdfEngine(wide, config=cfg)
+    with pytest.raises(ConfigError, match="shared memory"):
+        simt_layout_for(weights, True, 256).check(7, "fp32", True)
+    with pytest.raises(ValueError, match="tangents"):
+        simt_kernel(simt_layout_for(weights, True, 64), 3)
