@@ -275,7 +275,7 @@ def main(
 
     from bench.kernels import RESULTS, plot, print_table, run_kernel_benchmarks
     from idf.model.weights import IdfWeights, load_weights
-    from services.idf_server.engine import IdfEngine
+    from services.idf_server.engine import EngineConfig, IdfEngine
 
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
@@ -297,6 +297,8 @@ def main(
     ok = check_equivalence(weights, device)
     # "auto" (the server's default on CUDA) is fp16x3 on the mma kernel: it must pass the fp32 bar too
     ok &= check_equivalence(weights, device, "fp16x3")
+    # the register-blocked SIMT kernel (exact fp32 on the CUDA cores)
+    ok &= check_equivalence(weights, device, "fp32", EngineConfig(kernel="simt"))
     ok &= check_graph_replays(weights, device, "auto") & check_graph_replays(weights, device, "fp32")
     ok &= check_mppi_launch(device)
     accuracy = check_reduced_precision(weights, device, precisions)
