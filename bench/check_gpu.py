@@ -200,9 +200,10 @@ def summarize_targets(rows: list[dict], accuracy: list[dict]) -> None:
     print("targets:")
     n = 1_048_576
     torch_ag = get("torch-autograd", "fp32", "pairs", n, n)
-    w32 = get("warp", "fp32", "pairs", n, n)
-    if torch_ag and w32:
-        print(f"  {_status(w32 / torch_ag >= 2)} pairs+grad 1M fp32: {w32 / torch_ag:.2f}× torch autograd (≥ 2×)")
+    for impl in ("warp", "warp-simt"):
+        w32 = get(impl, "fp32", "pairs", n, n)
+        if torch_ag and w32:
+            print(f"  {_status(w32 / torch_ag >= 2)} pairs+grad 1M fp32 ({impl}): {w32 / torch_ag:.2f}× torch autograd (≥ 2×)")
     acc = {a["precision"]: a for a in accuracy}
     for p in TENSOR_CORE:
         wp_ = get("warp", p, "pairs", n, n)
@@ -212,9 +213,10 @@ def summarize_targets(rows: list[dict], accuracy: list[dict]) -> None:
             print(f"  {_status(wp_ / torch_ag >= 5 and bool(within))} pairs+grad 1M {p}: {wp_ / torch_ag:.2f}× torch "
                   f"autograd (≥ 5× within 0.5 mm / 1 %: accuracy {'ok' if within else 'over'})")  # fmt: skip
     te = get("torch-eager", "fp32", "min", 1000, 1000)
-    wm = get("warp", "fp32", "min", 1000, 1000)
-    if te and wm:
-        print(f"  {_status(wm / te >= 5)} min+grad 1k×1k fp32: {wm / te:.2f}× torch eager (≥ 5×)")
+    for impl in ("warp", "warp-simt"):
+        wm = get(impl, "fp32", "min", 1000, 1000)
+        if te and wm:
+            print(f"  {_status(wm / te >= 5)} min+grad 1k×1k fp32 ({impl}): {wm / te:.2f}× torch eager (≥ 5×)")
     for p in PRECISIONS:
         g = get("warp", p, "min", 1, 1000, "gpu_time_us")
         if g is not None:

@@ -4,7 +4,8 @@ Cases (one run):
 
 * ``pairs`` with gradients (Γ and the full 9×7 Jacobian) at 1k, 64k and 1M pairs: Warp in every
   precision (fp32, tf32, fp16, bf16, fp16x2, fp16x3 on CUDA; bf16x3 with --precisions; fp32 on the CPU unless
-  ``--precisions``) against torch eager autograd and torch.func (vmap of jacfwd), both fp32;
+  ``--precisions``; on CUDA also fp32 on the simt kernel, impl ``warp-simt``) against torch eager
+  autograd and torch.func (vmap of jacfwd), both fp32;
 * ``min`` with gradients for 1 configuration × 1k and × 10k points and 1k configurations × 1k
   points: Warp against torch eager (:class:`idf.control.provider.TorchProvider`).
 
@@ -140,7 +141,9 @@ def run_kernel_benchmarks(
     sizes = sizes_for(device, quick)
     rng = np.random.default_rng(0)
     cfg = dataclasses.replace(EngineConfig.from_env(), timing=True)  # $IDF_ENGINE overrides
-    engines = {p: IdfEngine(weights, device, p, cfg) for p in precisions}
+    engines = {("warp", p): IdfEngine(weights, device, p, cfg) for p in precisions}
+    if is_cuda and "fp32" in precisions and cfg.kernel is None:  # exact fp32 on the CUDA cores too
+        engines["warp-simt", "fp32"] = IdfEngine(weights, device, "fp32", dataclasses.replace(cfg, kernel="simt"))
     name = next(iter(engines.values())).device_name
     tdev = "cuda" if device == "cuda" else device
     net = IdfMLP.from_weights(weights).to(tdev).eval()
@@ -157,10 +160,10 @@ def run_kernel_benchmarks(
             q = rng.uniform(-2.6, 2.6, (n, weights.arch.dof)).astype(np.float32)
             y = rng.uniform(-1.0, 1.0, (n, 3)).astype(np.float32)
             ref = None
-            for p, eng in engines.items():
+            for (impl, p), eng in engines.items():
                 out = eng.pairs(q, y, gradients=True)
                 acc = {}
-                if p == "fp32":
+                if (impl, p) == ("warp", "fp32"):
                     ref = out
                 elif ref is not None:
                     acc = _accuracy(out[0], out[1], *ref)
@@ -170,7 +173,7 @@ def run_kernel_benchmarks(
                     return eng.last_timing.kernel_ms if eng.last_timing.gpu_events else None
 
                 wall, gpu = _median_time(call, sizes.repeats)
-                rows.append(_row(name, "warp", p, "pairs", n, n, n, wall, gpu, **acc))
+                rows.append(_row(name, impl, p, "pairs", n, n, n, wall, gpu, **acc))
             if torch_impls:
                 qt = torch.from_numpy(q).to(tdev)
                 yt = torch.from_numpy(y).to(tdev)
@@ -188,14 +191,14 @@ def run_kernel_benchmarks(
             q = rng.uniform(-2.6, 2.6, (B, weights.arch.dof)).astype(np.float32)
             y = rng.uniform(-1.0, 1.0, (P, 3)).astype(np.float32)
             r = rng.uniform(0.0, 0.1, P).astype(np.float32)
-            for p, eng in engines.items():
+            for (impl, p), eng in engines.items():
 
                 def call(eng=eng):
                     eng.min(q, y, r, gradients=True)
                     return eng.last_timing.kernel_ms if eng.last_timing.gpu_events else None
 
                 wall, gpu = _median_time(call, sizes.repeats)
-                row = _row(name, "warp", p, "min", B, P, B * P, wall, None)
+                row = _row(name, impl, p, "min", B, P, B * P, wall, None)
                 if gpu is not None:
                     row["gpu_time_us"] = gpu * 1e3
                 rows.append(row)
