@@ -348,7 +348,7 @@ def test_cuda_designs_fit_and_yield_to_overrides(weights):
                                                     for l in lays.values())  # fmt: skip
     assert cuda_design("fp16", EngineConfig(epilogue="chunk")) == ("chunk", 32, 0, 128)
     assert cuda_design("fp32", EngineConfig(epilogue="layer", k_split_cuda=0, n_chunk_cuda=32)) == ("layer", 32, 0, 64)
-    cpu = engine_layouts(weights, "fp32", EngineConfig(), cuda=False)
+    cpu = engine_layouts(weights, "fp32", EngineConfig(kernel="tile"), cuda=False)
     assert [(l.epilogue, l.k_split, l.block_dim) for l in cpu.values()] == [("chunk", 0, 1)]
     with pytest.raises(ConfigError, match="k_split_cuda"):
         EngineConfig(k_split_cuda=-1)
@@ -528,6 +528,12 @@ def test_simt_kernel_choice_layouts_and_bad_configurations(weights):
 
     cfg = EngineConfig(kernel="simt")
     assert kernel_choice("fp32", cfg, cuda=True) == "simt"
+    # the CPU default for fp32 (not yet CUDA's); a model it cannot hold falls back to the tile kernel
+    assert kernel_choice("fp32", EngineConfig(), cuda=False) == "simt"
+    assert kernel_choice("fp32", EngineConfig(), cuda=True) == "tile"
+    assert kernel_choice("tf32", EngineConfig(), cuda=False) == "tile"
+    assert IdfEngine(weights).kernel == "simt"
+    assert IdfEngine(weights, config=EngineConfig(epilogue="layer")).kernel == "tile"  # tuning the tile kernel
     lays = engine_layouts(weights, "fp32", cfg, cuda=True)
     assert tuple(sorted(lays)) == SIMT_ROWS_CUDA and all(isinstance(l, SimtLayout) for l in lays.values())
     assert [(l.block_dim, l.pairs(0), l.pairs(7)) for _, l in sorted(lays.items())] == [(32, 16, 2), (128, 64, 8)]
@@ -540,6 +546,7 @@ def test_simt_kernel_choice_layouts_and_bad_configurations(weights):
     wide = IdfWeights.random(Architecture(hidden=(320, 320, 320, 320), skip_layer=2), seed=0)
     with pytest.raises(ConfigError, match="hidden width"):
         IdfEngine(wide, config=cfg)
+    assert IdfEngine(wide).kernel == "tile"
     with pytest.raises(ConfigError, match="shared memory"):
         simt_layout_for(weights, True, 256).check(7, "fp32", True)
     with pytest.raises(ValueError, match="tangents"):

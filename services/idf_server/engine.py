@@ -27,7 +27,7 @@ import os
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Sequence
 
 import numpy as np
@@ -97,8 +97,9 @@ class EngineConfig:
     kernel: "tile" (:mod:`~services.idf_server.kernels.mlp`, every precision), "mma" (warp-level
         tensor-core MMA, :mod:`~services.idf_server.kernels.mma`, the half-precision storage types)
         or "simt" (register-blocked CUDA-core products, :mod:`~services.idf_server.kernels.simt`,
-        fp32); None: "mma" on CUDA for those precisions, "tile" otherwise and on the CPU (where
-        the mma and simt kernels run scalar code, for tests).
+        fp32); None: on CUDA "mma" for those precisions, "tile" otherwise; on the CPU "simt" for
+        fp32 where the model fits it (its scalar branch is 2–4× faster there than the tile
+        kernel's), "tile" otherwise (the mma kernel's scalar branch runs only for tests).
     simt_prefetch: K steps of weights the simt kernel keeps in flight (1 or 3).
     min_dense_max_pairs: ``min`` with gradients for at most this many pairs (B·P) runs as one
         dense launch (every pair with its Jacobian) plus an on-device reduction, instead of the
@@ -752,12 +753,17 @@ def engine_layouts(weights: IdfWeights, precision: str, config: EngineConfig, cu
     c = config
     if kernel_choice(precision, config, cuda) == "simt":
         rows = (c.rows_cuda_small, c.rows_cuda_large or SIMT_ROWS_CUDA[1]) if cuda else (c.rows_cpu,)
-        layouts = {r: simt_layout_for(weights, cuda, r, c.simt_prefetch) for r in rows}
-        for lay in layouts.values():
-            lay.check(weights.arch.dof, precision, cuda)
-            lay.check(0, precision, cuda)
-        return layouts
-    if kernel_choice(precision, config, cuda) == "mma":
+        try:
+            layouts = {r: simt_layout_for(weights, cuda, r, c.simt_prefetch) for r in rows}
+            for lay in layouts.values():
+                lay.check(weights.arch.dof, precision, cuda)
+                lay.check(0, precision, cuda)
+            return layouts
+        except (ConfigError, ModelFormatError):
+            if c.kernel == "simt":
+                raise
+            c = replace(c, kernel="tile")  # the default choice: a model the simt kernel cannot hold
+    if kernel_choice(precision, c, cuda) == "mma":
         rows = MMA_ROWS_CUDA if cuda else (c.rows_cpu,)
         layouts = {r: mma_layout_for(weights, cuda, r) for r in rows}
         if not any(lay.holds(weights.arch.dof) for lay in layouts.values()):
@@ -831,7 +837,9 @@ def kernel_choice(precision: str, config: EngineConfig, cuda: bool) -> str:
     defaults = EngineConfig()
     if any(getattr(config, f) != getattr(defaults, f) for f in TILE_FIELDS):
         return "tile"
-    return "mma" if cuda and precision in MMA_PRECISIONS else "tile"
+    if cuda:
+        return "mma" if precision in MMA_PRECISIONS else "tile"
+    return "simt" if precision in SIMT_PRECISIONS else "tile"
 
 
 def variant_kernel(layout, tangents: int, precision: str, config: EngineConfig, cuda: bool):

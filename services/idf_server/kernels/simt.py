@@ -266,41 +266,59 @@ __syncthreads();
 #undef IDF_STEP
 #else
 // ---- CPU: the same products with scalar loops, one row group at a time (a group's rows are read
-// and written by it alone; the input columns [H, H + F) are never overwritten) ----
-auto wval = [&](int l, int k, int n) -> float {  // W_l[n, k]
-    return W[woff(l) + k * H + (n % CG) * CPT + n / CG];
-};
+// and written by it alone; the input columns [H, H + F) are never overwritten). z holds the
+// outputs in the weights' thread order: position j = cg · CPT + i is output n = cg + 16 i. Row
+// groups without a pair of this block (a partly filled last block, a small query) are skipped ----
 float z[8][H];
+bool live[R / 8];
+for (int g = 0; g < R / 8; ++g) {
+    live[g] = false;
+    for (int r = 8 * g; r < 8 * g + 8; ++r) {
+        int qi, yi;
+        if (r % TPR == 0 && sample(r / TPR, qi, yi)) live[g] = true;
+    }
+}
 for (int l = 0; l < L; ++l) {
     const int K = k_of(l), c0 = l == 0 ? H : 0;
     const float* bias = &wp::index(b_hid, l, 0);
+    const float* wl = W + woff(l);
     for (int g = 0; g < R / 8; ++g) {
+        if (!live[g]) continue;
         for (int i = 0; i < 8; ++i)
-            for (int n = 0; n < H; ++n) {
-                float s = 0.0f;
-                for (int k = 0; k < K; ++k) s += At[(c0 + k) * RS + 8 * g + i] * wval(l, k, n);
-                z[i][n] = s;
+            for (int j = 0; j < H; ++j) z[i][j] = 0.0f;
+        for (int k = 0; k < K; ++k) {
+            const float* wk = wl + k * H;
+            for (int i = 0; i < 8; ++i) {
+                const float a = At[(c0 + k) * RS + 8 * g + i];
+                for (int j = 0; j < H; ++j) z[i][j] += a * wk[j];
             }
-        for (int n = 0; n < H; ++n) {
+        }
+        for (int j = 0; j < H; ++j) {
+            const int n = (j / CPT) + CG * (j % CPT);
             if (NT > 0) {
-                const float zp = z[0][n] + bias[n];
+                const float zp = z[0][j] + bias[n];
                 At[n * RS + 8 * g] = zp > 0.0f ? zp : 0.0f;
-                for (int i = 1; i < 8; ++i) At[n * RS + 8 * g + i] = zp > 0.0f ? z[i][n] : 0.0f;
+                for (int i = 1; i < 8; ++i) At[n * RS + 8 * g + i] = zp > 0.0f ? z[i][j] : 0.0f;
             } else {
                 for (int i = 0; i < 8; ++i) {
-                    const float v = z[i][n] + bias[n];
+                    const float v = z[i][j] + bias[n];
                     At[n * RS + 8 * g + i] = v > 0.0f ? v : 0.0f;
                 }
             }
         }
     }
 }
-for (int r = 0; r < R; ++r)
-    for (int n = 0; n < OP; ++n) {
-        float s = 0.0f;
-        for (int k = 0; k < H; ++k) s += At[k * RS + r] * W[woff(L) + k * OP + n];
-        Zo[r * ZS + n] = s;
+for (int r = 0; r < R; ++r) {
+    if (!live[r / 8]) continue;
+    float o[OP];
+    for (int n = 0; n < OP; ++n) o[n] = 0.0f;
+    for (int k = 0; k < H; ++k) {
+        const float a = At[k * RS + r];
+        const float* wk = W + woff(L) + k * OP;
+        for (int n = 0; n < OP; ++n) o[n] += a * wk[n];
     }
+    for (int n = 0; n < OP; ++n) Zo[r * ZS + n] = o[n];
+}
 #endif
 
 @RESULTS@
