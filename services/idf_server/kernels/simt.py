@@ -290,6 +290,7 @@ for (int l = 0; l < L; ++l) {
             const float* wk = wl + k * H;
             for (int i = 0; i < 8; ++i) {
                 const float a = At[(c0 + k) * RS + 8 * g + i];
+                if (a == 0.0f) continue;  // ReLU zeros and sparse input tangents: adding 0 · w changes nothing
                 for (int j = 0; j < H; ++j) z[i][j] += a * wk[j];
             }
         }
@@ -314,6 +315,7 @@ for (int r = 0; r < R; ++r) {
     for (int n = 0; n < OP; ++n) o[n] = 0.0f;
     for (int k = 0; k < H; ++k) {
         const float a = At[k * RS + r];
+        if (a == 0.0f) continue;
         const float* wk = W + woff(L) + k * OP;
         for (int n = 0; n < OP; ++n) o[n] += a * wk[n];
     }
