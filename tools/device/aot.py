@@ -12,6 +12,7 @@ where Warp finds the modules by their hash (same Warp version, same sources). ``
     python tools/device/aot.py                         # sm_90 (H100, H200) → .device/warp-cache.tar.xz
     python tools/device/aot.py --no-profile --arch 90
     python tools/device/aot.py --variants fp32-chunk-r64-n32 --engine epilogue=layer,n_chunk_cuda=256,k_split_cuda=32
+    python tools/device/aot.py --only idf_simt,idf_mma --merge .device/warp-cache.tar.xz   # rebuild what changed
 """
 
 from __future__ import annotations
@@ -39,9 +40,21 @@ def main() -> None:
     p.add_argument("--precisions", default="fp32,tf32,fp16,bf16,fp16x2,fp16x3")
     p.add_argument("--ptx", action="store_true", help="also PTX (for drivers ≥ the toolkit without the env)")
     p.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 4))
+    p.add_argument("--only", default=None, help="comma list of module-name prefixes: build only those")
+    p.add_argument("--merge", type=Path, default=None,
+                   help="start from this cache tarball (its modules of the --only prefixes are dropped)")
     a = p.parse_args()
 
     cache = Path(tempfile.mkdtemp(prefix="idf-aot-"))
+    only = tuple(f"wp_{x}" for x in a.only.split(",")) if a.only else None
+    if a.merge:
+        with tarfile.open(a.merge) as tar:
+            tar.extractall(cache, filter="data")
+        for d in (cache.glob("*/wp_*") if only else ()):
+            if d.name.startswith(only):
+                for f in d.iterdir():
+                    f.unlink()
+                d.rmdir()
     os.environ["WARP_CACHE_PATH"] = str(cache)
     sys.path.insert(0, str(ROOT))
     import warp as wp
@@ -74,6 +87,9 @@ def main() -> None:
     modules[id(mlp_module)] = mlp_module.__name__  # min_finish
     modules[id(reduce_module)] = reduce_module.__name__  # dense_min
     modules["mppi"] = "idf.control.rollout_warp"  # MPPI's one-launch sampling/eq. (4)/rollout
+    if only:
+        name = lambda m: "wp_" + (m if isinstance(m, str) else m.name)  # noqa: E731
+        modules = {k: m for k, m in modules.items() if name(m).startswith(only)}
     print(f"compiling {len(modules)} modules for sm_{a.arch} with {a.workers} workers into {cache}")
 
     def build(mod):
