@@ -21,8 +21,12 @@ Weights (one fp32 array, passed as uint32 words): per layer, K rows of H words i
 contiguous), then the output layer (word ``k · OP + n`` holds W_L[n, k]).
 
 The CPU branch (Warp runs a CPU block on one lane) evaluates the same products row group by row
-group with scalar loops from the same packed arrays, so CI tests the packing, row order, masks
-and result stages; the CUDA loop itself is verified on the GPU (``bench.check_gpu``).
+group with scalar loops over the same packed arrays (contiguous weight rows; row groups without a
+pair and zero activations skipped, which changes no bit), so CI tests the packing, row order, masks
+and result stages — and it is the engine's fp32 default on the CPU, 3–6× faster there than the
+tile kernel. The CUDA loop itself is checked on the GPU (``bench.check_gpu``,
+``bench.simt_probe``); as of 2026-12-16 it compiles for sm_90 (230 registers, no spills in the K
+loop) but has not run on a GPU yet.
 """
 
 from __future__ import annotations
