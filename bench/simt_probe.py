@@ -22,7 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--variants", default="64:3,64:1,128:3,32:3", help="ROWS:PREFETCH of the simt layouts to time")
+    p.add_argument("--variants", default="64:3,64:3:dense,64:1:dense,128:3,32:3",
+                   help="ROWS:PREFETCH[:dense] of the simt layouts to time (dense: simt_sparse off)")
     p.add_argument("--pairs", default="1000,65536,1048576")
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--skip-check", action="store_true")
@@ -49,24 +50,25 @@ def main() -> None:
         out.write(json.dumps(r) + "\n")
         out.flush()
 
-    variants = [tuple(int(x) for x in v.split(":")) for v in a.variants.split(",")]
+    variants = [(int(v.split(":")[0]), int(v.split(":")[1]), not v.endswith(":dense")) for v in a.variants.split(",")]
     simt = EngineConfig(kernel="simt", timing=True)
     if not a.skip_check:
         emit(bench="equivalence", precision="fp32", kernel="simt",
              passed=bool(check_equivalence(w, "cuda", "fp32", simt)))  # fmt: skip
-        for rows, pf in variants:  # each layout alone: its CUDA loop against the reference
-            cfg = dataclasses.replace(simt, simt_prefetch=pf, rows_cuda_small=rows, rows_cuda_large=rows)
-            emit(bench="equivalence", precision="fp32", kernel="simt", rows=rows, prefetch=pf,
+        for rows, pf, sp in variants:  # each layout alone: its CUDA loops against the reference
+            cfg = dataclasses.replace(simt, simt_prefetch=pf, simt_sparse=sp, rows_cuda_small=rows, rows_cuda_large=rows)
+            emit(bench="equivalence", precision="fp32", kernel="simt", rows=rows, prefetch=pf, sparse=sp,
                  passed=bool(check_equivalence(w, "cuda", "fp32", cfg)))  # fmt: skip
 
     rng = np.random.default_rng(0)
     net = IdfMLP.from_weights(w).to("cuda").eval()
     ttime = _torch_timer("cuda")
 
-    def engine(rows=None, pf=3, kernel="simt"):
-        eng = IdfEngine(w, "cuda", "fp32", dataclasses.replace(simt, kernel=kernel, simt_prefetch=pf))
+    def engine(rows=None, pf=3, kernel="simt", sparse=True):
+        cfg = dataclasses.replace(simt, kernel=kernel, simt_prefetch=pf, simt_sparse=sparse)
+        eng = IdfEngine(w, "cuda", "fp32", cfg)
         if rows is not None:  # only this block size
-            eng._layouts = {rows: simt_layout_for(w, True, rows, pf)}
+            eng._layouts = {rows: simt_layout_for(w, True, rows, pf, sparse)}
         return eng
 
     for n in (int(x) for x in a.pairs.split(",")):
@@ -77,8 +79,8 @@ def main() -> None:
         emit(bench="pairs", impl="torch-autograd", precision="fp32", pairs=n, gpu_ms=t_ms)
         torch.cuda.empty_cache()
         ref = None
-        for kern, rows, pf in [("tile", None, 3)] + [("simt", r, f) for r, f in variants]:
-            eng = engine(rows, pf, kern)
+        for kern, rows, pf, sp in [("tile", None, 3, True)] + [("simt", r, f, sp) for r, f, sp in variants]:
+            eng = engine(rows, pf, kern, sp)
 
             def call(eng=eng):
                 eng.pairs(q, y, gradients=True)
@@ -86,7 +88,7 @@ def main() -> None:
 
             _, ms = _median_time(call, a.repeats)
             d, g = eng.pairs(q, y, gradients=True)
-            row = dict(bench="pairs", impl=f"warp-{kern}", precision="fp32", rows=rows, prefetch=pf, pairs=n,
+            row = dict(bench="pairs", impl=f"warp-{kern}", precision="fp32", rows=rows, prefetch=pf, sparse=sp, pairs=n,
                        gpu_ms=ms, pairs_per_s=n / (ms * 1e-3), x_torch=t_ms / ms)  # fmt: skip
             if ref is None:
                 ref = (d, g)

@@ -538,6 +538,13 @@ def test_simt_kernel_choice_layouts_and_bad_configurations(weights):
     assert tuple(sorted(lays)) == SIMT_ROWS_CUDA and all(isinstance(l, SimtLayout) for l in lays.values())
     assert [(l.block_dim, l.pairs(0), l.pairs(7)) for _, l in sorted(lays.items())] == [(32, 16, 2), (128, 64, 8)]
     assert len(engine_kernels(weights, "fp32", cfg, cuda=True)) == 4
+    # Jacobian variants: a warp per pair (sparse K loop) unless simt_sparse is off
+    assert [(l.threads(0), l.threads(7)) for _, l in sorted(lays.items())] == [(32, 64), (128, 256)]
+    assert [k.module.options["block_dim"] for k in engine_kernels(weights, "fp32", cfg, cuda=True)] == [32, 64, 128, 256]
+    dense = engine_layouts(weights, "fp32", EngineConfig(kernel="simt", simt_sparse=False), cuda=True)
+    assert [l.threads(7) for _, l in sorted(dense.items())] == [32, 128]
+    with pytest.raises(ConfigError, match="simt_sparse"):
+        EngineConfig(simt_sparse="yes")
     assert IdfEngine(weights, config=cfg).kernel == "simt"
     with pytest.raises(ConfigError, match="simt"):
         IdfEngine(weights, precision="fp16", config=cfg)

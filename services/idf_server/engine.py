@@ -101,6 +101,8 @@ class EngineConfig:
         fp32 where the model fits it (its scalar branch is 2–4× faster there than the tile
         kernel's), "tile" otherwise (the mma kernel's scalar branch runs only for tests).
     simt_prefetch: K steps of weights the simt kernel keeps in flight (1 or 3).
+    simt_sparse: the simt kernel's Jacobian variants on CUDA run a warp per pair and skip the K
+        steps whose activations are all zero (False: the dense register-blocked loop).
     min_dense_max_pairs: ``min`` with gradients for at most this many pairs (B·P) runs as one
         dense launch (every pair with its Jacobian) plus an on-device reduction, instead of the
         two dependent waves of min mode (latency-bound small queries); 0: only where the dense
@@ -126,6 +128,7 @@ class EngineConfig:
     gemm_cuda: str = "mathdx"
     kernel: str | None = None
     simt_prefetch: int = 3
+    simt_sparse: bool = True
     min_dense_max_pairs: int = 0
     cuda_graphs: bool = True
     graph_after: int = 2
@@ -161,6 +164,8 @@ class EngineConfig:
             raise ConfigError(f"EngineConfig.kernel: {self.kernel!r}, expected one of {list(KERNELS)}")
         if self.simt_prefetch not in (1, 3) or isinstance(self.simt_prefetch, bool):
             raise ConfigError(f"EngineConfig.simt_prefetch: expected 1 or 3, got {self.simt_prefetch!r}")
+        if not isinstance(self.simt_sparse, bool):
+            raise ConfigError(f"EngineConfig.simt_sparse: expected a bool, got {self.simt_sparse!r}")
 
 
     @classmethod
@@ -373,9 +378,12 @@ class IdfEngine:
         server calls this before it declares itself ready."""
         t0 = time.perf_counter()
         workers = max_workers if max_workers is not None else min(os.cpu_count() or 1, 8)
-        by_block: dict[int, list] = {}  # (the simt layouts' thread counts differ by rows)
+        by_block: dict[int, list] = {}  # (the simt variants' thread counts differ by rows and tangents)
         for lay in self._layouts.values():
-            by_block.setdefault(lay.block_dim, []).extend(self._kernel(lay, t).module for t in (0, self.dof) if lay.holds(t))
+            for t in (0, self.dof):
+                if lay.holds(t):
+                    k = self._kernel(lay, t)
+                    by_block.setdefault(k.module.options.get("block_dim") or lay.block_dim, []).append(k.module)
         for block_dim, modules in by_block.items():
             wp.force_load(device=self._dev, modules=modules, block_dim=block_dim, max_workers=workers)
         q = np.zeros((1, self.dof), np.float32)
@@ -507,9 +515,8 @@ class IdfEngine:
         return arr
 
     def _launch(self, kernel, layout: KernelLayout, blocks: int, args: list):
-        return wp.launch_tiled(
-            kernel, dim=(blocks,), inputs=args, block_dim=layout.block_dim, device=self._dev, record_cmd=True
-        )
+        block_dim = kernel.module.options.get("block_dim") or layout.block_dim  # (simt: per variant)
+        return wp.launch_tiled(kernel, dim=(blocks,), inputs=args, block_dim=block_dim, device=self._dev, record_cmd=True)
 
     def _weights_args(self):
         if self.kernel in ("mma", "simt"):
@@ -754,7 +761,7 @@ def engine_layouts(weights: IdfWeights, precision: str, config: EngineConfig, cu
     if kernel_choice(precision, config, cuda) == "simt":
         rows = (c.rows_cuda_small, c.rows_cuda_large or SIMT_ROWS_CUDA[1]) if cuda else (c.rows_cpu,)
         try:
-            layouts = {r: simt_layout_for(weights, cuda, r, c.simt_prefetch) for r in rows}
+            layouts = {r: simt_layout_for(weights, cuda, r, c.simt_prefetch, c.simt_sparse) for r in rows}
             for lay in layouts.values():
                 lay.check(weights.arch.dof, precision, cuda)
                 lay.check(0, precision, cuda)

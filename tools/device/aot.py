@@ -77,8 +77,9 @@ def main() -> None:
 
     for rows in (16, 32, 64, 128):  # the simt kernel's layouts (engine defaults and bench/simt_probe.py)
         for prefetch in (1, 3):
-            lay = simt_layout_for(weights, True, rows, prefetch)
-            kernels += [simt_kernel(lay, t) for t in (0, lay.dof) if lay.holds(t)]
+            for sparse in (True, False):
+                lay = simt_layout_for(weights, True, rows, prefetch, sparse)
+                kernels += [simt_kernel(lay, t) for t in (0, lay.dof) if lay.holds(t)]
     if not a.no_profile:
         from bench.kernel_profile import variant_kernels
 

@@ -54,7 +54,9 @@ MAX_HIDDEN = 256  # 8 × H/16 accumulators a thread: 128 at 256
 class SimtLayout:
     """Compile-time extents of one SIMT kernel variant: ``rows`` activation rows per block (a
     multiple of 8: ``rows / 8`` row groups of 16 threads on CUDA, one lane on the CPU),
-    ``prefetch`` K steps of weights in flight (1 or 3), and the network."""
+    ``prefetch`` K steps of weights in flight (1 or 3), ``sparse``: the tangent kernels on CUDA
+    run a warp per pair and skip the K steps whose activations are all zero (see the module doc),
+    and the network."""
 
     rows: int
     block_dim: int
@@ -65,6 +67,14 @@ class SimtLayout:
     out_pad: int
     k_chunk: int = 32  # the padded feature count F (the tile kernel's name for it)
     prefetch: int = 3
+    sparse: bool = True
+
+    def threads(self, tangents: int) -> int:
+        """Threads per block of the kernel with ``tangents`` (the sparse tangent kernel runs a
+        warp per pair of 8 rows; every other one 16 threads per 8 rows, ``block_dim``)."""
+        if tangents and self.sparse and self.block_dim > 1:
+            return 32 * (self.rows // ROWS_PER_THREAD)
+        return self.block_dim
 
     @property
     def row_stride(self) -> int:
@@ -106,14 +116,16 @@ class SimtLayout:
             raise ConfigError(f"simt layout {self} needs {self.shared_bytes()} B of shared memory")
 
 
-def simt_layout_for(weights: IdfWeights, device_is_cuda: bool, rows: int, prefetch: int = 3) -> SimtLayout:
+def simt_layout_for(
+    weights: IdfWeights, device_is_cuda: bool, rows: int, prefetch: int = 3, sparse: bool = True
+) -> SimtLayout:
     """The simt layout of ``rows`` rows for ``weights`` (:func:`~.layout.layout_for` validates the
     architecture)."""
     t = layout_for(weights, device_is_cuda, rows)
     block_dim = COLUMN_GROUPS * rows // ROWS_PER_THREAD if device_is_cuda else 1
     return SimtLayout(rows=rows, block_dim=block_dim, hidden=t.hidden, n_hidden=t.n_hidden,
                       skip_layer=t.skip_layer, dof=t.dof, out_pad=t.out_pad, k_chunk=t.k_chunk,
-                      prefetch=prefetch)  # fmt: skip
+                      prefetch=prefetch, sparse=sparse)  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------ weights
@@ -172,7 +184,9 @@ for (int e = lane_; e < R * F; e += NTH) {
     At[(H + c) * RS + r] = v;
 }
 
-#if defined(__CUDA_ARCH__)
+#if defined(__CUDA_ARCH__) && @SP@
+@SPARSE@
+#elif defined(__CUDA_ARCH__)
 static_assert(NTH == CG * (R / 8), "the simt kernel runs 16 threads per 8 rows");
 static_assert(CPT % 4 == 0, "hidden width: a multiple of 64");
 __syncthreads();
@@ -332,6 +346,120 @@ for (int r = 0; r < R; ++r) {
 """
 
 
+_SPARSE = r"""
+// ---- tangent kernel, sparse: warp w holds pair w (rows [8w, 8w + 8): its primal and tangents)
+// and lane ln the columns cg + 16 (8 h + i), cg = ln mod 16, h = ln / 16, i < CW = H/32: the
+// warps never share a row, so a layer needs no block barrier, and the K steps whose 8 activations
+// are all zero (ReLU zeros: a unit off in the primal is off in its tangents; ~70 % of the hidden
+// units of the shipped model) are skipped warp-uniformly: a ballot per 32 K steps, then the set
+// bits, one step of weights in flight. Skipping adds nothing that was not 0 · w. ----
+static_assert(NTH == 32 * (R / 8), "the sparse simt kernel runs a warp per 8 rows");
+static_assert(CPT % 2 == 0, "hidden width: a multiple of 32 columns per lane half");
+constexpr int CW = CPT / 2, NCH = (H + F + 31) / 32;
+__syncthreads();
+const int pw = lane_ >> 5, ln = lane_ & 31, scg = ln & 15, sh = ln >> 4;
+const float* arow = At + 8 * pw;
+auto nonzero8 = [&](int col) -> bool {
+    const float4 a0 = *reinterpret_cast<const float4*>(arow + col * RS);
+    const float4 a1 = *reinterpret_cast<const float4*>(arow + col * RS + 4);
+    return (a0.x != 0.0f) | (a0.y != 0.0f) | (a0.z != 0.0f) | (a0.w != 0.0f) |
+           (a1.x != 0.0f) | (a1.y != 0.0f) | (a1.z != 0.0f) | (a1.w != 0.0f);
+};
+#define IDF_SLDW(dst, k) \
+    { const float* src_ = wl + (k) * H; \
+      if constexpr (CW % 4 == 0) { \
+          _Pragma("unroll") for (int v_ = 0; v_ < CW / 4; ++v_) { \
+              const float4 t_ = __ldg(reinterpret_cast<const float4*>(src_) + v_); \
+              dst[4 * v_] = t_.x; dst[4 * v_ + 1] = t_.y; dst[4 * v_ + 2] = t_.z; dst[4 * v_ + 3] = t_.w; } \
+      } else { _Pragma("unroll") for (int v_ = 0; v_ < CW; ++v_) dst[v_] = __ldg(src_ + v_); } }
+for (int l = 0; l < L; ++l) {
+    const int K = k_of(l), c0 = l == 0 ? H : 0;
+    const float* wl = W + woff(l) + scg * CPT + sh * CW;
+    unsigned mask[NCH];
+#pragma unroll
+    for (int ch = 0; ch < NCH; ++ch) {
+        const int k = 32 * ch + ln;
+        mask[ch] = __ballot_sync(0xffffffffu, k < K && nonzero8(c0 + k));
+    }
+    float acc[8][CW];
+#pragma unroll
+    for (int i = 0; i < 8; ++i)
+#pragma unroll
+        for (int j = 0; j < CW; ++j) acc[i][j] = 0.0f;
+    int ch = 0;
+    unsigned m = mask[0];
+    auto next = [&]() -> int {  // the next K step with a nonzero activation, -1 after the last
+        while (m == 0u) {
+            if (++ch >= NCH) return -1;
+            m = mask[ch];
+        }
+        const int b = __ffs(m) - 1;
+        m &= m - 1u;
+        return 32 * ch + b;
+    };
+    float wc[CW], wn[CW];
+    int k = next();
+    if (k >= 0) IDF_SLDW(wc, k);
+    while (k >= 0) {
+        const int kn = next();
+        if (kn >= 0) IDF_SLDW(wn, kn);
+        const float4 a0 = *reinterpret_cast<const float4*>(arow + (c0 + k) * RS);
+        const float4 a1 = *reinterpret_cast<const float4*>(arow + (c0 + k) * RS + 4);
+        const float a[8] = {a0.x, a0.y, a0.z, a0.w, a1.x, a1.y, a1.z, a1.w};
+#pragma unroll
+        for (int j = 0; j < CW; ++j)
+#pragma unroll
+            for (int i = 0; i < 8; ++i) acc[i][j] = fmaf(a[i], wc[j], acc[i][j]);
+#pragma unroll
+        for (int j = 0; j < CW; ++j) wc[j] = wn[j];
+        k = kn;
+    }
+    __syncwarp();  // the warp has read its rows: overwrite their hidden columns
+    const float* bias = &wp::index(b_hid, l, 0);
+#pragma unroll
+    for (int j = 0; j < CW; ++j) {
+        const int c = scg + CG * (sh * CW + j);
+        const float zp = acc[0][j] + bias[c];
+        const bool on = zp > 0.0f;
+        float v[8];
+        v[0] = on ? zp : 0.0f;
+#pragma unroll
+        for (int i = 1; i < 8; ++i) v[i] = on ? acc[i][j] : 0.0f;
+        float4* dst = reinterpret_cast<float4*>(At + c * RS + 8 * pw);
+        dst[0] = make_float4(v[0], v[1], v[2], v[3]);
+        dst[1] = make_float4(v[4], v[5], v[6], v[7]);
+    }
+    __syncwarp();
+}
+// ---- output layer: lane ln computes rows [8 pw + 4 h, +4) of outputs n ≡ ln mod 16 over the
+// nonzero K steps of the last hidden layer; Zo = h W_Lᵀ ----
+{
+    const float* wo = W + woff(L);
+    unsigned mask[(H + 31) / 32];
+#pragma unroll
+    for (int ch = 0; ch < (H + 31) / 32; ++ch) mask[ch] = __ballot_sync(0xffffffffu, nonzero8(32 * ch + ln));
+    const float* ar = arow + 4 * sh;
+    for (int n = scg; n < OP; n += CG) {
+        float o[4] = {0.0f, 0.0f, 0.0f, 0.0f};
+        for (int ch = 0; ch < (H + 31) / 32; ++ch) {
+            unsigned m = mask[ch];
+            while (m) {
+                const int k = 32 * ch + __ffs(m) - 1;
+                m &= m - 1u;
+                const float w = __ldg(wo + k * OP + n);
+                const float4 a = *reinterpret_cast<const float4*>(ar + k * RS);
+                o[0] = fmaf(a.x, w, o[0]); o[1] = fmaf(a.y, w, o[1]); o[2] = fmaf(a.z, w, o[2]); o[3] = fmaf(a.w, w, o[3]);
+            }
+        }
+#pragma unroll
+        for (int i = 0; i < 4; ++i) Zo[(8 * pw + 4 * sh + i) * ZS + n] = o[i];
+    }
+}
+__syncthreads();
+#undef IDF_SLDW
+"""
+
+
 @functools.cache
 def simt_kernel(layout: SimtLayout, tangents: int, precision: str = "fp32") -> wp.Kernel:
     """The SIMT kernel for ``layout`` and ``tangents`` (0 or dof); the arguments are those of
@@ -347,10 +475,11 @@ def simt_kernel(layout: SimtLayout, tangents: int, precision: str = "fp32") -> w
     words = layout.shared_bytes() // 4
     subs = dict(
         R=R, S=S, TPR=ROWS_PER_THREAD if tangents else 1, NT=tangents, DOF=layout.dof, H=layout.hidden,
-        F=layout.k_chunk, OP=layout.out_pad, L=layout.n_hidden, SKIP=layout.skip_layer, NTH=layout.block_dim,
-        PF=layout.prefetch,
+        F=layout.k_chunk, OP=layout.out_pad, L=layout.n_hidden, SKIP=layout.skip_layer, NTH=layout.threads(tangents),
+        PF=layout.prefetch, SP=int(bool(tangents) and layout.sparse),
     )  # fmt: skip
-    src = _SNIPPET.replace("@SAMPLE_FEATURE@", SAMPLE_FEATURE).replace("@RESULTS@", RESULTS)
+    src = _SNIPPET.replace("@SPARSE@", _SPARSE)
+    src = src.replace("@SAMPLE_FEATURE@", SAMPLE_FEATURE).replace("@RESULTS@", RESULTS)
     for k, v in subs.items():
         src = src.replace(f"@{k}@", str(v))
 
@@ -379,7 +508,9 @@ def simt_kernel(layout: SimtLayout, tangents: int, precision: str = "fp32") -> w
     ): ...
 
     core.__annotations__["smem"] = wp.tile[wp.float32, words]
-    key = f"idf_simt_{precision}_t{tangents}_r{R}_p{layout.prefetch}_b{layout.block_dim}"
+    nth = layout.threads(tangents)
+    sparse = "s" if tangents and layout.sparse else ""
+    key = f"idf_simt_{precision}_t{tangents}_r{R}_p{layout.prefetch}{sparse}_b{nth}"
     core.__name__ = key + "_core"
     core.__qualname__ = key + "_core"
     native = wp.func_native(src)(core)
@@ -411,5 +542,5 @@ def simt_kernel(layout: SimtLayout, tangents: int, precision: str = "fp32") -> w
 
     simt.__name__ = key
     simt.__qualname__ = key
-    options = {"enable_backward": False, "max_unroll": 1, "block_dim": layout.block_dim}
+    options = {"enable_backward": False, "max_unroll": 1, "block_dim": nth}
     return wp.kernel(simt, module="unique", module_options=options)
