@@ -8,6 +8,16 @@ output in registers for the whole K loop (128 accumulators at H = 256) and per K
 activations (two 128-bit shared loads) and H/16 weights (128-bit read-only global loads, the next
 steps' weights in flight while this one multiplies): 128 FFMA per 6 loads.
 
+The Jacobian variants (tangents) run sparse by default (``SimtLayout.sparse``): a warp per pair,
+lane ln holding the 8 rows × H/32 columns cg + 16 (8 h + i) (cg = ln mod 16, h = ln / 16, i < H/32),
+and the K loop visits only the steps whose 8 activations are not all zero — a ballot per 32 steps,
+then its set bits, one step of weights in flight. A unit that is off in the primal row is off in
+its tangents too, and ~70 % of the shipped model's hidden units are off for a given pair (layers 1–4:
+31–39 % active), so ~2.7× fewer FMAs, and still exact (what is skipped is 0 · w). The warps never
+share a row: no block barrier inside the layers. 119 registers (sm_90), 256 threads for 64 rows.
+The dense variant below (``sparse=False``) and every forward kernel (8 different pairs a thread:
+their zeros rarely coincide) keep the register-blocked loop.
+
 Rows: a pair's primal and its tangent rows are the 8 consecutive rows of one thread
 (``IDF_ROW(s, j) = 8 s + j``; rows j > dof are zero), so the tangents' ReLU masks are
 thread-local; without tangents a thread's 8 rows are 8 pairs. A block of ``16 · G`` threads holds
@@ -26,7 +36,7 @@ pair and zero activations skipped, which changes no bit), so CI tests the packin
 and result stages — and it is the engine's fp32 default on the CPU, 3–6× faster there than the
 tile kernel. The CUDA loop itself is checked on the GPU (``bench.check_gpu``,
 ``bench.simt_probe``); as of 2026-12-16 it compiles for sm_90 (230 registers, no spills in the K
-loop) but has not run on a GPU yet.
+loop; sparse: 119, the mask in local memory read once per 32 steps) but has not run on a GPU yet.
 """
 
 from __future__ import annotations
