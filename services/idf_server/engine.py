@@ -98,7 +98,7 @@ class EngineConfig:
         tensor-core MMA, :mod:`~services.idf_server.kernels.mma`, the half-precision storage types)
         or "simt" (register-blocked CUDA-core products, :mod:`~services.idf_server.kernels.simt`,
         fp32); None: on CUDA "mma" for those precisions, "tile" otherwise; on the CPU "simt" for
-        fp32 where the model fits it (its scalar branch is 2–4× faster there than the tile
+        fp32 where the model fits it (its scalar branch is 3–6× faster there than the tile
         kernel's), "tile" otherwise (the mma kernel's scalar branch runs only for tests).
     simt_prefetch: K steps of weights the simt kernel keeps in flight (1 or 3).
     simt_sparse: the simt kernel's Jacobian variants on CUDA run a warp per pair and skip the K
@@ -799,8 +799,8 @@ def engine_kernels(weights: IdfWeights, precision: str, config: EngineConfig, cu
 
 KERNELS = ("tile", "mma", "simt")
 # Rows per block of the simt kernel on CUDA (rows_cuda_small / rows_cuda_large override them):
-# 16 (32 threads) for forward waves of small min queries, 64 (128 threads, 8 pairs with their
-# Jacobians, 83 KB of shared memory: two blocks an SM)
+# 16 for forward waves of small min queries, 64 for 8 pairs with their Jacobians (83 KB of shared
+# memory: two blocks an SM); 16 threads per 8 rows, the sparse Jacobian variants a warp per 8 rows
 SIMT_ROWS_CUDA = (16, 64)
 # Rows per block of the mma kernel on CUDA: 16 (forward waves of small min queries) and 64 (8 pairs
 # with their Jacobians). 128-row blocks (166 registers a thread: one block per SM) were slower in
