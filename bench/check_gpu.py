@@ -290,9 +290,10 @@ def main(
 
     t0 = time.perf_counter()
     engines = [IdfEngine(weights, device, p) for p in dict.fromkeys(("fp32", *precisions))]
-    mods = [m for e in engines for m in e.kernel_modules()]
-    wp.force_load(device=device, modules=mods, block_dim=256, max_workers=8)
-    print(f"compiled {len(mods)} kernel variants in {time.perf_counter() - t0:.1f} s")
+    for e in engines:  # each variant with the block size it launches with
+        e.warmup()
+    n_mods = sum(len(e.kernel_modules()) for e in engines)
+    print(f"compiled {n_mods} kernel variants in {time.perf_counter() - t0:.1f} s")
     for e in engines:
         print(f"  {e.precision}: {e.kernel_variants}")
 

@@ -407,7 +407,8 @@ def test_mma_fragments_hold_every_weight_once_in_mma_order(weights, precision):
     """Unpacking the fragment arrays by the mma.m16n8k16 B-operand map (lane = 4g + t holds
     W[8nt + g, 16ks + 2t + {0, 1, 8, 9}]) gives back each layer's padded matrix, hi + lo summing to
     the fp32 weights (x3) or rounded to the storage type."""
-    from services.idf_server.kernels.mma import bits_value, layer_matrices
+    from services.idf_server.kernels.layout import layer_matrices
+    from services.idf_server.kernels.mma import bits_value
 
     lay = mma_layout_for(weights, False, 64)
     hi, lo = pack_mma(weights, lay, precision)
@@ -500,7 +501,7 @@ def test_simt_packing_holds_every_weight_once_in_thread_order(weights):
     """Word k·H + cg·H/16 + i of a hidden layer is W[cg + 16 i, k] (a thread's weights of one K
     step contiguous), the skip layer's K rows are [h | x], the output layer follows as k·OP + n:
     every fp32 weight once, bit for bit."""
-    from services.idf_server.kernels.mma import layer_matrices
+    from services.idf_server.kernels.layout import layer_matrices
     from services.idf_server.kernels.simt import COLUMN_GROUPS, pack_simt, simt_layout_for
 
     lay = simt_layout_for(weights, False, 64)

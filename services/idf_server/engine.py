@@ -368,9 +368,13 @@ class IdfEngine:
             return True
         return self.is_cuda and dense_min_is_faster(B, P, K, self.dof, self._layouts.values(), self._dev.sm_count)
 
+    def _variants(self) -> list:
+        """Every fused-kernel variant this engine may launch (each layout, with and without tangents)."""
+        return [self._kernel(l, t) for l in self._layouts.values() for t in (0, self.dof) if l.holds(t)]
+
     def kernel_modules(self) -> list:
         """The Warp modules of every fused-kernel variant this engine may launch."""
-        return [self._kernel(l, t).module for l in self._layouts.values() for t in (0, self.dof) if l.holds(t)]
+        return [k.module for k in self._variants()]
 
     def warmup(self, max_workers: int | None = None) -> float:
         """Compile (in parallel) and load every kernel variant, then run one tiny call per mode;
@@ -379,11 +383,8 @@ class IdfEngine:
         t0 = time.perf_counter()
         workers = max_workers if max_workers is not None else min(os.cpu_count() or 1, 8)
         by_block: dict[int, list] = {}  # (the simt variants' thread counts differ by rows and tangents)
-        for lay in self._layouts.values():
-            for t in (0, self.dof):
-                if lay.holds(t):
-                    k = self._kernel(lay, t)
-                    by_block.setdefault(k.module.options.get("block_dim") or lay.block_dim, []).append(k.module)
+        for k in self._variants():
+            by_block.setdefault(k.module.options["block_dim"], []).append(k.module)
         for block_dim, modules in by_block.items():
             wp.force_load(device=self._dev, modules=modules, block_dim=block_dim, max_workers=workers)
         q = np.zeros((1, self.dof), np.float32)
@@ -415,7 +416,7 @@ class IdfEngine:
     @property
     def kernel_variants(self) -> list[str]:
         """Names of the fused-kernel variants (precision, tangents, rows, chunks, threads)."""
-        return [self._kernel(l, t).key for l in self._layouts.values() for t in (0, self.dof) if l.holds(t)]
+        return [k.key for k in self._variants()]
 
     def _kernel(self, layout: KernelLayout, tangents: int):
         return variant_kernel(layout, tangents, self.precision, self.config, self.is_cuda)
@@ -514,8 +515,8 @@ class IdfEngine:
             self._links_dev[lk] = arr
         return arr
 
-    def _launch(self, kernel, layout: KernelLayout, blocks: int, args: list):
-        block_dim = kernel.module.options.get("block_dim") or layout.block_dim  # (simt: per variant)
+    def _launch(self, kernel, blocks: int, args: list):
+        block_dim = kernel.module.options["block_dim"]  # every fused kernel names it (simt: per variant)
         return wp.launch_tiled(kernel, dim=(blocks,), inputs=args, block_dim=block_dim, device=self._dev, record_cmd=True)
 
     def _weights_args(self):
@@ -537,7 +538,7 @@ class IdfEngine:
         out_g = self._out.view(_align(n * K), (n, K, self.dof)) if gradients else self._dummy_f3
         args = [qv, yv, rv, *self._weights_args(), self._links_array(lk), self._dummy_i2,
                 mode, n, ny, 0, 0, out_d, out_g, self._dummy_f2, self._dummy_i2]  # fmt: skip
-        launch = self._launch(self._kernel(lay, T), lay, -(-n // S), args)
+        launch = self._launch(self._kernel(lay, T), -(-n // S), args)
         return _Plan([launch], n_in, n_out, 0)
 
     def _build_min(self, B: int, P: int, gradients: bool, lk: tuple[int, ...]) -> _Plan:
@@ -558,7 +559,7 @@ class IdfEngine:
         fwd = [qv, yv, rv, *self._weights_args(), links, self._dummy_i2,
                MODE_MIN_PARTIAL, B, P, C, G, self._dummy_f2, self._dummy_f3, part_d, part_i]  # fmt: skip
         launches = [
-            self._launch(self._kernel(lay_f, 0), lay_f, blocks, fwd),
+            self._launch(self._kernel(lay_f, 0), blocks, fwd),
             wp.launch(min_finish, dim=(B, K), inputs=[part_d, part_i, C, out_d, out_i], device=self._dev,
                       record_cmd=True),  # fmt: skip
         ]
@@ -570,7 +571,7 @@ class IdfEngine:
             out_g = self._out.view(_align(B * K), (B, K, self.dof))
             jac = [qv, yv, rv, *self._weights_args(), links, out_i,
                    MODE_MIN_GRAD, n, P, 0, 0, self._dummy_f2, out_g, self._dummy_f2, self._dummy_i2]  # fmt: skip
-            launches.append(self._launch(self._kernel(lay_g, T), lay_g, -(-n // S), jac))
+            launches.append(self._launch(self._kernel(lay_g, T), -(-n // S), jac))
         return _Plan(launches, n_in, n_out, B * K)
 
     def _build_min_dense(self, B: int, P: int, lk: tuple[int, ...]) -> _Plan:
@@ -592,7 +593,7 @@ class IdfEngine:
         out_g = self._out.view(_align(B * K), (B, K, self.dof))
         out_i = self._outi.view(0, (B, K))
         launches = [
-            self._launch(self._kernel(lay, T), lay, -(-n // S), args),
+            self._launch(self._kernel(lay, T), -(-n // S), args),
             wp.launch_tiled(dense_min, dim=(B, K), inputs=[dense_d, dense_g, P, 1, out_d, out_i, out_g],
                             block_dim=REDUCE_BLOCK if self.is_cuda else 1, device=self._dev, record_cmd=True),  # fmt: skip
         ]

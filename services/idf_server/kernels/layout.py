@@ -182,3 +182,15 @@ def pack_weights(weights: IdfWeights, layout: KernelLayout) -> PackedWeights:
     b_out[: arch.outputs] = weights.biases[L]
     w_x = np.concatenate([w_rows[:F], w_rows[F + (L - 1) * H : F + (L - 1) * H + F]])
     return PackedWeights(w_rows, w_x, w_out, b_hid, b_out)
+
+
+def layer_matrices(weights: IdfWeights, layout) -> list[np.ndarray]:
+    """W0 .. WL as float32 (N, K) in the kernel's column order, padded as the tile kernel packs
+    them (:func:`pack_weights`; ``layout``: any layout with the network fields): W0's features
+    and the skip layer's x-part to k_chunk, the output rows to out_pad; the skip layer is [h | x],
+    its A columns [0, H + F). The mma and simt kernels pack their weights from these."""
+    p = pack_weights(weights, layout)
+    F, H, L, s = layout.k_chunk, layout.hidden, layout.n_hidden, layout.skip_layer
+    hidden = [p.w_rows[F + (l - 1) * H : F + l * H].T for l in range(1, L)]
+    hidden[s - 1] = np.concatenate([hidden[s - 1], p.w_rows[F + (L - 1) * H :].T], axis=1)
+    return [p.w_rows[:F].T, *hidden, p.w_out.T]

@@ -47,8 +47,8 @@ import warp as wp
 
 from idf.errors import ConfigError
 from idf.model.weights import IdfWeights
-from services.idf_server.kernels.layout import layout_for, pack_weights
-from services.idf_server.kernels.native import RESULTS, SAMPLE_FEATURE
+from services.idf_server.kernels.layout import layer_matrices, layout_for
+from services.idf_server.kernels.native import snippet_kernel
 
 MMA_PRECISIONS = ("fp16", "bf16", "fp16x2", "fp16x3", "bf16x3")
 CUDA_SHARED_BYTES = 227 * 1024
@@ -107,17 +107,6 @@ def mma_layout_for(weights: IdfWeights, device_is_cuda: bool, rows: int) -> MmaL
 
 
 # ------------------------------------------------------------------------------------ weights
-def layer_matrices(weights: IdfWeights, layout: MmaLayout) -> list[np.ndarray]:
-    """W0 .. WL as float32 (N, K) in the kernel's column order, padded as the tile kernel packs
-    them (:func:`~.layout.pack_weights`): W0's features and the skip layer's x-part to k_chunk, the
-    output rows to out_pad; the skip layer is [h | x], its A columns [0, H + F)."""
-    p = pack_weights(weights, layout)
-    F, H, L, s = layout.k_chunk, layout.hidden, layout.n_hidden, layout.skip_layer
-    hidden = [p.w_rows[F + (l - 1) * H : F + l * H].T for l in range(1, L)]
-    hidden[s - 1] = np.concatenate([hidden[s - 1], p.w_rows[F + (L - 1) * H :].T], axis=1)
-    return [p.w_rows[:F].T, *hidden, p.w_out.T]
-
-
 def half_bits(a: np.ndarray, bf16: bool) -> np.ndarray:
     """uint16 bit patterns of ``a`` rounded to fp16 / bf16 the way Warp stores them (nearest even)."""
     a = np.ascontiguousarray(a, np.float32)
@@ -417,66 +406,5 @@ def mma_kernel(layout: MmaLayout, tangents: int, precision: str) -> wp.Kernel:
         COMP=str(precision.endswith(("x2", "x3"))).lower(), COMP_W=str(precision.endswith("x3")).lower(),
         BF16=str(precision.startswith("bf16")).lower(), MMA_T="bf16" if precision.startswith("bf16") else "f16",
     )  # fmt: skip
-    src = _SNIPPET.replace("@SAMPLE_FEATURE@", SAMPLE_FEATURE).replace("@RESULTS@", RESULTS)
-    for k, v in subs.items():
-        src = src.replace(f"@{k}@", str(v))
-
-    def core(
-        smem: "SMEM",  # the shared-memory tile, annotated below (its size is a closure value)
-        q: wp.array2d[float],
-        y: wp.array2d[float],
-        radii: wp.array[float],
-        wf: wp.array[wp.uint32],
-        wf_lo: wp.array[wp.uint32],
-        b_hid: wp.array2d[float],
-        b_out: wp.array[float],
-        links: wp.array[wp.int32],
-        argmin: wp.array2d[wp.int32],
-        mode: int,
-        n_samples: int,
-        n_points: int,
-        n_chunks: int,
-        n_group: int,
-        out_d: wp.array2d[float],
-        out_g: wp.array3d[float],
-        part_d: wp.array2d[float],
-        part_i: wp.array2d[wp.int32],
-        blk: int,
-        lane: int,
-    ): ...
-
-    core.__annotations__["smem"] = wp.tile[wp.float32, words]
     key = f"idf_mma_{precision}_t{tangents}_r{R}_b{layout.block_dim}"
-    core.__name__ = key + "_core"
-    core.__qualname__ = key + "_core"
-    native = wp.func_native(src)(core)
-
-    def mma(
-        q: wp.array2d[float],
-        y: wp.array2d[float],
-        radii: wp.array[float],
-        wf: wp.array[wp.uint32],
-        wf_lo: wp.array[wp.uint32],
-        b_hid: wp.array2d[float],
-        b_out: wp.array[float],
-        links: wp.array[wp.int32],
-        argmin: wp.array2d[wp.int32],
-        mode: int,
-        n_samples: int,
-        n_points: int,
-        n_chunks: int,
-        n_group: int,
-        out_d: wp.array2d[float],
-        out_g: wp.array3d[float],
-        part_d: wp.array2d[float],
-        part_i: wp.array2d[wp.int32],
-    ):
-        blk, lane = wp.tid()
-        smem = wp.tile_empty(shape=(words,), dtype=wp.float32, storage="shared")
-        native(smem, q, y, radii, wf, wf_lo, b_hid, b_out, links, argmin, mode, n_samples, n_points, n_chunks,
-               n_group, out_d, out_g, part_d, part_i, blk, lane)  # fmt: skip
-
-    mma.__name__ = key
-    mma.__qualname__ = key
-    options = {"enable_backward": False, "max_unroll": 1, "block_dim": layout.block_dim}
-    return wp.kernel(mma, module="unique", module_options=options)
+    return snippet_kernel(_SNIPPET, subs, key, words, layout.block_dim)

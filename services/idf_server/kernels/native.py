@@ -100,3 +100,75 @@ if (mode == 2) {
     }
 }
 """
+
+
+def snippet_kernel(snippet: str, subs: dict, key: str, words: int, block_dim: int):
+    """The Warp kernel ``key`` whose body is ``snippet``: :data:`SAMPLE_FEATURE` and
+    :data:`RESULTS` inserted at ``@SAMPLE_FEATURE@`` / ``@RESULTS@``, every ``@NAME@`` of ``subs``
+    replaced, run with a shared-memory tile of ``words`` fp32 words and ``block_dim`` threads
+    per block (``wp.launch_tiled``). The arguments are those of :func:`.mlp.mlp_kernel` with the
+    weights replaced by (wf, wf_lo, b_hid, b_out) (uint32 words each kernel packs its own way)."""
+    import warp as wp
+
+    src = snippet.replace("@SAMPLE_FEATURE@", SAMPLE_FEATURE).replace("@RESULTS@", RESULTS)
+    for k, v in subs.items():
+        src = src.replace(f"@{k}@", str(v))
+
+    def core(
+        smem: "SMEM",  # the shared-memory tile, annotated below (its size is a closure value)
+        q: wp.array2d[float],
+        y: wp.array2d[float],
+        radii: wp.array[float],
+        wf: wp.array[wp.uint32],
+        wf_lo: wp.array[wp.uint32],
+        b_hid: wp.array2d[float],
+        b_out: wp.array[float],
+        links: wp.array[wp.int32],
+        argmin: wp.array2d[wp.int32],
+        mode: int,
+        n_samples: int,
+        n_points: int,
+        n_chunks: int,
+        n_group: int,
+        out_d: wp.array2d[float],
+        out_g: wp.array3d[float],
+        part_d: wp.array2d[float],
+        part_i: wp.array2d[wp.int32],
+        blk: int,
+        lane: int,
+    ): ...
+
+    core.__annotations__["smem"] = wp.tile[wp.float32, words]
+    core.__name__ = key + "_core"
+    core.__qualname__ = key + "_core"
+    native = wp.func_native(src)(core)
+
+    def kernel(
+        q: wp.array2d[float],
+        y: wp.array2d[float],
+        radii: wp.array[float],
+        wf: wp.array[wp.uint32],
+        wf_lo: wp.array[wp.uint32],
+        b_hid: wp.array2d[float],
+        b_out: wp.array[float],
+        links: wp.array[wp.int32],
+        argmin: wp.array2d[wp.int32],
+        mode: int,
+        n_samples: int,
+        n_points: int,
+        n_chunks: int,
+        n_group: int,
+        out_d: wp.array2d[float],
+        out_g: wp.array3d[float],
+        part_d: wp.array2d[float],
+        part_i: wp.array2d[wp.int32],
+    ):
+        blk, lane = wp.tid()
+        smem = wp.tile_empty(shape=(words,), dtype=wp.float32, storage="shared")
+        native(smem, q, y, radii, wf, wf_lo, b_hid, b_out, links, argmin, mode, n_samples, n_points, n_chunks,
+               n_group, out_d, out_g, part_d, part_i, blk, lane)  # fmt: skip
+
+    kernel.__name__ = key
+    kernel.__qualname__ = key
+    options = {"enable_backward": False, "max_unroll": 1, "block_dim": block_dim}
+    return wp.kernel(kernel, module="unique", module_options=options)

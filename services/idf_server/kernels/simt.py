@@ -49,8 +49,8 @@ import warp as wp
 
 from idf.errors import ConfigError
 from idf.model.weights import IdfWeights
-from services.idf_server.kernels.layout import layout_for, pack_weights
-from services.idf_server.kernels.native import RESULTS, SAMPLE_FEATURE
+from services.idf_server.kernels.layout import layer_matrices, layout_for
+from services.idf_server.kernels.native import snippet_kernel
 
 SIMT_PRECISIONS = ("fp32",)
 CUDA_SHARED_BYTES = 227 * 1024
@@ -142,21 +142,11 @@ def simt_layout_for(
 def pack_simt(weights: IdfWeights, layout: SimtLayout) -> np.ndarray:
     """The weights of every layer in the kernel's order (see the module doc), as uint32 words of
     the fp32 values."""
-    p = pack_weights(weights, layout)
-    F, H, L, s = layout.k_chunk, layout.hidden, layout.n_hidden, layout.skip_layer
-    cpt = H // COLUMN_GROUPS
-    parts = []
-    for l in range(L):
-        # (K_l, H): row k holds W_l[:, k] in the model's output order
-        if l == 0:
-            wk = p.w_rows[:F]
-        else:
-            wk = p.w_rows[F + (l - 1) * H : F + l * H]
-            if l == s:
-                wk = np.concatenate([wk, p.w_rows[F + (L - 1) * H :]], axis=0)  # [h | x]
-        # output c = cg + 16 i goes to position cg · cpt + i
-        parts.append(wk.reshape(len(wk), cpt, COLUMN_GROUPS).transpose(0, 2, 1).reshape(-1))
-    parts.append(p.w_out.reshape(-1))  # (H, OP): k · OP + n
+    *hidden, out = layer_matrices(weights, layout)  # (N, K) each, the output layer (OP, H)
+    cpt = layout.hidden // COLUMN_GROUPS
+    # row k of a hidden layer: output c = cg + 16 i at position cg · cpt + i
+    parts = [m.T.reshape(m.shape[1], cpt, COLUMN_GROUPS).transpose(0, 2, 1).reshape(-1) for m in hidden]
+    parts.append(out.T.reshape(-1))  # (H, OP): k · OP + n
     return np.ascontiguousarray(np.concatenate(parts), np.float32).view(np.uint32)
 
 
@@ -488,69 +478,7 @@ def simt_kernel(layout: SimtLayout, tangents: int, precision: str = "fp32") -> w
         F=layout.k_chunk, OP=layout.out_pad, L=layout.n_hidden, SKIP=layout.skip_layer, NTH=layout.threads(tangents),
         PF=layout.prefetch, SP=int(bool(tangents) and layout.sparse),
     )  # fmt: skip
-    src = _SNIPPET.replace("@SPARSE@", _SPARSE)
-    src = src.replace("@SAMPLE_FEATURE@", SAMPLE_FEATURE).replace("@RESULTS@", RESULTS)
-    for k, v in subs.items():
-        src = src.replace(f"@{k}@", str(v))
-
-    def core(
-        smem: "SMEM",  # the shared-memory tile, annotated below (its size is a closure value)
-        q: wp.array2d[float],
-        y: wp.array2d[float],
-        radii: wp.array[float],
-        wf: wp.array[wp.uint32],
-        wf_lo: wp.array[wp.uint32],
-        b_hid: wp.array2d[float],
-        b_out: wp.array[float],
-        links: wp.array[wp.int32],
-        argmin: wp.array2d[wp.int32],
-        mode: int,
-        n_samples: int,
-        n_points: int,
-        n_chunks: int,
-        n_group: int,
-        out_d: wp.array2d[float],
-        out_g: wp.array3d[float],
-        part_d: wp.array2d[float],
-        part_i: wp.array2d[wp.int32],
-        blk: int,
-        lane: int,
-    ): ...
-
-    core.__annotations__["smem"] = wp.tile[wp.float32, words]
     nth = layout.threads(tangents)
     sparse = "s" if tangents and layout.sparse else ""
     key = f"idf_simt_{precision}_t{tangents}_r{R}_p{layout.prefetch}{sparse}_b{nth}"
-    core.__name__ = key + "_core"
-    core.__qualname__ = key + "_core"
-    native = wp.func_native(src)(core)
-
-    def simt(
-        q: wp.array2d[float],
-        y: wp.array2d[float],
-        radii: wp.array[float],
-        wf: wp.array[wp.uint32],
-        wf_lo: wp.array[wp.uint32],
-        b_hid: wp.array2d[float],
-        b_out: wp.array[float],
-        links: wp.array[wp.int32],
-        argmin: wp.array2d[wp.int32],
-        mode: int,
-        n_samples: int,
-        n_points: int,
-        n_chunks: int,
-        n_group: int,
-        out_d: wp.array2d[float],
-        out_g: wp.array3d[float],
-        part_d: wp.array2d[float],
-        part_i: wp.array2d[wp.int32],
-    ):
-        blk, lane = wp.tid()
-        smem = wp.tile_empty(shape=(words,), dtype=wp.float32, storage="shared")
-        native(smem, q, y, radii, wf, wf_lo, b_hid, b_out, links, argmin, mode, n_samples, n_points, n_chunks,
-               n_group, out_d, out_g, part_d, part_i, blk, lane)  # fmt: skip
-
-    simt.__name__ = key
-    simt.__qualname__ = key
-    options = {"enable_backward": False, "max_unroll": 1, "block_dim": nth}
-    return wp.kernel(simt, module="unique", module_options=options)
+    return snippet_kernel(_SNIPPET.replace("@SPARSE@", _SPARSE), subs, key, words, nth)
