@@ -10,11 +10,13 @@ steps' weights in flight while this one multiplies): 128 FFMA per 6 loads.
 
 The Jacobian variants (tangents) run sparse by default (``SimtLayout.sparse``): a warp per pair,
 lane ln holding the 8 rows × H/32 columns cg + 16 (8 h + i) (cg = ln mod 16, h = ln / 16, i < H/32),
-and the K loop visits only the steps whose 8 activations are not all zero — a ballot per 32 steps,
-then its set bits, one step of weights in flight. A unit that is off in the primal row is off in
+and the K loop visits only the steps whose 8 activations are not all zero — per layer a ballot
+per 32 steps writes the warp's list of active steps to shared memory, and the loop walks it with
+one (``prefetch`` 1) or two (3) steps of weights in flight. A unit that is off in the primal row is off in
 its tangents too, and ~70 % of the shipped model's hidden units are off for a given pair (layers 1–4:
 31–39 % active), so ~2.7× fewer FMAs, and still exact (what is skipped is 0 · w). The warps never
-share a row: no block barrier inside the layers. 119 registers (sm_90), 256 threads for 64 rows.
+share a row: no block barrier inside the layers. 127 registers (sm_90, prefetch 3), 256 threads for
+64 rows; per active step 64 FFMA and ~15 other instructions (the list read, addresses, loads).
 The dense variant below (``sparse=False``) and every forward kernel (8 different pairs a thread:
 their zeros rarely coincide) keep the register-blocked loop.
 
@@ -36,7 +38,7 @@ pair and zero activations skipped, which changes no bit), so CI tests the packin
 and result stages — and it is the engine's fp32 default on the CPU, 3–6× faster there than the
 tile kernel. The CUDA loop itself is checked on the GPU (``bench.check_gpu``,
 ``bench.simt_probe``); as of 2026-12-16 it compiles for sm_90 (230 registers, no spills in the K
-loop; sparse: 119, the mask in local memory read once per 32 steps) but has not run on a GPU yet.
+loop; sparse: 123–127, no spills in the K loop) but has not run on a GPU yet.
 """
 
 from __future__ import annotations
@@ -99,8 +101,14 @@ class SimtLayout:
     def holds(self, tangents: int) -> bool:
         return self.pairs(tangents) >= 1
 
+    @property
+    def list_stride(self) -> int:
+        """uint16 entries of a warp's list of active K steps (sparse: after ``Zo``), even."""
+        return (self.hidden + self.k_chunk + 1) // 2 * 2
+
     def shared_bytes(self, precision: str = "fp32") -> int:
-        return 4 * ((self.hidden + self.k_chunk) * self.row_stride + self.rows * (self.out_pad + 1))
+        lists = 2 * (self.rows // ROWS_PER_THREAD) * self.list_stride if self.sparse else 0
+        return 4 * ((self.hidden + self.k_chunk) * self.row_stride + self.rows * (self.out_pad + 1)) + lists
 
     def check(self, tangents: int, precision: str, device_is_cuda: bool) -> None:
         if precision not in SIMT_PRECISIONS:
@@ -351,19 +359,36 @@ _SPARSE = r"""
 // and lane ln the columns cg + 16 (8 h + i), cg = ln mod 16, h = ln / 16, i < CW = H/32: the
 // warps never share a row, so a layer needs no block barrier, and the K steps whose 8 activations
 // are all zero (ReLU zeros: a unit off in the primal is off in its tangents; ~70 % of the hidden
-// units of the shipped model) are skipped warp-uniformly: a ballot per 32 K steps, then the set
-// bits, one step of weights in flight. Skipping adds nothing that was not 0 · w. ----
+// units of the shipped model) are skipped warp-uniformly: per layer a ballot per 32 K steps writes
+// the warp's list of active steps to shared memory (act), and the K loop walks that list with
+// weight buffers used in turn (prefetch 1: two buffers, one step in flight; 3: three, two in
+// flight). Skipping adds nothing that was not 0 · w. ----
 static_assert(NTH == 32 * (R / 8), "the sparse simt kernel runs a warp per 8 rows");
 static_assert(CPT % 2 == 0, "hidden width: a multiple of 32 columns per lane half");
-constexpr int CW = CPT / 2, NCH = (H + F + 31) / 32;
+constexpr int CW = CPT / 2, NCH = (H + F + 31) / 32, LS = @LS@;
 __syncthreads();
 const int pw = lane_ >> 5, ln = lane_ & 31, scg = ln & 15, sh = ln >> 4;
 const float* arow = At + 8 * pw;
+unsigned short* act = reinterpret_cast<unsigned short*>(Zo + R * ZS) + pw * LS;  // this warp's active K steps
 auto nonzero8 = [&](int col) -> bool {
     const float4 a0 = *reinterpret_cast<const float4*>(arow + col * RS);
     const float4 a1 = *reinterpret_cast<const float4*>(arow + col * RS + 4);
     return (a0.x != 0.0f) | (a0.y != 0.0f) | (a0.z != 0.0f) | (a0.w != 0.0f) |
            (a1.x != 0.0f) | (a1.y != 0.0f) | (a1.z != 0.0f) | (a1.w != 0.0f);
+};
+// the K steps k < K whose activations (columns c0 + k) are not all zero, in order, into act;
+// returns how many (warp-uniform): a ballot per 32 steps, each set lane writes its k at its rank
+auto active = [&](int c0, int K) -> int {
+    int n = 0;
+    for (int ch = 0; ch < (K + 31) / 32; ++ch) {
+        const int k = 32 * ch + ln;
+        const bool on = k < K && nonzero8(c0 + k);
+        const unsigned m = __ballot_sync(0xffffffffu, on);
+        if (on) act[n + __popc(m & ((1u << ln) - 1u))] = static_cast<unsigned short>(k);
+        n += __popc(m);
+    }
+    __syncwarp();
+    return n;
 };
 #define IDF_SLDW(dst, k) \
     { const float* src_ = wl + (k) * H; \
@@ -372,49 +397,51 @@ auto nonzero8 = [&](int col) -> bool {
               const float4 t_ = __ldg(reinterpret_cast<const float4*>(src_) + v_); \
               dst[4 * v_] = t_.x; dst[4 * v_ + 1] = t_.y; dst[4 * v_ + 2] = t_.z; dst[4 * v_ + 3] = t_.w; } \
       } else { _Pragma("unroll") for (int v_ = 0; v_ < CW; ++v_) dst[v_] = __ldg(src_ + v_); } }
+#define IDF_SSTEP(wv, k) \
+    { const float4 a0_ = *reinterpret_cast<const float4*>(arow + (c0 + (k)) * RS); \
+      const float4 a1_ = *reinterpret_cast<const float4*>(arow + (c0 + (k)) * RS + 4); \
+      const float a_[8] = {a0_.x, a0_.y, a0_.z, a0_.w, a1_.x, a1_.y, a1_.z, a1_.w}; \
+      _Pragma("unroll") for (int j_ = 0; j_ < CW; ++j_) \
+          _Pragma("unroll") for (int i_ = 0; i_ < 8; ++i_) acc[i_][j_] = fmaf(a_[i_], wv[j_], acc[i_][j_]); }
 for (int l = 0; l < L; ++l) {
     const int K = k_of(l), c0 = l == 0 ? H : 0;
     const float* wl = W + woff(l) + scg * CPT + sh * CW;
-    unsigned mask[NCH];
-#pragma unroll
-    for (int ch = 0; ch < NCH; ++ch) {
-        const int k = 32 * ch + ln;
-        mask[ch] = __ballot_sync(0xffffffffu, k < K && nonzero8(c0 + k));
-    }
+    const int n = active(c0, K);
     float acc[8][CW];
 #pragma unroll
     for (int i = 0; i < 8; ++i)
 #pragma unroll
         for (int j = 0; j < CW; ++j) acc[i][j] = 0.0f;
-    int ch = 0;
-    unsigned m = mask[0];
-    auto next = [&]() -> int {  // the next K step with a nonzero activation, -1 after the last
-        while (m == 0u) {
-            if (++ch >= NCH) return -1;
-            m = mask[ch];
+    if (PF == 3) {  // three weight buffers in turn, two steps in flight
+        float w0[CW], w1[CW], w2[CW];
+        if (n > 0) IDF_SLDW(w0, act[0]);
+        if (n > 1) IDF_SLDW(w1, act[1]);
+        int t = 0;
+        for (; t + 2 < n; t += 3) {  // here w0, w1 hold steps act[t], act[t + 1]
+            const int k0 = act[t], k1 = act[t + 1], k2 = act[t + 2];
+            IDF_SLDW(w2, k2);
+            IDF_SSTEP(w0, k0);
+            if (t + 3 < n) IDF_SLDW(w0, act[t + 3]);
+            IDF_SSTEP(w1, k1);
+            if (t + 4 < n) IDF_SLDW(w1, act[t + 4]);
+            IDF_SSTEP(w2, k2);
         }
-        const int b = __ffs(m) - 1;
-        m &= m - 1u;
-        return 32 * ch + b;
-    };
-    float wc[CW], wn[CW];
-    int k = next();
-    if (k >= 0) IDF_SLDW(wc, k);
-    while (k >= 0) {
-        const int kn = next();
-        if (kn >= 0) IDF_SLDW(wn, kn);
-        const float4 a0 = *reinterpret_cast<const float4*>(arow + (c0 + k) * RS);
-        const float4 a1 = *reinterpret_cast<const float4*>(arow + (c0 + k) * RS + 4);
-        const float a[8] = {a0.x, a0.y, a0.z, a0.w, a1.x, a1.y, a1.z, a1.w};
-#pragma unroll
-        for (int j = 0; j < CW; ++j)
-#pragma unroll
-            for (int i = 0; i < 8; ++i) acc[i][j] = fmaf(a[i], wc[j], acc[i][j]);
-#pragma unroll
-        for (int j = 0; j < CW; ++j) wc[j] = wn[j];
-        k = kn;
+        if (t < n) IDF_SSTEP(w0, act[t]);
+        if (t + 1 < n) IDF_SSTEP(w1, act[t + 1]);
+    } else {  // two weight buffers in turn (ping-pong), one step in flight
+        float w0[CW], w1[CW];
+        if (n > 0) IDF_SLDW(w0, act[0]);
+        int t = 0;
+        for (; t + 1 < n; t += 2) {  // here w0 holds step act[t]
+            const int k0 = act[t], k1 = act[t + 1];
+            IDF_SLDW(w1, k1);
+            IDF_SSTEP(w0, k0);
+            if (t + 2 < n) IDF_SLDW(w0, act[t + 2]);
+            IDF_SSTEP(w1, k1);
+        }
+        if (t < n) IDF_SSTEP(w0, act[t]);
     }
-    __syncwarp();  // the warp has read its rows: overwrite their hidden columns
+    __syncwarp();  // the warp has read its rows and its list: overwrite their hidden columns
     const float* bias = &wp::index(b_hid, l, 0);
 #pragma unroll
     for (int j = 0; j < CW; ++j) {
@@ -432,24 +459,18 @@ for (int l = 0; l < L; ++l) {
     __syncwarp();
 }
 // ---- output layer: lane ln computes rows [8 pw + 4 h, +4) of outputs n ≡ ln mod 16 over the
-// nonzero K steps of the last hidden layer; Zo = h W_Lᵀ ----
+// active K steps of the last hidden layer; Zo = h W_Lᵀ (Zo rows of other warps are not touched) ----
 {
     const float* wo = W + woff(L);
-    unsigned mask[(H + 31) / 32];
-#pragma unroll
-    for (int ch = 0; ch < (H + 31) / 32; ++ch) mask[ch] = __ballot_sync(0xffffffffu, nonzero8(32 * ch + ln));
+    const int n_act = active(0, H);
     const float* ar = arow + 4 * sh;
     for (int n = scg; n < OP; n += CG) {
         float o[4] = {0.0f, 0.0f, 0.0f, 0.0f};
-        for (int ch = 0; ch < (H + 31) / 32; ++ch) {
-            unsigned m = mask[ch];
-            while (m) {
-                const int k = 32 * ch + __ffs(m) - 1;
-                m &= m - 1u;
-                const float w = __ldg(wo + k * OP + n);
-                const float4 a = *reinterpret_cast<const float4*>(ar + k * RS);
-                o[0] = fmaf(a.x, w, o[0]); o[1] = fmaf(a.y, w, o[1]); o[2] = fmaf(a.z, w, o[2]); o[3] = fmaf(a.w, w, o[3]);
-            }
+        for (int t = 0; t < n_act; ++t) {
+            const int k = act[t];
+            const float w = __ldg(wo + k * OP + n);
+            const float4 a = *reinterpret_cast<const float4*>(ar + k * RS);
+            o[0] = fmaf(a.x, w, o[0]); o[1] = fmaf(a.y, w, o[1]); o[2] = fmaf(a.z, w, o[2]); o[3] = fmaf(a.w, w, o[3]);
         }
 #pragma unroll
         for (int i = 0; i < 4; ++i) Zo[(8 * pw + 4 * sh + i) * ZS + n] = o[i];
@@ -457,6 +478,7 @@ for (int l = 0; l < L; ++l) {
 }
 __syncthreads();
 #undef IDF_SLDW
+#undef IDF_SSTEP
 """
 
 
@@ -476,7 +498,7 @@ def simt_kernel(layout: SimtLayout, tangents: int, precision: str = "fp32") -> w
     subs = dict(
         R=R, S=S, TPR=ROWS_PER_THREAD if tangents else 1, NT=tangents, DOF=layout.dof, H=layout.hidden,
         F=layout.k_chunk, OP=layout.out_pad, L=layout.n_hidden, SKIP=layout.skip_layer, NTH=layout.threads(tangents),
-        PF=layout.prefetch, SP=int(bool(tangents) and layout.sparse),
+        PF=layout.prefetch, SP=int(bool(tangents) and layout.sparse), LS=layout.list_stride,
     )  # fmt: skip
     nth = layout.threads(tangents)
     sparse = "s" if tangents and layout.sparse else ""
