@@ -525,7 +525,7 @@ def test_simt_kernel_choice_layouts_and_bad_configurations(weights):
     precisions, prefetch depths other than 1 and 3, hidden widths it cannot hold in registers and
     layouts beyond shared memory."""
     from services.idf_server.engine import SIMT_ROWS_CUDA, engine_kernels, engine_layouts, kernel_choice
-    from services.idf_server.kernels.simt import SimtLayout, simt_kernel, simt_layout_for
+    from services.idf_server.kernels.simt import CUDA_SHARED_BYTES, SimtLayout, simt_kernel, simt_layout_for
 
     cfg = EngineConfig(kernel="simt")
     assert kernel_choice("fp32", cfg, cuda=True) == "simt"
@@ -544,6 +544,13 @@ def test_simt_kernel_choice_layouts_and_bad_configurations(weights):
     assert [k.module.options["block_dim"] for k in engine_kernels(weights, "fp32", cfg, cuda=True)] == [32, 64, 128, 256]
     dense = engine_layouts(weights, "fp32", EngineConfig(kernel="simt", simt_sparse=False), cuda=True)
     assert [l.threads(7) for _, l in sorted(dense.items())] == [32, 128]
+    # the sparse kernel's per-warp lists of active K steps (uint16, after Zo): at the paper's width
+    # (H = 256) two 64-row blocks still fit an SM (the occupancy the K loop's latency hiding assumes)
+    paper = simt_layout_for(IdfWeights.random(Architecture(), seed=0), True, 64)
+    assert paper.hidden == 256 and paper.list_stride >= paper.hidden + paper.k_chunk
+    plain = dataclasses.replace(paper, sparse=False)
+    assert paper.shared_bytes() - plain.shared_bytes() == 2 * 8 * paper.list_stride
+    assert 2 * paper.shared_bytes() <= CUDA_SHARED_BYTES
     with pytest.raises(ConfigError, match="simt_sparse"):
         EngineConfig(simt_sparse="yes")
     assert IdfEngine(weights, config=cfg).kernel == "simt"
