@@ -154,7 +154,7 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
                           *(["--zeros"] if args.zeros else [])), trace_path.parent)  # fmt: skip
     rng = np.random.default_rng(0)
     q = load_robot(shared=True).random_configurations(1, rng)
-    y = rng.uniform(-0.8, 0.8, (args.points, 3))
+    y = rng.uniform(-0.8, 0.8, (args.points, 3)).astype(args.points_dtype)
     pc = time.perf_counter
     client_trace: list[dict] = []
     try:
@@ -226,6 +226,8 @@ def main() -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--points", type=int, default=1000)
     p.add_argument("--queries", type=int, default=400)
+    p.add_argument("--points-dtype", default="float64", choices=("float64", "float32"),
+                   help="the points' wire datatype (float32 halves the request)")
     p.add_argument("--variants", default=",".join(VARIANTS),
                    help="comma list of NAME[@SERVER_CPUS/CLIENT_CPUS], e.g. spin@2-3/4-5 (default: all, unpinned)")
     p.add_argument("--out", type=Path, default=None)
