@@ -256,6 +256,9 @@ def test_heuristic_config_is_validated():
         HeuristicConfig(evaluation="future")
     with pytest.raises(ConfigError, match="fraction"):
         HeuristicConfig(fraction=1.2)
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ConfigError, match="lookahead"):
+            HeuristicConfig(lookahead=bad)
 
 
 # ----------------------------------------------------------------------------- dynamics, policy
@@ -426,6 +429,28 @@ def test_heuristic_reprojects_the_samples_moving_into_an_obstacle(robot, provide
     assert torch.all(n_on[inward] > n_off[inward])
 
 
+def test_lookahead_gate_acts_at_rest_when_the_plan_heads_into_an_obstacle(robot, provider):
+    """At rest the paper's gate (cos of q̇ and ∇Γ) gives f_c = 0; with ``lookahead`` τ it gates on
+    q̇ + τ μ₀, the velocity the plan heads for: f_c > 0 when μ₀ points into the obstacle (equal to
+    the coefficient of that velocity) and 0 again when it points away."""
+    q = Q_HOME.copy()
+    p_ee = robot.ee_pose(q)[:3, 3]
+    obstacle, radius = p_ee + np.array([0.0, 0.12, 0.0]), np.array([0.03])
+    cp = closest_pair(provider.min_distances(q[None], obstacle[None], radius))
+    g_hat = cp.gradient / np.linalg.norm(cp.gradient)
+    goal = robot.ee_pose(Q_HOME + 0.3)
+    cfg = MppiConfig(particles=32, horizon=8)
+    fcs = {}
+    for tau, sign in ((0.0, -1.0), (0.3, -1.0), (0.3, 1.0)):
+        m = Mppi(robot, provider, replace(cfg, heuristic=HeuristicConfig(lookahead=tau)))
+        m.mean[:] = torch.as_tensor(sign * 2.0 * g_hat, dtype=torch.float32)  # rad/s², into (−) or away (+)
+        fcs[tau, sign] = m.step(q, np.zeros(7), goal, obstacle[None], radius).fc
+    expect = correction_coefficient(torch.tensor(cp.distance), torch.as_tensor(-0.6 * g_hat), torch.as_tensor(cp.gradient),
+                                    HeuristicConfig())
+    assert fcs[0.0, -1.0] == 0.0 and fcs[0.3, 1.0] == 0.0
+    assert 0 < fcs[0.3, -1.0] == pytest.approx(float(expect), rel=1e-5)
+
+
 def test_mppi_avoids_an_obstacle_on_the_way(robot, provider):
     """A sphere across the straight path: reached without touching it (exact field)."""
     goal = robot.ee_pose(Q_HOME + np.array([1.1, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0]))
@@ -589,6 +614,7 @@ def test_service_flags_build_the_config():
     assert config_from_args(p.parse_args([])).mppi == MppiConfig()
     rolled = config_from_args(p.parse_args(["--heuristic-evaluation", "rollout", "--heuristic-fraction", "0.5"]))
     assert (rolled.mppi.heuristic.evaluation, rolled.mppi.heuristic.fraction) == ("rollout", 0.5)
+    assert config_from_args(p.parse_args(["--heuristic-lookahead", "0.3"])).mppi.heuristic.lookahead == 0.3
     assert config_from_args(p.parse_args(["--fixed-samples"])).mppi.fixed_samples is True
     assert config_from_args(p.parse_args(["--rollout-impl", "torch"])).mppi.rollout_impl == "torch"
     with pytest.raises(SystemExit):

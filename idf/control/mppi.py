@@ -523,7 +523,10 @@ class Mppi:
             # f_c from (dof,)-sized values on the host: no device round trip before the rollout
             g_host = torch.as_tensor(np.asarray(closest.gradient), dtype=torch.float32)
             d_host = torch.tensor(closest.distance, dtype=torch.float32)
-            fc = float(correction_coefficient(d_host, torch.as_tensor(qd_np, dtype=torch.float32), g_host, hc))
+            v_gate = torch.as_tensor(qd_np, dtype=torch.float32)
+            if hc.lookahead > 0:  # the velocity the plan is heading for: q̇ + τ μ₀
+                v_gate = v_gate + hc.lookahead * self.mean[0].to("cpu", torch.float32)
+            fc = float(correction_coefficient(d_host, v_gate, g_host, hc))
             if hc.evaluation == "current":
                 rows = self._reprojected_rows()
                 if fc > 0 and rows.stop > rows.start:

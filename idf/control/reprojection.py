@@ -65,6 +65,13 @@ reached 514 vs 529, paired speed-up 0.94 [0.83, 1.04], wins/losses 9/14, time ne
 from the goal 2.6 vs 3.1 s per trial. The gate on cos(q̇, ∇Γ) and a gradient of the closest pair
 at the current state cannot see a local minimum at rest; the paper's claim is not reproduced here.
 
+A gate that sees where the plan is heading (``lookahead`` τ: the cosine of q̇ + τ μ₀ and ∇Γ, μ₀
+the plan's first acceleration, so it acts at rest when the plan pushes into the obstacle; session
+10, same pilot, fig2, 8 seeds, τ = 0.3 s): neutral, 0.98× [0.87, 1.09] against off (on: 1.06×
+[0.89, 1.20]), min clearance 27 mm against 6–7 mm (bench/results/mppi-pilot-cpu-lookahead.json);
+on fig2-slow, where a gate at rest should matter most, slower: 0.91× [0.78, 1.02] (with f_max ½:
+0.88× [0.73, 1.00]), wins/losses 2/6 (mppi-pilot-cpu-fig2-slow-lookahead.json). Off by default.
+
 With STORM's own sampler settings instead of ours (``fixed_samples``: one noise draw reused every
 iteration, σ₀ = 0.1 rad/s², α_μ = 0.98, α_Σ = 0.7; N = 500, H = 30, fig2, 12 seeds, 12 s cap;
 bench/results/mppi-pilot-cpu-fig2-storm-sampler-n500.json) the baseline comes closer to the paper's
@@ -103,6 +110,7 @@ class HeuristicConfig:
     min_speed: float = 1e-3  # [rad/s] below this ‖q̇‖ the cosine is taken as 0
     evaluation: str = "current"  # "current": one f_c at the measured state; "rollout": per sample and step at predicted states
     fraction: float = 1.0  # share of the sampled sequences reprojected (the rest kept as sampled)
+    lookahead: float = 0.0  # [s] τ: the "current" gate's velocity is q̇ + τ μ₀ (μ₀ the plan's first acceleration); 0: q̇
 
     def __post_init__(self) -> None:
         if self.evaluation not in EVALUATIONS:
@@ -126,6 +134,8 @@ class HeuristicConfig:
             raise ConfigError(f"heuristic.direction_exponent: {self.direction_exponent}, expected > 0")
         if self.repulsion < 0.0:
             raise ConfigError(f"heuristic.repulsion: {self.repulsion} rad/s², expected ≥ 0")
+        if not (np.isfinite(self.lookahead) and self.lookahead >= 0.0):
+            raise ConfigError(f"heuristic.lookahead: {self.lookahead} s, expected finite and ≥ 0")
         if self.steps is not None and self.steps < 1:
             raise ConfigError(f"heuristic.steps: {self.steps}, expected ≥ 1 or None (all)")
 

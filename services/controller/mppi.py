@@ -370,6 +370,8 @@ def add_mppi_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--heuristic-evaluation", choices=HEURISTIC_EVALUATIONS, default=h.evaluation,
                    help="current: one f_c at the measured state; rollout: per sample and step at predicted states")
     g.add_argument("--heuristic-fraction", type=float, default=h.fraction, help="share of the samples reprojected")
+    g.add_argument("--heuristic-lookahead", type=float, default=h.lookahead, metavar="S",
+                   help="gate f_c on q̇ + S·μ₀ (the plan's first acceleration) instead of q̇; 0: q̇ (the paper)")
 
 
 def config_from_args(args: argparse.Namespace) -> MppiServiceConfig:
@@ -377,7 +379,7 @@ def config_from_args(args: argparse.Namespace) -> MppiServiceConfig:
                                 activation_distance=args.activation_distance,
                                 full_distance=args.full_distance, repulsion=args.repulsion,
                                 steps=args.heuristic_steps, evaluation=args.heuristic_evaluation,
-                                fraction=args.heuristic_fraction)
+                                fraction=args.heuristic_fraction, lookahead=args.heuristic_lookahead)
     cost = dataclasses.replace(CostConfig(), collision=args.collision_weight,
                                collision_margin=args.collision_margin, orientation=args.orientation_weight)
     mppi = MppiConfig(particles=args.particles, horizon=args.horizon, dt=args.dt, control_dt=args.control_dt,
