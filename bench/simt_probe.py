@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--variants", default="64:3,64:3:dense,64:1:dense,128:3,32:3",
+    p.add_argument("--variants", default="64:3,64:1,64:3:dense,128:3,32:3",
                    help="ROWS:PREFETCH[:dense] of the simt layouts to time (dense: simt_sparse off)")
     p.add_argument("--pairs", default="1000,65536,1048576")
     p.add_argument("--repeats", type=int, default=7)
