@@ -74,6 +74,28 @@ def _median_time(fn: Callable[[], float | None], repeats: int, warmup: int = 2) 
     return statistics.median(walls), (statistics.median(gpus) if gpus else None)
 
 
+def engine_time(call: Callable[[], object], eng, repeats: int, warmup: int = 2) -> tuple[float, float | None]:
+    """(median wall s, median kernel GPU ms or None) of ``call``, a query of the engine ``eng``
+    (its GPU time from the engine's own timing: ``EngineConfig(timing=True)`` on CUDA)."""
+
+    def timed():
+        call()
+        return eng.last_timing.kernel_ms if eng.last_timing.gpu_events else None
+
+    return _median_time(timed, repeats, warmup)
+
+
+def min_inputs(rng: np.random.Generator, configs: int, points: int, dof: int = 7):
+    """Random (q, y, radii) in float32 for a ``min`` query of ``configs`` × ``points``."""
+    q = rng.uniform(-2.6, 2.6, (configs, dof)).astype(np.float32)
+    y = rng.uniform(-1.0, 1.0, (points, 3)).astype(np.float32)
+    return q, y, rng.uniform(0.0, 0.1, points).astype(np.float32)
+
+
+# the min cases of the GPU probes: 1k configurations × 1k points, 1 × 1k, 1 × 10k
+PROBE_MIN_CASES = ((1000, 1000), (1, 1000), (1, 10000))
+
+
 def _torch_timer(device: str):
     """Wrap a torch callable: returns its GPU ms (CUDA events) or None on the CPU."""
     import torch
@@ -167,12 +189,7 @@ def run_kernel_benchmarks(
                     ref = out
                 elif ref is not None:
                     acc = _accuracy(out[0], out[1], *ref)
-
-                def call(eng=eng):
-                    eng.pairs(q, y, gradients=True)
-                    return eng.last_timing.kernel_ms if eng.last_timing.gpu_events else None
-
-                wall, gpu = _median_time(call, sizes.repeats)
+                wall, gpu = engine_time(lambda eng=eng: eng.pairs(q, y, gradients=True), eng, sizes.repeats)
                 rows.append(_row(name, impl, p, "pairs", n, n, n, wall, gpu, **acc))
             if torch_impls:
                 qt = torch.from_numpy(q).to(tdev)
@@ -188,16 +205,9 @@ def run_kernel_benchmarks(
                         torch.cuda.empty_cache()
         else:
             B, P = a, b
-            q = rng.uniform(-2.6, 2.6, (B, weights.arch.dof)).astype(np.float32)
-            y = rng.uniform(-1.0, 1.0, (P, 3)).astype(np.float32)
-            r = rng.uniform(0.0, 0.1, P).astype(np.float32)
+            q, y, r = min_inputs(rng, B, P, weights.arch.dof)
             for (impl, p), eng in engines.items():
-
-                def call(eng=eng):
-                    eng.min(q, y, r, gradients=True)
-                    return eng.last_timing.kernel_ms if eng.last_timing.gpu_events else None
-
-                wall, gpu = _median_time(call, sizes.repeats)
+                wall, gpu = engine_time(lambda eng=eng: eng.min(q, y, r, gradients=True), eng, sizes.repeats)
                 row = _row(name, impl, p, "min", B, P, B * P, wall, None)
                 if gpu is not None:
                     row["gpu_time_us"] = gpu * 1e3

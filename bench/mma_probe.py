@@ -27,7 +27,7 @@ def main() -> None:
     import torch
 
     from bench.check_gpu import check_equivalence, check_reduced_precision
-    from bench.kernels import _median_time, _torch_timer
+    from bench.kernels import PROBE_MIN_CASES, _median_time, _torch_timer, engine_time, min_inputs
     from idf.control.provider import TorchProvider
     from idf.model.torch_model import IdfMLP, distances_and_jacobian_autograd
     from idf.model.weights import load_weights
@@ -71,31 +71,20 @@ def main() -> None:
     variants = [("fp32", None, "tile")] + [(pr, r, "mma") for pr in precs for r in ((64,), (128,))]
     for prec, rows, kern in variants:
         eng = engine(prec, rows, kern)
-
-        def call(eng=eng):
-            eng.pairs(q, y, gradients=True)
-            return eng.last_timing.kernel_ms
-
-        _, ms = _median_time(call, a.repeats)
+        _, ms = engine_time(lambda eng=eng: eng.pairs(q, y, gradients=True), eng, a.repeats)
         emit(bench="pairs", impl=f"warp-{kern}", precision=prec, rows=rows, pairs=n, gpu_ms=ms, x_torch=t_ms / ms)
         del eng
 
     provider = TorchProvider(w, "cuda")
-    for B, P in ((1000, 1000), (1, 1000), (1, 10000)):
-        qb = rng.uniform(-2.6, 2.6, (B, 7)).astype(np.float32)
-        yb = rng.uniform(-1.0, 1.0, (P, 3)).astype(np.float32)
-        rb = rng.uniform(0.0, 0.1, P).astype(np.float32)
+    for B, P in PROBE_MIN_CASES:
+        qb, yb, rb = min_inputs(rng, B, P)
         tw, _ = _median_time(lambda: provider.min_distances(qb, yb, rb, gradients=True) and None, a.repeats)
         emit(bench="min", impl="torch-eager", precision="fp32", configs=B, points=P, wall_ms=tw * 1e3)
         for prec, kern in [("fp32", "tile")] + [(pr, "mma") for pr in precs]:
             for rows in ((None,) if kern == "tile" else (None, (16, 64), (64,), (128,), (16, 128))):
                 eng = engine(prec, rows, kern)
-
-                def call(eng=eng):
-                    eng.min(qb, yb, rb, gradients=True)
-                    return eng.last_timing.kernel_ms
-
-                wall, ms = _median_time(call, max(a.repeats, 21 if B == 1 else 7))
+                wall, ms = engine_time(lambda eng=eng: eng.min(qb, yb, rb, gradients=True), eng,
+                                       max(a.repeats, 21 if B == 1 else 7))  # fmt: skip
                 dense = eng.min_runs_dense(B, P, 9, True)
                 emit(bench="min", impl=f"warp-{kern}", precision=prec, rows=rows, configs=B, points=P, gpu_ms=ms,
                      wall_ms=wall * 1e3, dense=dense, x_torch=tw * 1e3 / ms)  # fmt: skip

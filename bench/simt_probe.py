@@ -32,7 +32,7 @@ def main() -> None:
     import torch
 
     from bench.check_gpu import check_equivalence
-    from bench.kernels import _median_time, _torch_timer
+    from bench.kernels import PROBE_MIN_CASES, _median_time, _torch_timer, engine_time, min_inputs
     from idf.control.provider import TorchProvider
     from idf.model.torch_model import IdfMLP, distances_and_jacobian_autograd
     from idf.model.weights import load_weights
@@ -81,12 +81,7 @@ def main() -> None:
         ref = None
         for kern, rows, pf, sp in [("tile", None, 3, True)] + [("simt", r, f, sp) for r, f, sp in variants]:
             eng = engine(rows, pf, kern, sp)
-
-            def call(eng=eng):
-                eng.pairs(q, y, gradients=True)
-                return eng.last_timing.kernel_ms
-
-            _, ms = _median_time(call, a.repeats)
+            _, ms = engine_time(lambda eng=eng: eng.pairs(q, y, gradients=True), eng, a.repeats)
             d, g = eng.pairs(q, y, gradients=True)
             row = dict(bench="pairs", impl=f"warp-{kern}", precision="fp32", rows=rows, prefetch=pf, sparse=sp, pairs=n,
                        gpu_ms=ms, pairs_per_s=n / (ms * 1e-3), x_torch=t_ms / ms)  # fmt: skip
@@ -100,20 +95,14 @@ def main() -> None:
     if a.no_min:
         return
     provider = TorchProvider(w, "cuda")
-    for B, P in ((1000, 1000), (1, 1000), (1, 10000)):
-        qb = rng.uniform(-2.6, 2.6, (B, 7)).astype(np.float32)
-        yb = rng.uniform(-1.0, 1.0, (P, 3)).astype(np.float32)
-        rb = rng.uniform(0.0, 0.1, P).astype(np.float32)
+    for B, P in PROBE_MIN_CASES:
+        qb, yb, rb = min_inputs(rng, B, P)
         tw, _ = _median_time(lambda: provider.min_distances(qb, yb, rb, gradients=True) and None, a.repeats)
         emit(bench="min", impl="torch-eager", precision="fp32", configs=B, points=P, wall_ms=tw * 1e3)
         for kern in ("tile", "simt"):
             eng = engine(None, 3, kern)
-
-            def call(eng=eng):
-                eng.min(qb, yb, rb, gradients=True)
-                return eng.last_timing.kernel_ms
-
-            wall, ms = _median_time(call, max(a.repeats, 21 if B == 1 else 7))
+            wall, ms = engine_time(lambda eng=eng: eng.min(qb, yb, rb, gradients=True), eng,
+                                   max(a.repeats, 21 if B == 1 else 7))  # fmt: skip
             emit(bench="min", impl=f"warp-{kern}", precision="fp32", configs=B, points=P, gpu_ms=ms,
                  wall_ms=wall * 1e3, x_torch=tw * 1e3 / ms)  # fmt: skip
     out.close()

@@ -48,7 +48,7 @@ import warp as wp
 from idf.errors import ConfigError
 from idf.model.weights import IdfWeights
 from services.idf_server.kernels.layout import layer_matrices, layout_for
-from services.idf_server.kernels.native import snippet_kernel
+from services.idf_server.kernels.native import check_variant, snippet_kernel
 
 MMA_PRECISIONS = ("fp16", "bf16", "fp16x2", "fp16x3", "bf16x3")
 CUDA_SHARED_BYTES = 227 * 1024
@@ -391,12 +391,7 @@ def mma_kernel(layout: MmaLayout, tangents: int, precision: str) -> wp.Kernel:
     """The MMA kernel for ``layout``, ``tangents`` (0 or dof) and ``precision`` (one of
     :data:`MMA_PRECISIONS`); the arguments are those of :func:`.mlp.mlp_kernel` with the weights
     replaced by (fragments, lo fragments, b_hid, b_out)."""
-    if precision not in MMA_PRECISIONS:
-        raise ValueError(f"precision {precision!r}; the mma kernel runs {list(MMA_PRECISIONS)}")
-    if tangents not in (0, layout.dof):
-        raise ValueError(f"tangents {tangents}; expected 0 or dof={layout.dof}")
-    if not layout.holds(tangents):
-        raise ValueError(f"mma layout rows {layout.rows} cannot hold 8 pairs with {tangents} tangents each")
+    check_variant("mma", MMA_PRECISIONS, layout, tangents, precision)
     S = layout.pairs(tangents)
     R = layout.rows
     words = layout.shared_bytes(precision) // 4

@@ -102,6 +102,17 @@ if (mode == 2) {
 """
 
 
+def check_variant(kind: str, precisions: tuple, layout, tangents: int, precision: str) -> None:
+    """Refuse (ValueError) a ``kind`` kernel variant for a precision outside ``precisions``, a
+    tangent count other than 0 or the layout's dof, or a layout that cannot hold such a pair."""
+    if precision not in precisions:
+        raise ValueError(f"precision {precision!r}; the {kind} kernel runs {list(precisions)}")
+    if tangents not in (0, layout.dof):
+        raise ValueError(f"tangents {tangents}; expected 0 or dof={layout.dof}")
+    if not layout.holds(tangents):
+        raise ValueError(f"{kind} layout rows {layout.rows} cannot hold a block's pairs with {tangents} tangents each")
+
+
 def snippet_kernel(snippet: str, subs: dict, key: str, words: int, block_dim: int):
     """The Warp kernel ``key`` whose body is ``snippet``: :data:`SAMPLE_FEATURE` and
     :data:`RESULTS` inserted at ``@SAMPLE_FEATURE@`` / ``@RESULTS@``, every ``@NAME@`` of ``subs``

@@ -52,7 +52,7 @@ import warp as wp
 from idf.errors import ConfigError
 from idf.model.weights import IdfWeights
 from services.idf_server.kernels.layout import layer_matrices, layout_for
-from services.idf_server.kernels.native import snippet_kernel
+from services.idf_server.kernels.native import check_variant, snippet_kernel
 
 SIMT_PRECISIONS = ("fp32",)
 CUDA_SHARED_BYTES = 227 * 1024
@@ -486,12 +486,7 @@ __syncthreads();
 def simt_kernel(layout: SimtLayout, tangents: int, precision: str = "fp32") -> wp.Kernel:
     """The SIMT kernel for ``layout`` and ``tangents`` (0 or dof); the arguments are those of
     :func:`.mma.mma_kernel` (``wf``: :func:`pack_simt`'s words, ``wf_lo`` unused)."""
-    if precision not in SIMT_PRECISIONS:
-        raise ValueError(f"precision {precision!r}; the simt kernel runs {list(SIMT_PRECISIONS)}")
-    if tangents not in (0, layout.dof):
-        raise ValueError(f"tangents {tangents}; expected 0 or dof={layout.dof}")
-    if not layout.holds(tangents):
-        raise ValueError(f"simt layout rows {layout.rows} cannot hold a pair with {tangents} tangents")
+    check_variant("simt", SIMT_PRECISIONS, layout, tangents, precision)
     S = layout.pairs(tangents)
     R = layout.rows
     words = layout.shared_bytes() // 4
