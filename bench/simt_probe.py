@@ -28,6 +28,8 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--skip-check", action="store_true")
     p.add_argument("--no-min", action="store_true")
+    p.add_argument("--variants-only", action="store_true",
+                   help="check only the listed variants, not the engine's default simt config first")
     a = p.parse_args()
     import torch
 
@@ -52,9 +54,10 @@ def main() -> None:
 
     variants = [(int(v.split(":")[0]), int(v.split(":")[1]), not v.endswith(":dense")) for v in a.variants.split(",")]
     simt = EngineConfig(kernel="simt", timing=True)
-    if not a.skip_check:
+    if not a.skip_check and not a.variants_only:
         emit(bench="equivalence", precision="fp32", kernel="simt",
              passed=bool(check_equivalence(w, "cuda", "fp32", simt)))  # fmt: skip
+    if not a.skip_check:
         for rows, pf, sp in variants:  # each layout alone: its CUDA loops against the reference
             cfg = dataclasses.replace(simt, simt_prefetch=pf, simt_sparse=sp, rows_cuda_small=rows, rows_cuda_large=rows)
             emit(bench="equivalence", precision="fp32", kernel="simt", rows=rows, prefetch=pf, sparse=sp,

@@ -18,7 +18,7 @@ if [[ $rc != 0 && $rc != 124 ]]; then
   # equivalence alone, in its own process, to name the loop that crashes
   echo "simt_probe exited $rc: each variant alone"
   for v in 64:3 64:1 64:3:dense 128:3; do
-    timeout 60 python3 -m bench.simt_probe --out "$out/simt-probe-${v//:/-}.jsonl" --variants "$v" --pairs 1000 --no-min 2>&1 \
+    timeout 60 python3 -m bench.simt_probe --out "$out/simt-probe-${v//:/-}.jsonl" --variants "$v" --variants-only --pairs 1000 --no-min 2>&1 \
       | quiet | grep -v '"pairs"' | tail -4
     echo "variant $v: rc ${PIPESTATUS[0]}"
   done
