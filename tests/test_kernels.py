@@ -446,7 +446,8 @@ def test_mma_kernel_choice_layouts_and_bad_configurations(weights):
         assert tuple(sorted(lays)) == MMA_ROWS_CUDA and all(isinstance(l, MmaLayout) for l in lays.values())
         assert [l.holds(7) for l in lays.values()] == [False, True]
         assert len(engine_kernels(weights, prec, EngineConfig(), cuda=True)) == 3
-    assert kernel_choice("fp32", EngineConfig(), cuda=True) == "tile"
+    assert kernel_choice("fp32", EngineConfig(), cuda=True) == "simt"
+    assert kernel_choice("tf32", EngineConfig(), cuda=True) == "tile"
     # tuning or profiling the tile kernel (bench.kernel_profile) keeps the tile kernel
     assert kernel_choice("fp16", EngineConfig(epilogue="chunk"), cuda=True) == "tile"
     assert kernel_choice("fp16", EngineConfig(ablate=("load",)), cuda=True) == "tile"
@@ -529,9 +530,10 @@ def test_simt_kernel_choice_layouts_and_bad_configurations(weights):
 
     cfg = EngineConfig(kernel="simt")
     assert kernel_choice("fp32", cfg, cuda=True) == "simt"
-    # the CPU default for fp32 (not yet CUDA's); a model it cannot hold falls back to the tile kernel
+    # the fp32 default on the CPU and on CUDA; a model it cannot hold falls back to the tile kernel
     assert kernel_choice("fp32", EngineConfig(), cuda=False) == "simt"
-    assert kernel_choice("fp32", EngineConfig(), cuda=True) == "tile"
+    assert kernel_choice("fp32", EngineConfig(), cuda=True) == "simt"
+    assert kernel_choice("fp32", EngineConfig(epilogue="chunk"), cuda=True) == "tile"  # tuning the tile kernel
     assert kernel_choice("tf32", EngineConfig(), cuda=False) == "tile"
     assert IdfEngine(weights).kernel == "simt"
     assert IdfEngine(weights, config=EngineConfig(epilogue="layer")).kernel == "tile"  # tuning the tile kernel

@@ -97,9 +97,10 @@ class EngineConfig:
     kernel: "tile" (:mod:`~services.idf_server.kernels.mlp`, every precision), "mma" (warp-level
         tensor-core MMA, :mod:`~services.idf_server.kernels.mma`, the half-precision storage types)
         or "simt" (register-blocked CUDA-core products, :mod:`~services.idf_server.kernels.simt`,
-        fp32); None: on CUDA "mma" for those precisions, "tile" otherwise; on the CPU "simt" for
-        fp32 where the model fits it (its scalar branch is 3–6× faster there than the tile
-        kernel's), "tile" otherwise (the mma kernel's scalar branch runs only for tests).
+        fp32); None: "simt" for fp32 where the model fits it (on CUDA 2.86× torch autograd at 1M
+        pairs + ∂Γ/∂q on an H200, the tile kernel 0.92×; on the CPU its scalar branch is 3–6×
+        faster than the tile kernel's), on CUDA "mma" for the half-precision types, "tile"
+        otherwise (the mma kernel's scalar branch runs only for tests).
     simt_prefetch: K steps of weights the simt kernel keeps in flight (1 or 3).
     simt_sparse: the simt kernel's Jacobian variants on CUDA run a warp per pair and skip the K
         steps whose activations are all zero (False: the dense register-blocked loop).
@@ -834,7 +835,7 @@ TILE_FIELDS = ("rows_cuda_large", "n_chunk_cuda", "k_split_cuda", "epilogue", "a
 
 
 def kernel_choice(precision: str, config: EngineConfig, cuda: bool) -> str:
-    """"tile" or "mma" for ``precision`` under ``config`` (see :attr:`EngineConfig.kernel`; a
+    """"tile", "mma" or "simt" for ``precision`` under ``config`` (see :attr:`EngineConfig.kernel`; a
     config that sets a tile-only field, :data:`TILE_FIELDS`, and no kernel gets the tile kernel)."""
     if config.kernel is not None:
         if config.kernel == "mma" and precision not in MMA_PRECISIONS:
@@ -845,9 +846,9 @@ def kernel_choice(precision: str, config: EngineConfig, cuda: bool) -> str:
     defaults = EngineConfig()
     if any(getattr(config, f) != getattr(defaults, f) for f in TILE_FIELDS):
         return "tile"
-    if cuda:
-        return "mma" if precision in MMA_PRECISIONS else "tile"
-    return "simt" if precision in SIMT_PRECISIONS else "tile"
+    if precision in SIMT_PRECISIONS:  # exact fp32, on CUDA and the CPU (see EngineConfig.kernel)
+        return "simt"
+    return "mma" if cuda and precision in MMA_PRECISIONS else "tile"
 
 
 def variant_kernel(layout, tangents: int, precision: str, config: EngineConfig, cuda: bool):

@@ -36,9 +36,13 @@ The CPU branch (Warp runs a CPU block on one lane) evaluates the same products r
 group with scalar loops over the same packed arrays (contiguous weight rows; row groups without a
 pair and zero activations skipped, which changes no bit), so CI tests the packing, row order, masks
 and result stages — and it is the engine's fp32 default on the CPU, 3–6× faster there than the
-tile kernel. The CUDA loop itself is checked on the GPU (``bench.check_gpu``,
-``bench.simt_probe``); as of 2026-12-16 it compiles for sm_90 (230 registers, no spills in the K
-loop; sparse: 123–127, no spills in the K loop) but has not run on a GPU yet.
+tile kernel. The CUDA loops are checked on the GPU (``bench.check_gpu``, ``bench.simt_probe``):
+on an H200 (2026-12-16) every variant passes the fp32 equivalence check (max |Δd| 8.5e-7 m
+against the float64 reference, 1.2e-6 m against the tile kernel), and pairs + ∂Γ/∂q at 1M run
+in 63.6 ms — 2.86× torch autograd (181.5 ms; the tile kernel 0.92×) — with the sparse loop (the
+dense one 1.10×; prefetch 1 and 3, 32 to 128 rows within 5 % of each other); min 1 × 1k 92 µs
+of GPU time (tile 211 µs). Since then CUDA's fp32 default too
+(``bench/results/simt-probe-gpu-h200.jsonl``, ``server-gpu.jsonl``).
 """
 
 from __future__ import annotations
