@@ -39,3 +39,22 @@ def test_e2e_trace_segments_are_ordered_and_add_up(tmp_path):
         assert 0.5 * seg["total"] < chain < 1.5 * seg["total"]  # medians of a per-query identity
         assert row["plain"]["p50_ms"] > 0 and row["raw"]["p50_ms"] > 0
         assert row["request_bytes"] > 100 * 12 and row["reply_bytes"] > 0
+
+
+def test_gpu_probes_import_without_pinocchio():
+    """The GPU probes run on the device machine from the lite pack (Warp, Zenoh, no pinocchio or
+    coal): importing them and the torch distance provider must not pull pinocchio in, while
+    ``idf.control``'s names still resolve on use."""
+    code = (
+        "import sys, bench.simt_probe, bench.mma_probe, bench.check_gpu, bench.kernels, idf.control.provider\n"
+        "import idf.model.torch_model, services.idf_server.engine\n"
+        "assert 'pinocchio' not in sys.modules and 'coal' not in sys.modules, sorted(sys.modules)\n"
+        "import idf.control\n"
+        "assert idf.control.TorchProvider is idf.control.provider.TorchProvider\n"
+        "assert 'pinocchio' not in sys.modules\n"
+        "idf.control.QpIkConfig\n"
+        "assert 'pinocchio' in sys.modules\n"
+        "try:\n    idf.control.nope\nexcept AttributeError as e:\n    assert 'nope' in str(e)\nelse:\n    raise SystemExit('no error')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
