@@ -8,7 +8,7 @@ DATA ?= data/panda-6M.npz
 TEST_DATA ?= data/panda-test-300k.npz
 MODEL ?= services/idf_server/models/panda.npz
 
-.PHONY: install test data test-data train eval demo bench bench-kernels bench-scaleout proto exp-qpik exp-mppi clean
+.PHONY: install test rust-client data test-data train eval demo bench bench-kernels bench-scaleout proto exp-qpik exp-mppi clean
 
 install: $(STAMP)
 
@@ -50,6 +50,10 @@ bench-scaleout: install
 
 bench-kernels: install
 	$(PY) -m bench.kernels --device $(or $(DEVICE),cpu)
+
+# The Rust client (clients/rust): idf-query and the idf_client library.
+rust-client:
+	cd clients/rust && cargo build --release --locked
 
 proto: install
 	$(PY) -m protocol.generate

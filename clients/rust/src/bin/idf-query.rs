@@ -1,0 +1,258 @@
+//! `idf-query`: one distance query (or a timed series of them) to an idf server, from Rust.
+//!
+//!     idf-query --input query.json                      # the answer as JSON on stdout
+//!     idf-query --configs 1 --points 1000 --gradients --repeat 2000 --warmup 200
+//!                                                       # round-trip p50 / p99 (ms) as JSON
+//!
+//! The input file: {"mode": "min"|"pairs"|"grid", "q": [[rad × dof], …], "points": [[x, y, z], …],
+//! "radii": [m, …] (optional), "gradients": bool, "links": [k, …] (optional), "argmin": bool,
+//! "fp64": bool}. Without --input, B configurations and P points are drawn at random (--seed):
+//! q uniform in 95 % of the Panda's joint ranges, points uniform in the ±0.8 m cube. Zenoh flags as every idf program: --mode,
+//! --connect, --listen, --rendezvous, --no-rendezvous.
+
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use idf_client::{Client, DistanceAnswer, DistanceRequest, Error, ErrorCode, Mode, ZenohOptions};
+use serde_json::{json, Value};
+
+struct Args {
+    zenoh: ZenohOptions,
+    namespace: String,
+    robot: String,
+    server: Option<String>,
+    input: Option<String>,
+    mode: Mode,
+    configs: usize,
+    points: usize,
+    dof: usize,
+    seed: u64,
+    gradients: bool,
+    fp64: bool,
+    repeat: usize,
+    warmup: usize,
+    timeout: Duration,
+}
+
+fn usage() -> &'static str {
+    "usage: idf-query [--input FILE | --configs B --points P [--query-mode min|pairs|grid] [--dof 7] [--seed S]]\n\
+     \x20                [--gradients] [--fp64] [--repeat N --warmup W] [--timeout SECONDS] [--namespace NS] [--robot NAME]\n\
+     \x20                [--server ID] [--mode peer|client] [--connect EP]… [--listen EP]… [--rendezvous EP | --no-rendezvous]"
+}
+
+fn parse() -> Result<Args, Error> {
+    let bad = |m: String| Error::new(ErrorCode::InvalidArgument, m);
+    let mut a = Args {
+        zenoh: ZenohOptions::default(),
+        namespace: "idf".into(),
+        robot: "panda".into(),
+        server: None,
+        input: None,
+        mode: Mode::Min,
+        configs: 1,
+        points: 1000,
+        dof: 7,
+        seed: 0,
+        gradients: false,
+        fp64: false,
+        repeat: 0,
+        warmup: 0,
+        timeout: Duration::from_secs(1),
+    };
+    let mut it = std::env::args().skip(1);
+    while let Some(flag) = it.next() {
+        let mut value = |name: &str| it.next().ok_or_else(|| bad(format!("{name}: expects a value")));
+        let number = |name: &str, v: String| v.parse::<u64>().map_err(|_| bad(format!("{name}: expected an integer, got {v:?}")));
+        match flag.as_str() {
+            "--input" => a.input = Some(value("--input")?),
+            "--query-mode" => a.mode = Mode::parse(&value("--query-mode")?)?,
+            "--configs" => a.configs = number("--configs", value("--configs")?)? as usize,
+            "--points" => a.points = number("--points", value("--points")?)? as usize,
+            "--dof" => a.dof = number("--dof", value("--dof")?)? as usize,
+            "--seed" => a.seed = number("--seed", value("--seed")?)?,
+            "--repeat" => a.repeat = number("--repeat", value("--repeat")?)? as usize,
+            "--warmup" => a.warmup = number("--warmup", value("--warmup")?)? as usize,
+            "--gradients" => a.gradients = true,
+            "--fp64" => a.fp64 = true,
+            "--timeout" => {
+                let v = value("--timeout")?;
+                let s: f64 = v.parse().map_err(|_| bad(format!("--timeout: expected seconds, got {v:?}")))?;
+                if !(s > 0.0 && s < 3600.0) {
+                    return Err(bad(format!("--timeout: expected 0 < seconds < 3600, got {s}")));
+                }
+                a.timeout = Duration::from_secs_f64(s);
+            }
+            "--namespace" => a.namespace = value("--namespace")?,
+            "--robot" => a.robot = value("--robot")?,
+            "--server" => a.server = Some(value("--server")?),
+            "--mode" => a.zenoh.mode = Some(value("--mode")?),
+            "--connect" => a.zenoh.connect.push(value("--connect")?),
+            "--listen" => a.zenoh.listen.push(value("--listen")?),
+            "--rendezvous" => a.zenoh.rendezvous = Some(value("--rendezvous")?),
+            "--no-rendezvous" => a.zenoh.rendezvous = Some(String::new()),
+            "-h" | "--help" => {
+                println!("{}", usage());
+                std::process::exit(0);
+            }
+            other => return Err(bad(format!("unknown argument {other:?}\n{}", usage()))),
+        }
+    }
+    Ok(a)
+}
+
+/// A splitmix64 stream: uniform draws without a dependency.
+struct Draws(u64);
+
+/// The Franka Panda's joint limits (rad), for random configurations (95 % of the range).
+const PANDA_LOWER: [f64; 7] = [-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973];
+const PANDA_UPPER: [f64; 7] = [2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973];
+
+impl Draws {
+    fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
+        self.0 = self.0.wrapping_add(0x9E3779B97F4A7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
+        z ^= z >> 31;
+        lo + (hi - lo) * ((z >> 11) as f64 / (1u64 << 53) as f64)
+    }
+}
+
+fn rows(v: &Value, name: &str, width: Option<usize>) -> Result<(usize, usize, Vec<f64>), Error> {
+    let bad = |m: String| Error::new(ErrorCode::InvalidArgument, m);
+    let rows = v.as_array().ok_or_else(|| bad(format!("{name}: expected a list of rows")))?;
+    let w = width.or_else(|| rows.first().and_then(|r| r.as_array()).map(|r| r.len())).unwrap_or(0);
+    let mut out = Vec::with_capacity(rows.len() * w);
+    for (i, r) in rows.iter().enumerate() {
+        let r = r.as_array().filter(|r| r.len() == w).ok_or_else(|| bad(format!("{name}[{i}]: expected {w} numbers")))?;
+        for x in r {
+            out.push(x.as_f64().ok_or_else(|| bad(format!("{name}[{i}]: {x} is not a number")))?);
+        }
+    }
+    Ok((rows.len(), w, out))
+}
+
+fn request(a: &Args) -> Result<DistanceRequest, Error> {
+    let bad = |m: String| Error::new(ErrorCode::InvalidArgument, m);
+    let Some(path) = &a.input else {
+        if a.robot != "panda" || a.dof != 7 {
+            return Err(bad(format!("random configurations are drawn for the Panda (7 joints) only; give --input for {:?}", a.robot)));
+        }
+        let mut d = Draws(a.seed);
+        let q = (0..a.configs * a.dof).map(|i| d.uniform(0.95 * PANDA_LOWER[i % 7], 0.95 * PANDA_UPPER[i % 7])).collect();
+        let y = (0..a.points * 3).map(|_| d.uniform(-0.8, 0.8)).collect();
+        return DistanceRequest::new(a.mode, a.configs, a.dof, q, y)?.with_gradients(a.gradients).with_fp64(a.fp64);
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| bad(format!("--input {path}: {e}")))?;
+    let v: Value = serde_json::from_str(&text).map_err(|e| bad(format!("--input {path}: not JSON ({e})")))?;
+    let mode = Mode::parse(v.get("mode").and_then(Value::as_str).unwrap_or("min"))?;
+    let (b, dof, q) = rows(v.get("q").unwrap_or(&Value::Null), "q", None)?;
+    let (_, _, y) = rows(v.get("points").unwrap_or(&Value::Null), "points", Some(3))?;
+    let mut req = DistanceRequest::new(mode, b, dof, q, y)?
+        .with_gradients(v.get("gradients").and_then(Value::as_bool).unwrap_or(a.gradients));
+    if let Some(r) = v.get("radii").filter(|r| !r.is_null()) {
+        let r = r.as_array().ok_or_else(|| bad("radii: expected a list".into()))?;
+        req = req.with_radii(r.iter().map(|x| x.as_f64().unwrap_or(f64::NAN)).collect())?;
+    }
+    if let Some(l) = v.get("links").and_then(Value::as_array) {
+        let links = l
+            .iter()
+            .map(|x| x.as_u64().and_then(|k| u32::try_from(k).ok()).ok_or_else(|| bad(format!("links: {x} is not an index"))))
+            .collect::<Result<Vec<u32>, Error>>()?;
+        req = req.with_links(links)?;
+    }
+    if let Some(on) = v.get("argmin").and_then(Value::as_bool) {
+        req = req.with_argmin(on)?;
+    }
+    req.with_fp64(v.get("fp64").and_then(Value::as_bool).unwrap_or(a.fp64))
+}
+
+fn answer_json(ans: &DistanceAnswer) -> Value {
+    json!({
+        "request_id": ans.request_id,
+        "distances": {"shape": ans.distances.shape, "values": ans.distances.data},
+        "gradients": ans.gradients.as_ref().map(|g| json!({"shape": g.shape, "values": g.data})),
+        "argmin": ans.argmin.as_ref().map(|a| json!({"shape": a.shape, "values": a.data})),
+        "compute_time_s": ans.compute_time_s,
+        "model_id": ans.model_id,
+        "server_id": ans.server_id,
+    })
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    // linear interpolation between closest ranks (numpy's default)
+    let x = p / 100.0 * (sorted.len() - 1) as f64;
+    let (i, f) = (x.floor() as usize, x - x.floor());
+    sorted[i] + f * (sorted[(i + 1).min(sorted.len() - 1)] - sorted[i])
+}
+
+fn run() -> Result<(), Error> {
+    let a = parse()?;
+    let req = request(&a)?;
+    let mut client = Client::open(&a.zenoh, &a.namespace, &a.robot)?;
+    if let Some(s) = &a.server {
+        client = client.with_server(s)?;
+    }
+    if a.repeat == 0 {
+        // the first query may wait for the session to meet the server (discovery): retry a while
+        let t0 = Instant::now();
+        let ans = loop {
+            match client.query(&req, a.timeout) {
+                Err(e) if e.code == ErrorCode::Unavailable && t0.elapsed() < Duration::from_secs(10) => {
+                    std::thread::sleep(Duration::from_millis(100))
+                }
+                other => break other?,
+            }
+        };
+        println!("{}", answer_json(&ans));
+        return Ok(());
+    }
+    let t0 = Instant::now();
+    while client.query(&req, a.timeout).is_err() {
+        if t0.elapsed() > Duration::from_secs(10) {
+            client.query(&req, a.timeout)?; // the error, as it is
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    for _ in 0..a.warmup {
+        client.query(&req, a.timeout)?;
+    }
+    let mut ms = Vec::with_capacity(a.repeat);
+    let mut compute = Vec::with_capacity(a.repeat);
+    for _ in 0..a.repeat {
+        let t = Instant::now();
+        let ans = client.query(&req, a.timeout)?;
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+        compute.push(ans.compute_time_s * 1e3);
+    }
+    let mean = ms.iter().sum::<f64>() / ms.len() as f64;
+    ms.sort_by(f64::total_cmp);
+    compute.sort_by(f64::total_cmp);
+    let row = json!({
+        "impl": "rust-client",
+        "mode": format!("{:?}", a.mode).to_lowercase(),
+        "configs": req.configs(),
+        "points": req.n_points(),
+        "gradients": req.gradients,
+        "queries": a.repeat,
+        "p50_ms": percentile(&ms, 50.0),
+        "p99_ms": percentile(&ms, 99.0),
+        "mean_ms": mean,
+        "server_compute_p50_ms": percentile(&compute, 50.0),
+    });
+    println!("{row}");
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run() {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("idf-query: {e}");
+            ExitCode::from(match e.code {
+                ErrorCode::InvalidArgument | ErrorCode::NonFinite => 2,
+                _ => 1,
+            })
+        }
+    }
+}

@@ -1,0 +1,135 @@
+"""The Rust client (clients/rust), a second implementation of the protocol written against SPEC.md:
+built with cargo, its own tests (the protocol's test vectors, corrupted replies, the Zenoh
+configuration), and ``idf-query`` against the real server over Zenoh on loopback, checked against
+the torch reference and the Python client."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from idf.model.torch_model import reference
+from protocol import IdfClient
+from protocol.zenoh_config import ZenohOptions, open_session
+from services.orchestrate import free_port
+from tests.test_server import ROBOT, WEIGHTS, check_close, start_server, stop
+
+ROOT = Path(__file__).resolve().parents[1]
+CRATE = ROOT / "clients" / "rust"
+CARGO = shutil.which("cargo") or next((str(p) for p in [Path.home() / ".cargo/bin/cargo"] if p.exists()), None)
+
+pytestmark = pytest.mark.skipif(CARGO is None, reason="cargo (Rust) not installed: the Rust client is not built")
+
+
+def cargo(*args: str, timeout: float = 1800) -> subprocess.CompletedProcess:
+    return subprocess.run([CARGO, *args, "--locked", "--quiet"], cwd=CRATE, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def binary() -> Path:
+    out = cargo("build", "--bins")  # the debug profile: what `cargo test` builds too
+    assert out.returncode == 0, out.stderr[-4000:]
+    path = CRATE / "target" / "debug" / "idf-query"
+    assert path.exists()
+    return path
+
+
+@pytest.fixture(scope="module")
+def server():
+    rdv = f"tcp/127.0.0.1:{free_port()}"
+    proc = start_server(rdv, "--server-id", "rs0")
+    session = open_session(ZenohOptions(rendezvous=rdv))
+    try:
+        client = IdfClient(session)
+        client.wait_for_server(timeout=120)
+        yield rdv, client
+    finally:
+        session.close()
+        stop(proc)
+
+
+def test_cargo_tests_pass(binary):
+    out = cargo("test")
+    assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-4000:]
+    assert "7 passed" in out.stdout, out.stdout[-2000:]
+
+
+def query(binary: Path, rdv: str, spec: dict, tmp_path: Path, *flags: str) -> subprocess.CompletedProcess:
+    path = tmp_path / "query.json"
+    path.write_text(json.dumps(spec))
+    env = dict(os.environ, IDF_ZENOH_RENDEZVOUS=rdv)
+    return subprocess.run([str(binary), "--input", str(path), "--timeout", "30", *flags],
+                          capture_output=True, text=True, timeout=120, env=env)  # fmt: skip
+
+
+def test_rust_client_answers_match_torch_and_the_python_client(binary, server, tmp_path):
+    rdv, client = server
+    rng = np.random.default_rng(5)
+    q = ROBOT.random_configurations(3, rng)
+    y = rng.uniform([-0.8, -0.8, 0.0], [0.8, 0.8, 1.2], (40, 3))
+    r = rng.uniform(0.0, 0.1, 40)
+    links = [8, 0, 3]
+    spec = dict(mode="min", q=q.tolist(), points=y.tolist(), radii=r.tolist(), gradients=True, links=links)
+    out = query(binary, rdv, spec, tmp_path)
+    assert out.returncode == 0, out.stderr
+    ans = json.loads(out.stdout)
+    dist = np.array(ans["distances"]["values"]).reshape(ans["distances"]["shape"])
+    grad = np.array(ans["gradients"]["values"]).reshape(ans["gradients"]["shape"])
+    arg = np.array(ans["argmin"]["values"]).reshape(ans["argmin"]["shape"])
+    assert dist.shape == (3, 3) and grad.shape == (3, 3, 7) and arg.shape == (3, 3)
+    # the torch reference, on the FP32 values the client sent
+    q32, y32, r32 = (a.astype(np.float32).astype(np.float64) for a in (q, y, r))
+    d, g = reference(WEIGHTS, np.repeat(q32, 40, 0), np.tile(y32, (3, 1)))
+    d = d.reshape(3, 40, 9)[..., links] - r32[None, :, None]
+    g = g.reshape(3, 40, 9, 7)[:, :, links]
+    b, k = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
+    check_close(dist, grad, d.min(1), g[b, arg, k])
+    # the Python client's answer to the same query: the same numbers
+    py = client.query(q, y, mode="min", gradients=True, radii=r, links=links, timeout=30)
+    np.testing.assert_array_equal(dist, py.distances)
+    np.testing.assert_array_equal(grad, py.gradients)
+    np.testing.assert_array_equal(arg, py.argmin)
+    assert ans["model_id"] == WEIGHTS.model_id and ans["server_id"] == "rs0"
+    # pairs in FP64 on the wire
+    spec = dict(mode="pairs", q=q.tolist(), points=y[:3].tolist(), gradients=True, fp64=True)
+    out = query(binary, rdv, spec, tmp_path)
+    assert out.returncode == 0, out.stderr
+    ans = json.loads(out.stdout)
+    d, g = reference(WEIGHTS, q, y[:3])
+    check_close(np.array(ans["distances"]["values"]).reshape(3, 9),
+                np.array(ans["gradients"]["values"]).reshape(3, 9, 7), d, g)  # fmt: skip
+
+
+def test_rust_client_reports_errors_with_their_codes(binary, server, tmp_path):
+    rdv, client = server
+    q = ROBOT.random_configurations(1, np.random.default_rng(0))
+    # the server's error reply, as the server sent it: a configuration beyond the joint limits
+    bad_q = q.copy()
+    bad_q[0, 3] = 1.0  # joint 4 of the Panda is limited to [-3.07, -0.07] rad
+    out = query(binary, rdv, dict(mode="min", q=bad_q.tolist(), points=[[0.5, 0.0, 0.5]]), tmp_path)
+    assert out.returncode == 2 and "ERROR_CODE_INVALID_ARGUMENT" in out.stderr and "limits" in out.stderr, out.stderr
+    # caught by the client before sending
+    out = query(binary, rdv, dict(mode="min", q=q.tolist(), points=[[0.5, 0.0, 0.5]], radii=[-0.1]), tmp_path)
+    assert out.returncode == 2 and "radii" in out.stderr, out.stderr
+    out = query(binary, rdv, dict(mode="pairs", q=q.tolist(), points=[[0.5, 0.0, 0.5], [0.1, 0.1, 0.1]]), tmp_path)
+    assert out.returncode == 2 and "pairs" in out.stderr, out.stderr
+    # and the server keeps serving
+    assert client.query(q, np.array([[0.5, 0.0, 0.5]]), mode="min", timeout=30).distances.shape == (1, 9)
+
+
+def test_rust_client_timed_series(binary, server):
+    """``--repeat``: a latency row with the fields of the benchmarks' e2e rows."""
+    rdv, _ = server
+    env = dict(os.environ, IDF_ZENOH_RENDEZVOUS=rdv)
+    out = subprocess.run([str(binary), "--configs", "1", "--points", "30", "--gradients", "--repeat", "20",
+                          "--warmup", "2", "--timeout", "30"], capture_output=True, text=True, timeout=120, env=env)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    row = json.loads(out.stdout)
+    assert row["queries"] == 20 and row["points"] == 30 and row["gradients"] is True
+    assert 0 < row["server_compute_p50_ms"] < row["p50_ms"] <= row["p99_ms"]
