@@ -19,6 +19,7 @@ import argparse
 import json
 import os
 import platform
+import subprocess
 import tempfile
 import sys
 import time
@@ -48,13 +49,15 @@ def _timed(call, queries: int, warmup: int) -> tuple[list[float], list[float]]:
 
 def end_to_end(weights_path: str, device: str, device_name: str, queries: int, configs: int = 1,
                points: int = 1000, spin_s: float = 0.0, cpus: tuple[str, str] = ("", ""),
-               keep_warm: bool = False) -> list[dict]:
+               keep_warm: bool = False, rust_client: Path | None = None) -> list[dict]:
     """Round trips of a min+gradients query through a real server process, and the in-process
     baseline; plus the same server answering a 1 × 1-point query without gradients (``tiny``:
     the fixed cost of Zenoh, encoding and the server's queue, next to its compute time).
     ``cpus`` = (server, client) CPU lists ("" = any CPU): the server's ``--cpus``, and this
     process pinned the same way while its client queries (idf/cpus.py); ``keep_warm`` adds
-    idle-priority spinners on both sets (the server's ``--keep-warm``)."""
+    idle-priority spinners on both sets (the server's ``--keep-warm``). ``rust_client``: the Rust
+    client's ``idf-query`` (clients/rust) also times both queries against the same server, pinned
+    and kept warm as this process (rows ``rust-zenoh``, ``rust-zenoh-tiny``)."""
     from idf.cpus import pinned
     from idf.model.weights import load_weights
     from idf.robot import load_robot
@@ -85,6 +88,7 @@ def end_to_end(weights_path: str, device: str, device_name: str, queries: int, c
             client.wait_for_server(timeout=600)
             remote, compute = _timed(lambda: client.query(q, y, mode="min", gradients=True, timeout=30), queries, 10)
             tiny, tiny_compute = _timed(lambda: client.query(q, y[:1], mode="min", timeout=30), queries, 10)
+            rust = [] if rust_client is None else _rust_rows(rust_client, rdv, q, y, queries, Path(logs.name))
     finally:
         proc.stop(grace_s=20)
         logs.cleanup()
@@ -96,7 +100,40 @@ def end_to_end(weights_path: str, device: str, device_name: str, queries: int, c
         {**base, "impl": "warp-zenoh-tiny", "points": 1, "pairs": configs, "gradients": False, **tp,
          "pairs_per_s": configs / np.median(tiny), "server_compute_p50_ms": float(np.median(tiny_compute) * 1e3),
          "x_baseline": tp["p50_ms"] / lp["p50_ms"]},
-    ]
+    ] + [{**base, **r, "x_baseline": r["p50_ms"] / lp["p50_ms"]} for r in rust]
+
+
+def _rust_rows(binary: Path, rdv: str, q: np.ndarray, y: np.ndarray, queries: int, tmp: Path) -> list[dict]:
+    """The Rust client (its process inherits this one's CPU affinity) timing the 1 × P min+grad
+    query and the 1-point one: its JSON rows, as ``rust-zenoh`` and ``rust-zenoh-tiny``."""
+    rows = []
+    for impl, pts, grad in (("rust-zenoh", y, True), ("rust-zenoh-tiny", y[:1], False)):
+        spec = tmp / f"{impl}.json"
+        spec.write_text(json.dumps(dict(mode="min", q=q.tolist(), points=pts.tolist(), gradients=grad)))
+        out = subprocess.run([str(binary), "--input", str(spec), "--repeat", str(queries), "--warmup", "10",
+                              "--timeout", "30"], capture_output=True, text=True, timeout=600,
+                             env=dict(os.environ, IDF_ZENOH_RENDEZVOUS=rdv))  # fmt: skip
+        if out.returncode != 0:
+            raise RuntimeError(f"{binary}: exit {out.returncode}: {out.stderr[-500:]}")
+        r = json.loads(out.stdout)
+        rows.append(dict(impl=impl, points=len(pts), pairs=len(q) * len(pts), gradients=grad,
+                         p50_ms=r["p50_ms"], p99_ms=r["p99_ms"], mean_ms=r["mean_ms"],
+                         pairs_per_s=len(q) * len(pts) / (r["p50_ms"] * 1e-3),
+                         server_compute_p50_ms=r["server_compute_p50_ms"]))  # fmt: skip
+    return rows
+
+
+def rust_client_path(arg: str) -> Path | None:
+    """``--rust-client``: "auto" (the release build of clients/rust if there is one), "none", or a path."""
+    if arg == "none":
+        return None
+    if arg == "auto":
+        built = ROOT / "clients/rust/target/release/idf-query"
+        return built if built.exists() else None
+    path = Path(arg)
+    if not path.exists():
+        raise SystemExit(f"--rust-client: {path} does not exist (build it: make rust-client)")
+    return path
 
 
 def main() -> int:
@@ -116,7 +153,11 @@ def main() -> int:
                         "(e.g. 2/2: one core for both; idf/cpus.py)")
     p.add_argument("--keep-warm", action="store_true", help="with --e2e-cpus: also rows with idle-priority spinners "
                    "keeping those CPUs from halting (idf/cpus.py KeepWarm)")
+    p.add_argument("--rust-client", default="auto", metavar="auto|none|PATH",
+                   help="also time the Rust client (clients/rust idf-query) against the same server; "
+                        "auto: its release build if present (make rust-client)")
     args = p.parse_args()
+    rust = rust_client_path(args.rust_client)
 
     import torch
     import warp as wp
@@ -144,14 +185,15 @@ def main() -> int:
         print(f"wrote {out}")
         return 0
     n = 50 if args.quick else args.queries
-    e2e = end_to_end(args.model, args.device, device_name, n)
+    e2e = end_to_end(args.model, args.device, device_name, n, rust_client=rust)
     server_cpus, _, client_cpus = args.e2e_cpus.partition("/")
     extra = [("-spin", dict(spin_s=args.spin_ms / 1e3), args.spin_ms > 0),
              ("-pinned", dict(cpus=(server_cpus, client_cpus)), bool(args.e2e_cpus)),
              ("-pinned-warm", dict(cpus=(server_cpus, client_cpus), keep_warm=True), bool(args.e2e_cpus and args.keep_warm))]
     for suffix, kwargs, wanted in extra:
         if wanted:  # (each run repeats the in-process row: kept from the first only)
-            e2e += [{**r, "impl": r["impl"] + suffix} for r in end_to_end(args.model, args.device, device_name, n, **kwargs)
+            e2e += [{**r, "impl": r["impl"] + suffix} for r in end_to_end(args.model, args.device, device_name, n,
+                                                                          rust_client=rust, **kwargs)
                     if r["impl"] != "warp-inprocess"]
     with open(out, "a") as f:
         for r in e2e:

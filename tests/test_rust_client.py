@@ -133,3 +133,19 @@ def test_rust_client_timed_series(binary, server):
     row = json.loads(out.stdout)
     assert row["queries"] == 20 and row["points"] == 30 and row["gradients"] is True
     assert 0 < row["server_compute_p50_ms"] < row["p50_ms"] <= row["p99_ms"]
+
+
+def test_bench_rows_of_the_rust_client(binary, server, tmp_path):
+    """bench.server's Rust rows (``--rust-client``): the e2e fields of the issue's benchmark."""
+    from bench.server import _rust_rows, rust_client_path
+
+    rdv, _ = server
+    rng = np.random.default_rng(2)
+    q, y = ROBOT.random_configurations(1, rng), rng.uniform(-0.8, 0.8, (20, 3))
+    rows = _rust_rows(binary, rdv, q, y, 10, tmp_path)
+    assert [(r["impl"], r["points"], r["gradients"]) for r in rows] == [("rust-zenoh", 20, True), ("rust-zenoh-tiny", 1, False)]
+    for r in rows:
+        assert 0 < r["server_compute_p50_ms"] < r["p50_ms"] <= r["p99_ms"] and r["pairs_per_s"] > 0
+    assert rust_client_path("none") is None and rust_client_path(str(binary)) == binary
+    with pytest.raises(SystemExit, match="make rust-client"):
+        rust_client_path(str(tmp_path / "missing"))
