@@ -149,3 +149,26 @@ def test_bench_rows_of_the_rust_client(binary, server, tmp_path):
     assert rust_client_path("none") is None and rust_client_path(str(binary)) == binary
     with pytest.raises(SystemExit, match="make rust-client"):
         rust_client_path(str(tmp_path / "missing"))
+
+
+def test_rust_client_waits_for_a_server_started_after_it(binary, tmp_path):
+    """Services start in any order: idf-query started first waits (``--wait``) for a ready server's
+    status, then queries it; with no server at all it fails UNAVAILABLE after its wait."""
+    rdv = f"tcp/127.0.0.1:{free_port()}"
+    env = dict(os.environ, IDF_ZENOH_RENDEZVOUS=rdv)
+    q = ROBOT.random_configurations(1, np.random.default_rng(3))
+    spec = tmp_path / "q.json"
+    spec.write_text(json.dumps(dict(mode="min", q=q.tolist(), points=[[0.5, 0.0, 0.5], [0.2, 0.3, 0.4]], gradients=True)))
+    lone = subprocess.run([str(binary), "--input", str(spec), "--wait", "1"], capture_output=True, text=True,
+                          timeout=60, env=env)  # fmt: skip
+    assert lone.returncode == 1 and "ERROR_CODE_UNAVAILABLE" in lone.stderr, lone.stderr
+    early = subprocess.Popen([str(binary), "--input", str(spec), "--wait", "120", "--timeout", "30"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)  # fmt: skip
+    proc = start_server(rdv, "--server-id", "late")
+    try:
+        out, err = early.communicate(timeout=180)
+    finally:
+        stop(proc)
+    assert early.returncode == 0, err
+    ans = json.loads(out)
+    assert ans["server_id"] == "late" and ans["distances"]["shape"] == [1, 9] and ans["gradients"]["shape"] == [1, 9, 7]

@@ -511,6 +511,7 @@ pub fn check_chunk(s: &str, what: &str) -> Result<()> {
 /// A Zenoh session and the distance key of one robot (`<ns>/<robot>/distance`).
 pub struct Client {
     session: zenoh::Session,
+    prefix: String,
     key: String,
     next_id: AtomicU64,
 }
@@ -525,7 +526,55 @@ impl Client {
             .wait()
             .map_err(|e| Error::new(ErrorCode::Unavailable, format!("zenoh: cannot open a session ({e})")))?;
         let seed = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(1);
-        Ok(Client { session, key: format!("{namespace}/{robot}/distance"), next_id: AtomicU64::new(seed | 1) })
+        let prefix = format!("{namespace}/{robot}");
+        Ok(Client { session, key: format!("{prefix}/distance"), prefix, next_id: AtomicU64::new(seed | 1) })
+    }
+
+    /// The status of every server that answers `<ns>/<robot>/status/*` within `timeout`, sorted by
+    /// server id (SPEC §7.2; a reply that is not a valid ServerStatus of this major is skipped, so
+    /// a broken server does not hide the others).
+    pub fn statuses(&self, timeout: Duration) -> Result<Vec<pb::ServerStatus>> {
+        let key = format!("{}/status/*", self.prefix);
+        let replies = self
+            .session
+            .get(&key)
+            .target(zenoh::query::QueryTarget::All)
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(timeout)
+            .wait()
+            .map_err(|e| Error::new(ErrorCode::Unavailable, format!("{key}: cannot send the query ({e})")))?;
+        let mut out = Vec::new();
+        while let Ok(reply) = replies.recv() {
+            if let Ok(sample) = reply.result() {
+                if let Ok(st) = pb::ServerStatus::decode(sample.payload().to_bytes().as_ref()) {
+                    if check_version(st.version.as_ref(), "ServerStatus").is_ok() {
+                        out.push(st);
+                    }
+                }
+            }
+        }
+        out.sort_by(|a, b| a.server_id.cmp(&b.server_id));
+        Ok(out)
+    }
+
+    /// Blocks until a ready server answers its status (services start in any order), at most
+    /// `timeout`: its status, or UNAVAILABLE.
+    pub fn wait_for_server(&self, timeout: Duration) -> Result<pb::ServerStatus> {
+        let t0 = std::time::Instant::now();
+        loop {
+            let left = timeout.saturating_sub(t0.elapsed());
+            let round = left.min(Duration::from_secs(1)).max(Duration::from_millis(50));
+            if let Some(st) = self.statuses(round)?.into_iter().find(|s| s.ready) {
+                return Ok(st);
+            }
+            if t0.elapsed() >= timeout {
+                return Err(Error::new(
+                    ErrorCode::Unavailable,
+                    format!("no ready distance server on {:?} within {timeout:?}", self.prefix),
+                ));
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
     }
 
     /// The key queried: `<ns>/<robot>/distance` (any server), or a server's own with

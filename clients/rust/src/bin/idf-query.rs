@@ -32,11 +32,12 @@ struct Args {
     repeat: usize,
     warmup: usize,
     timeout: Duration,
+    wait: Duration,
 }
 
 fn usage() -> &'static str {
     "usage: idf-query [--input FILE | --configs B --points P [--query-mode min|pairs|grid] [--dof 7] [--seed S]]\n\
-     \x20                [--gradients] [--fp64] [--repeat N --warmup W] [--timeout SECONDS] [--namespace NS] [--robot NAME]\n\
+     \x20                [--gradients] [--fp64] [--repeat N --warmup W] [--timeout SECONDS] [--wait SECONDS] [--namespace NS] [--robot NAME]\n\
      \x20                [--server ID] [--mode peer|client] [--connect EP]… [--listen EP]… [--rendezvous EP | --no-rendezvous]"
 }
 
@@ -58,6 +59,7 @@ fn parse() -> Result<Args, Error> {
         repeat: 0,
         warmup: 0,
         timeout: Duration::from_secs(1),
+        wait: Duration::from_secs(30),
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -81,6 +83,14 @@ fn parse() -> Result<Args, Error> {
                     return Err(bad(format!("--timeout: expected 0 < seconds < 3600, got {s}")));
                 }
                 a.timeout = Duration::from_secs_f64(s);
+            }
+            "--wait" => {
+                let v = value("--wait")?;
+                let s: f64 = v.parse().map_err(|_| bad(format!("--wait: expected seconds, got {v:?}")))?;
+                if !(s >= 0.0 && s < 3600.0) {
+                    return Err(bad(format!("--wait: expected 0 ≤ seconds < 3600, got {s}")));
+                }
+                a.wait = Duration::from_secs_f64(s);
             }
             "--namespace" => a.namespace = value("--namespace")?,
             "--robot" => a.robot = value("--robot")?,
@@ -193,26 +203,11 @@ fn run() -> Result<(), Error> {
     if let Some(s) = &a.server {
         client = client.with_server(s)?;
     }
+    // services start in any order: wait for a ready server first
+    let status = client.wait_for_server(a.wait)?;
     if a.repeat == 0 {
-        // the first query may wait for the session to meet the server (discovery): retry a while
-        let t0 = Instant::now();
-        let ans = loop {
-            match client.query(&req, a.timeout) {
-                Err(e) if e.code == ErrorCode::Unavailable && t0.elapsed() < Duration::from_secs(10) => {
-                    std::thread::sleep(Duration::from_millis(100))
-                }
-                other => break other?,
-            }
-        };
-        println!("{}", answer_json(&ans));
+        println!("{}", answer_json(&client.query(&req, a.timeout)?));
         return Ok(());
-    }
-    let t0 = Instant::now();
-    while client.query(&req, a.timeout).is_err() {
-        if t0.elapsed() > Duration::from_secs(10) {
-            client.query(&req, a.timeout)?; // the error, as it is
-        }
-        std::thread::sleep(Duration::from_millis(100));
     }
     for _ in 0..a.warmup {
         client.query(&req, a.timeout)?;
@@ -235,6 +230,8 @@ fn run() -> Result<(), Error> {
         "points": req.n_points(),
         "gradients": req.gradients,
         "queries": a.repeat,
+        "server_id": status.server_id,
+        "server_device": status.device,
         "p50_ms": percentile(&ms, 50.0),
         "p99_ms": percentile(&ms, 99.0),
         "mean_ms": mean,
