@@ -52,7 +52,10 @@ pub struct Error {
 
 impl Error {
     pub fn new(code: ErrorCode, message: impl Into<String>) -> Self {
-        Error { code, message: message.into() }
+        Error {
+            code,
+            message: message.into(),
+        }
     }
 }
 
@@ -87,7 +90,10 @@ impl<T> Array<T> {
     pub fn new(shape: Vec<usize>, data: Vec<T>, what: &str) -> Result<Self> {
         let n = element_count(&shape, what)?;
         if n != data.len() {
-            return Err(invalid(format!("{what}: shape {shape:?} holds {n} values, got {}", data.len())));
+            return Err(invalid(format!(
+                "{what}: shape {shape:?} holds {n} values, got {}",
+                data.len()
+            )));
         }
         Ok(Array { shape, data })
     }
@@ -111,7 +117,11 @@ fn float_tensor(shape: &[usize], data: &[f64], fp64: bool) -> pb::Tensor {
         }
     }
     let datatype = if fp64 { pb::DataType::Fp64 } else { pb::DataType::Fp32 };
-    pb::Tensor { datatype: datatype as i32, shape: shape.iter().map(|&d| d as u64).collect(), raw_contents: raw }
+    pb::Tensor {
+        datatype: datatype as i32,
+        shape: shape.iter().map(|&d| d as u64).collect(),
+        raw_contents: raw,
+    }
 }
 
 fn tensor_shape(t: &pb::Tensor, what: &str, itemsize: usize) -> Result<Vec<usize>> {
@@ -136,16 +146,23 @@ pub fn float_array(t: &pb::Tensor, what: &str) -> Result<Array<f64>> {
     let (shape, data): (Vec<usize>, Vec<f64>) = match pb::DataType::try_from(t.datatype) {
         Ok(pb::DataType::Fp32) => (
             tensor_shape(t, what, 4)?,
-            raw.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect(),
+            raw.chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
+                .collect(),
         ),
         Ok(pb::DataType::Fp64) => (
             tensor_shape(t, what, 8)?,
-            raw.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect(),
+            raw.chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
         ),
         _ => return Err(invalid(format!("{what}: datatype {} is not FP32 or FP64", t.datatype))),
     };
     if let Some(i) = data.iter().position(|v| !v.is_finite()) {
-        return Err(Error::new(ErrorCode::NonFinite, format!("{what}: value {} at flat index {i}", data[i])));
+        return Err(Error::new(
+            ErrorCode::NonFinite,
+            format!("{what}: value {} at flat index {i}", data[i]),
+        ));
     }
     Ok(Array { shape, data })
 }
@@ -156,13 +173,22 @@ pub fn int_array(t: &pb::Tensor, what: &str) -> Result<Array<i64>> {
     match pb::DataType::try_from(t.datatype) {
         Ok(pb::DataType::Int32) => Ok(Array {
             shape: tensor_shape(t, what, 4)?,
-            data: raw.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap()) as i64).collect(),
+            data: raw
+                .chunks_exact(4)
+                .map(|c| i32::from_le_bytes(c.try_into().unwrap()) as i64)
+                .collect(),
         }),
         Ok(pb::DataType::Int64) => Ok(Array {
             shape: tensor_shape(t, what, 8)?,
-            data: raw.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect(),
+            data: raw
+                .chunks_exact(8)
+                .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
         }),
-        _ => Err(invalid(format!("{what}: datatype {} is not INT32 or INT64", t.datatype))),
+        _ => Err(invalid(format!(
+            "{what}: datatype {} is not INT32 or INT64",
+            t.datatype
+        ))),
     }
 }
 
@@ -219,10 +245,15 @@ impl DistanceRequest {
     /// values) and `points` (P·3 values).
     pub fn new(mode: Mode, configs: usize, dof: usize, q: Vec<f64>, points: Vec<f64>) -> Result<Self> {
         if configs == 0 || dof == 0 {
-            return Err(invalid(format!("q: expected B ≥ 1 configurations of dof ≥ 1 joints, got ({configs}, {dof})")));
+            return Err(invalid(format!(
+                "q: expected B ≥ 1 configurations of dof ≥ 1 joints, got ({configs}, {dof})"
+            )));
         }
-        if points.len() % 3 != 0 || points.is_empty() {
-            return Err(invalid(format!("points: expected P ≥ 1 rows of 3 coordinates, got {} values", points.len())));
+        if !points.len().is_multiple_of(3) || points.is_empty() {
+            return Err(invalid(format!(
+                "points: expected P ≥ 1 rows of 3 coordinates, got {} values",
+                points.len()
+            )));
         }
         let np = points.len() / 3;
         let req = DistanceRequest {
@@ -298,7 +329,11 @@ impl DistanceRequest {
         }
         if let Some(r) = &self.radii {
             if r.len() != self.n_points() {
-                return Err(invalid(format!("radii: expected {} values (one per point), got {}", self.n_points(), r.len())));
+                return Err(invalid(format!(
+                    "radii: expected {} values (one per point), got {}",
+                    self.n_points(),
+                    r.len()
+                )));
             }
             finite(r, "radii", self.fp64)?;
             if let Some(i) = r.iter().position(|&v| v < 0.0) {
@@ -327,19 +362,28 @@ impl DistanceRequest {
             gradients: self.gradients,
             links: self.links.clone(),
             omit_argmin: self.mode == Mode::Min && !self.argmin,
-            version: Some(pb::ProtocolVersion { major: PROTOCOL_MAJOR, minor: PROTOCOL_MINOR }),
+            version: Some(pb::ProtocolVersion {
+                major: PROTOCOL_MAJOR,
+                minor: PROTOCOL_MINOR,
+            }),
         }
     }
 }
 
 /// Finite values, and with FP32 on the wire (`fp64` false) finite in binary32 too.
 fn finite(v: &[f64], what: &str, fp64: bool) -> Result<()> {
-    match v.iter().position(|&x| !x.is_finite() || (!fp64 && !(x as f32).is_finite())) {
+    match v
+        .iter()
+        .position(|&x| !x.is_finite() || (!fp64 && !(x as f32).is_finite()))
+    {
         Some(i) if v[i].is_finite() => Err(Error::new(
             ErrorCode::NonFinite,
             format!("{what}: value {} at flat index {i} overflows FP32 (send FP64)", v[i]),
         )),
-        Some(i) => Err(Error::new(ErrorCode::NonFinite, format!("{what}: value {} at flat index {i}", v[i]))),
+        Some(i) => Err(Error::new(
+            ErrorCode::NonFinite,
+            format!("{what}: value {} at flat index {i}", v[i]),
+        )),
         None => Ok(()),
     }
 }
@@ -361,10 +405,15 @@ pub struct DistanceAnswer {
 /// UNSUPPORTED_VERSION.
 pub fn check_version(v: Option<&pb::ProtocolVersion>, what: &str) -> Result<()> {
     match v {
-        None => Err(malformed(format!("{what}: no version (a truncated or non-idf payload)"))),
+        None => Err(malformed(format!(
+            "{what}: no version (a truncated or non-idf payload)"
+        ))),
         Some(v) if v.major != PROTOCOL_MAJOR => Err(Error::new(
             ErrorCode::UnsupportedVersion,
-            format!("{what}: protocol {}.{}, this client speaks {PROTOCOL_MAJOR}.x", v.major, v.minor),
+            format!(
+                "{what}: protocol {}.{}, this client speaks {PROTOCOL_MAJOR}.x",
+                v.major, v.minor
+            ),
         )),
         Some(_) => Ok(()),
     }
@@ -386,7 +435,13 @@ pub fn check_reply(req: &DistanceRequest, request_id: u64, reply: &pb::DistanceR
             format!("reply to request {} arrived for request {request_id}", reply.request_id),
         ));
     }
-    let d = float_array(reply.distances.as_ref().ok_or_else(|| malformed("DistanceReply: no distances"))?, "distances")?;
+    let d = float_array(
+        reply
+            .distances
+            .as_ref()
+            .ok_or_else(|| malformed("DistanceReply: no distances"))?,
+        "distances",
+    )?;
     let (b, p) = (req.configs(), req.n_points());
     let lead: Vec<usize> = match req.mode {
         Mode::Grid => vec![b, p],
@@ -394,7 +449,10 @@ pub fn check_reply(req: &DistanceRequest, request_id: u64, reply: &pb::DistanceR
     };
     let k = *d.shape.last().unwrap_or(&0);
     if d.shape.len() != lead.len() + 1 || d.shape[..lead.len()] != lead[..] || k == 0 {
-        return Err(malformed(format!("distances: shape {:?}, expected {lead:?} + (K,)", d.shape)));
+        return Err(malformed(format!(
+            "distances: shape {:?}, expected {lead:?} + (K,)",
+            d.shape
+        )));
     }
     if !req.links.is_empty() && k != req.links.len() {
         return Err(malformed(format!("distances: {k} links, asked for {:?}", req.links)));
@@ -416,10 +474,16 @@ pub fn check_reply(req: &DistanceRequest, request_id: u64, reply: &pb::DistanceR
         (Some(t), true) => {
             let a = int_array(t, "argmin")?;
             if a.shape != d.shape {
-                return Err(malformed(format!("argmin: shape {:?}, expected {:?}", a.shape, d.shape)));
+                return Err(malformed(format!(
+                    "argmin: shape {:?}, expected {:?}",
+                    a.shape, d.shape
+                )));
             }
             if let Some(i) = a.data.iter().position(|&v| v < 0 || v as usize >= p) {
-                return Err(malformed(format!("argmin: index {} at {i}, expected [0, {p})", a.data[i])));
+                return Err(malformed(format!(
+                    "argmin: index {} at {i}, expected [0, {p})",
+                    a.data[i]
+                )));
             }
             // a 1.0 server ignores omit_argmin and sends it anyway: dropped (SPEC §6.1)
             req.argmin.then_some(a)
@@ -456,7 +520,12 @@ impl ZenohOptions {
         match &self.rendezvous {
             Some(r) if r.is_empty() => None,
             Some(r) => Some(r.clone()),
-            None => Some(std::env::var(RENDEZVOUS_ENV).ok().filter(|v| !v.is_empty()).unwrap_or_else(|| DEFAULT_RENDEZVOUS.into())),
+            None => Some(
+                std::env::var(RENDEZVOUS_ENV)
+                    .ok()
+                    .filter(|v| !v.is_empty())
+                    .unwrap_or_else(|| DEFAULT_RENDEZVOUS.into()),
+            ),
         }
     }
 
@@ -477,10 +546,17 @@ impl ZenohOptions {
         set("scouting/multicast/enabled", false.into())?;
         if mode == "client" {
             if !self.listen.is_empty() {
-                return Err(invalid(format!("listen: a client does not listen, got {:?}", self.listen)));
+                return Err(invalid(format!(
+                    "listen: a client does not listen, got {:?}",
+                    self.listen
+                )));
             }
         } else {
-            let mut listen = if self.listen.is_empty() { vec![EPHEMERAL_LISTEN.to_string()] } else { self.listen.clone() };
+            let mut listen = if self.listen.is_empty() {
+                vec![EPHEMERAL_LISTEN.to_string()]
+            } else {
+                self.listen.clone()
+            };
             if let Some(r) = &rdv {
                 listen.insert(0, format!("{r}#exit_on_failure=false"));
             }
@@ -500,11 +576,14 @@ pub fn check_chunk(s: &str, what: &str) -> Result<()> {
     let ok = !s.is_empty()
         && s != "."
         && s != ".."
-        && s.bytes().all(|c| c.is_ascii_alphanumeric() || c == b'_' || c == b'.' || c == b'-');
+        && s.bytes()
+            .all(|c| c.is_ascii_alphanumeric() || c == b'_' || c == b'.' || c == b'-');
     if ok {
         Ok(())
     } else {
-        Err(invalid(format!("{what}: got {s:?}, expected a key chunk of [A-Za-z0-9_.-]+")))
+        Err(invalid(format!(
+            "{what}: got {s:?}, expected a key chunk of [A-Za-z0-9_.-]+"
+        )))
     }
 }
 
@@ -525,9 +604,17 @@ impl Client {
         let session = zenoh::open(options.config()?)
             .wait()
             .map_err(|e| Error::new(ErrorCode::Unavailable, format!("zenoh: cannot open a session ({e})")))?;
-        let seed = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(1);
+        let seed = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos() as u64)
+            .unwrap_or(1);
         let prefix = format!("{namespace}/{robot}");
-        Ok(Client { session, key: format!("{prefix}/distance"), prefix, next_id: AtomicU64::new(seed | 1) })
+        Ok(Client {
+            session,
+            key: format!("{prefix}/distance"),
+            prefix,
+            next_id: AtomicU64::new(seed | 1),
+        })
     }
 
     /// The status of every server that answers `<ns>/<robot>/status/*` within `timeout`, sorted by
@@ -609,13 +696,25 @@ impl Client {
             .consolidation(zenoh::query::ConsolidationMode::None)
             .timeout(timeout)
             .wait()
-            .map_err(|e| Error::new(ErrorCode::Unavailable, format!("{}: cannot send the query ({e})", self.key)))?;
+            .map_err(|e| {
+                Error::new(
+                    ErrorCode::Unavailable,
+                    format!("{}: cannot send the query ({e})", self.key),
+                )
+            })?;
         let reply = match replies.recv() {
             Ok(r) => r,
             Err(_) => {
                 // the channel ends without a reply: the deadline passed, or no queryable matched
-                let code = if t0.elapsed() + Duration::from_millis(5) >= timeout { ErrorCode::Timeout } else { ErrorCode::Unavailable };
-                return Err(Error::new(code, format!("{}: no reply within {:?}", self.key, t0.elapsed())));
+                let code = if t0.elapsed() + Duration::from_millis(5) >= timeout {
+                    ErrorCode::Timeout
+                } else {
+                    ErrorCode::Unavailable
+                };
+                return Err(Error::new(
+                    code,
+                    format!("{}: no reply within {:?}", self.key, t0.elapsed()),
+                ));
             }
         };
         let bytes = match reply.result() {
@@ -625,7 +724,11 @@ impl Client {
                 if !enc.starts_with(PROTOBUF) {
                     // one of Zenoh's own error replies (its timeout among them), not an idf reply
                     let text = String::from_utf8_lossy(&err.payload().to_bytes()).into_owned();
-                    let code = if text.to_lowercase().contains("timeout") { ErrorCode::Timeout } else { ErrorCode::Internal };
+                    let code = if text.to_lowercase().contains("timeout") {
+                        ErrorCode::Timeout
+                    } else {
+                        ErrorCode::Internal
+                    };
                     return Err(Error::new(code, format!("{}: {text}", self.key)));
                 }
                 err.payload().to_bytes().into_owned()

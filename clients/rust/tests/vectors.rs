@@ -15,7 +15,8 @@ fn vectors() -> PathBuf {
 
 fn vector(name: &str) -> (Value, Vec<u8>) {
     let dir = vectors();
-    let json: Value = serde_json::from_str(&std::fs::read_to_string(dir.join(format!("{name}.json"))).unwrap()).unwrap();
+    let json: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join(format!("{name}.json"))).unwrap()).unwrap();
     (json, std::fs::read(dir.join(format!("{name}.bin"))).unwrap())
 }
 
@@ -54,11 +55,21 @@ fn every_vector_decodes_and_reencodes_to_the_same_bytes() {
 }
 
 fn values(t: &Value) -> Vec<f64> {
-    t["values"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect()
+    t["values"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect()
 }
 
 fn shape(t: &Value) -> Vec<usize> {
-    t["shape"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as usize).collect()
+    t["shape"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as usize)
+        .collect()
 }
 
 /// The query of a vector's content, built through the client's own API.
@@ -79,7 +90,9 @@ fn request_of(c: &Value) -> DistanceRequest {
         req = req.with_radii(values(&c["radii"])).unwrap();
     }
     if let Some(l) = c["links"].as_array() {
-        req = req.with_links(l.iter().map(|v| v.as_u64().unwrap() as u32).collect()).unwrap();
+        req = req
+            .with_links(l.iter().map(|v| v.as_u64().unwrap() as u32).collect())
+            .unwrap();
     }
     if c["omit_argmin"].as_bool() == Some(true) {
         req = req.with_argmin(false).unwrap();
@@ -89,7 +102,12 @@ fn request_of(c: &Value) -> DistanceRequest {
 
 #[test]
 fn the_client_encodes_the_query_vectors_byte_for_byte() {
-    for name in ["distance_query_min", "distance_query_min_omit_argmin", "distance_query_pairs", "distance_query_grid"] {
+    for name in [
+        "distance_query_min",
+        "distance_query_min_omit_argmin",
+        "distance_query_pairs",
+        "distance_query_grid",
+    ] {
         let (json, bytes) = vector(name);
         let c = &json["content"];
         let req = request_of(c);
@@ -100,7 +118,10 @@ fn the_client_encodes_the_query_vectors_byte_for_byte() {
 
 #[test]
 fn reply_vectors_check_out_against_their_queries() {
-    for (query, reply) in [("distance_query_min", "distance_reply_min"), ("distance_query_grid", "distance_reply_grid")] {
+    for (query, reply) in [
+        ("distance_query_min", "distance_reply_min"),
+        ("distance_query_grid", "distance_reply_grid"),
+    ] {
         let (qj, _) = vector(query);
         let (rj, bytes) = vector(reply);
         let req = request_of(&qj["content"]);
@@ -119,7 +140,12 @@ fn reply_vectors_check_out_against_their_queries() {
         }
         if req.mode == Mode::Min {
             let a = ans.argmin.unwrap();
-            let want: Vec<i64> = c["argmin"]["values"].as_array().unwrap().iter().map(|v| v.as_i64().unwrap()).collect();
+            let want: Vec<i64> = c["argmin"]["values"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_i64().unwrap())
+                .collect();
             assert_eq!(a.data, want);
         }
     }
@@ -183,10 +209,19 @@ fn requests_are_checked_before_sending() {
     let mut bad = q.clone();
     bad[3] = f64::NAN;
     assert_eq!(code(DistanceRequest::min(1, 7, bad, y.clone())), ErrorCode::NonFinite);
-    assert_eq!(code(DistanceRequest::min(1, 7, q.clone(), vec![1e39, 0.0, 0.0])), ErrorCode::NonFinite);
+    assert_eq!(
+        code(DistanceRequest::min(1, 7, q.clone(), vec![1e39, 0.0, 0.0])),
+        ErrorCode::NonFinite
+    );
     assert!(DistanceRequest::min(1, 7, q.clone(), vec![1e39, 0.0, 0.0]).is_err());
-    assert_eq!(code(DistanceRequest::min(1, 7, q.clone(), vec![0.5, 0.0])), ErrorCode::InvalidArgument);
-    assert_eq!(code(DistanceRequest::min(2, 7, q.clone(), y.clone())), ErrorCode::InvalidArgument);
+    assert_eq!(
+        code(DistanceRequest::min(1, 7, q.clone(), vec![0.5, 0.0])),
+        ErrorCode::InvalidArgument
+    );
+    assert_eq!(
+        code(DistanceRequest::min(2, 7, q.clone(), y.clone())),
+        ErrorCode::InvalidArgument
+    );
     let pairs = DistanceRequest::new(Mode::Pairs, 1, 7, q.clone(), vec![0.5, 0.0, 0.5, 0.1, 0.1, 0.1]);
     assert_eq!(code(pairs), ErrorCode::InvalidArgument);
     let ok = DistanceRequest::min(1, 7, q.clone(), y.clone()).unwrap();
@@ -201,16 +236,39 @@ fn requests_are_checked_before_sending() {
 
 #[test]
 fn the_zenoh_configuration_follows_the_spec() {
-    let opts = ZenohOptions { rendezvous: Some("tcp/127.0.0.1:17999".into()), ..Default::default() };
+    let opts = ZenohOptions {
+        rendezvous: Some("tcp/127.0.0.1:17999".into()),
+        ..Default::default()
+    };
     let c = opts.config().unwrap();
     let get = |k: &str| c.get_json(k).unwrap();
     assert_eq!(get("mode"), "\"peer\"");
     assert_eq!(get("scouting/multicast/enabled"), "false");
-    assert_eq!(get("listen/endpoints"), r#"["tcp/127.0.0.1:17999#exit_on_failure=false","tcp/127.0.0.1:0"]"#);
+    assert_eq!(
+        get("listen/endpoints"),
+        r#"["tcp/127.0.0.1:17999#exit_on_failure=false","tcp/127.0.0.1:0"]"#
+    );
     assert_eq!(get("connect/endpoints"), r#"["tcp/127.0.0.1:17999"]"#);
-    let client = ZenohOptions { mode: Some("client".into()), rendezvous: Some(String::new()), connect: vec!["tcp/10.0.0.2:7447".into()], ..Default::default() };
-    assert_eq!(client.config().unwrap().get_json("connect/endpoints").unwrap(), r#"["tcp/10.0.0.2:7447"]"#);
-    let listening_client = ZenohOptions { mode: Some("client".into()), listen: vec!["tcp/0.0.0.0:7448".into()], ..Default::default() };
+    let client = ZenohOptions {
+        mode: Some("client".into()),
+        rendezvous: Some(String::new()),
+        connect: vec!["tcp/10.0.0.2:7447".into()],
+        ..Default::default()
+    };
+    assert_eq!(
+        client.config().unwrap().get_json("connect/endpoints").unwrap(),
+        r#"["tcp/10.0.0.2:7447"]"#
+    );
+    let listening_client = ZenohOptions {
+        mode: Some("client".into()),
+        listen: vec!["tcp/0.0.0.0:7448".into()],
+        ..Default::default()
+    };
     assert_eq!(listening_client.config().unwrap_err().code, ErrorCode::InvalidArgument);
-    assert!(ZenohOptions { mode: Some("router".into()), ..Default::default() }.config().is_err());
+    assert!(ZenohOptions {
+        mode: Some("router".into()),
+        ..Default::default()
+    }
+    .config()
+    .is_err());
 }

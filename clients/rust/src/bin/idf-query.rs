@@ -64,7 +64,10 @@ fn parse() -> Result<Args, Error> {
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
         let mut value = |name: &str| it.next().ok_or_else(|| bad(format!("{name}: expects a value")));
-        let number = |name: &str, v: String| v.parse::<u64>().map_err(|_| bad(format!("{name}: expected an integer, got {v:?}")));
+        let number = |name: &str, v: String| {
+            v.parse::<u64>()
+                .map_err(|_| bad(format!("{name}: expected an integer, got {v:?}")))
+        };
         match flag.as_str() {
             "--input" => a.input = Some(value("--input")?),
             "--query-mode" => a.mode = Mode::parse(&value("--query-mode")?)?,
@@ -78,7 +81,9 @@ fn parse() -> Result<Args, Error> {
             "--fp64" => a.fp64 = true,
             "--timeout" => {
                 let v = value("--timeout")?;
-                let s: f64 = v.parse().map_err(|_| bad(format!("--timeout: expected seconds, got {v:?}")))?;
+                let s: f64 = v
+                    .parse()
+                    .map_err(|_| bad(format!("--timeout: expected seconds, got {v:?}")))?;
                 if !(s > 0.0 && s < 3600.0) {
                     return Err(bad(format!("--timeout: expected 0 < seconds < 3600, got {s}")));
                 }
@@ -86,8 +91,10 @@ fn parse() -> Result<Args, Error> {
             }
             "--wait" => {
                 let v = value("--wait")?;
-                let s: f64 = v.parse().map_err(|_| bad(format!("--wait: expected seconds, got {v:?}")))?;
-                if !(s >= 0.0 && s < 3600.0) {
+                let s: f64 = v
+                    .parse()
+                    .map_err(|_| bad(format!("--wait: expected seconds, got {v:?}")))?;
+                if !(0.0..3600.0).contains(&s) {
                     return Err(bad(format!("--wait: expected 0 ≤ seconds < 3600, got {s}")));
                 }
                 a.wait = Duration::from_secs_f64(s);
@@ -130,13 +137,23 @@ impl Draws {
 
 fn rows(v: &Value, name: &str, width: Option<usize>) -> Result<(usize, usize, Vec<f64>), Error> {
     let bad = |m: String| Error::new(ErrorCode::InvalidArgument, m);
-    let rows = v.as_array().ok_or_else(|| bad(format!("{name}: expected a list of rows")))?;
-    let w = width.or_else(|| rows.first().and_then(|r| r.as_array()).map(|r| r.len())).unwrap_or(0);
+    let rows = v
+        .as_array()
+        .ok_or_else(|| bad(format!("{name}: expected a list of rows")))?;
+    let w = width
+        .or_else(|| rows.first().and_then(|r| r.as_array()).map(|r| r.len()))
+        .unwrap_or(0);
     let mut out = Vec::with_capacity(rows.len() * w);
     for (i, r) in rows.iter().enumerate() {
-        let r = r.as_array().filter(|r| r.len() == w).ok_or_else(|| bad(format!("{name}[{i}]: expected {w} numbers")))?;
+        let r = r
+            .as_array()
+            .filter(|r| r.len() == w)
+            .ok_or_else(|| bad(format!("{name}[{i}]: expected {w} numbers")))?;
         for x in r {
-            out.push(x.as_f64().ok_or_else(|| bad(format!("{name}[{i}]: {x} is not a number")))?);
+            out.push(
+                x.as_f64()
+                    .ok_or_else(|| bad(format!("{name}[{i}]: {x} is not a number")))?,
+            );
         }
     }
     Ok((rows.len(), w, out))
@@ -146,12 +163,19 @@ fn request(a: &Args) -> Result<DistanceRequest, Error> {
     let bad = |m: String| Error::new(ErrorCode::InvalidArgument, m);
     let Some(path) = &a.input else {
         if a.robot != "panda" || a.dof != 7 {
-            return Err(bad(format!("random configurations are drawn for the Panda (7 joints) only; give --input for {:?}", a.robot)));
+            return Err(bad(format!(
+                "random configurations are drawn for the Panda (7 joints) only; give --input for {:?}",
+                a.robot
+            )));
         }
         let mut d = Draws(a.seed);
-        let q = (0..a.configs * a.dof).map(|i| d.uniform(0.95 * PANDA_LOWER[i % 7], 0.95 * PANDA_UPPER[i % 7])).collect();
+        let q = (0..a.configs * a.dof)
+            .map(|i| d.uniform(0.95 * PANDA_LOWER[i % 7], 0.95 * PANDA_UPPER[i % 7]))
+            .collect();
         let y = (0..a.points * 3).map(|_| d.uniform(-0.8, 0.8)).collect();
-        return DistanceRequest::new(a.mode, a.configs, a.dof, q, y)?.with_gradients(a.gradients).with_fp64(a.fp64);
+        return DistanceRequest::new(a.mode, a.configs, a.dof, q, y)?
+            .with_gradients(a.gradients)
+            .with_fp64(a.fp64);
     };
     let text = std::fs::read_to_string(path).map_err(|e| bad(format!("--input {path}: {e}")))?;
     let v: Value = serde_json::from_str(&text).map_err(|e| bad(format!("--input {path}: not JSON ({e})")))?;
@@ -167,7 +191,11 @@ fn request(a: &Args) -> Result<DistanceRequest, Error> {
     if let Some(l) = v.get("links").and_then(Value::as_array) {
         let links = l
             .iter()
-            .map(|x| x.as_u64().and_then(|k| u32::try_from(k).ok()).ok_or_else(|| bad(format!("links: {x} is not an index"))))
+            .map(|x| {
+                x.as_u64()
+                    .and_then(|k| u32::try_from(k).ok())
+                    .ok_or_else(|| bad(format!("links: {x} is not an index")))
+            })
             .collect::<Result<Vec<u32>, Error>>()?;
         req = req.with_links(links)?;
     }
