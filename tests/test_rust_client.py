@@ -124,15 +124,19 @@ def test_rust_client_reports_errors_with_their_codes(binary, server, tmp_path):
 
 
 def test_rust_client_timed_series(binary, server):
-    """``--repeat``: a latency row with the fields of the benchmarks' e2e rows."""
+    """``--q`` (B copies of one configuration, random points) with ``--repeat``: a latency row
+    with the fields of the benchmarks' e2e rows; without ``--q`` or ``--input``, a usage error."""
     rdv, _ = server
     env = dict(os.environ, IDF_ZENOH_RENDEZVOUS=rdv)
-    out = subprocess.run([str(binary), "--configs", "1", "--points", "30", "--gradients", "--repeat", "20",
+    q = ",".join(f"{v:.6f}" for v in ROBOT.random_configurations(1, np.random.default_rng(4))[0])
+    out = subprocess.run([str(binary), "--q", q, "--configs", "2", "--points", "30", "--gradients", "--repeat", "20",
                           "--warmup", "2", "--timeout", "30"], capture_output=True, text=True, timeout=120, env=env)  # fmt: skip
     assert out.returncode == 0, out.stderr
     row = json.loads(out.stdout)
-    assert row["queries"] == 20 and row["points"] == 30 and row["gradients"] is True
+    assert row["queries"] == 20 and row["configs"] == 2 and row["points"] == 30 and row["gradients"] is True
     assert 0 < row["server_compute_p50_ms"] < row["p50_ms"] <= row["p99_ms"]
+    out = subprocess.run([str(binary), "--points", "30"], capture_output=True, text=True, timeout=60, env=env)
+    assert out.returncode == 2 and "--q" in out.stderr, out.stderr
 
 
 def test_bench_rows_of_the_rust_client(binary, server, tmp_path):

@@ -151,12 +151,17 @@ fn reply_vectors_check_out_against_their_queries() {
     }
 }
 
+/// The MIN query vector as a request, and the reply vector `reply` decoded.
+fn min_query_and(reply: &str) -> (DistanceRequest, pb::DistanceReply, Vec<u8>) {
+    let (qj, _) = vector("distance_query_min");
+    let (_, bytes) = vector(reply);
+    let msg = pb::DistanceReply::decode(bytes.as_slice()).unwrap();
+    (request_of(&qj["content"]), msg, bytes)
+}
+
 #[test]
 fn an_error_reply_is_an_error_with_its_code() {
-    let (qj, _) = vector("distance_query_min");
-    let req = request_of(&qj["content"]);
-    let (_, bytes) = vector("distance_reply_error");
-    let msg = pb::DistanceReply::decode(bytes.as_slice()).unwrap();
+    let (req, msg, _) = min_query_and("distance_reply_error");
     let err = check_reply(&req, 11, &msg).unwrap_err();
     assert_eq!(err.code, ErrorCode::TooLarge);
     assert!(err.message.contains("limit"), "{err}");
@@ -164,34 +169,41 @@ fn an_error_reply_is_an_error_with_its_code() {
 
 #[test]
 fn corrupted_replies_are_rejected_with_the_right_code() {
-    let (qj, _) = vector("distance_query_min");
-    let req = request_of(&qj["content"]);
-    let (_, bytes) = vector("distance_reply_min");
-    let good = pb::DistanceReply::decode(bytes.as_slice()).unwrap();
+    let (req, good, bytes) = min_query_and("distance_reply_min");
     let code = |m: &pb::DistanceReply, id: u64| check_reply(&req, id, m).unwrap_err().code;
+    // the reply vector changed by `corrupt`, answering request 7, fails with `want`
+    let rejects = |corrupt: &dyn Fn(&mut pb::DistanceReply), want: ErrorCode| {
+        let mut m = good.clone();
+        corrupt(&mut m);
+        assert_eq!(code(&m, 7), want);
+    };
     assert!(check_reply(&req, 7, &good).is_ok());
     assert_eq!(code(&good, 8), ErrorCode::Internal); // another request's reply
-    let mut m = good.clone();
-    m.version = None; // a truncated payload loses its last field
-    assert_eq!(code(&m, 7), ErrorCode::Malformed);
-    let mut m = good.clone();
-    m.version = Some(pb::ProtocolVersion { major: 2, minor: 0 });
-    assert_eq!(code(&m, 7), ErrorCode::UnsupportedVersion);
-    let mut m = good.clone();
-    m.distances.as_mut().unwrap().shape = vec![3, 6]; // 18 values, but not (B = 2, K)
-    assert_eq!(code(&m, 7), ErrorCode::Malformed);
-    let mut m = good.clone();
-    m.distances.as_mut().unwrap().raw_contents.pop();
-    assert_eq!(code(&m, 7), ErrorCode::Malformed);
-    let mut m = good.clone();
-    m.distances.as_mut().unwrap().raw_contents[..4].copy_from_slice(&f32::NAN.to_le_bytes());
-    assert_eq!(code(&m, 7), ErrorCode::NonFinite);
-    let mut m = good.clone();
-    m.gradients = None; // asked for
-    assert_eq!(code(&m, 7), ErrorCode::Malformed);
-    let mut m = good.clone();
-    m.argmin.as_mut().unwrap().raw_contents[..4].copy_from_slice(&3i32.to_le_bytes()); // P = 3
-    assert_eq!(code(&m, 7), ErrorCode::Malformed);
+    rejects(&|m| m.version = None, ErrorCode::Malformed); // a truncated payload loses its last field
+    rejects(
+        &|m| m.version = Some(pb::ProtocolVersion { major: 2, minor: 0 }),
+        ErrorCode::UnsupportedVersion,
+    );
+    rejects(
+        &|m| m.distances.as_mut().unwrap().shape = vec![3, 6],
+        ErrorCode::Malformed,
+    ); // 18 values, not (B = 2, K)
+    rejects(
+        &|m| {
+            m.distances.as_mut().unwrap().raw_contents.pop();
+        },
+        ErrorCode::Malformed,
+    );
+    let nan = |m: &mut pb::DistanceReply| {
+        m.distances.as_mut().unwrap().raw_contents[..4].copy_from_slice(&f32::NAN.to_le_bytes())
+    };
+    rejects(&nan, ErrorCode::NonFinite);
+    rejects(&|m| m.gradients = None, ErrorCode::Malformed); // asked for
+    let out_of_range = |m: &mut pb::DistanceReply| {
+        m.argmin.as_mut().unwrap().raw_contents[..4].copy_from_slice(&3i32.to_le_bytes())
+        // P = 3
+    };
+    rejects(&out_of_range, ErrorCode::Malformed);
     // a payload cut short: fails to parse, or parses without its version
     for cut in [bytes.len() - 1, bytes.len() / 2, 3] {
         match pb::DistanceReply::decode(&bytes[..cut]) {

@@ -1,14 +1,14 @@
 //! `idf-query`: one distance query (or a timed series of them) to an idf server, from Rust.
 //!
 //!     idf-query --input query.json                      # the answer as JSON on stdout
-//!     idf-query --configs 1 --points 1000 --gradients --repeat 2000 --warmup 200
+//!     idf-query --q 0,-0.785,0,-2.356,0,1.571,0.785 --points 1000 --gradients --repeat 2000 --warmup 200
 //!                                                       # round-trip p50 / p99 (ms) as JSON
 //!
 //! The input file: {"mode": "min"|"pairs"|"grid", "q": [[rad × dof], …], "points": [[x, y, z], …],
 //! "radii": [m, …] (optional), "gradients": bool, "links": [k, …] (optional), "argmin": bool,
-//! "fp64": bool}. Without --input, B configurations and P points are drawn at random (--seed):
-//! q uniform in 95 % of the Panda's joint ranges, points uniform in the ±0.8 m cube. Zenoh flags as every idf program: --mode,
-//! --connect, --listen, --rendezvous, --no-rendezvous.
+//! "fp64": bool}. Without --input: the configuration --q (rad, comma separated; --configs B copies
+//! of it) and P points drawn at random (--seed) in the ±0.8 m cube. Zenoh flags as every idf
+//! program: --mode, --connect, --listen, --rendezvous, --no-rendezvous.
 
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
@@ -23,9 +23,9 @@ struct Args {
     server: Option<String>,
     input: Option<String>,
     mode: Mode,
+    q: Option<Vec<f64>>,
     configs: usize,
     points: usize,
-    dof: usize,
     seed: u64,
     gradients: bool,
     fp64: bool,
@@ -36,7 +36,7 @@ struct Args {
 }
 
 fn usage() -> &'static str {
-    "usage: idf-query [--input FILE | --configs B --points P [--query-mode min|pairs|grid] [--dof 7] [--seed S]]\n\
+    "usage: idf-query [--input FILE | --q Q1,…,Qdof [--configs B] --points P [--query-mode min|pairs|grid] [--seed S]]\n\
      \x20                [--gradients] [--fp64] [--repeat N --warmup W] [--timeout SECONDS] [--wait SECONDS] [--namespace NS] [--robot NAME]\n\
      \x20                [--server ID] [--mode peer|client] [--connect EP]… [--listen EP]… [--rendezvous EP | --no-rendezvous]"
 }
@@ -50,9 +50,9 @@ fn parse() -> Result<Args, Error> {
         server: None,
         input: None,
         mode: Mode::Min,
+        q: None,
         configs: 1,
         points: 1000,
-        dof: 7,
         seed: 0,
         gradients: false,
         fp64: false,
@@ -73,7 +73,18 @@ fn parse() -> Result<Args, Error> {
             "--query-mode" => a.mode = Mode::parse(&value("--query-mode")?)?,
             "--configs" => a.configs = number("--configs", value("--configs")?)? as usize,
             "--points" => a.points = number("--points", value("--points")?)? as usize,
-            "--dof" => a.dof = number("--dof", value("--dof")?)? as usize,
+            "--q" => {
+                let v = value("--q")?;
+                let q = v
+                    .split(',')
+                    .map(|x| {
+                        x.trim()
+                            .parse::<f64>()
+                            .map_err(|_| bad(format!("--q: {x:?} is not a number (rad)")))
+                    })
+                    .collect::<Result<Vec<f64>, Error>>()?;
+                a.q = Some(q);
+            }
             "--seed" => a.seed = number("--seed", value("--seed")?)?,
             "--repeat" => a.repeat = number("--repeat", value("--repeat")?)? as usize,
             "--warmup" => a.warmup = number("--warmup", value("--warmup")?)? as usize,
@@ -120,10 +131,6 @@ fn parse() -> Result<Args, Error> {
 /// A splitmix64 stream: uniform draws without a dependency.
 struct Draws(u64);
 
-/// The Franka Panda's joint limits (rad), for random configurations (95 % of the range).
-const PANDA_LOWER: [f64; 7] = [-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973];
-const PANDA_UPPER: [f64; 7] = [2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973];
-
 impl Draws {
     fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
         self.0 = self.0.wrapping_add(0x9E3779B97F4A7C15);
@@ -162,18 +169,13 @@ fn rows(v: &Value, name: &str, width: Option<usize>) -> Result<(usize, usize, Ve
 fn request(a: &Args) -> Result<DistanceRequest, Error> {
     let bad = |m: String| Error::new(ErrorCode::InvalidArgument, m);
     let Some(path) = &a.input else {
-        if a.robot != "panda" || a.dof != 7 {
-            return Err(bad(format!(
-                "random configurations are drawn for the Panda (7 joints) only; give --input for {:?}",
-                a.robot
-            )));
-        }
+        let q0 =
+            a.q.as_ref()
+                .ok_or_else(|| bad(format!("give --input FILE or --q (a configuration)\n{}", usage())))?;
+        let q = q0.iter().copied().cycle().take(a.configs * q0.len()).collect();
         let mut d = Draws(a.seed);
-        let q = (0..a.configs * a.dof)
-            .map(|i| d.uniform(0.95 * PANDA_LOWER[i % 7], 0.95 * PANDA_UPPER[i % 7]))
-            .collect();
         let y = (0..a.points * 3).map(|_| d.uniform(-0.8, 0.8)).collect();
-        return DistanceRequest::new(a.mode, a.configs, a.dof, q, y)?
+        return DistanceRequest::new(a.mode, a.configs, q0.len(), q, y)?
             .with_gradients(a.gradients)
             .with_fp64(a.fp64);
     };
