@@ -471,6 +471,30 @@ def test_mppi_avoids_an_obstacle_on_the_way(robot, provider):
     assert reached is not None and clearance > 0.0, (reached, clearance)
 
 
+def test_overlapped_query_gives_the_same_step_as_the_serial_one(robot, provider):
+    """The rollout query on the worker thread, with the distance-free costs computed meanwhile,
+    gives the same plan as the query run in line: the same actions and per-term costs step by
+    step, with the collision term in play (an obstacle within the margin of the best rollout)."""
+    goal = robot.ee_pose(Q_HOME + np.array([1.1, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0]))
+    obstacle = 0.5 * (robot.ee_pose(Q_HOME)[:3, 3] + goal[:3, 3])[None]
+    radius = np.array([0.08])
+    runs = []
+    for overlap in (True, False):
+        m = Mppi(robot, provider, MppiConfig(particles=64, horizon=20, seed=3, overlap_query=overlap))
+        q, qd, steps = Q_HOME.copy(), np.zeros(7), []
+        for _ in range(12):
+            step = m.step(q, qd, goal, obstacle, radius, elapsed=0.02)
+            steps.append(step)
+            q, qd = simulate(q, qd, step.action, 0.02, robot.velocity_limits)
+        m.close()
+        runs.append(steps)
+    assert max(s.best_terms["collision"] for s in runs[0]) > 0
+    for a, b in zip(*runs):
+        np.testing.assert_allclose(a.action, b.action, rtol=1e-5, atol=1e-6)
+        assert a.best_terms.keys() == b.best_terms.keys()
+        np.testing.assert_allclose(list(a.best_terms.values()), list(b.best_terms.values()), rtol=1e-5, atol=1e-7)
+
+
 def test_rollout_queries_stay_within_the_joint_limits(robot, provider):
     """Long rollouts from a state racing at a joint limit overshoot it; the distance queries (which
     a server refuses outside the limits) are clamped to them, and the step still succeeds."""
@@ -614,6 +638,7 @@ def test_service_flags_build_the_config():
     assert config_from_args(p.parse_args([])).mppi == MppiConfig()
     rolled = config_from_args(p.parse_args(["--heuristic-evaluation", "rollout", "--heuristic-fraction", "0.5"]))
     assert (rolled.mppi.heuristic.evaluation, rolled.mppi.heuristic.fraction) == ("rollout", 0.5)
+    assert config_from_args(p.parse_args(["--no-stage-sync"])).mppi.stage_sync is False
     assert config_from_args(p.parse_args(["--heuristic-lookahead", "0.3"])).mppi.heuristic.lookahead == 0.3
     assert config_from_args(p.parse_args(["--fixed-samples"])).mppi.fixed_samples is True
     assert config_from_args(p.parse_args(["--rollout-impl", "torch"])).mppi.rollout_impl == "torch"

@@ -21,10 +21,11 @@ horizon step, mean μ_h and standard deviation σ_h (H, dof). One :meth:`Mppi.st
    (with ``rollout_impl`` "warp", the default on CUDA, steps 2–4 after the noise draw are one
    launch, :mod:`idf.control.rollout_warp`; the "rollout" evaluation of eq. (4) stays in torch);
 5. **FK** of the end effector for all N·H states (:class:`~idf.control.batched_fk.BatchedFK`);
-6. **collision** query: per state and link, min over obstacle spheres of Γ − r (no gradients),
-   on a worker thread while FK and the goal costs are computed (``overlap_query``); obstacles
-   are taken as static over the horizon (their current positions);
-7. **cost** per state (see :class:`CostConfig`), discounted by γ^h, plus terminal terms;
+6. **cost** per state (see :class:`CostConfig`), discounted by γ^h, plus terminal terms: the
+   terms that need no distances first, while the collision query (7) is in flight;
+7. **collision** query: per state and link, min over obstacle spheres of Γ − r (no gradients),
+   on a worker thread while FK and the other costs are computed (``overlap_query``); obstacles
+   are taken as static over the horizon (their current positions); its hinge cost joins the sum;
 8. **update** (eq. 3): w_i ∝ exp(−(C_i − min C)/λ), with λ = temperature · (median C − min C) when
    ``relative_temperature`` (scale-free, robust to collision outliers), μ_h ← (1 − α_μ) μ_h + α_μ Σ w_i u_ih,
    σ²_h ← (1 − α_Σ) σ²_h + α_Σ Σ w_i (u_ih − μ_h)², clamped to [σ_min², σ_max²];
@@ -71,7 +72,7 @@ from idf.robot import Robot
 
 # Per-step timing (MppiStep.timing). With the one-launch path (rollout_impl "warp") "sampling" is the
 # noise draw only and "rollout" holds the particles, eq. (4) and the clamp too; "heuristic" is f_c.
-STAGES = ("shift", "sampling", "state_query", "heuristic", "rollout", "fk", "collision", "cost", "update")
+STAGES = ("shift", "sampling", "state_query", "heuristic", "rollout", "fk", "cost", "collision", "update")
 
 
 @dataclass(frozen=True)
@@ -131,6 +132,10 @@ class MppiConfig:
     shift: str = "repeat"  # "repeat" | "zero": how the mean is filled past the horizon
     overlap_query: bool = True  # run the rollout distance query on a worker thread during FK/costs
     rollout_impl: str = "auto"  # "torch" (a loop over H) | "warp" (one launch) | "auto": warp on CUDA
+    # On CUDA, synchronize at every stage boundary so each stage's time is its device time; False
+    # lets the launches run ahead of the device (stage times then fall where the host waits;
+    # "total" stays exact).
+    stage_sync: bool = True
     seed: int = 0
     cost: CostConfig = field(default_factory=CostConfig)
     heuristic: HeuristicConfig = field(default_factory=HeuristicConfig)
@@ -239,8 +244,8 @@ def _interpolation_matrix(horizon: int, knots: int) -> np.ndarray:
 
 
 class _Stopwatch:
-    def __init__(self, device: torch.device):
-        self.sync = device.type == "cuda"
+    def __init__(self, device: torch.device, sync: bool = True):
+        self.sync = sync and device.type == "cuda"
         self.times: dict[str, float] = {s: 0.0 for s in STAGES}
         self.t = self.t0 = time.perf_counter()
 
@@ -439,9 +444,9 @@ class Mppi:
         R_ee: torch.Tensor,
         p_goal: torch.Tensor,
         R_goal: torch.Tensor | None,
-        dist: torch.Tensor | None,
-    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Total (N,) and weighted per-term (N,) costs of the rollouts."""
+    ) -> dict[str, torch.Tensor]:
+        """The weighted, discounted per-term (N,) costs that need no distances (goal, limits,
+        stopping, control, terminal): computed while the rollout distance query is in flight."""
         c = self.cfg.cost
         goal = c.position * (p_ee - p_goal).norm(dim=-1)
         if R_goal is not None:
@@ -453,12 +458,16 @@ class Mppi:
         terms = {"goal": goal, "joint_limits": limits, "stop": stop}
         if c.control:
             terms["control"] = c.control * (u * u).sum(-1)
-        if dist is not None:
-            terms["collision"] = c.collision * ((c.collision_margin - dist).clamp_min(0) / c.collision_margin).sum(-1)
         out = {k: (v * self.discount).sum(-1) for k, v in terms.items()}
         out["terminal"] = c.terminal * goal[:, -1] + c.terminal_velocity * (qd[:, -1] ** 2).sum(-1)
-        total = torch.stack(list(out.values())).sum(0)
-        return total, out
+        return out
+
+    def _collision_cost(self, dist: torch.Tensor) -> torch.Tensor:
+        """The discounted (N,) collision cost of per-link distances ``dist`` (N, H, links) m: a
+        hinge on Γ − r below the margin, summed over links and steps."""
+        c = self.cfg.cost
+        per_step = c.collision * ((c.collision_margin - dist).clamp_min(0) / c.collision_margin).sum(-1)
+        return (per_step * self.discount).sum(-1)
 
     # ------------------------------------------------------------------------------ step
     def _inputs(self, q, qd, goal, points, radii):
@@ -503,7 +512,7 @@ class Mppi:
         q_np, qd_np, goal, points, radii = self._inputs(q, qd, goal, points, radii)
         cfg, dev = self.cfg, self.device
         hc = cfg.heuristic
-        sw = _Stopwatch(dev)
+        sw = _Stopwatch(dev, cfg.stage_sync)
         state_pending = None
         if points is not None and hc.enabled:  # Γ, ∂Γ/∂q at the current state, while sampling
             state_pending = self._submit(q_np[None].astype(np.float32), points, radii, gradients=True)
@@ -559,13 +568,15 @@ class Mppi:
         sw.lap("fk")
         p_goal = torch.as_tensor(goal.position, dtype=torch.float32, device=dev)
         R_goal = None if goal.rotation is None else torch.as_tensor(goal.rotation, dtype=torch.float32, device=dev)
+        terms = self._costs(u, qs, qds, p_ee, R_ee, p_goal, R_goal)  # still overlapping the query
+        sw.lap("cost")
         dist = None
         if pending is not None:
             md, self.last_query_s, self.last_query_compute_s = pending()
             dist = torch.as_tensor(np.asarray(md.distances, np.float32), device=dev).reshape(*qs.shape[:2], -1)
+            terms["collision"] = self._collision_cost(dist)
+        total = torch.stack(list(terms.values())).sum(0)
         sw.lap("collision")
-        total, terms = self._costs(u, qs, qds, p_ee, R_ee, p_goal, R_goal, dist)
-        sw.lap("cost")
         cmin = total.min()
         lam = cfg.temperature
         if cfg.relative_temperature:

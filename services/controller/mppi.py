@@ -353,6 +353,8 @@ def add_mppi_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--init-std", type=float, default=m.init_std, help="initial sampling σ, rad/s²")
     g.add_argument("--max-acceleration", type=float, default=m.max_acceleration, help="sampling bound, rad/s² (capped by the robot's)")
     g.add_argument("--seed", type=int, default=m.seed)
+    g.add_argument("--no-stage-sync", dest="stage_sync", action="store_false", default=m.stage_sync,
+                   help="on CUDA, no device sync between stages (launches run ahead; stage times approximate)")
     g.add_argument("--rollout-impl", choices=("auto", "torch", "warp"), default=m.rollout_impl,
                    help="particles + eq. (4) + rollout: one Warp launch, or torch ops (auto: warp on CUDA)")
     g.add_argument("--fixed-samples", action="store_true", default=m.fixed_samples,
@@ -385,7 +387,7 @@ def config_from_args(args: argparse.Namespace) -> MppiServiceConfig:
     mppi = MppiConfig(particles=args.particles, horizon=args.horizon, dt=args.dt, control_dt=args.control_dt,
                       temperature=args.temperature, init_std=args.init_std,
                       max_acceleration=args.max_acceleration, seed=args.seed, fixed_samples=args.fixed_samples,
-                      rollout_impl=args.rollout_impl,
+                      rollout_impl=args.rollout_impl, stage_sync=args.stage_sync,
                       cost=cost, heuristic=heuristic)
     extra = {} if args.id is None else {"controller_id": args.id}
     return MppiServiceConfig(
