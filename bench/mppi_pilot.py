@@ -15,7 +15,8 @@ scenario's randomization, the same seeds for every variant. Per trial the end ef
 the paths from the side (y–z) next to the iterations and clearances.
 
 Results: bench/results/mppi-pilot-cpu.json (fig2), mppi-pilot-cpu-<scenario>.json otherwise
-(fig2-slow: spheres that block the path and barely move; see idf/control/reprojection.py).
+(fig2-slow: spheres that block the path and barely move; headon: one sphere met mid-reach at
+speed; see idf/control/reprojection.py).
 
     .venv/bin/python bench/mppi_pilot.py --trials 8 --particles 100 --horizon 20 --jobs 2
     .venv/bin/python bench/mppi_pilot.py --scenario fig2-slow --trials 24 --max-sim 10 --jobs 2

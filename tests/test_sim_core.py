@@ -205,6 +205,29 @@ def test_shipped_scenarios_load():
         load_scenario("no-such-scene")
 
 
+def _sweep(sphere, duration: float) -> np.ndarray:
+    """Every centre a sphere takes (41 samples of its path, base frame, m)."""
+    if sphere.motion == "sinusoid":  # centre ± amplitude along the axis, whatever the phase
+        return sphere.center + np.linspace(-1, 1, 41)[:, None] * sphere.amplitude * sphere.axis
+    return np.array([sphere.center_at(t) for t in np.linspace(0.0, duration, 41)])
+
+
+@pytest.mark.parametrize("name", [n for n in available_scenarios() if load_scenario(n).spheres])
+def test_shipped_scenarios_start_and_goal_are_clear_of_the_spheres(name, exact):
+    """Over each sphere's whole sweep (any phase the randomization picks): the start configuration
+    keeps ≥ 3 cm of exact (coal) clearance, and every corner of the goal's randomization box keeps
+    the tool point ≥ 10 cm from the sphere's surface (room for the hand)."""
+    sc = load_scenario(name)
+    box = np.asarray(sc.randomize.goal_position) if sc.randomize is not None else np.zeros(3)
+    corners = sc.goal.position + np.array(np.meshgrid(*[[-1, 0, 1]] * 3)).reshape(3, -1).T * box
+    for sphere in sc.spheres:
+        centers = _sweep(sphere, sc.duration)
+        start = np.asarray(exact.points(np.asarray(sc.start), centers)) - sphere.radius
+        assert start.min() >= 0.03, (sphere.name, start.min())
+        goal = np.linalg.norm(corners[:, None] - centers[None], axis=-1) - sphere.radius
+        assert goal.min() >= 0.10, (sphere.name, goal.min())
+
+
 def _scenario(**over) -> dict:
     raw = {
         "name": "t",

@@ -72,6 +72,14 @@ the plan's first acceleration, so it acts at rest when the plan pushes into the 
 on fig2-slow, where a gate at rest should matter most, slower: 0.91× [0.78, 1.02] (with f_max ½:
 0.88× [0.73, 1.00]), wins/losses 2/6 (mppi-pilot-cpu-fig2-slow-lookahead.json). Off by default.
 
+Head-on, where the gate is built to act (``headon``: one r = 12 cm sphere on the middle of the
+path, bobbing ±4 cm at 0.1 Hz, met mid-reach at speed; session 12, same pilot, N = 100, H = 20,
+24 seeds, 10 s cap; bench/results/mppi-pilot-cpu-headon.json): the baseline goes over the top in
+every trial without stopping (its rollouts see the sphere 1 s ahead), in 326 iterations; with
+eq. (4) 348, paired speed-up 0.94 [0.85, 1.02], wins/losses 11/13, all reached, no collision; the
+fastest baseline passes (148–188 iterations) become the slowest losses (311–315): tilting the
+samples along the sphere's tangent plane pulls them off the straight route over it.
+
 With STORM's own sampler settings instead of ours (``fixed_samples``: one noise draw reused every
 iteration, σ₀ = 0.1 rad/s², α_μ = 0.98, α_Σ = 0.7; N = 500, H = 30, fig2, 12 seeds, 12 s cap;
 bench/results/mppi-pilot-cpu-fig2-storm-sampler-n500.json) the baseline comes closer to the paper's
