@@ -1,7 +1,8 @@
 """Where the end-to-end time of one distance query goes, hop by hop, across the client and server
-processes — for issue #5's 1 configuration × 1k points ``min`` query with gradients.
+processes — for issue #5's 1 configuration × 1k points ``min`` query with gradients, or (``--case
+rollout``) MPPI's rollout query: 15 000 configurations × 2 spheres, distances only, no arg-mins.
 
-    python -m bench.e2e_trace --device cuda [--out bench/results/e2e-trace-gpu.json]
+    python -m bench.e2e_trace --device cuda [--case rollout] [--out bench/results/e2e-trace-gpu.json]
 
 For each variant (the server's worker blocking or polling — ``--spin-ms`` —, or blocking with
 idle-priority spinners keeping both sides' CPUs awake — ``warm``, idf/cpus.py —, and the server
@@ -153,8 +154,15 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
                           "--rendezvous", rdv, "--trace", str(trace_path), "--cpus", server_cpus, *extra,
                           *(["--zeros"] if args.zeros else [])), trace_path.parent)  # fmt: skip
     rng = np.random.default_rng(0)
-    q = load_robot(shared=True).random_configurations(1, rng)
-    y = rng.uniform(-0.8, 0.8, (args.points, 3)).astype(args.points_dtype)
+    robot = load_robot(shared=True)
+    if args.case == "rollout":  # as Mppi sends it (float32 states, min_distance_values)
+        q = robot.random_configurations(args.configs, rng).astype(np.float32)
+        y = rng.uniform(-0.8, 0.8, (2, 3)).astype(np.float32)
+        radii, gradients, argmin = np.full(2, 0.05, np.float32), False, False
+    else:
+        q = robot.random_configurations(1, rng)
+        y = rng.uniform(-0.8, 0.8, (args.points, 3)).astype(args.points_dtype)
+        radii, gradients, argmin = None, True, True
     pc = time.perf_counter
     client_trace: list[dict] = []
     try:
@@ -169,11 +177,11 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
             key = client.keys.distance
 
             def plain():
-                client.query(q, y, mode="min", gradients=True, timeout=5)
+                client.query(q, y, mode="min", gradients=gradients, radii=radii, timeout=5, argmin=argmin)
 
             def traced():
                 c = {"t0": pc()}
-                dq = client._build(q, y, "min", True, None, None, 5.0, True)
+                dq = client._build(q, y, "min", gradients, radii, None, 5.0, argmin)
                 payload = encode(dq)
                 box: queue.SimpleQueue = queue.SimpleQueue()
 
@@ -195,7 +203,7 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
 
             from protocol.bench import _reply_bytes  # the zeros answer: the real reply's length
 
-            sample = client._build(q, y, "min", True, None, None, 5.0, True)
+            sample = client._build(q, y, "min", gradients, radii, None, 5.0, argmin)
             request_bytes, reply_bytes = len(encode(sample)), len(_reply_bytes(sample))
 
             def raw():
@@ -224,7 +232,10 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--case", default="min", choices=("min", "rollout"),
+                   help="min: 1 configuration × --points, with gradients; rollout: --configs × 2 spheres, distances only")
     p.add_argument("--points", type=int, default=1000)
+    p.add_argument("--configs", type=int, default=15000, help="rollout: configurations (MPPI: N·H)")
     p.add_argument("--queries", type=int, default=400)
     p.add_argument("--points-dtype", default="float64", choices=("float64", "float32"),
                    help="the points' wire datatype (float32 halves the request)")
@@ -251,7 +262,8 @@ def main() -> int:
             t = row["traced_median_ms"]
             print(f"{name:18s} plain p50 {row['plain']['p50_ms']:.3f} ms  raw p50 {row['raw']['p50_ms']:.3f} ms  "
                   f"traced total {t['total']:.3f} ms  " + " ".join(f"{k}={t[k] * 1e3:.0f}µs" for k in SEGMENTS), flush=True)
-    result = {"bench": "e2e-trace", "host": platform.node(), "cpu_count": os.cpu_count(), "points": args.points,
+    result = {"bench": "e2e-trace", "host": platform.node(), "cpu_count": os.cpu_count(), "case": args.case,
+              "points": args.points if args.case == "min" else 2, "configs": 1 if args.case == "min" else args.configs,
               "date": time.strftime("%Y-%m-%d"), "rows": rows}
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -41,6 +41,22 @@ def test_e2e_trace_segments_are_ordered_and_add_up(tmp_path):
         assert row["request_bytes"] > 100 * 12 and row["reply_bytes"] > 0
 
 
+def test_e2e_trace_rollout_case_sends_mppis_query(tmp_path):
+    """--case rollout: float32 states × 2 spheres, distances only (no arg-mins) — the bytes say so."""
+    out = tmp_path / "trace.json"
+    proc = subprocess.run([sys.executable, "-m", "bench.e2e_trace", "--zeros", "--queries", "30", "--case", "rollout",
+                           "--configs", "2000", "--variants", "blocking", "--out", str(out)],
+                          cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True,
+                          timeout=280)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    doc = json.loads(out.read_text())
+    assert (doc["case"], doc["configs"], doc["points"]) == ("rollout", 2000, 2)
+    row = doc["rows"][0]
+    assert 2000 * 7 * 4 <= row["request_bytes"] < 2000 * 7 * 4 + 512  # float32 q, a few bytes of header
+    assert 2000 * 9 * 4 <= row["reply_bytes"] < 2000 * 9 * 4 + 512  # float32 distances, no arg-mins
+    assert row["traced_median_ms"]["total"] > 0
+
+
 def test_gpu_probes_import_without_pinocchio():
     """The GPU probes run on the device machine from the lite pack (Warp, Zenoh, no pinocchio or
     coal): importing them and the torch distance provider must not pull pinocchio in, while
