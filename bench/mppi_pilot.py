@@ -9,7 +9,9 @@ clearance from the simulator's exact (coal) ground truth. ``iterations`` = sim t
 control period (as in experiments.py).
 
 Variants (``--variants``): ``off``, ``on``, or ``on:field=value,...`` with HeuristicConfig fields,
-e.g. ``on:activation_distance=0.3,max_correction=0.5``. Trials run on seeds 0..T-1 of the
+e.g. ``on:activation_distance=0.3,max_correction=0.5``, each optionally followed by ``|field=value,...``
+with MppiConfig fields for that variant alone (``off|obstacle_prediction=0.3``; ``--mppi`` sets them
+for all). Trials run on seeds 0..T-1 of the
 scenario's randomization, the same seeds for every variant. Per trial the end effector's path
 (every 5th period) and its detour from the start (max/min Δx, Δz) are kept, and the PNG shows
 the paths from the side (y–z) next to the iterations and clearances.
@@ -20,6 +22,8 @@ speed; see idf/control/reprojection.py).
 
     .venv/bin/python bench/mppi_pilot.py --trials 8 --particles 100 --horizon 20 --jobs 2
     .venv/bin/python bench/mppi_pilot.py --scenario fig2-slow --trials 24 --max-sim 10 --jobs 2
+    .venv/bin/python bench/mppi_pilot.py --trials 24 --variants off "off|obstacle_prediction=0.3" \
+        "on|obstacle_prediction=0.3" --out bench/results/mppi-pilot-cpu-fig2-prediction.json
 """
 
 from __future__ import annotations
@@ -43,8 +47,9 @@ MODEL = ROOT / "services/idf_server/models/panda.npz"
 
 
 def parse_variant(spec: str) -> tuple[str, dict]:
-    """'off' | 'on' | 'on:k=v,...' → (label, HeuristicConfig kwargs)."""
-    head, _, rest = spec.partition(":")
+    """'off' | 'on' | 'on:k=v,...' → (label, HeuristicConfig kwargs); a '|k=v,...' tail (MppiConfig
+    overrides of this variant, read by main) is kept in the label and left out here."""
+    head, _, rest = spec.partition("|")[0].partition(":")
     if head not in ("on", "off"):
         raise SystemExit(f"variant {spec!r}: expected on|off[:field=value,...]")
     kw: dict = {"enabled": head == "on"}
@@ -60,14 +65,17 @@ def parse_variant(spec: str) -> tuple[str, dict]:
     return spec, kw
 
 
-def _obstacle_arrays(obs) -> tuple[np.ndarray, np.ndarray]:
+def _obstacle_arrays(obs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points (P, 3) m, radii (P,) m and velocities (P, 3) m/s: the spheres, then the cloud points."""
     pts = [np.asarray(obs.sphere_centers, np.float64).reshape(-1, 3)]
     rad = [np.asarray(obs.sphere_radii, np.float64).reshape(-1)]
+    vel = [np.asarray(obs.sphere_velocities, np.float64).reshape(-1, 3)]
     for c in obs.clouds:
         p = np.asarray(c.points, np.float64).reshape(-1, 3)
         pts.append(p)
         rad.append(np.zeros(len(p)))
-    return np.concatenate(pts), np.concatenate(rad)
+        vel.append(np.zeros_like(p))
+    return np.concatenate(pts), np.concatenate(rad), np.concatenate(vel)
 
 
 _CACHE: dict = {}
@@ -117,9 +125,9 @@ def run_trial(args: dict) -> dict:
     t0 = time.perf_counter()
     k = 0
     for k in range(1, max_periods + 1):
-        pts, radii = _obstacle_arrays(sim.obstacles())
+        pts, radii, vel = _obstacle_arrays(sim.obstacles())
         ts = time.perf_counter()
-        step = mppi.step(state.q, state.qd, goal, pts, radii, elapsed=elapsed)
+        step = mppi.step(state.q, state.qd, goal, pts, radii, elapsed=elapsed, velocities=vel)
         step_s.append(time.perf_counter() - ts)
         if step.fc_mean > 0.01:
             fc_active += 1
@@ -299,8 +307,15 @@ def main() -> int:
         MppiConfig(**mppi_kw)  # its own checks, before any trial runs
     except ConfigError as exc:
         raise SystemExit(str(exc)) from None
+    try:  # per variant, MppiConfig overrides after a "|": off|obstacle_prediction=0.3
+        per_variant = {label: {**mppi_kw, **parse_fields(MppiConfig, label.partition("|")[2], label)}
+                       for label, _ in variants}
+        for kw in per_variant.values():
+            MppiConfig(**kw)
+    except ConfigError as exc:
+        raise SystemExit(str(exc)) from None
     jobs = [{"variant": label, "heuristic": kw, "seed": s, "particles": a.particles, "horizon": a.horizon,
-             "period": a.control_period, "max_sim_s": a.max_sim, "mppi": mppi_kw}
+             "period": a.control_period, "max_sim_s": a.max_sim, "mppi": per_variant[label]}
             for s in range(a.first_seed, a.first_seed + a.trials) for label, kw in variants]
     t0 = time.perf_counter()
     results = []

@@ -495,6 +495,49 @@ def test_overlapped_query_gives_the_same_step_as_the_serial_one(robot, provider)
         np.testing.assert_allclose(list(a.best_terms.values()), list(b.best_terms.values()), rtol=1e-5, atol=1e-7)
 
 
+def test_obstacle_prediction_queries_each_step_against_the_moved_sphere(robot, provider):
+    """With obstacle_prediction τ, the state after step h (time t_h) is checked against the sphere
+    at p + v·min(t_h, τ): one query per distinct predicted time, and each state's distances come
+    back at its own (n, h) place. Static inputs (τ = 0, no or zero velocities) keep the single query."""
+    seen = []
+
+    class Recording:  # distances = the state's first joint angle on every link: says whose row it is
+        def min_distances(self, q, points, radii=None, gradients=True):
+            q = np.asarray(q, np.float64)
+            seen.append((q.copy(), np.asarray(points, np.float64).copy()))
+            return MinDistances(np.repeat(q[:, :1], 9, 1), np.zeros((len(q), 9), np.int32), None)
+
+    p0, v = np.array([[0.45, 0.0, 0.45]]), np.array([[0.0, -0.4, 0.2]])
+    radius = np.array([0.05])
+    off = HeuristicConfig(enabled=False)
+    cfg = MppiConfig(particles=16, horizon=10, dt=0.05, obstacle_prediction=0.2, overlap_query=False, heuristic=off)
+    m = Mppi(robot, Recording(), cfg)
+    assert [round(t, 9) for t, _ in m.prediction_groups] == [0.05, 0.1, 0.15, 0.2]
+    assert [s.tolist() for _, s in m.prediction_groups] == [[0], [1], [2], list(range(3, 10))]
+    flat = robot.random_configurations(16 * 10, np.random.default_rng(1)).astype(np.float32)
+    md, _, _ = m._submit(flat, p0.astype(np.float32), radius.astype(np.float32), velocities=v)()
+    assert len(seen) == 4
+    states = flat.reshape(16, 10, 7)
+    for (t, steps), (qs, pts) in zip(m.prediction_groups, seen):
+        np.testing.assert_allclose(pts, p0 + v * t, atol=1e-6)
+        np.testing.assert_array_equal(qs, states[:, steps].reshape(-1, 7))
+    np.testing.assert_array_equal(md.distances[:, 0], flat[:, 0])  # every row back in its place
+    seen.clear()  # a whole step: the same four queries
+    m.step(Q_HOME, np.zeros(7), robot.ee_pose(Q_HOME), p0, radius, velocities=v)
+    assert len(seen) == 4 and all(len(qs) == 16 * len(s) for (qs, _), (_, s) in zip(seen, m.prediction_groups))
+    for kwargs, velocities in [({"obstacle_prediction": 0.0}, v), ({}, None), ({}, np.zeros((1, 3)))]:
+        seen.clear()
+        cfg2 = replace(cfg, **kwargs)
+        Mppi(robot, Recording(), cfg2).step(Q_HOME, np.zeros(7), robot.ee_pose(Q_HOME), p0, radius,
+                                             velocities=velocities)
+        assert len(seen) == 1 and np.allclose(seen[0][1], p0)
+    for bad in (np.zeros((2, 3)), np.full((1, 3), np.nan)):
+        with pytest.raises(ValidationError, match="velocities"):
+            m.step(Q_HOME, np.zeros(7), robot.ee_pose(Q_HOME), p0, radius, velocities=bad)
+    with pytest.raises(ConfigError, match="obstacle_prediction"):
+        MppiConfig(obstacle_prediction=-0.1)
+
+
 def test_rollout_queries_stay_within_the_joint_limits(robot, provider):
     """Long rollouts from a state racing at a joint limit overshoot it; the distance queries (which
     a server refuses outside the limits) are clamped to them, and the step still succeeds."""
@@ -613,12 +656,61 @@ def test_service_message_handling(robot, provider):
     ctrl.close()
 
 
+def test_service_predicts_moving_spheres_when_asked(robot, provider):
+    """MppiController with --obstacle-prediction: a sphere message with velocities gives the core
+    one rollout query per predicted time, against the moved sphere; without, the single query."""
+    from protocol import Goal, JointState, ObstacleSet, Spheres
+    from services.controller.mppi import MppiController, MppiServiceConfig
+
+    calls = []
+
+    class Recording:
+        def min_distances(self, q, points, radii=None, gradients=True):
+            if not gradients:
+                calls.append(np.asarray(points, np.float64).copy())
+            return provider.min_distances(q, points, radii, gradients)
+
+    ee = robot.ee_pose(Q_HOME)[:3, 3]
+    c, v = ee + np.array([0.0, 0.15, 0.0]), np.array([0.0, -0.5, 0.0])
+    msg = ObstacleSet(spheres=Spheres(centers=[c], radii=[0.03], velocities=[v]))
+    for tau, want in ((0.1, [c + v * 0.05, c + v * 0.1]), (0.0, [c])):
+        calls.clear()
+        mppi = MppiConfig(particles=16, horizon=6, dt=0.05, obstacle_prediction=tau, overlap_query=False)
+        ctrl = MppiController(robot, MppiServiceConfig(device="cpu", mppi=mppi), Recording())
+        ctrl.set_goal(Goal(position=ee + np.array([0.0, 0.2, -0.1]), position_only=True))
+        state = JointState(positions=Q_HOME, velocities=np.zeros(7), stamp_ns=1, sequence=1)
+        assert ctrl.tick(state, True, msg).mode == "acceleration"
+        assert len(calls) == len(want)
+        for got, w in zip(calls, want):
+            np.testing.assert_allclose(got, w[None], atol=1e-6)
+        ctrl.close()
+
+
 def _bad_goal():
     """A Goal-like message whose quaternion the core refuses (the protocol validates real ones)."""
     from types import SimpleNamespace
 
     return SimpleNamespace(position=np.zeros(3), quaternion_xyzw=np.zeros(4), position_only=False,
                            position_tolerance_m=0.0, orientation_tolerance_rad=0.0)
+
+
+def test_obstacle_velocities_follow_the_points_order():
+    """services.controller.common.obstacle_velocities lines up with obstacle_points: the spheres'
+    velocities (zeros when the message has none), then zeros for the cloud points."""
+    from protocol import ObstacleSet, PointCloud, Spheres
+    from services.controller.common import obstacle_points, obstacle_velocities
+
+    v = np.array([[0.1, 0.0, -0.2], [0.0, 0.3, 0.0]])
+    msg = ObstacleSet(spheres=Spheres(centers=np.zeros((2, 3)), radii=[0.05, 0.1], velocities=v),
+                      clouds=(PointCloud(points=np.ones((4, 3))),))
+    pts, _, speeds = obstacle_points(msg)
+    vel = obstacle_velocities(msg)
+    assert vel.shape == pts.shape == (6, 3)
+    np.testing.assert_allclose(vel[:2], v)
+    assert not vel[2:].any() and np.allclose(np.linalg.norm(vel, axis=1), speeds)
+    still = ObstacleSet(spheres=Spheres(centers=np.zeros((2, 3)), radii=[0.05, 0.1]))
+    assert obstacle_velocities(still).shape == (2, 3) and not obstacle_velocities(still).any()
+    assert obstacle_velocities(None).shape == (0, 3)
 
 
 def test_service_flags_build_the_config():
@@ -639,6 +731,7 @@ def test_service_flags_build_the_config():
     rolled = config_from_args(p.parse_args(["--heuristic-evaluation", "rollout", "--heuristic-fraction", "0.5"]))
     assert (rolled.mppi.heuristic.evaluation, rolled.mppi.heuristic.fraction) == ("rollout", 0.5)
     assert config_from_args(p.parse_args(["--no-stage-sync"])).mppi.stage_sync is False
+    assert config_from_args(p.parse_args(["--obstacle-prediction", "0.3"])).mppi.obstacle_prediction == 0.3
     assert config_from_args(p.parse_args(["--heuristic-lookahead", "0.3"])).mppi.heuristic.lookahead == 0.3
     assert config_from_args(p.parse_args(["--fixed-samples"])).mppi.fixed_samples is True
     assert config_from_args(p.parse_args(["--rollout-impl", "torch"])).mppi.rollout_impl == "torch"

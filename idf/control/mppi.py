@@ -25,7 +25,9 @@ horizon step, mean μ_h and standard deviation σ_h (H, dof). One :meth:`Mppi.st
    terms that need no distances first, while the collision query (7) is in flight;
 7. **collision** query: per state and link, min over obstacle spheres of Γ − r (no gradients),
    on a worker thread while FK and the other costs are computed (``overlap_query``); obstacles
-   are taken as static over the horizon (their current positions); its hinge cost joins the sum;
+   are taken as static over the horizon (their current positions), or, with
+   ``obstacle_prediction`` τ and velocities given, moving at constant velocity up to τ (one query
+   per predicted time); its hinge cost joins the sum;
 8. **update** (eq. 3): w_i ∝ exp(−(C_i − min C)/λ), with λ = temperature · (median C − min C) when
    ``relative_temperature`` (scale-free, robust to collision outliers), μ_h ← (1 − α_μ) μ_h + α_μ Σ w_i u_ih,
    σ²_h ← (1 − α_Σ) σ²_h + α_Σ Σ w_i (u_ih − μ_h)², clamped to [σ_min², σ_max²];
@@ -131,6 +133,10 @@ class MppiConfig:
     velocity_scale: float = 1.0  # fraction of the robot's velocity limits used in rollouts
     shift: str = "repeat"  # "repeat" | "zero": how the mean is filled past the horizon
     overlap_query: bool = True  # run the rollout distance query on a worker thread during FK/costs
+    # [s] τ: moving obstacles (points given with velocities) are predicted at constant velocity in
+    # the rollouts, at min(t_h, τ) for the state at time t_h; 0: taken as static over the horizon.
+    # One distance query per distinct predicted time (τ/dt + 1 of them), sent one after another.
+    obstacle_prediction: float = 0.0
     rollout_impl: str = "auto"  # "torch" (a loop over H) | "warp" (one launch) | "auto": warp on CUDA
     # On CUDA, synchronize at every stage boundary so each stage's time is its device time; False
     # lets the launches run ahead of the device (stage times then fall where the host waits;
@@ -171,6 +177,8 @@ class MppiConfig:
             raise ConfigError(f"rollout_impl: {self.rollout_impl!r}, expected 'auto', 'torch' or 'warp'")
         if self.max_acceleration <= 0:
             raise ConfigError(f"max_acceleration: {self.max_acceleration}, expected > 0")
+        if not (math.isfinite(self.obstacle_prediction) and self.obstacle_prediction >= 0):
+            raise ConfigError(f"obstacle_prediction: {self.obstacle_prediction} s, expected finite and ≥ 0")
 
     def step_durations(self) -> np.ndarray:
         """dt_h (H,) in s: ``dt`` for the first round(base_ratio·H) steps, then linear to max_dt."""
@@ -228,6 +236,15 @@ def rollout(
         qs.append(q)
         vs.append(v)
     return torch.stack(qs, 1), torch.stack(vs, 1)
+
+
+def _prediction_groups(dts: np.ndarray, tau: float) -> list[tuple[float, np.ndarray]]:
+    """Horizon steps grouped by the time their obstacles are predicted at: the state after step h
+    (at t_h = dt_0 + … + dt_h) sees them at min(t_h, τ) s; one group per distinct time, in order
+    (all steps at τ share the last one). τ = 0: one group at 0 (static)."""
+    t_end = np.cumsum(np.asarray(dts, np.float64))
+    t_pred = np.round(np.minimum(t_end, tau), 9)
+    return [(float(t), np.flatnonzero(t_pred == t)) for t in np.unique(t_pred)]
 
 
 def _interpolation_matrix(horizon: int, knots: int) -> np.ndarray:
@@ -301,6 +318,7 @@ class Mppi:
         self.t_start = t(np.concatenate([[0.0], np.cumsum(dts)[:-1]]))  # start time of each step
         self.t_left = t(dts.sum() - np.cumsum(dts))  # horizon time left after each state
         self.discount = t(self.cfg.cost.discount ** np.arange(self.cfg.horizon))
+        self.prediction_groups = _prediction_groups(dts, self.cfg.obstacle_prediction)
         knots = min(self.cfg.knots, self.cfg.horizon) if self.cfg.horizon >= 2 else 0
         self.interp = t(_interpolation_matrix(self.cfg.horizon, knots))
         self.n_noise = knots if knots else self.cfg.horizon
@@ -405,21 +423,42 @@ class Mppi:
 
         return correct
 
-    def _submit(self, flat: np.ndarray, points: np.ndarray, radii: np.ndarray, gradients: bool = False):
+    def _submit(self, flat: np.ndarray, points: np.ndarray, radii: np.ndarray, gradients: bool = False,
+                velocities: np.ndarray | None = None):
         """Start a distance query (the rollout states', or with ``gradients`` the current state's)
         on the worker thread; returns a callable giving (MinDistances, round-trip seconds, the
-        server's compute seconds — the provider's ``last_compute_s``, NaN if it has none)."""
+        server's compute seconds — the provider's ``last_compute_s``, NaN if it has none).
+
+        With ``velocities`` (the rollout query with obstacle prediction), the states (N·H, dof)
+        are queried per group of horizon steps that share a predicted time t (``prediction_groups``),
+        against the points moved to p + v t; the distances are put back in (N·H, K) order and the
+        seconds are summed over the groups."""
 
         values = None if gradients else getattr(self.provider, "min_distance_values", None)
 
-        def query():
+        def one(qs, pts):
             t0 = time.perf_counter()
             if values is not None:  # distances only: no arg-mins over the wire
-                md = MinDistances(values(flat, points, radii), None, None)
+                md = MinDistances(values(qs, pts, radii), None, None)
             else:
-                md = self.provider.min_distances(flat, points, radii, gradients=gradients)
+                md = self.provider.min_distances(qs, pts, radii, gradients=gradients)
             return md, time.perf_counter() - t0, float(getattr(self.provider, "last_compute_s", float("nan")))
 
+        def predicted():
+            N, H = self.cfg.particles, self.cfg.horizon
+            states = flat.reshape(N, H, self.dof)
+            dist, secs, compute = None, 0.0, 0.0
+            for t_pred, steps in self.prediction_groups:
+                pts = (points + velocities * t_pred).astype(np.float32)
+                md, s, c = one(states[:, steps].reshape(-1, self.dof), pts)
+                d = np.asarray(md.distances, np.float32).reshape(N, len(steps), -1)
+                if dist is None:
+                    dist = np.empty((N, H, d.shape[-1]), np.float32)
+                dist[:, steps] = d
+                secs, compute = secs + s, compute + c
+            return MinDistances(dist.reshape(N * H, -1), None, None), secs, compute
+
+        query = (lambda: one(flat, points)) if velocities is None else predicted
         if not self.cfg.overlap_query:
             result = query()
             return lambda: result
@@ -498,6 +537,7 @@ class Mppi:
         points: np.ndarray | None = None,
         radii: np.ndarray | None = None,
         elapsed: float | None = None,
+        velocities: np.ndarray | None = None,
     ) -> MppiStep:
         """One MPC iteration from the measured state.
 
@@ -508,8 +548,16 @@ class Mppi:
             points, radii: obstacle spheres, centres (S, 3) m in the base frame and radii (S,) m.
             elapsed: time since the previous step (s) to shift the policy by; default
                 ``cfg.control_dt``.
+            velocities: (S, 3) m/s of the obstacle points (0 for static ones); with
+                ``cfg.obstacle_prediction`` > 0 the rollouts see them move (ignored otherwise).
         """
         q_np, qd_np, goal, points, radii = self._inputs(q, qd, goal, points, radii)
+        if points is None or self.cfg.obstacle_prediction == 0.0 or velocities is None:
+            velocities = None
+        else:
+            velocities = validate.array(velocities, "velocities", (len(points), 3), np.float64)
+            if not np.any(velocities):
+                velocities = None
         cfg, dev = self.cfg, self.device
         hc = cfg.heuristic
         sw = _Stopwatch(dev, cfg.stage_sync)
@@ -563,7 +611,7 @@ class Mppi:
             # only valid (and a server only answers) within the limits, so query the clamped state.
             q_query = torch.maximum(torch.minimum(qs, self.q_max), self.q_min)
             flat = q_query.reshape(-1, self.dof).cpu().numpy()
-            pending = self._submit(flat, points, radii)
+            pending = self._submit(flat, points, radii, velocities=velocities)
         p_ee, R_ee = self.fk.ee_pose(qs)
         sw.lap("fk")
         p_goal = torch.as_tensor(goal.position, dtype=torch.float32, device=dev)

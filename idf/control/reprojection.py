@@ -80,6 +80,11 @@ eq. (4) 348, paired speed-up 0.94 [0.85, 1.02], wins/losses 11/13, all reached, 
 fastest baseline passes (148–188 iterations) become the slowest losses (311–315): tilting the
 samples along the sphere's tangent plane pulls them off the straight route over it.
 
+With the obstacles predicted at constant velocity in the rollouts (``MppiConfig.obstacle_prediction``
+τ = 0.3 s; session 12, fig2, same pilot, 24 seeds; bench/results/mppi-pilot-cpu-fig2-prediction.json)
+the baseline waits less for the spheres (0.26 against 0.39 s per trial) and reaches in 315 instead
+of 356 iterations (1.13× [1.03, 1.26]); eq. (4) on top of it: 370, slower than the prediction alone.
+
 With STORM's own sampler settings instead of ours (``fixed_samples``: one noise draw reused every
 iteration, σ₀ = 0.1 rad/s², α_μ = 0.98, α_Σ = 0.7; N = 500, H = 30, fig2, 12 seeds, 12 s cap;
 bench/results/mppi-pilot-cpu-fig2-storm-sampler-n500.json) the baseline comes closer to the paper's

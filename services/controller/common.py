@@ -422,6 +422,19 @@ def obstacle_points(obstacles) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.concatenate(pts), np.concatenate(rad), np.concatenate(spd)
 
 
+def obstacle_velocities(obstacles) -> np.ndarray:
+    """Velocities (P, 3) m/s of the points of :func:`obstacle_points`, in its order: the spheres'
+    (zeros where the message gives none), then zeros for every (static) cloud point."""
+    vel = [np.zeros((0, 3))]
+    if obstacles is not None:
+        sph = obstacles.spheres
+        if sph is not None and len(sph):
+            v = sph.velocities
+            vel.append(np.zeros((len(sph), 3)) if v is None else np.asarray(v, np.float64).reshape(len(sph), 3))
+        vel.append(np.zeros((len(obstacles.all_points()), 3)))
+    return np.concatenate(vel)
+
+
 def goal_from_message(msg, default_position_tolerance: float = 0.01,
                       default_orientation_tolerance: float = 0.1) -> tuple[PoseGoal, float, float]:
     """A ``protocol.Goal`` (base frame) as a :class:`PoseGoal` and its tolerances (m, rad); the

@@ -61,6 +61,7 @@ from services.controller.common import (
     install_stop_signals,
     log_line,
     obstacle_points,
+    obstacle_velocities,
     run_control_loop,
 )
 
@@ -133,7 +134,7 @@ class MppiController:
         self.goal: PoseGoal | None = None
         self.tolerances = (DEFAULT_POSITION_TOLERANCE_M, DEFAULT_ORIENTATION_TOLERANCE_RAD)
         self._obstacles_msg = None
-        self._points = (np.zeros((0, 3)), np.zeros(0), np.zeros(0))
+        self._points = (np.zeros((0, 3)), np.zeros(0), None)  # points, radii, velocities (prediction only)
         self._last_stamp: int | None = None
         self._restart = True
         self.counts = {"ticks": 0, "iterations": 0, "idle": 0, "idf_errors": 0, "bad_goals": 0,
@@ -168,7 +169,8 @@ class MppiController:
 
     def _obstacle_arrays(self, obstacles):
         if obstacles is not self._obstacles_msg:  # convert once per message
-            self._points = obstacle_points(obstacles)
+            predict = self.cfg.mppi.obstacle_prediction > 0
+            self._points = obstacle_points(obstacles)[:2] + (obstacle_velocities(obstacles) if predict else None,)
             self._obstacles_msg = obstacles
         return self._points
 
@@ -205,11 +207,12 @@ class MppiController:
             self.mppi.reset()
             self.counts["policy_restarts"] += 1
             self._restart = False
-        pts, radii, _ = self._obstacle_arrays(obstacles)
+        pts, radii, vel = self._obstacle_arrays(obstacles)
         has_obstacles = len(pts) > 0
         try:
             step = self.mppi.step(q, qd, self.goal, pts if has_obstacles else None,
-                                  radii if has_obstacles else None, elapsed=elapsed)
+                                  radii if has_obstacles else None, elapsed=elapsed,
+                                  velocities=vel if has_obstacles else None)
         except ValidationError as exc:  # a state or obstacle set the core refuses
             self.counts["bad_inputs"] += 1
             self.log(f"iteration refused: {exc}")
@@ -353,6 +356,8 @@ def add_mppi_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--init-std", type=float, default=m.init_std, help="initial sampling σ, rad/s²")
     g.add_argument("--max-acceleration", type=float, default=m.max_acceleration, help="sampling bound, rad/s² (capped by the robot's)")
     g.add_argument("--seed", type=int, default=m.seed)
+    g.add_argument("--obstacle-prediction", type=float, default=m.obstacle_prediction, metavar="S",
+                   help="predict moving spheres at constant velocity up to S s ahead in the rollouts (0: static)")
     g.add_argument("--no-stage-sync", dest="stage_sync", action="store_false", default=m.stage_sync,
                    help="on CUDA, no device sync between stages (launches run ahead; stage times approximate)")
     g.add_argument("--rollout-impl", choices=("auto", "torch", "warp"), default=m.rollout_impl,
@@ -388,6 +393,7 @@ def config_from_args(args: argparse.Namespace) -> MppiServiceConfig:
                       temperature=args.temperature, init_std=args.init_std,
                       max_acceleration=args.max_acceleration, seed=args.seed, fixed_samples=args.fixed_samples,
                       rollout_impl=args.rollout_impl, stage_sync=args.stage_sync,
+                      obstacle_prediction=args.obstacle_prediction,
                       cost=cost, heuristic=heuristic)
     extra = {} if args.id is None else {"controller_id": args.id}
     return MppiServiceConfig(
