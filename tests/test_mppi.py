@@ -537,6 +537,17 @@ def test_obstacle_prediction_queries_each_step_against_the_moved_sphere(robot, p
     with pytest.raises(ConfigError, match="obstacle_prediction"):
         MppiConfig(obstacle_prediction=-0.1)
 
+    class Batched(Recording):  # a provider that takes every group at once gets one call
+        def min_distance_values_many(self, groups, radii=None):
+            batches.append(len(groups))
+            return [self.min_distances(q, pts, radii, False).distances for q, pts in groups]
+
+    batches, seen[:] = [], []
+    md2, _, _ = Mppi(robot, Batched(), cfg)._submit(flat, p0.astype(np.float32), radius.astype(np.float32),
+                                                     velocities=v)()
+    assert batches == [4] and len(seen) == 4
+    np.testing.assert_array_equal(md2.distances, md.distances)
+
 
 def test_rollout_queries_stay_within_the_joint_limits(robot, provider):
     """Long rollouts from a state racing at a joint limit overshoot it; the distance queries (which

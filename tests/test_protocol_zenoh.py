@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from idf.errors import ValidationError
+from idf.errors import IdfError, ValidationError
 from protocol import (
     DistanceAnswer,
     DistanceQuery,
@@ -184,6 +184,24 @@ def test_async_query(client):
     a, b = asyncio.run(both())
     np.testing.assert_allclose(a.distances, euclid(Q, Y)[0].min(axis=1), atol=1e-6)
     assert b.distances.shape == (2, 5, K)
+
+
+def test_provider_sends_groups_at_once_with_the_same_answers(client):
+    """services.controller.common.ClientProvider.min_distance_values_many (MPPI's predicted
+    obstacles): the groups in flight together give what one query each gives, in order."""
+    from services.controller.common import ClientProvider
+
+    prov = ClientProvider(client, timeout_s=2.0)
+    groups = [(Q[:3], Y), (Q[1:], Y + 0.1), (Q[:1], Y[:2] - 0.2)]
+    radii = R
+    many = prov.min_distance_values_many(groups[:2], radii)
+    assert [m.shape for m in many] == [(3, K), (3, K)] and all(m.dtype == np.float32 for m in many)
+    for (q, y), got in zip(groups[:2], many):
+        np.testing.assert_array_equal(got, prov.min_distance_values(q, y, radii))
+        np.testing.assert_allclose(got, (euclid(q, y)[0] - radii[None, :, None]).min(axis=1), atol=1e-6)
+    assert prov.last_compute_s > 0 and prov.last_latency_s > 0
+    with pytest.raises(IdfError):  # a bad group fails the call (radii of the wrong length)
+        prov.min_distance_values_many(groups, radii)
 
 
 def test_server_error_replies_and_keeps_serving(client, client_session, keys, service):

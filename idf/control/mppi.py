@@ -135,7 +135,8 @@ class MppiConfig:
     overlap_query: bool = True  # run the rollout distance query on a worker thread during FK/costs
     # [s] τ: moving obstacles (points given with velocities) are predicted at constant velocity in
     # the rollouts, at min(t_h, τ) for the state at time t_h; 0: taken as static over the horizon.
-    # One distance query per distinct predicted time (τ/dt + 1 of them), sent one after another.
+    # One distance query per distinct predicted time (τ/dt + 1 of them), all in flight at once when
+    # the provider has ``min_distance_values_many`` (the Zenoh client), else one after another.
     obstacle_prediction: float = 0.0
     rollout_impl: str = "auto"  # "torch" (a loop over H) | "warp" (one launch) | "auto": warp on CUDA
     # On CUDA, synchronize at every stage boundary so each stage's time is its device time; False
@@ -431,8 +432,9 @@ class Mppi:
 
         With ``velocities`` (the rollout query with obstacle prediction), the states (N·H, dof)
         are queried per group of horizon steps that share a predicted time t (``prediction_groups``),
-        against the points moved to p + v t; the distances are put back in (N·H, K) order and the
-        seconds are summed over the groups."""
+        against the points moved to p + v t — together through the provider's
+        ``min_distance_values_many`` if it has one, else one by one (seconds summed) — and the
+        distances are put back in (N·H, K) order."""
 
         values = None if gradients else getattr(self.provider, "min_distance_values", None)
 
@@ -444,18 +446,25 @@ class Mppi:
                 md = self.provider.min_distances(qs, pts, radii, gradients=gradients)
             return md, time.perf_counter() - t0, float(getattr(self.provider, "last_compute_s", float("nan")))
 
+        many = getattr(self.provider, "min_distance_values_many", None)
+
         def predicted():
             N, H = self.cfg.particles, self.cfg.horizon
             states = flat.reshape(N, H, self.dof)
-            dist, secs, compute = None, 0.0, 0.0
-            for t_pred, steps in self.prediction_groups:
-                pts = (points + velocities * t_pred).astype(np.float32)
-                md, s, c = one(states[:, steps].reshape(-1, self.dof), pts)
-                d = np.asarray(md.distances, np.float32).reshape(N, len(steps), -1)
-                if dist is None:
-                    dist = np.empty((N, H, d.shape[-1]), np.float32)
-                dist[:, steps] = d
-                secs, compute = secs + s, compute + c
+            groups = [(states[:, steps].reshape(-1, self.dof), (points + velocities * t_pred).astype(np.float32))
+                      for t_pred, steps in self.prediction_groups]
+            if many is not None:  # every group in flight at once
+                t0 = time.perf_counter()
+                ds = many(groups, radii)
+                secs = time.perf_counter() - t0
+                compute = float(getattr(self.provider, "last_compute_s", float("nan")))
+            else:  # one after another
+                results = [one(qs, pts) for qs, pts in groups]
+                ds = [md.distances for md, _, _ in results]
+                secs, compute = sum(r[1] for r in results), sum(r[2] for r in results)
+            dist = np.empty((N, H, np.shape(ds[0])[-1]), np.float32)
+            for (_, steps), d in zip(self.prediction_groups, ds):
+                dist[:, steps] = np.asarray(d, np.float32).reshape(N, len(steps), -1)
             return MinDistances(dist.reshape(N * H, -1), None, None), secs, compute
 
         query = (lambda: one(flat, points)) if velocities is None else predicted

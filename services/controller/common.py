@@ -25,6 +25,7 @@ Clocks are ``time.monotonic`` seconds everywhere (``time.perf_counter`` for dura
 
 from __future__ import annotations
 
+import asyncio
 import json
 import signal
 import sys
@@ -312,6 +313,23 @@ class ClientProvider:
         r = self.client.query(np.atleast_2d(q), points, mode="min", radii=radii, timeout=self.timeout_s, argmin=False)
         self.last_latency_s, self.last_compute_s, self.model_id = r.latency_s, r.compute_time_s, r.model_id
         return np.asarray(r.distances, np.float32)
+
+    def min_distance_values_many(self, groups, radii=None) -> list[np.ndarray]:
+        """:meth:`min_distance_values` for several (q (B_i, dof), points (P, 3)) groups sharing the
+        radii, all in flight at once (the server takes the queued ones in one batch): a list of
+        (B_i, K) float32 m, in order. ``last_latency_s`` is the whole wait, ``last_compute_s`` the
+        server's compute summed; the first failing query's error is raised."""
+        async def all_of():
+            return await asyncio.gather(*(self.client.query_async(np.atleast_2d(q), pts, mode="min", radii=radii,
+                                                                  timeout=self.timeout_s, argmin=False)
+                                          for q, pts in groups))
+
+        t0 = time.perf_counter()
+        rs = asyncio.run(all_of())
+        self.last_latency_s = time.perf_counter() - t0
+        self.last_compute_s = float(sum(r.compute_time_s for r in rs))
+        self.model_id = rs[-1].model_id if rs else self.model_id
+        return [np.asarray(r.distances, np.float32) for r in rs]
 
     def grid_distances(self, q, points, radii=None, gradients=True) -> tuple[np.ndarray, np.ndarray | None]:
         """Every (configuration, point) pair, one ``grid`` query: distances (B, P, K) m (Γ − r)
