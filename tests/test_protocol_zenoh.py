@@ -200,8 +200,10 @@ def test_provider_sends_groups_at_once_with_the_same_answers(client):
         np.testing.assert_array_equal(got, prov.min_distance_values(q, y, radii))
         np.testing.assert_allclose(got, (euclid(q, y)[0] - radii[None, :, None]).min(axis=1), atol=1e-6)
     assert prov.last_compute_s > 0 and prov.last_latency_s > 0
-    with pytest.raises(IdfError):  # a bad group fails the call (radii of the wrong length)
+    before = client.status().requests_ok
+    with pytest.raises(IdfError):  # a bad group (radii of the wrong length) fails the call ...
         prov.min_distance_values_many(groups, radii)
+    assert client.status().requests_ok - before == 2  # ... after the good ones were answered
 
 
 def test_server_error_replies_and_keeps_serving(client, client_session, keys, service):

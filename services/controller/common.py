@@ -318,14 +318,18 @@ class ClientProvider:
         """:meth:`min_distance_values` for several (q (B_i, dof), points (P, 3)) groups sharing the
         radii, all in flight at once (the server takes the queued ones in one batch): a list of
         (B_i, K) float32 m, in order. ``last_latency_s`` is the whole wait, ``last_compute_s`` the
-        server's compute summed; the first failing query's error is raised."""
+        server's compute summed. It returns (or raises the first failing query's error) only when
+        every query has ended, so none is left in flight behind it."""
         async def all_of():
             return await asyncio.gather(*(self.client.query_async(np.atleast_2d(q), pts, mode="min", radii=radii,
                                                                   timeout=self.timeout_s, argmin=False)
-                                          for q, pts in groups))
+                                          for q, pts in groups), return_exceptions=True)
 
         t0 = time.perf_counter()
         rs = asyncio.run(all_of())
+        for r in rs:
+            if isinstance(r, BaseException):
+                raise r
         self.last_latency_s = time.perf_counter() - t0
         self.last_compute_s = float(sum(r.compute_time_s for r in rs))
         self.model_id = rs[-1].model_id if rs else self.model_id
