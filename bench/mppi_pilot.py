@@ -302,16 +302,12 @@ def main() -> int:
     from idf.errors import ConfigError
     from idf.overrides import parse_fields
 
-    try:
+    try:  # --mppi for all, then each variant's overrides after a "|" (off|obstacle_prediction=0.3)
         mppi_kw = parse_fields(MppiConfig, a.mppi, "--mppi")
-        MppiConfig(**mppi_kw)  # its own checks, before any trial runs
-    except ConfigError as exc:
-        raise SystemExit(str(exc)) from None
-    try:  # per variant, MppiConfig overrides after a "|": off|obstacle_prediction=0.3
         per_variant = {label: {**mppi_kw, **parse_fields(MppiConfig, label.partition("|")[2], label)}
                        for label, _ in variants}
         for kw in per_variant.values():
-            MppiConfig(**kw)
+            MppiConfig(**kw)  # its own checks, before any trial runs
     except ConfigError as exc:
         raise SystemExit(str(exc)) from None
     jobs = [{"variant": label, "heuristic": kw, "seed": s, "particles": a.particles, "horizon": a.horizon,

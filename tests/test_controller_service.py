@@ -302,9 +302,10 @@ def test_stage_timer_and_obstacle_points():
     obs = ObstacleSet(spheres=Spheres(centers=np.zeros((2, 3)), radii=np.array([0.1, 0.2]),
                                       velocities=np.array([[0.0, 0.3, 0.4], [0.0, 0.0, 0.0]])),
                       clouds=(PointCloud(points=np.ones((3, 3))),))
-    pts, radii, speeds = obstacle_points(obs)
-    assert pts.shape == (5, 3) and radii.tolist() == [0.1, 0.2, 0, 0, 0]
-    np.testing.assert_allclose(speeds, [0.5, 0, 0, 0, 0])
+    pts, radii, vel = obstacle_points(obs)
+    assert pts.shape == vel.shape == (5, 3) and radii.tolist() == [0.1, 0.2, 0, 0, 0]
+    np.testing.assert_allclose(vel[:2], [[0.0, 0.3, 0.4], [0.0, 0.0, 0.0]])
+    np.testing.assert_allclose(np.linalg.norm(vel, axis=1), [0.5, 0, 0, 0, 0])  # QP-IK's speed bounds
 
 
 class _Slow:

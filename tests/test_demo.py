@@ -278,7 +278,8 @@ def test_per_sphere_pairs_constrain_every_link_and_sphere():
     obs = ObstacleSet(spheres=Spheres(centers=np.array([ee + [0, 0.15, 0], ee + [0, -0.15, 0.05]]),
                                       radii=np.array([0.05, 0.04]), velocities=np.array([[0, 0, 0.2], [0, 0, 0]])),
                       clouds=(PointCloud(points=ee + np.array([[0.2, 0, 0], [0.25, 0.05, 0], [0.3, 0, -0.1]])),))
-    pts, radii, speeds = obstacle_points(obs)
+    pts, radii, vel = obstacle_points(obs)
+    speeds = np.linalg.norm(vel, axis=1)
     ctrl = QpIkController(robot, QpIkServiceConfig(obstacle_pairs="per-sphere"), GridField())
     pairs = ctrl._per_sphere_pairs(READY, obs, pts, radii, speeds)
     k = len(SphereField.LINKS)

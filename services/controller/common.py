@@ -13,7 +13,7 @@ imports Zenoh (:mod:`protocol`), when called.
   over a :class:`protocol.IdfClient` (``min`` mode with gradients).
 * :class:`PipelinedProvider` — overlaps tick t's distance query with tick t's solve, answering
   with the previous query corrected to first order.
-* :func:`obstacle_points` — an ``ObstacleSet`` as query points, radii and speed bounds.
+* :func:`obstacle_points` — an ``ObstacleSet`` as query points, radii and velocities.
 * :class:`Latest`, :func:`goal_from_message` — the latest message of a topic; a goal message as
   a :class:`~idf.control.tasks.PoseGoal` with its tolerances.
 * :func:`run_control_loop` — the services' loop: inputs from the topics, one controller tick,
@@ -423,38 +423,26 @@ class PipelinedProvider:
 
 
 def obstacle_points(obstacles) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points (P, 3) m, radii (P,) m and speed bounds (P,) m/s of a ``protocol.ObstacleSet``.
+    """Points (P, 3) m, radii (P,) m and velocities (P, 3) m/s of a ``protocol.ObstacleSet``.
 
-    Spheres first (their radius, and the norm of their velocity when given), then every cloud
-    point (radius 0, static). ``None`` gives empty arrays.
+    Spheres first (their radius and velocity, zeros where the message gives none), then every
+    cloud point (radius 0, static). ``None`` gives empty arrays. Speed bounds (QP-IK's stale
+    obstacle margins) are the velocities' norms.
     """
-    pts, rad, spd = [np.zeros((0, 3))], [np.zeros(0)], [np.zeros(0)]
+    pts, rad, vel = [np.zeros((0, 3))], [np.zeros(0)], [np.zeros((0, 3))]
     if obstacles is not None:
         sph = obstacles.spheres
         if sph is not None and len(sph):
             pts.append(np.asarray(sph.centers, np.float64))
             rad.append(np.asarray(sph.radii, np.float64))
             v = sph.velocities
-            spd.append(np.zeros(len(sph)) if v is None else np.linalg.norm(np.asarray(v, np.float64), axis=1))
+            vel.append(np.zeros((len(sph), 3)) if v is None else np.asarray(v, np.float64).reshape(len(sph), 3))
         cloud = obstacles.all_points()
         if len(cloud):
             pts.append(cloud)
             rad.append(np.zeros(len(cloud)))
-            spd.append(np.zeros(len(cloud)))
-    return np.concatenate(pts), np.concatenate(rad), np.concatenate(spd)
-
-
-def obstacle_velocities(obstacles) -> np.ndarray:
-    """Velocities (P, 3) m/s of the points of :func:`obstacle_points`, in its order: the spheres'
-    (zeros where the message gives none), then zeros for every (static) cloud point."""
-    vel = [np.zeros((0, 3))]
-    if obstacles is not None:
-        sph = obstacles.spheres
-        if sph is not None and len(sph):
-            v = sph.velocities
-            vel.append(np.zeros((len(sph), 3)) if v is None else np.asarray(v, np.float64).reshape(len(sph), 3))
-        vel.append(np.zeros((len(obstacles.all_points()), 3)))
-    return np.concatenate(vel)
+            vel.append(np.zeros((len(cloud), 3)))
+    return np.concatenate(pts), np.concatenate(rad), np.concatenate(vel)
 
 
 def goal_from_message(msg, default_position_tolerance: float = 0.01,

@@ -61,7 +61,6 @@ from services.controller.common import (
     install_stop_signals,
     log_line,
     obstacle_points,
-    obstacle_velocities,
     run_control_loop,
 )
 
@@ -134,7 +133,7 @@ class MppiController:
         self.goal: PoseGoal | None = None
         self.tolerances = (DEFAULT_POSITION_TOLERANCE_M, DEFAULT_ORIENTATION_TOLERANCE_RAD)
         self._obstacles_msg = None
-        self._points = (np.zeros((0, 3)), np.zeros(0), None)  # points, radii, velocities (prediction only)
+        self._points = (np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))  # points, radii, velocities
         self._last_stamp: int | None = None
         self._restart = True
         self.counts = {"ticks": 0, "iterations": 0, "idle": 0, "idf_errors": 0, "bad_goals": 0,
@@ -169,8 +168,7 @@ class MppiController:
 
     def _obstacle_arrays(self, obstacles):
         if obstacles is not self._obstacles_msg:  # convert once per message
-            predict = self.cfg.mppi.obstacle_prediction > 0
-            self._points = obstacle_points(obstacles)[:2] + (obstacle_velocities(obstacles) if predict else None,)
+            self._points = obstacle_points(obstacles)  # (velocities: used with obstacle_prediction)
             self._obstacles_msg = obstacles
         return self._points
 

@@ -143,7 +143,8 @@ class QpIkController:
 
     def _obstacle_arrays(self, obstacles):
         if obstacles is not self._obstacles_msg:  # convert once per message
-            self._points = obstacle_points(obstacles)
+            pts, radii, vel = obstacle_points(obstacles)
+            self._points = (pts, radii, np.linalg.norm(vel, axis=1))  # speed bounds, m/s
             self._obstacles_msg = obstacles
         return self._points
 
