@@ -1,6 +1,7 @@
 """Where a distance query's time goes inside the server process, without the transport: decode,
 the handler (checks + engine), encode — for the 1 × 1k min+grad query of issue #5's end-to-end
-target and MPPI's rollout query (15 000 configurations × 2 spheres, distances only, no arg-min).
+target and MPPI's rollout query (15 000 configurations × 2 spheres, distances only, no arg-min),
+and that query split in 6 over predicted obstacle times: one fused batch against 6 launches.
 
     python -m bench.query_breakdown --device cuda [--out bench/results/query-breakdown-gpu.json]
 """
@@ -76,6 +77,20 @@ def main() -> None:
         row["reply_bytes"] = len(encode_reply(dq, ans.distances, ans.gradients, ans.argmin))
         rows.append(row)
         print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
+    # MPPI with obstacle prediction (τ = 0.3 s, dt = 0.05 s): the rollout states in 6 groups, each
+    # against the spheres moved to its predicted time, sent together — the handler's batch (one
+    # dense launch) against the 6 queries one by one (the launches before the batch fusion).
+    states = robot.random_configurations(15000, rng).astype(np.float32)
+    groups = [DistanceQuery(q=qs, points=rng.uniform(-0.8, 0.8, (2, 3)).astype(np.float32),
+                            radii=np.array([0.05, 0.05], np.float32), mode="min", omit_argmin=True)
+              for qs in np.array_split(states, 6)]  # fmt: skip
+    n = max(a.repeats // 4, 20)
+    row = dict(case="mppi prediction 6x(2500x2)", device=eng.device_name, precision=eng.precision,
+               batch_ms=_median_ms(lambda: h.batch(groups), n),
+               separate_ms=_median_ms(lambda: [h(g) for g in groups], n))
+    row["fused_speedup"] = row["separate_ms"] / row["batch_ms"]
+    rows.append(row)
+    print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "rows": rows}, indent=1) + "\n")

@@ -23,6 +23,7 @@ from protocol.keys import Keys
 from protocol.messages import DistanceQuery, QueryMode
 from protocol.zenoh_config import ZenohOptions, open_session
 from services.idf_server.engine import IdfEngine
+from idf.errors import ValidationError
 from services.idf_server.server import DEFAULT_MODEL, DistanceHandler
 from services.orchestrate import free_port
 
@@ -276,3 +277,73 @@ def test_small_queries_with_different_points_fuse_into_one_launch():
         np.testing.assert_allclose(a.gradients, alone.gradients, atol=1e-5)
         if dq.mode is QueryMode.MIN:
             np.testing.assert_array_equal(a.argmin, alone.argmin)
+
+
+def _recording(handler: DistanceHandler) -> list:
+    """The modes and batch sizes of the handler's engine launches, in order."""
+    calls, run = [], handler._run
+
+    def spy(mode, q, *rest):
+        calls.append((mode, len(q)))
+        return run(mode, q, *rest)
+
+    handler._run = spy
+    return calls
+
+
+def test_min_queries_without_gradients_over_different_points_fuse():
+    """MPPI's queries for its predicted obstacle times (and several controllers' rollouts) are
+    distances-only min queries over different point sets: they run as one pairs launch, reduced
+    here, and equal the separate answers (arg-min included unless omitted). Queries that share
+    their points alone stay one min launch over the concatenated configurations."""
+    engine = IdfEngine(WEIGHTS, device="cpu")
+    handler = DistanceHandler(engine, ROBOT.lower, ROBOT.upper)
+    calls = _recording(handler)
+    rng = np.random.default_rng(7)
+    r = np.array([0.05, 0.12])
+    queries = []
+    for i in range(6):
+        q, y = sample(rng, 40, 2)
+        queries.append(DistanceQuery(q=q.astype(np.float32), points=y, radii=r, mode=QueryMode.MIN,
+                                     omit_argmin=i % 2 == 0, links=() if i < 5 else (1, 7)))
+    fused = handler.batch(queries)
+    assert sorted(calls) == [(QueryMode.MIN, 40), (QueryMode.PAIRS, 5 * 80)]  # the links subset alone
+    for dq, a in zip(queries, fused):
+        alone = handler(dq)
+        assert a.gradients is None
+        np.testing.assert_allclose(a.distances, alone.distances, atol=1e-6)
+        if dq.omit_argmin:
+            assert a.argmin is None
+        else:
+            np.testing.assert_array_equal(a.argmin, alone.argmin)
+    calls.clear()
+    shared = [DistanceQuery(q=dq.q, points=queries[0].points, radii=r, mode=QueryMode.MIN) for dq in queries[:3]]
+    together = handler.batch(shared)
+    assert calls == [(QueryMode.MIN, 120)]
+    for dq, a in zip(shared, together):
+        np.testing.assert_array_equal(a.distances, handler(dq).distances)
+
+
+def test_float32_states_are_checked_against_the_float64_limits():
+    """The handler compares float32 states with float32 limits rounded outwards: a state just
+    inside a limit (in float64) passes, one a float32 ulp beyond the rounded limit fails."""
+    engine = IdfEngine(WEIGHTS, device="cpu")
+    handler = DistanceHandler(engine, ROBOT.lower, ROBOT.upper, q_tolerance=0.02)
+    lo32, hi32 = handler._limits32
+    assert np.all(lo32 <= handler.lower) and np.all(hi32 >= handler.upper)
+    assert np.all(np.nextafter(lo32, np.float32(-np.inf)) < handler.lower)
+    assert np.all(np.nextafter(hi32, np.float32(np.inf)) > handler.upper)
+    y = np.zeros((1, 3))
+    mid = (ROBOT.lower + ROBOT.upper) / 2
+    for j in range(ROBOT.dof):
+        for side, limits32, step in ((handler.lower, lo32, -np.inf), (handler.upper, hi32, np.inf)):
+            q = mid[None].astype(np.float32)
+            q[0, j] = limits32[j]
+            handler(DistanceQuery(q=q, points=y, mode=QueryMode.MIN))
+            q[0, j] = np.nextafter(limits32[j], np.float32(step))
+            with pytest.raises(ValidationError, match=f"joint {j}'s limits"):
+                handler(DistanceQuery(q=q, points=y, mode=QueryMode.MIN))
+            q64 = mid[None].copy()
+            q64[0, j] = side[j] + (1e-9 if step > 0 else -1e-9)
+            with pytest.raises(ValidationError, match=f"joint {j}'s limits"):
+                handler(DistanceQuery(q=q64, points=y, mode=QueryMode.MIN))

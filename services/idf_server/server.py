@@ -78,12 +78,19 @@ class DistanceHandler:
         self.engine = engine
         self.lower = np.asarray(lower, np.float64) - q_tolerance
         self.upper = np.asarray(upper, np.float64) + q_tolerance
+        # float32 states are compared with float32 limits rounded outwards (no float64 upcast of
+        # the whole batch: 0.17 against 0.30 ms for MPPI's 15 000 states on this box's CPU): they
+        # never reject a state the float64 limits accept, and accept at most one ulp more
+        lo32, hi32 = self.lower.astype(np.float32), self.upper.astype(np.float32)
+        self._limits32 = (np.where(lo32 > self.lower, np.nextafter(lo32, np.float32(-np.inf)), lo32),
+                          np.where(hi32 < self.upper, np.nextafter(hi32, np.float32(np.inf)), hi32))
         self.launches = 0
 
     # ---------------------------------------------------------------- one query
     def _check(self, dq: DistanceQuery) -> None:
         q = dq.q
-        bad = (q < self.lower) | (q > self.upper)
+        lower, upper = self._limits32 if q.dtype == np.float32 else (self.lower, self.upper)
+        bad = (q < lower) | (q > upper)
         if bad.any():  # (the method, not np.any: no Python-level dispatch on every query)
             b, j = (int(v) for v in np.argwhere(bad)[0])
             raise ValidationError(
@@ -137,20 +144,22 @@ class DistanceHandler:
                 out[i] = exc
                 continue
             groups.setdefault(self._group_key(dq), []).append(i)
+        self._merge_point_sets(queries, groups)
         chunks = []
-        for members in groups.values():  # fused launches stay within the engine's max_pairs
+        for key, members in groups.items():  # fused launches stay within the engine's max_pairs
+            dense = key[0] == "dense"
             chunk, pairs = [], 0
             for i in members:
                 n = queries[i].evaluations
                 if chunk and pairs + n > self.engine.config.max_pairs:
-                    chunks.append(chunk)
+                    chunks.append((dense, chunk))
                     chunk, pairs = [], 0
                 chunk.append(i)
                 pairs += n
-            chunks.append(chunk)
-        for members in chunks:
+            chunks.append((dense, chunk))
+        for dense, members in chunks:
             try:
-                answers = self._fused([queries[i] for i in members])
+                answers = self._fused([queries[i] for i in members], dense)
             except Exception as exc:  # noqa: BLE001 - the fused launch failed: retry one by one
                 log.warning("fused launch of %d queries failed (%s); running them separately", len(members), exc)
                 answers = []
@@ -163,12 +172,35 @@ class DistanceHandler:
                 out[i] = a
         return out  # type: ignore[return-value]
 
-    def _fused(self, qs: list[DistanceQuery]) -> list[DistanceAnswer]:
+    @staticmethod
+    def _merge_point_sets(queries: Sequence[DistanceQuery], groups: dict[tuple, list[int]]) -> None:
+        """Small ``min`` queries without gradients over different point sets (MPPI's queries for
+        its predicted obstacle times, several controllers' rollouts) join one dense launch: min mode
+        evaluates every (configuration, point) pair too, so the expansion costs only the host
+        reduction, against a launch per point set. Queries sharing their points stay one min launch
+        when no other point set is in the batch."""
+        by_base: dict[tuple, list[tuple]] = {}
+        for key, members in groups.items():
+            if key[0] is QueryMode.MIN and not key[1] and all(
+                queries[i].evaluations <= DENSE_FUSION_MAX_PAIRS for i in members
+            ):
+                by_base.setdefault(key[1:3], []).append(key)
+        for base, keys in by_base.items():
+            dense = ("dense",) + base
+            if len(keys) + (dense in groups) < 2:
+                continue
+            merged = groups.setdefault(dense, [])
+            for key in keys:
+                merged.extend(groups.pop(key))
+            merged.sort()
+
+    def _fused(self, qs: list[DistanceQuery], dense: bool) -> list[DistanceAnswer]:
+        """One launch for the queries of a group (``dense``: the "dense" group, expanded to pairs)."""
         if len(qs) == 1:  # already checked by batch()
             dq = qs[0]
             return [self._run(dq.mode, dq.q, dq.points, dq.radii, dq.gradients, dq.links)]
         first = qs[0]
-        if self._group_key(first)[0] == "dense":
+        if dense:
             return self._fused_dense(qs)
         sizes = [len(dq.q) for dq in qs]
         cut = np.cumsum(sizes)[:-1]
@@ -198,15 +230,18 @@ class DistanceHandler:
         for dq, d, g in zip(qs, np.split(ans.distances, cut), gs):
             d = d.reshape(dq.batch, dq.n_points, -1)
             g = None if g is None else g.reshape(dq.batch, dq.n_points, *g.shape[1:])
-            out.append(DistanceAnswer(d, g) if dq.mode is QueryMode.GRID else _reduce_min(d, g))
+            out.append(DistanceAnswer(d, g) if dq.mode is QueryMode.GRID else _reduce_min(d, g, dq.omit_argmin))
         return out
 
 
 DENSE_FUSION_MAX_PAIRS = 1 << 16  # larger grid/min queries are not expanded to pairs for fusing
 
 
-def _reduce_min(d: np.ndarray, g: np.ndarray | None) -> DistanceAnswer:
-    """min over the points of a grid answer d (B, P, K), g (B, P, K, dof): the min-mode answer."""
+def _reduce_min(d: np.ndarray, g: np.ndarray | None, omit_argmin: bool = False) -> DistanceAnswer:
+    """min over the points of a grid answer d (B, P, K), g (B, P, K, dof): the min-mode answer
+    (without the arg-min when the query omits it and has no gradients to pick)."""
+    if g is None and omit_argmin:
+        return DistanceAnswer(d.min(axis=1), None, None)
     a = np.argmin(d, axis=1).astype(np.int32)  # (B, K); lowest index on ties, like the engine
     b, k = np.meshgrid(np.arange(d.shape[0]), np.arange(d.shape[2]), indexing="ij")
     return DistanceAnswer(d[b, a, k], None if g is None else g[b, a, k], a)
