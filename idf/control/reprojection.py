@@ -84,6 +84,10 @@ With the obstacles predicted at constant velocity in the rollouts (``MppiConfig.
 τ = 0.3 s; session 12, fig2, same pilot, 24 seeds; bench/results/mppi-pilot-cpu-fig2-prediction.json)
 the baseline waits less for the spheres (0.26 against 0.39 s per trial) and reaches in 315 instead
 of 356 iterations (1.13× [1.03, 1.26]); eq. (4) on top of it: 370, slower than the prediction alone.
+Where the spheres move slowly the prediction changes little (session 13, same pilot, 24 seeds):
+headon 326 → 322 (1.01× [0.91, 1.13]), fig2-slow 489 → 535 among the reached (0.93× [0.80, 1.07],
+13 wins / 10 losses, median 504 → 420, 21 of 24 reached in both; files
+mppi-pilot-cpu-{headon,fig2-slow}-prediction.json) — so it stays off by default.
 
 With STORM's own sampler settings instead of ours (``fixed_samples``: one noise draw reused every
 iteration, σ₀ = 0.1 rad/s², α_μ = 0.98, α_Σ = 0.7; N = 500, H = 30, fig2, 12 seeds, 12 s cap;
