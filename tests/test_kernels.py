@@ -197,6 +197,16 @@ def test_min_links_subset_without_gradients_matches_grid(engine):
     assert g is None
     np.testing.assert_allclose(d, dg.min(1), atol=DIST_TOL)
     np.testing.assert_array_equal(a, dg.argmin(1))
+    # argmin=False (a query that omits it): the same distances and gradients, no arg-min
+    for gradients in (False, True):
+        d1, a1, g1 = engine.min(q, y, r, gradients=gradients, links=links)
+        d2, a2, g2 = engine.min(q, y, r, gradients=gradients, links=links, argmin=False)
+        assert a2 is None and a1 is not None
+        np.testing.assert_array_equal(d1, d2)
+        if gradients:
+            np.testing.assert_array_equal(g1, g2)
+    with pytest.raises(ValidationError, match="argmin"):
+        engine.min(q, y, r, argmin="no")
 
 
 # ------------------------------------------------------------------------------ edge cases

@@ -317,11 +317,16 @@ def test_min_queries_without_gradients_over_different_points_fuse():
         else:
             np.testing.assert_array_equal(a.argmin, alone.argmin)
     calls.clear()
-    shared = [DistanceQuery(q=dq.q, points=queries[0].points, radii=r, mode=QueryMode.MIN) for dq in queries[:3]]
+    shared = [DistanceQuery(q=dq.q, points=queries[0].points, radii=r, mode=QueryMode.MIN, omit_argmin=i == 1)
+              for i, dq in enumerate(queries[:3])]
     together = handler.batch(shared)
     assert calls == [(QueryMode.MIN, 120)]
     for dq, a in zip(shared, together):
-        np.testing.assert_array_equal(a.distances, handler(dq).distances)
+        alone = handler(dq)
+        np.testing.assert_array_equal(a.distances, alone.distances)
+        assert (alone.argmin is None) == dq.omit_argmin
+        if not dq.omit_argmin:
+            np.testing.assert_array_equal(a.argmin, alone.argmin)
 
 
 def test_float32_states_are_checked_against_the_float64_limits():

@@ -327,9 +327,10 @@ class IdfEngine:
             d, g = self._read_dense(B * P, K, gradients)
         return d.reshape(B, P, K), (g.reshape(B, P, K, self.dof) if gradients else None)
 
-    def min(self, q, y, radii=None, gradients: bool = False, links=None):
+    def min(self, q, y, radii=None, gradients: bool = False, links=None, argmin: bool = True):
         """Per configuration and link, the closest point: dist (B, K) m = min_p Γ_k(q_b, y_p) − r_p,
-        argmin (B, K) int32 (lowest index on ties), grad (B, K, dof) m/rad at the arg-min or None."""
+        argmin (B, K) int32 (lowest index on ties; None with ``argmin=False``, which saves its
+        copy), grad (B, K, dof) m/rad at the arg-min or None."""
         q = validate.array(q, "q", (None, self.dof), np.float32)
         y = validate.array(y, "y", (None, 3), np.float32)
         self._check_points(y)
@@ -341,9 +342,10 @@ class IdfEngine:
         gradients = _flag(gradients, "gradients")
         self._check_pairs(B * P, f"min: B·P = {B}·{P}")
         K = len(lk)
+        argmin = _flag(argmin, "argmin")
         if B == 0:
             g = np.zeros((0, K, self.dof), np.float32) if gradients else None
-            return np.zeros((0, K), np.float32), np.zeros((0, K), np.int32), g
+            return np.zeros((0, K), np.float32), (np.zeros((0, K), np.int32) if argmin else None), g
         with self._lock:
             plan = self._plan(("min", B, P, gradients, lk), lambda: self._build_min(B, P, gradients, lk))
             self._stage_inputs(q, y, r)
@@ -352,7 +354,7 @@ class IdfEngine:
             g = None
             if gradients:
                 g = np.array(self._out.host_view(_align(B * K), B * K * self.dof)).reshape(B, K, self.dof)
-            a = np.array(self._outi.host_view(0, B * K)).reshape(B, K)
+            a = np.array(self._outi.host_view(0, B * K)).reshape(B, K) if argmin else None
         return d, a, g
 
     def min_runs_dense(self, B: int, P: int, K: int, gradients: bool) -> bool:

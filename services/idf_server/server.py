@@ -103,9 +103,9 @@ class DistanceHandler:
 
     def __call__(self, dq: DistanceQuery) -> DistanceAnswer:
         self._check(dq)
-        return self._run(dq.mode, dq.q, dq.points, dq.radii, dq.gradients, dq.links)
+        return self._run(dq.mode, dq.q, dq.points, dq.radii, dq.gradients, dq.links, dq.omit_argmin)
 
-    def _run(self, mode, q, points, radii, gradients, links) -> DistanceAnswer:
+    def _run(self, mode, q, points, radii, gradients, links, omit_argmin: bool = False) -> DistanceAnswer:
         links = list(links) or None
         self.launches += 1
         if mode is QueryMode.PAIRS:
@@ -114,7 +114,7 @@ class DistanceHandler:
         if mode is QueryMode.GRID:
             d, g = self.engine.grid(q, points, radii, gradients=gradients, links=links)
             return DistanceAnswer(d, g)
-        d, a, g = self.engine.min(q, points, radii, gradients=gradients, links=links)
+        d, a, g = self.engine.min(q, points, radii, gradients=gradients, links=links, argmin=not omit_argmin)
         return DistanceAnswer(d, g, a)
 
     # ---------------------------------------------------------------- a batch
@@ -198,7 +198,7 @@ class DistanceHandler:
         """One launch for the queries of a group (``dense``: the "dense" group, expanded to pairs)."""
         if len(qs) == 1:  # already checked by batch()
             dq = qs[0]
-            return [self._run(dq.mode, dq.q, dq.points, dq.radii, dq.gradients, dq.links)]
+            return [self._run(dq.mode, dq.q, dq.points, dq.radii, dq.gradients, dq.links, dq.omit_argmin)]
         first = qs[0]
         if dense:
             return self._fused_dense(qs)
@@ -212,7 +212,7 @@ class DistanceHandler:
                 radii = np.concatenate([dq.radii if dq.radii is not None else np.zeros(len(dq.points)) for dq in qs])
         else:
             points, radii = first.points, first.radii
-        ans = self._run(first.mode, q, points, radii, first.gradients, first.links)
+        ans = self._run(first.mode, q, points, radii, first.gradients, first.links, all(dq.omit_argmin for dq in qs))
         split = lambda a: [None] * len(qs) if a is None else np.split(a, cut)  # noqa: E731
         return [DistanceAnswer(d, g, a) for d, g, a in zip(split(ans.distances), split(ans.gradients), split(ans.argmin))]
 
