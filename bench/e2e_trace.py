@@ -1,6 +1,7 @@
 """Where the end-to-end time of one distance query goes, hop by hop, across the client and server
 processes — for issue #5's 1 configuration × 1k points ``min`` query with gradients, or (``--case
-rollout``) MPPI's rollout query: 15 000 configurations × 2 spheres, distances only, no arg-mins.
+rollout``) MPPI's rollout query: 15 000 configurations × 2 spheres, distances only, no arg-mins
+(and, as "predicted6", the same states in 6 gathered queries, as with obstacle prediction).
 
     python -m bench.e2e_trace --device cuda [--case rollout] [--out bench/results/e2e-trace-gpu.json]
 
@@ -20,6 +21,7 @@ server process (the transport's floor in this run).
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import os
 import platform
@@ -211,8 +213,20 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
                                      timeout=5.0, target=_TARGET, consolidation=_CONSOLIDATION):
                     break
 
-            out = {label: latency_percentiles(timed_calls(fn, args.queries, warmup=20)[0])
-                   for label, fn in (("plain", plain), ("raw", raw))}
+            calls = [("plain", plain), ("raw", raw)]
+            if args.case == "rollout":
+                # MPPI with obstacle prediction (τ = 0.3 s, dt = 0.05 s): the same states in 6 groups,
+                # each against the spheres at its predicted time, all in flight at once as
+                # ClientProvider.min_distance_values_many sends them (the server fuses them)
+                groups = [(qs, y + np.float32(0.01 * i)) for i, qs in enumerate(np.array_split(q, 6))]
+
+                async def all_of():
+                    return await asyncio.gather(*(client.query_async(qs, pts, mode="min", radii=radii, timeout=5,
+                                                                     argmin=False) for qs, pts in groups))
+
+                loop = asyncio.new_event_loop()  # (kept: asyncio.run swaps the SIGINT handler, ~40 ms here)
+                calls.append(("predicted6", lambda: loop.run_until_complete(all_of())))
+            out = {label: latency_percentiles(timed_calls(fn, args.queries, warmup=20)[0]) for label, fn in calls}
             for _ in range(args.queries + 20):
                 traced()
     finally:
@@ -226,7 +240,8 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
     return {"variant": name, "server_args": extra, "server_cpus": server_cpus, "client_cpus": client_cpus,
             "precision": ready["precision"], "device": ready["device"],
             "request_bytes": request_bytes, "reply_bytes": reply_bytes, "queries": args.queries,
-            "plain": out["plain"], "raw": out["raw"], "traced_median_ms": med}
+            "plain": out["plain"], "raw": out["raw"], **({"predicted6": out["predicted6"]} if "predicted6" in out else {}),
+            "traced_median_ms": med}
 
 
 def main() -> int:
@@ -260,7 +275,8 @@ def main() -> int:
             row = _variant(name, args, Path(tmp) / f"{name.replace('/', '_')}.json")
             rows.append(row)
             t = row["traced_median_ms"]
-            print(f"{name:18s} plain p50 {row['plain']['p50_ms']:.3f} ms  raw p50 {row['raw']['p50_ms']:.3f} ms  "
+            pred = f"predicted6 p50 {row['predicted6']['p50_ms']:.3f} ms  " if "predicted6" in row else ""
+            print(f"{name:18s} plain p50 {row['plain']['p50_ms']:.3f} ms  {pred}raw p50 {row['raw']['p50_ms']:.3f} ms  "
                   f"traced total {t['total']:.3f} ms  " + " ".join(f"{k}={t[k] * 1e3:.0f}µs" for k in SEGMENTS), flush=True)
     result = {"bench": "e2e-trace", "host": platform.node(), "cpu_count": os.cpu_count(), "case": args.case,
               "points": args.points if args.case == "min" else 2, "configs": 1 if args.case == "min" else args.configs,

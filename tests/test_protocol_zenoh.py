@@ -12,6 +12,7 @@ import asyncio
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -204,6 +205,19 @@ def test_provider_sends_groups_at_once_with_the_same_answers(client):
     with pytest.raises(IdfError):  # a bad group (radii of the wrong length) fails the call ...
         prov.min_distance_values_many(groups, radii)
     assert client.status().requests_ok - before == 2  # ... after the good ones were answered
+    # each calling thread keeps one event loop (asyncio.run per call swaps the main thread's
+    # SIGINT handler: tens of ms); the loop survives a failed call and serves another thread apart
+    loop = prov._event_loop()
+    assert not loop.is_running() and prov._event_loop() is loop
+    for again, first in zip(prov.min_distance_values_many(groups[:2], radii), many):
+        np.testing.assert_array_equal(again, first)
+    assert prov._event_loop() is loop
+    other: list = []
+    t = threading.Thread(target=lambda: other.append((prov._event_loop(), prov.min_distance_values_many(groups[:1], radii))))
+    t.start()
+    t.join(10)
+    assert other and other[0][0] is not loop
+    np.testing.assert_array_equal(other[0][1][0], many[0])
 
 
 def test_server_error_replies_and_keeps_serving(client, client_session, keys, service):

@@ -299,6 +299,16 @@ class ClientProvider:
         self.last_latency_s = float("nan")
         self.last_compute_s = float("nan")
         self.model_id = ""
+        self._loops = threading.local()  # an asyncio loop per calling thread, kept
+
+    def _event_loop(self) -> asyncio.AbstractEventLoop:
+        """This thread's event loop for the gathered queries, created once: ``asyncio.run`` per
+        call costs 35–150 ms on the main thread here (its SIGINT handler swap; 6 × 100-state queries
+        over Zenoh, 2-core VM: 53 ms with it, 15 ms on a kept loop or a worker thread)."""
+        loop = getattr(self._loops, "loop", None)
+        if loop is None or loop.is_closed():
+            loop = self._loops.loop = asyncio.new_event_loop()
+        return loop
 
     def min_distances(self, q, points, radii=None, gradients=True) -> MinDistances:
         r = self.client.query(np.atleast_2d(q), points, mode="min", gradients=gradients, radii=radii,
@@ -326,7 +336,7 @@ class ClientProvider:
                                           for q, pts in groups), return_exceptions=True)
 
         t0 = time.perf_counter()
-        rs = asyncio.run(all_of())
+        rs = self._event_loop().run_until_complete(all_of())
         for r in rs:
             if isinstance(r, BaseException):
                 raise r
