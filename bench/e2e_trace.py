@@ -224,7 +224,7 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
                     return await asyncio.gather(*(client.query_async(qs, pts, mode="min", radii=radii, timeout=5,
                                                                      argmin=False) for qs, pts in groups))
 
-                loop = asyncio.new_event_loop()  # (kept: asyncio.run swaps the SIGINT handler, ~40 ms here)
+                loop = asyncio.new_event_loop()  # kept (asyncio.run per call: +35–150 ms on the main thread here)
                 calls.append(("predicted6", lambda: loop.run_until_complete(all_of())))
             out = {label: latency_percentiles(timed_calls(fn, args.queries, warmup=20)[0]) for label, fn in calls}
             for _ in range(args.queries + 20):

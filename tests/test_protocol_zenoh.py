@@ -205,8 +205,8 @@ def test_provider_sends_groups_at_once_with_the_same_answers(client):
     with pytest.raises(IdfError):  # a bad group (radii of the wrong length) fails the call ...
         prov.min_distance_values_many(groups, radii)
     assert client.status().requests_ok - before == 2  # ... after the good ones were answered
-    # each calling thread keeps one event loop (asyncio.run per call swaps the main thread's
-    # SIGINT handler: tens of ms); the loop survives a failed call and serves another thread apart
+    # each calling thread keeps one event loop (asyncio.run per call cost tens of ms on the main
+    # thread); the loop survives a failed call, and another thread gets its own
     loop = prov._event_loop()
     assert not loop.is_running() and prov._event_loop() is loop
     for again, first in zip(prov.min_distance_values_many(groups[:2], radii), many):

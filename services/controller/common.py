@@ -303,8 +303,9 @@ class ClientProvider:
 
     def _event_loop(self) -> asyncio.AbstractEventLoop:
         """This thread's event loop for the gathered queries, created once: ``asyncio.run`` per
-        call costs 35–150 ms on the main thread here (its SIGINT handler swap; 6 × 100-state queries
-        over Zenoh, 2-core VM: 53 ms with it, 15 ms on a kept loop or a worker thread)."""
+        call cost 35–150 ms more on the main thread here (6 × 100-state queries over Zenoh, 2-core
+        VM: 53 ms p50 against 15 ms on a kept loop, on a worker thread, or with a non-default SIGINT
+        handler, for which asyncio.run installs none of its own)."""
         loop = getattr(self._loops, "loop", None)
         if loop is None or loop.is_closed():
             loop = self._loops.loop = asyncio.new_event_loop()
