@@ -6,9 +6,13 @@ from :mod:`protocol.server`; the numbers come from the engine. What this module 
 
 * joint-limit validation at the boundary (the model is only trained within the limits);
 * dynamic batching: up to ``max_batch`` queued queries (by default those that queued up while the
-  previous launch ran; ``batch_wait_s`` > 0 also waits that long after the first) are grouped into as few engine launches as possible — ``pairs`` queries with the same
-  options are concatenated; ``min`` and ``grid`` queries that share the same points and radii are
-  concatenated along the configurations; the rest run one after another;
+  previous launch ran; ``batch_wait_s`` > 0 also waits that long after the first) are grouped
+  into as few engine launches as possible — ``pairs`` queries with the same options are
+  concatenated; ``min`` and ``grid`` queries that share the same points and radii are concatenated
+  along the configurations; small ``grid`` queries, small ``min`` queries with gradients where the
+  engine runs them dense, and small distances-only ``min`` queries over different point sets are
+  expanded to pairs and run as one ``pairs`` launch (reduced on the host); the rest run one after
+  another;
 * engine warm-up (kernel compilation) before the server reports ready.
 """
 
@@ -180,7 +184,7 @@ class DistanceHandler:
         reduction, against a launch per point set. Queries sharing their points stay one min launch
         when no other point set is in the batch."""
         by_base: dict[tuple, list[tuple]] = {}
-        for key, members in groups.items():
+        for key, members in groups.items():  # keys: (mode, gradients, links, …) (_group_key)
             if key[0] is QueryMode.MIN and not key[1] and all(
                 queries[i].evaluations <= DENSE_FUSION_MAX_PAIRS for i in members
             ):
