@@ -134,7 +134,8 @@ class IdfClient:
         *,
         argmin: bool = True,
     ) -> DistanceResult:
-        """:meth:`query` for asyncio: no thread is blocked while waiting for the reply."""
+        """:meth:`query` for asyncio: no thread is blocked while waiting for the reply. Run it on
+        one kept event loop: ``asyncio.run`` per call adds a millisecond or more (docs/latency.md)."""
         dq = self._build(q, points, mode, gradients, radii, links, timeout, argmin)
         key = self._key(server_id)
         loop = asyncio.get_running_loop()
