@@ -217,7 +217,9 @@ def _variant(name: str, args: argparse.Namespace, trace_path: Path) -> dict:
             if args.case == "rollout":
                 # MPPI with obstacle prediction (τ = 0.3 s, dt = 0.05 s): the same states in 6 groups,
                 # each against the spheres at its predicted time, all in flight at once as
-                # ClientProvider.min_distance_values_many sends them (the server fuses them)
+                # ClientProvider.min_distance_values_many sends them (the server fuses them); not
+                # that method itself: services.controller.common imports pinocchio, which the lite
+                # device pack this bench runs from lacks
                 groups = [(qs, y + np.float32(0.01 * i)) for i, qs in enumerate(np.array_split(q, 6))]
 
                 async def all_of():

@@ -306,6 +306,10 @@ def test_stage_timer_and_obstacle_points():
     assert pts.shape == vel.shape == (5, 3) and radii.tolist() == [0.1, 0.2, 0, 0, 0]
     np.testing.assert_allclose(vel[:2], [[0.0, 0.3, 0.4], [0.0, 0.0, 0.0]])
     np.testing.assert_allclose(np.linalg.norm(vel, axis=1), [0.5, 0, 0, 0, 0])  # QP-IK's speed bounds
+    assert not vel[2:].any()  # the cloud points: static
+    still = ObstacleSet(spheres=Spheres(centers=np.zeros((2, 3)), radii=[0.05, 0.1]))  # no velocities given
+    assert obstacle_points(still)[2].shape == (2, 3) and not obstacle_points(still)[2].any()
+    assert obstacle_points(None)[2].shape == (0, 3)
 
 
 class _Slow:

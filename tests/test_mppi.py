@@ -705,24 +705,6 @@ def _bad_goal():
                            position_tolerance_m=0.0, orientation_tolerance_rad=0.0)
 
 
-def test_obstacle_points_velocities_follow_the_points_order():
-    """services.controller.common.obstacle_points' velocities line up with its points: the
-    spheres' velocities (zeros when the message has none), then zeros for the cloud points."""
-    from protocol import ObstacleSet, PointCloud, Spheres
-    from services.controller.common import obstacle_points
-
-    v = np.array([[0.1, 0.0, -0.2], [0.0, 0.3, 0.0]])
-    msg = ObstacleSet(spheres=Spheres(centers=np.zeros((2, 3)), radii=[0.05, 0.1], velocities=v),
-                      clouds=(PointCloud(points=np.ones((4, 3))),))
-    pts, _, vel = obstacle_points(msg)
-    assert vel.shape == pts.shape == (6, 3)
-    np.testing.assert_allclose(vel[:2], v)
-    assert not vel[2:].any()
-    still = ObstacleSet(spheres=Spheres(centers=np.zeros((2, 3)), radii=[0.05, 0.1]))
-    assert obstacle_points(still)[2].shape == (2, 3) and not obstacle_points(still)[2].any()
-    assert obstacle_points(None)[2].shape == (0, 3)
-
-
 def test_service_flags_build_the_config():
     import argparse
 

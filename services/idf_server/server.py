@@ -107,6 +107,10 @@ class DistanceHandler:
 
     def __call__(self, dq: DistanceQuery) -> DistanceAnswer:
         self._check(dq)
+        return self._answer(dq)
+
+    def _answer(self, dq: DistanceQuery) -> DistanceAnswer:
+        """One checked query, one launch."""
         return self._run(dq.mode, dq.q, dq.points, dq.radii, dq.gradients, dq.links, dq.omit_argmin)
 
     def _run(self, mode, q, points, radii, gradients, links, omit_argmin: bool = False) -> DistanceAnswer:
@@ -201,8 +205,7 @@ class DistanceHandler:
     def _fused(self, qs: list[DistanceQuery], dense: bool) -> list[DistanceAnswer]:
         """One launch for the queries of a group (``dense``: the "dense" group, expanded to pairs)."""
         if len(qs) == 1:  # already checked by batch()
-            dq = qs[0]
-            return [self._run(dq.mode, dq.q, dq.points, dq.radii, dq.gradients, dq.links, dq.omit_argmin)]
+            return [self._answer(qs[0])]
         first = qs[0]
         if dense:
             return self._fused_dense(qs)
