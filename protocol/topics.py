@@ -85,6 +85,7 @@ class Subscriber(Generic[M]):
         self.rejected = 0
         self.dropped = 0
         self.last_error: ProtocolError | None = None
+        self.latest_rejected = False  # the newest sample was refused (``latest()`` is older than it)
         self._sub = session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -94,11 +95,13 @@ class Subscriber(Generic[M]):
             with self._lock:
                 self.rejected += 1
                 self.last_error = exc
+                self.latest_rejected = True
             log.warning("%s: rejected a sample: %s", self.key, exc)
             return
         with self._lock:
             self.received += 1
             self._latest = msg
+            self.latest_rejected = False
             while True:
                 try:
                     self._queue.put_nowait(msg)

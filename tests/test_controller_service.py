@@ -218,6 +218,18 @@ def test_realtime_commands_reach_goal_and_safe_stop_on_stale_inputs(robot):
         assert late and all(np.all(c.values == 0.0) for c in late)
         stack.start_server()
         assert _wait(lambda: np.abs(stack.commands_since(time.monotonic() - 0.05)[-1].values).max() > 0.01, 10.0)
+
+        # an obstacle message no one can decode: the scene is unknown, so safe stop (whatever
+        # --obstacle-timeout says, here unset) until a valid one arrives, not the old set kept
+        with stack.lock:
+            stack.obstacle_set = None  # (the 10 Hz re-publish would overwrite it)
+        stack.session.put(stack.keys.obstacles, b"not an obstacle set")
+        t_stop = time.monotonic()
+        time.sleep(0.4)
+        late = stack.commands_since(t_stop + 0.1)
+        assert late and all(np.all(c.values == 0.0) for c in late)
+        stack.set_spheres(side[None], [0.05])
+        assert _wait(lambda: np.abs(stack.commands_since(time.monotonic() - 0.05)[-1].values).max() > 0.01, 10.0)
     finally:
         report, err = _stop(proc)
         stack.close()
@@ -227,9 +239,10 @@ def test_realtime_commands_reach_goal_and_safe_stop_on_stale_inputs(robot):
         assert report["stages"][stage]["count"] > 0 and report["stages"][stage]["p50_ms"] >= 0
     reasons = report["safe_stop"]["ticks_by_reason"]
     assert reasons.get("state_stale", 0) > 0 and reasons.get("idf_unavailable", 0) > 0
-    assert report["safe_stop"]["stops"] >= 2 and not report["safe_stop"]["stopped"]
+    assert reasons.get("obstacles_stale", 0) > 0 and report["obstacles_rejected"] == 1
+    assert report["safe_stop"]["stops"] >= 3 and not report["safe_stop"]["stopped"]
     assert report["counts"]["qp_failures"] == 0
-    assert "safe-stop" in err and "resumed" in err
+    assert "safe-stop" in err and "resumed" in err and "obstacles rejected" in err
 
 
 def test_lockstep_one_command_per_state(robot):
@@ -349,3 +362,37 @@ def test_pipelined_provider_answers_previous_query_to_first_order(robot):
     with pytest.raises(Exception, match="no server"):
         failing.min_distances(q0[None], pts, radii)
     failing.close()
+
+
+@pytest.mark.parametrize("pairs_mode", ["closest", "per-sphere"])
+def test_qp_ik_discounts_pipelined_answer_age_by_obstacle_speed(robot, pairs_mode, monkeypatch):
+    """An answer asked ``last_age_s`` ago (PipelinedProvider): every pair's clearance is reduced by
+    its obstacle's speed × that age before the QP sees it, with either way of pairing."""
+    import services.controller.qp_ik as qp_mod
+    from idf.control.provider import MinDistances
+    from services.controller.qp_ik import QpIkController, QpIkServiceConfig
+
+    K, dof = robot.num_links, robot.dof
+
+    class Aged:
+        last_age_s = 0.015
+
+        def min_distances(self, q, pts, radii=None, gradients=True):
+            return MinDistances(np.full((1, K), 0.1), np.zeros((1, K), int), np.full((1, K, dof), 0.01))
+
+        def grid_distances(self, q, pts, radii=None, gradients=True):
+            return np.full((1, len(pts), K), 0.1), np.full((1, len(pts), K, dof), 0.01)
+
+    seen = {}
+    solve = qp_mod.solve_qp_ik
+
+    def spy(robot_, q, goal, cfg, pairs, **kw):
+        seen["d"] = pairs.distances.copy()
+        return solve(robot_, q, goal, cfg, pairs, **kw)
+
+    monkeypatch.setattr(qp_mod, "solve_qp_ik", spy)
+    ctrl = QpIkController(robot, QpIkServiceConfig(obstacle_pairs=pairs_mode), Aged())
+    ctrl.set_goal(Goal(position=robot.ee_pose(READY)[:3, 3] + np.array([0.1, 0.0, 0.0]), position_only=True))
+    obstacles = ObstacleSet(spheres=Spheres(centers=[[0.4, 0.0, 0.4]], radii=[0.05], velocities=[[0.0, 0.0, 1.0]]))
+    ctrl.tick(JointState(positions=READY, velocities=np.zeros(dof), sequence=1), True, obstacles)
+    np.testing.assert_allclose(seen["d"], 0.1 - 1.0 * 0.015)

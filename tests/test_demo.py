@@ -307,7 +307,9 @@ def test_per_sphere_pairs_constrain_every_link_and_sphere():
     # per-sphere pairs through the pipelined provider (grid queries overlapped with the solve)
     from services.controller.common import PipelinedProvider
 
-    pipe = PipelinedProvider(GridField(), max_age_s=1.0, timeout_s=1.0)
+    # a stopped clock: answers of age 0, so no speed × age discount (tested with the controller
+    # service) — what is left is the first-order correction in q
+    pipe = PipelinedProvider(GridField(), max_age_s=1.0, timeout_s=1.0, now=lambda: 0.0)
     piped = QpIkController(robot, QpIkServiceConfig(obstacle_pairs="per-sphere", idf_pipeline=True), pipe)
     first = piped._per_sphere_pairs(READY, obs, pts, radii, speeds)  # waits for its own answers
     np.testing.assert_allclose(first.distances, pairs.distances)

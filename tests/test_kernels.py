@@ -13,6 +13,8 @@ path. Tolerances (fp32):
 from __future__ import annotations
 
 import dataclasses
+import gc
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +23,9 @@ import warp as wp
 
 from idf.errors import ConfigError, IdfError, ModelFormatError, ValidationError
 from idf.model.torch_model import reference
-from idf.model.weights import Architecture, IdfWeights
+from idf.model.weights import Architecture, IdfWeights, load_weights
 from services.idf_server.engine import EngineConfig, IdfEngine
+from services.idf_server.server import DEFAULT_MODEL
 from services.idf_server.kernels import EPILOGUES
 from services.idf_server.kernels.mma import MMA_PRECISIONS, fragments, mma_layout_for, pack_mma
 
@@ -578,3 +581,30 @@ def test_simt_kernel_choice_layouts_and_bad_configurations(weights):
         simt_layout_for(weights, True, 256).check(7, "fp32", True)
     with pytest.raises(ValueError, match="tangents"):
         simt_kernel(simt_layout_for(weights, True, 64), 3)
+
+
+def test_fp32_refuses_points_where_the_mlp_overflows():
+    """A point ~1e38 m out overflows inside the fp32 MLP; the kernels' ReLU maps the NaN to 0
+    and the answer was a plausible 0.47 m. Such points are refused like the half types' far points."""
+    eng = IdfEngine(load_weights(DEFAULT_MODEL))
+    q = np.zeros((1, 7))
+    far = np.array([[1e38, -1e38, 1e38]], np.float32)
+    for call in (lambda: eng.min(q, far), lambda: eng.pairs(q, far), lambda: eng.grid(q, far)):
+        with pytest.raises(ValidationError, match="beyond"):
+            call()
+    assert np.isfinite(eng.pairs(q, np.array([[2000.0, 0, 0]]))[0]).all()  # far but representable: answered
+
+
+def test_link_selections_do_not_accumulate_device_arrays():
+    eng = IdfEngine(load_weights(DEFAULT_MODEL))
+    q, y = np.zeros((1, 7)), np.zeros((1, 3))
+    ref = eng.pairs(q, y)[0]
+    for lk in itertools.islice(itertools.permutations(range(9), 3), 300):
+        d, _ = eng.pairs(q, y, links=list(lk))
+        np.testing.assert_array_equal(d[0], ref[0, list(lk)])
+    gc.collect()
+    assert len(eng._links_dev) <= eng.config.plan_cache
+    # plans still cached after their links array left the LRU answer with the right columns
+    for lk in itertools.islice(itertools.permutations(range(9), 3), 300 - eng.config.plan_cache, 300):
+        d, _ = eng.pairs(q, y, links=list(lk))
+        np.testing.assert_array_equal(d[0], ref[0, list(lk)])

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import subprocess
+import warnings
 import sys
 from pathlib import Path
 
@@ -24,6 +25,7 @@ from idf.model.train import (NormalizedIdf, RunLimits, TrainConfig, fit, load_ch
                              weighted_loss_sums)
 from idf.model.weights import Architecture, load_weights, save_weights
 from idf.robot import load_robot
+from services.idf_server.server import DEFAULT_MODEL
 
 ROBOT = load_robot("panda", shared=True)
 LINKS = ROBOT.link_names
@@ -341,3 +343,40 @@ def test_plot_errors_writes_a_png(tmp_path):
     true = np.random.default_rng(0).uniform(-0.03, 0.5, size=(500, 9))
     path = plot_errors(true + 0.005, true, LINKS, tmp_path / "e.png")
     assert path.stat().st_size > 10_000
+
+
+def _shipped_arrays():
+    with np.load(DEFAULT_MODEL, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    return arrays, json.loads(str(arrays["meta"]))
+
+
+def test_weights_that_overflow_float32_are_refused(tmp_path):
+    arrays, meta = _shipped_arrays()
+    meta.pop("model_id")
+    w2 = arrays["W2"].astype(np.float64)
+    w2[0, 0] = 1e39  # finite in the file, inf once cast to the engine's float32
+    arrays.update(W2=w2, meta=np.array(json.dumps(meta)))
+    np.savez(tmp_path / "m.npz", **arrays)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "overflow encountered in cast" either
+        with pytest.raises(ModelFormatError, match="not finite"):
+            load_weights(tmp_path / "m.npz")
+
+
+@pytest.mark.parametrize("bad_meta", [
+    [1, 2],
+    {"architecture": ["abc"]},
+    {"architecture": {"dof": "7"}},
+], ids=["meta-list", "arch-list", "dof-string"])
+def test_malformed_metadata_is_a_model_format_error(tmp_path, bad_meta):
+    arrays, meta = _shipped_arrays()
+    if isinstance(bad_meta, dict):
+        if isinstance(bad_meta["architecture"], dict):
+            bad_meta = {**meta, "architecture": {**meta["architecture"], **bad_meta["architecture"]}}
+        else:
+            bad_meta = {**meta, **bad_meta}
+    arrays["meta"] = np.array(json.dumps(bad_meta))
+    np.savez(tmp_path / "m.npz", **arrays)
+    with pytest.raises(ModelFormatError):
+        load_weights(tmp_path / "m.npz")

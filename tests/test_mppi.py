@@ -629,10 +629,8 @@ def test_service_message_handling(robot, provider):
 
     cmd = ctrl.tick(None, False, None)  # no state yet
     assert cmd.mode == "velocity" and not cmd.values.any() and ctrl.safe.active == {"state_stale"}
-    cmd = ctrl.tick(state(0, 1), True, None)  # no goal: brake, not a safe stop
-    assert cmd.mode == "acceleration" and not ctrl.safe.stopped
-    np.testing.assert_allclose(cmd.values, np.clip(-qd / cfg.mppi.control_dt, -ctrl.a_max, ctrl.a_max))
-    assert np.all(cmd.values < 0)
+    cmd = ctrl.tick(state(0, 1), True, None)  # no goal: stand still, not a safe stop
+    assert cmd.mode == "velocity" and not cmd.values.any() and not ctrl.safe.stopped
 
     ee = robot.ee_pose(Q_HOME)[:3, 3]
     ctrl.set_goal(Goal(position=ee + np.array([0.0, 0.2, -0.1]), position_only=True))
@@ -647,15 +645,17 @@ def test_service_message_handling(robot, provider):
 
     flaky.down = True
     cmd = ctrl.tick(state(60, 4), True, obstacles)
-    assert cmd.mode == "acceleration" and ctrl.safe.active == {"idf_unavailable"}
+    assert cmd.mode == "velocity" and not cmd.values.any() and ctrl.safe.active == {"idf_unavailable"}
     assert "no distance server" in ctrl.last_idf_error and ctrl.counts["idf_errors"] == 1
     flaky.down = False
     ctrl.tick(state(80, 5), True, obstacles)
     assert not ctrl.safe.stopped and ctrl.counts["policy_restarts"] == 2 and ctrl.safe.stops == 2
+    ctrl.tick(state(80, 5), True, obstacles)  # the same state again (iteration faster than the states)
+    assert ctrl.counts["policy_restarts"] == 2 and ctrl.mppi.iteration == 2  # kept, not restarted
     ctrl.tick(state(10, 6), True, obstacles)  # time went back (a reset): policy restarted
     assert ctrl.counts["policy_restarts"] == 3
     cmd = ctrl.tick(state(30, 7), True, obstacles, obstacles_fresh=False)
-    assert cmd.mode == "acceleration" and ctrl.safe.active == {"obstacles_stale"}
+    assert cmd.mode == "velocity" and not cmd.values.any() and ctrl.safe.active == {"obstacles_stale"}
     ctrl.set_goal(_bad_goal())
     assert ctrl.counts["bad_goals"] == 1 and ctrl.goal is not None  # the previous goal is kept
 
@@ -664,6 +664,43 @@ def test_service_message_handling(robot, provider):
     assert rep["heuristic"]["active_fraction"] >= 0 and rep["safe_stop"]["stops"] == 3
     json_safe = __import__("json").dumps(rep, default=float)
     assert "idf_unavailable" in json_safe
+    ctrl.close()
+
+
+def test_service_safe_stop_never_reverses_a_stopped_robot(robot):
+    """A stalled distance server: every iteration waits --idf-timeout, then fails. The simulator
+    holds each command until the next (its watchdog: 0.1 s) and brakes on its own meanwhile; the
+    safe-stop command must not then drive the stopped robot backwards."""
+    from protocol import Goal, JointState, ObstacleSet, Spheres
+    from protocol.errors import RequestTimeoutError
+    from idf.sim.integrator import IntegratorConfig, JointIntegrator, JointLimits
+    from services.controller.mppi import MppiController, MppiServiceConfig
+
+    class Stalled:
+        def min_distances(self, *args, **kwargs):
+            raise RequestTimeoutError("no reply")
+
+    cfg = MppiServiceConfig(device="cpu", mppi=MppiConfig(particles=16, horizon=4))
+    ctrl = MppiController(robot, cfg, Stalled())
+    sim = JointIntegrator(JointLimits.of_robot(robot), IntegratorConfig(1e-3, 0.1))
+    sim.reset(Q_HOME, np.full(7, 0.1))
+    sim.command("acceleration", np.zeros(7))
+    ee = robot.ee_pose(Q_HOME)[:3, 3]
+    ctrl.set_goal(Goal(position=ee + np.array([0.0, 0.2, -0.1]), position_only=True))
+    obstacles = ObstacleSet(spheres=Spheres(centers=[ee + 0.3], radii=[0.05]))
+    lowest = np.inf
+    for k in range(4):
+        st = JointState(positions=sim.q.copy(), velocities=sim.qd.copy(), stamp_ns=int(sim.t * 1e9), sequence=k + 1)
+        cmd = ctrl.tick(st, True, obstacles)
+        for _ in range(int(cfg.idf_timeout_s / 1e-3)):  # the sim runs on while the query waits
+            sim.step()
+            lowest = min(lowest, sim.qd.min())
+        sim.command(cmd.mode, cmd.values)
+    for _ in range(200):
+        sim.step()
+        lowest = min(lowest, sim.qd.min())
+    assert ctrl.safe.active == {"idf_unavailable"}
+    assert lowest >= -1e-9  # it only ever braked: no joint reversed
     ctrl.close()
 
 

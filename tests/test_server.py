@@ -15,7 +15,7 @@ import pytest
 import zenoh
 
 from idf.model.torch_model import reference
-from idf.model.weights import load_weights
+from idf.model.weights import Architecture, IdfWeights, load_weights, save_weights
 from idf.robot import load_robot
 from protocol import IdfClient
 from protocol.errors import ErrorCode, ProtocolError
@@ -23,8 +23,8 @@ from protocol.keys import Keys
 from protocol.messages import DistanceQuery, QueryMode
 from protocol.zenoh_config import ZenohOptions, open_session
 from services.idf_server.engine import IdfEngine
-from idf.errors import ValidationError
-from services.idf_server.server import DEFAULT_MODEL, DistanceHandler
+from idf.errors import ConfigError, ValidationError
+from services.idf_server.server import DEFAULT_MODEL, DistanceHandler, IdfServer, ServerConfig
 from services.orchestrate import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -352,3 +352,13 @@ def test_float32_states_are_checked_against_the_float64_limits():
             q64[0, j] = side[j] + (1e-9 if step > 0 else -1e-9)
             with pytest.raises(ValidationError, match=f"joint {j}'s limits"):
                 handler(DistanceQuery(q=q64, points=y, mode=QueryMode.MIN))
+
+
+@pytest.mark.parametrize("arch", [Architecture(dof=6), Architecture(outputs=7)], ids=["dof6", "outputs7"])
+def test_server_refuses_a_model_that_does_not_fit_the_robot(tmp_path, arch):
+    """A model without link/joint names whose joints or outputs differ from the robot's must not
+    start a server that then fails every query (the check runs before any Zenoh use)."""
+    path = tmp_path / "m.npz"
+    save_weights(path, IdfWeights.random(arch, seed=0, meta={"robot": "panda"}))
+    with pytest.raises(ConfigError, match="joints"):
+        IdfServer(None, ServerConfig(model=str(path), device="cpu", warmup=False))

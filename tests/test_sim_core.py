@@ -130,6 +130,25 @@ def test_position_limits_stop_without_overshoot(limits, side, mode):
     assert np.allclose(it.qd, 0.0, atol=1e-9)
 
 
+def test_reset_refuses_a_velocity_that_cannot_stop_before_a_limit(limits):
+    """Reset next to a limit, moving towards it faster than the acceleration limit can stop:
+    refused (the first step would otherwise decelerate ~130x beyond the limit); the same speed
+    away from the limit, or further from it, is fine."""
+    q = Q_MID.copy()
+    q[0] = limits.upper[0] - 1e-3
+    qd = np.zeros(7)
+    qd[0] = 0.9 * limits.velocity[0]
+    with pytest.raises(ValidationError, match="qd: joint 0 .* cannot stop"):
+        integrator(limits).reset(q, qd)
+    it = integrator(limits)
+    it.reset(q, -qd)  # away from it
+    q[0] = limits.upper[0] - qd[0] ** 2 / (2 * limits.acceleration[0]) - 0.01  # room enough
+    it.reset(q, qd)
+    for _ in range(400):
+        it.step()
+        assert np.all(np.abs(it.qdd) <= limits.acceleration * (1 + 1e-9)) and np.all(it.q <= limits.upper)
+
+
 def test_command_timeout_brakes_to_zero(limits):
     timeout = 0.1
     it = integrator(limits, timeout)
@@ -251,6 +270,12 @@ def _scenario(**over) -> dict:
         ({"point_clouds": [{"center": [0, 0, 0], "size": [1, 1, 1], "count": 5, "faces": ["up"]}]}, "faces"),
         ({"randomize": {"sphere_frequency": 2.0}}, "sphere_frequency"),
         ({"goal": {"position": [0, 0, 0], "orientation": [0, 0, 0, 0]}}, "orientation"),
+        ({"spheres": [{"center": [0, 0, 0], "radius": 1, "motion": "linear", "stop_time": "soon"}]}, "stop_time"),
+        ({"spheres": [{"center": [0, 0, 0], "radius": 1, "motion": "linear", "stop_time": -1.0}]}, "stop_time"),
+        # beyond what one obstacle message carries: refused here, not published and dropped by every peer
+        ({"point_clouds": [{"center": [0, 0, 0], "size": [1, 1, 1], "count": 10**8}]}, "count"),
+        ({"point_clouds": [{"center": [0, 0, 0], "size": [1, 1, 1], "count": 2**19}] * 3}, "in all"),
+        ({"spheres": [{"center": [0, 0, 0], "radius": 1}] * 65_537}, "at most 65536"),
     ],
 )
 def test_bad_scenarios_are_rejected(over, match):
@@ -259,6 +284,17 @@ def test_bad_scenarios_are_rejected(over, match):
         raw.pop("goal")
     with pytest.raises(ConfigError, match=match):
         Scenario.from_dict(raw, "test")
+
+
+def test_scenario_bounds_are_the_protocols():
+    from idf.sim import scenario
+    from protocol.limits import DEFAULT_LIMITS
+
+    assert scenario.MAX_SPHERES == DEFAULT_LIMITS.max_spheres
+    assert scenario.MAX_CLOUD_POINTS == DEFAULT_LIMITS.max_cloud_points
+    raw = _scenario(spheres=[{"center": [0, 0, 0], "radius": 1, "motion": "linear", "velocity": [0.1, 0, 0],
+                              "stop_time": float("inf")}])
+    assert Scenario.from_dict(raw, "test").spheres[0].stop_time == float("inf")
 
 
 def test_sphere_motion_matches_its_formula():

@@ -168,6 +168,41 @@ def test_episode_control(lockstep):
     assert r.metrics.scenario == "fig2"
 
 
+def test_lockstep_idle_state_republished_while_metrics_are_polled(lockstep):
+    """A controller that joins late (or restarts) mid-episode is started by the idle re-publish;
+    episode-control polls (EpisodeRunner reads metrics every 50 ms) must not suppress it."""
+    import threading
+
+    lockstep.client.set_seed(SEED)
+    time.sleep(0.2)
+    states = lockstep.topics.state_subscriber(queue_size=64)
+    stop = threading.Event()
+
+    def poll() -> None:
+        while not stop.is_set():
+            lockstep.client.metrics(timeout=2.0)
+            time.sleep(0.05)
+
+    poller = threading.Thread(target=poll)
+    poller.start()
+    try:
+        s = states.recv(timeout=3.0)  # RequestTimeoutError before the fix
+        assert s.sequence == lockstep.client.metrics().state.sequence  # the same state, re-published
+    finally:
+        stop.set()
+        poller.join()
+        states.close()
+
+
+def test_lockstep_step_is_bounded(lockstep):
+    """A Step beyond MAX_STEP_S of sim time is refused at once instead of freezing the sim thread."""
+    t0 = time.monotonic()
+    with pytest.raises(InvalidArgumentError, match="step.periods"):
+        lockstep.client.step(2**32 - 1, timeout=5.0)
+    assert time.monotonic() - t0 < 5.0
+    assert lockstep.client.metrics(timeout=2.0).metrics is not None  # still answering
+
+
 def test_rerun_recording_and_clean_shutdown(lockstep, rrd):
     from rerun.chunk import RrdReader
 

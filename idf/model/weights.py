@@ -57,6 +57,15 @@ class Architecture:
         return shapes
 
     def validate(self) -> None:
+        def count(v, lo: int = 1) -> bool:  # an integer ≥ lo (JSON numbers as 7.0 or "7" are not)
+            return isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= lo
+
+        hidden_ok = isinstance(self.hidden, tuple) and len(self.hidden) > 0 and all(count(h) for h in self.hidden)
+        if not (hidden_ok and count(self.dof) and count(self.outputs) and count(self.skip_layer, 0)):
+            raise ModelFormatError(
+                f"architecture: dof {self.dof!r}, outputs {self.outputs!r}, skip_layer {self.skip_layer!r}, "
+                f"hidden {self.hidden!r}: expected positive integers (a non-empty tuple of them for hidden)"
+            )
         if self.activation != "relu" or self.features != "q,cos_q,sin_q,y":
             raise ModelFormatError(
                 f"architecture: activation {self.activation!r} / features {self.features!r} "
@@ -95,10 +104,14 @@ class IdfWeights:
                 raise ModelFormatError(
                     f"layer {i}: W{i} {w.shape} / b{i} {b.shape}, expected ({o}, {n}) / ({o},)"
                 )
+            if np.asarray(w).dtype.kind not in "fiu" or np.asarray(b).dtype.kind not in "fiu":
+                raise ModelFormatError(f"layer {i}: W{i} / b{i} are {np.asarray(w).dtype} / {np.asarray(b).dtype}, expected real numbers")
+        with np.errstate(over="ignore"):  # checked below: a float64 value beyond float32's range becomes inf
+            self.weights = [np.ascontiguousarray(w, np.float32) for w in self.weights]
+            self.biases = [np.ascontiguousarray(b, np.float32) for b in self.biases]
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             if not (np.all(np.isfinite(w)) and np.all(np.isfinite(b))):
-                raise ModelFormatError(f"layer {i}: weights are not finite")
-        self.weights = [np.ascontiguousarray(w, np.float32) for w in self.weights]
-        self.biases = [np.ascontiguousarray(b, np.float32) for b in self.biases]
+                raise ModelFormatError(f"layer {i}: weights are not finite in float32")
 
     @property
     def model_id(self) -> str:
@@ -174,6 +187,8 @@ def load_weights(
         meta = json.loads(str(data["meta"]))
     except json.JSONDecodeError as exc:
         raise ModelFormatError(f"{path}: meta is not JSON ({exc})") from exc
+    if not isinstance(meta, dict):
+        raise ModelFormatError(f"{path}: meta is a JSON {type(meta).__name__}, expected an object")
     if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
         raise ModelFormatError(
             f"{path}: format {meta.get('format')!r} v{meta.get('format_version')}, "
@@ -183,7 +198,8 @@ def load_weights(
         a = dict(meta["architecture"])
         a["hidden"] = tuple(a["hidden"])
         arch = Architecture(**a)
-    except (KeyError, TypeError) as exc:
+        arch.validate()  # (before layer_shapes, which trusts the field types)
+    except (KeyError, TypeError, ValueError) as exc:
         raise ModelFormatError(f"{path}: bad architecture metadata ({exc})") from exc
     n = len(arch.layer_shapes())
     try:

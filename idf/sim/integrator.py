@@ -144,6 +144,21 @@ class JointIntegrator:
                 f"qd: joint {j} velocity {qd[j]:.6g} rad/s exceeds its limit "
                 f"{self.limits.velocity[j]:.6g} rad/s"
             )
+        # the braking parabola must hold from the start, or the first step would stop the joint
+        # at its limit with an unbounded deceleration: braking at amax for one step must land
+        # within the stop bound
+        toward_hi = qd > 0
+        room = np.where(toward_hi, self.limits.upper - q, q - self.limits.lower)
+        speed = np.abs(qd)
+        after = np.maximum(speed - self.limits.acceleration * self.config.dt, 0.0)
+        short = after > self._stop_bound(np.maximum(room, 0.0), speed) + 1e-9
+        if np.any(short):
+            j = int(np.argmax(short))
+            raise ValidationError(
+                f"qd: joint {j} velocity {qd[j]:.6g} rad/s cannot stop within its acceleration limit "
+                f"{self.limits.acceleration[j]:.6g} rad/s² before its {'upper' if toward_hi[j] else 'lower'} "
+                f"limit {room[j]:.6g} rad away"
+            )
         self.q = q.copy()
         self.qd = qd.copy()
         self.qdd = np.zeros(self.dof)

@@ -59,6 +59,10 @@ from idf.errors import ConfigError
 MOTIONS = ("static", "sinusoid", "linear")
 FACES = ("+x", "-x", "+y", "-y", "+z", "-z")
 CLOUD_SHAPES = ("box", "points")
+# what one ObstacleSet message may carry (protocol/limits.py: max_spheres, max_cloud_points; a
+# test keeps them equal): a scenario beyond them would be published but refused by every peer
+MAX_SPHERES = 65_536
+MAX_CLOUD_POINTS = 1 << 20
 
 
 def _vec(raw: dict, key: str, where: str, n: int = 3, default: Any = None) -> np.ndarray:
@@ -148,7 +152,8 @@ class SphereObstacle:
             frequency=_num(raw, "frequency", where, default=0.0, lo=0.0),
             phase=_num(raw, "phase", where, default=0.0),
             velocity=_vec(raw, "velocity", where, default=[0.0, 0.0, 0.0]),
-            stop_time=float(raw.get("stop_time", float("inf"))),
+            stop_time=(float("inf") if raw.get("stop_time", float("inf")) == float("inf")
+                       else _num(raw, "stop_time", where, lo=0.0)),
         )
 
 
@@ -196,6 +201,8 @@ class PointCloudObstacle:
                 pts = np.array(raw.get("points", []), dtype=np.float64)
             except (TypeError, ValueError):
                 raise ConfigError(f"{where}.points: expected a list of [x, y, z]") from None
+            if len(pts) > MAX_CLOUD_POINTS:
+                raise ConfigError(f"{where}.points: {len(pts)} points, at most {MAX_CLOUD_POINTS}")
             if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.all(np.isfinite(pts)):
                 raise ConfigError(f"{where}.points: expected a non-empty list of finite [x, y, z]")
             return PointCloudObstacle(name=name, points=pts, shape=shape)
@@ -208,8 +215,8 @@ class PointCloudObstacle:
         if bad or not faces:
             raise ConfigError(f"{where}.faces: unknown {bad or faces}; expected a subset of {list(FACES)}")
         count = raw.get("count")
-        if isinstance(count, bool) or not isinstance(count, int) or count < 1:
-            raise ConfigError(f"{where}.count: expected a positive integer, got {count!r}")
+        if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= MAX_CLOUD_POINTS:
+            raise ConfigError(f"{where}.count: expected a positive integer ≤ {MAX_CLOUD_POINTS}, got {count!r}")
         seed = raw.get("seed", 0)
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise ConfigError(f"{where}.seed: expected a non-negative integer, got {seed!r}")
@@ -328,7 +335,10 @@ class Scenario:
             raise ConfigError(f"{where}.start: expected a list of joint angles (rad), got {start!r}") from None
         if start.ndim != 1 or len(start) == 0 or not np.all(np.isfinite(start)):
             raise ConfigError(f"{where}.start: expected a list of finite joint angles (rad), got {raw.get('start')!r}")
-        return Scenario(
+        n_spheres = len(raw.get("spheres", []))
+        if n_spheres > MAX_SPHERES:
+            raise ConfigError(f"{where}.spheres: {n_spheres}, at most {MAX_SPHERES} (what one obstacle message carries)")
+        scenario = Scenario(
             name=str(raw.get("name", Path(source).stem)),
             description=str(raw.get("description", "")),
             robot=str(raw.get("robot", "panda")),
@@ -342,6 +352,11 @@ class Scenario:
             randomize=Randomization.from_dict(raw.get("randomize", {}), f"{where}.randomize"),
             source=source,
         )
+        total = sum(len(c.points) for c in scenario.point_clouds)
+        if total > MAX_CLOUD_POINTS:
+            raise ConfigError(f"{where}.point_clouds: {total} points in all, at most {MAX_CLOUD_POINTS} "
+                              "(what one obstacle message carries)")
+        return scenario
 
     @staticmethod
     def from_toml(text: str, source: str = "<toml>") -> "Scenario":

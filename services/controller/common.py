@@ -513,8 +513,8 @@ def run_control_loop(cfg, session, keys, ctrl, client: ClientProvider, *, name: 
     dof = ctrl.robot.dof
     topics = Topics(session, keys=keys, dof=dof)
     state_in, obstacles_in, goal_in = Latest(), Latest(), Latest()
-    subs = [topics.state_subscriber(state_in.put, queue_size=1),
-            topics.obstacles_subscriber(obstacles_in.put, queue_size=1),
+    obstacles_sub = topics.obstacles_subscriber(obstacles_in.put, queue_size=1)
+    subs = [topics.state_subscriber(state_in.put, queue_size=1), obstacles_sub,
             topics.goal_subscriber(goal_in.put, queue_size=1)]
     commands = topics.command_publisher()
     token = declare_alive(session, keys, "controller", cfg.controller_id)
@@ -534,12 +534,13 @@ def run_control_loop(cfg, session, keys, ctrl, client: ClientProvider, *, name: 
                  "control_rate_hz_recent": window["hz"], "overruns": loop.overruns if loop else 0}
                 | report_extra()
                 | {"idf_latency_ms": client.last_latency_s * 1e3, "idf_compute_ms": client.last_compute_s * 1e3,
-                   "model_id": client.model_id, "commands": seq}
+                   "model_id": client.model_id, "commands": seq, "obstacles_rejected": obstacles_sub.rejected}
                 | ctrl.report())
 
     reporter = Reporter(report, cfg.report_interval_s, sys.stderr)
     log(running)
     seen_state, seen_goal = 0, 0
+    reported_rejection = False
     deadline = t_start + cfg.duration_s if cfg.duration_s > 0 else float("inf")
     try:
         while not stop.is_set() and time.monotonic() < deadline:
@@ -556,7 +557,14 @@ def run_control_loop(cfg, session, keys, ctrl, client: ClientProvider, *, name: 
                 seen_goal = goal_count
                 ctrl.set_goal(goal_msg)
             obstacles, _, _ = obstacles_in.get()
-            obstacles_fresh = cfg.obstacle_timeout_s <= 0 or obstacles_in.age(now) <= cfg.obstacle_timeout_s
+            # the newest obstacle message refused (too large, malformed): what we hold is not the
+            # scene any more, whatever the timeout — safe stop until a valid one arrives
+            rejected = obstacles_sub.latest_rejected
+            if rejected and not reported_rejection:
+                log(f"obstacles rejected, stopping until a valid set arrives: {obstacles_sub.last_error}")
+            reported_rejection = rejected
+            obstacles_fresh = not rejected and (
+                cfg.obstacle_timeout_s <= 0 or obstacles_in.age(now) <= cfg.obstacle_timeout_s)
             values, mode, stamp_ns = to_command(ctrl.tick(state, fresh, obstacles, obstacles_fresh), state)
             with ctrl.timer.stage("publish"):
                 seq += 1

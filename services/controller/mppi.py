@@ -16,11 +16,14 @@ Safe stop, resumed on the first good iteration (the policy is then restarted fro
 
 * state older than ``--state-timeout`` or invalid → a **velocity** command of zero (the receiver
   brakes within its own limits; our last velocity is unknown);
-* distance server not answering within ``--idf-timeout``, or obstacles older than
-  ``--obstacle-timeout`` (when set) → a braking **acceleration** q̈ = clip(−q̇ / control_dt, ±a_max)
-  from the measured velocity.
+* distance server not answering within ``--idf-timeout``, obstacles older than
+  ``--obstacle-timeout`` (when set), or the newest obstacle message refused (malformed, too large) → the same zero **velocity** command. Not a braking
+  acceleration computed here: the receiver holds a command until the next one (up to its
+  watchdog), and a failed iteration has already waited up to ``--idf-timeout``, so an
+  acceleration from the velocity read before the wait would be applied after the robot
+  stopped and drive it backwards; a held zero velocity is safe however long it is held.
 
-Without a goal the controller brakes to a stand-still (not a safe stop). At exit (realtime) it
+Without a goal the controller commands zero velocity too (not a safe stop). At exit (realtime) it
 publishes a zero velocity command.
 
 Reports: one JSON line on stderr every ``--report-interval`` s and a final JSON object as the
@@ -162,9 +165,10 @@ class MppiController:
             self.counts["bad_goals"] += 1
             self.log(f"goal rejected: {exc}")
 
-    def brake(self, qd: np.ndarray) -> np.ndarray:
-        """q̈ (rad/s²) that stops within one control period where the limits allow."""
-        return np.clip(-qd / self.cfg.mppi.control_dt, -self.a_max, self.a_max)
+    def stop(self) -> Command:
+        """Stand still: a zero velocity, which the receiver tracks within its own limits and
+        which stays safe however long it is held (an acceleration would not)."""
+        return Command(self.zero, "velocity")
 
     def _obstacle_arrays(self, obstacles):
         if obstacles is not self._obstacles_msg:  # convert once per message
@@ -173,9 +177,11 @@ class MppiController:
         return self._points
 
     def _elapsed(self, stamp_ns: int) -> float | None:
-        """Time since the previous state (s) to shift the policy by; None restarts it."""
+        """Time since the previous state (s) to shift the policy by; None restarts it (first
+        state, time went back: a reset, or a gap over MAX_SHIFT_S). The same state read again (an
+        iteration faster than the state rate, a lockstep re-publish) is 0: no shift."""
         last, self._last_stamp = self._last_stamp, stamp_ns
-        if last is None or stamp_ns <= last:
+        if last is None or stamp_ns < last:
             return None
         dt = (stamp_ns - last) * 1e-9
         return dt if dt <= MAX_SHIFT_S else None
@@ -188,19 +194,19 @@ class MppiController:
                 self.counts["bad_states"] += 1
             self.safe.update({"state_stale" if state is None or state.dof == self.robot.dof else "state_invalid"})
             self._restart = True
-            return Command(self.zero, "velocity")
+            return self.stop()
         q = np.asarray(state.positions, np.float64)
         qd = np.asarray(state.velocities, np.float64)
         elapsed = self._elapsed(int(state.stamp_ns))
         if not obstacles_fresh:
             self.safe.update({"obstacles_stale"})
             self._restart = True
-            return Command(self.brake(qd), "acceleration")
+            return self.stop()
         if self.goal is None:
             self.counts["idle"] += 1
             self.safe.update(set())
             self._restart = True
-            return Command(self.brake(qd), "acceleration")
+            return self.stop()
         if self._restart or elapsed is None:
             self.mppi.reset()
             self.counts["policy_restarts"] += 1
@@ -216,7 +222,7 @@ class MppiController:
             self.log(f"iteration refused: {exc}")
             self.safe.update({"input_invalid"})
             self._restart = True
-            return Command(self.brake(qd), "acceleration")
+            return self.stop()
         except (IdfError, TimeoutError) as exc:  # the distance service (protocol errors are IdfErrors)
             self.counts["idf_errors"] += 1
             if str(exc) != self.last_idf_error:
@@ -224,7 +230,7 @@ class MppiController:
             self.last_idf_error = str(exc)
             self.safe.update({"idf_unavailable"})
             self._restart = True
-            return Command(self.brake(qd), "acceleration")
+            return self.stop()
         self.safe.update(set())
         self._record(step, q)
         return Command(step.action, "acceleration")

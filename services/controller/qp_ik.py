@@ -11,7 +11,8 @@ control period per command), so set ``--dt`` to the simulator's control period.
 
 Safe stop: a zero velocity command whenever the state is older than ``--state-timeout``, the
 distance server did not answer within ``--idf-timeout``, the obstacles are older than
-``--obstacle-timeout`` (when set), or the QP failed; control resumes on the first good tick.
+``--obstacle-timeout`` (when set) or the newest obstacle message was refused, or the QP failed;
+control resumes on the first good tick.
 Without a goal the controller holds still (zero velocity), which is not a safe stop.
 
 Reports: one JSON line on stderr every ``--report-interval`` s, and a final JSON object as the
@@ -31,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from idf.control.provider import DistanceProvider, MinDistances
+from idf.control.provider import DistanceProvider
 from idf.control.qp_ik import COLLISION_MODES, CollisionPairs, QpIkConfig, QpWorkspace, solve_qp_ik
 from idf.control.tasks import PoseGoal, pose_error
 from idf.errors import ConfigError, IdfError
@@ -178,10 +179,7 @@ class QpIkController:
                 else:
                     with self.timer.stage("idf"):
                         md = self.provider.min_distances(q[None], pts, radii, True)
-                    age = getattr(self.provider, "last_age_s", 0.0)  # pipelined: obstacles moved since
-                    if age > 0:
-                        md = MinDistances(md.distances - speeds[md.argmin] * age, md.argmin, md.gradients)
-                    pairs = CollisionPairs.from_min_distances(md, speeds)
+                    pairs = self._aged(CollisionPairs.from_min_distances(md, speeds))
                 self.idf_min_clearance_m = min(self.idf_min_clearance_m, float(pairs.distances.min()))
             except (IdfError, TimeoutError) as exc:
                 self.counts["idf_errors"] += 1
@@ -206,6 +204,15 @@ class QpIkController:
         self.safe.update(reasons)
         return self.zero if reasons else res.velocity
 
+    def _aged(self, pairs: CollisionPairs) -> CollisionPairs:
+        """Pairs of an answer asked ``last_age_s`` ago (the pipelined provider): each obstacle
+        may have come closer by its speed × that age since."""
+        age = getattr(self.provider, "last_age_s", 0.0)
+        if not age > 0:
+            return pairs
+        return CollisionPairs(pairs.distances - pairs.speeds * age, pairs.gradients, pairs.links,
+                              pairs.obstacles, pairs.speeds)
+
     def _per_sphere_pairs(self, q, obstacles, pts, radii, speeds) -> CollisionPairs:
         """One pair per (sphere, link) from a GRID query (``provider.grid_distances``), and the
         cloud points (after the spheres in ``pts``) as one obstacle: per link its closest point."""
@@ -213,10 +220,10 @@ class QpIkController:
         parts = []
         if n_s:
             d, g = self.provider.grid_distances(q[None], pts[:n_s], radii[:n_s], True)
-            parts.append(CollisionPairs.from_grid(d[0], g[0], speeds[:n_s]))
+            parts.append(self._aged(CollisionPairs.from_grid(d[0], g[0], speeds[:n_s])))
         if len(pts) > n_s:
             md = self.provider.min_distances(q[None], pts[n_s:], radii[n_s:], True)
-            cp = CollisionPairs.from_min_distances(md, speeds[n_s:])
+            cp = self._aged(CollisionPairs.from_min_distances(md, speeds[n_s:]))
             parts.append(CollisionPairs(cp.distances, cp.gradients, cp.links, cp.obstacles + n_s, cp.speeds))
         if len(parts) == 1:
             return parts[0]

@@ -202,6 +202,7 @@ class _Plan:
     n_outi: int
     uses: int = 0
     graph: object = None
+    keep: tuple = ()  # device arrays the launches point at that no buffer owns (the link selection)
 
 
 def _align(n: int) -> int:
@@ -239,8 +240,10 @@ class IdfEngine:
         self.is_cuda = self._dev.is_cuda
         self.precision = precision = resolve_precision(precision, weights, self.config, self.is_cuda)
         # half-precision storage overflows (65504) for points ~4 km out (pre-activations grow
-        # ≈ 16 per metre on the shipped model): such points are refused, not answered with inf
-        self._point_limit = HALF_POINT_LIMIT_M if STORAGE_BYTES[precision] == 2 else None
+        # ≈ 16 per metre on the shipped model): such points are refused, not answered with inf.
+        # fp32 overflows too, from ~1e37 m, and the kernels' ReLU turns the resulting NaN into 0:
+        # the answer is then a finite, plausible distance (a point 1e38 m out "0.47 m" from link0)
+        self._point_limit = HALF_POINT_LIMIT_M if STORAGE_BYTES[precision] == 2 else FP32_POINT_LIMIT_M
         self.device_name = self._dev.name if self.is_cuda else _cpu_name()
 
         self._layouts = engine_layouts(weights, precision, self.config, self.is_cuda)
@@ -280,7 +283,9 @@ class IdfEngine:
                 if self.is_cuda and self.config.timing
                 else None
             )
-        self._links_dev: dict[tuple[int, ...], wp.array] = {}
+        # link selections on the device, least recently used dropped beyond plan_cache (a plan's
+        # recorded launches keep the arrays they were built with: Launch.fwd_args, _Plan.keep)
+        self._links_dev: OrderedDict[tuple[int, ...], wp.array] = OrderedDict()
         self._plans: OrderedDict = OrderedDict()
         self._lock = threading.Lock() if self.is_cuda else _CPU_LAUNCH_LOCK
         self.last_timing: Timing | None = None
@@ -452,7 +457,7 @@ class IdfEngine:
         return tuple(int(v) for v in arr)
 
     def _check_points(self, y: np.ndarray) -> None:
-        if self._point_limit is not None and y.size and float(np.abs(y).max()) > self._point_limit:
+        if y.size and float(np.abs(y).max()) > self._point_limit:
             raise ValidationError(
                 f"y: coordinates beyond ±{self._point_limit:g} m are outside what precision {self.precision} "
                 f"represents (max |y| = {float(np.abs(y).max()):.3g} m)"
@@ -516,6 +521,10 @@ class IdfEngine:
         if arr is None:
             arr = wp.array(np.asarray(lk, np.int32), dtype=wp.int32, device=self._dev)
             self._links_dev[lk] = arr
+            while len(self._links_dev) > self.config.plan_cache:
+                self._links_dev.popitem(last=False)
+        else:
+            self._links_dev.move_to_end(lk)
         return arr
 
     def _launch(self, kernel, blocks: int, args: list):
@@ -539,10 +548,11 @@ class IdfEngine:
         S = lay.pairs(T)
         out_d = self._out.view(0, (n, K))
         out_g = self._out.view(_align(n * K), (n, K, self.dof)) if gradients else self._dummy_f3
-        args = [qv, yv, rv, *self._weights_args(), self._links_array(lk), self._dummy_i2,
+        links = self._links_array(lk)
+        args = [qv, yv, rv, *self._weights_args(), links, self._dummy_i2,
                 mode, n, ny, 0, 0, out_d, out_g, self._dummy_f2, self._dummy_i2]  # fmt: skip
         launch = self._launch(self._kernel(lay, T), -(-n // S), args)
-        return _Plan([launch], n_in, n_out, 0)
+        return _Plan([launch], n_in, n_out, 0, keep=(links,))
 
     def _build_min(self, B: int, P: int, gradients: bool, lk: tuple[int, ...]) -> _Plan:
         K = len(lk)
@@ -575,7 +585,7 @@ class IdfEngine:
             jac = [qv, yv, rv, *self._weights_args(), links, out_i,
                    MODE_MIN_GRAD, n, P, 0, 0, self._dummy_f2, out_g, self._dummy_f2, self._dummy_i2]  # fmt: skip
             launches.append(self._launch(self._kernel(lay_g, T), -(-n // S), jac))
-        return _Plan(launches, n_in, n_out, B * K)
+        return _Plan(launches, n_in, n_out, B * K, keep=(links,))
 
     def _build_min_dense(self, B: int, P: int, lk: tuple[int, ...]) -> _Plan:
         """min with gradients as grid (all B·P pairs, Jacobians included) + :func:`dense_min`."""
@@ -600,7 +610,7 @@ class IdfEngine:
             wp.launch_tiled(dense_min, dim=(B, K), inputs=[dense_d, dense_g, P, 1, out_d, out_i, out_g],
                             block_dim=REDUCE_BLOCK if self.is_cuda else 1, device=self._dev, record_cmd=True),  # fmt: skip
         ]
-        return _Plan(launches, n_in, n_out, B * K)
+        return _Plan(launches, n_in, n_out, B * K, keep=(links,))
 
     # ------------------------------------------------------------------------------ execution
     def _stage_inputs(self, q: np.ndarray, y: np.ndarray, r: np.ndarray | None) -> None:
@@ -815,6 +825,7 @@ MMA_ROWS_CUDA = (16, 64)
 # the device — fp16x3 on the mma kernel (bench.check_gpu, H200), plain fp32 on the CPU
 AUTO_PRECISION = {"cuda": "fp16x3", "cpu": "fp32"}
 HALF_POINT_LIMIT_M = 1000.0
+FP32_POINT_LIMIT_M = 1.0e6  # far beyond any workspace, far below fp32 overflow inside the MLP
 
 
 def resolve_precision(precision: str, weights: IdfWeights, config: EngineConfig, cuda: bool) -> str:

@@ -271,6 +271,11 @@ class IdfServer:
                 f"{weights.meta.get('joint_names')}, robot {robot_name!r} has {list(robot.link_names)} / "
                 f"{list(robot.joint_names)}"
             )
+        if weights.arch.dof != len(robot.joint_names) or weights.arch.outputs != len(robot.link_names):
+            raise ConfigError(
+                f"{config.model}: the model has {weights.arch.dof} joints / {weights.arch.outputs} outputs, robot "
+                f"{robot_name!r} has {len(robot.joint_names)} joints / {len(robot.link_names)} links"
+            )
         self.engine = IdfEngine(weights, device=config.device, precision=config.precision)
         self.handler = DistanceHandler(self.engine, robot.lower, robot.upper, config.q_tolerance)
         self.keys = Keys(robot=robot_name, namespace=config.namespace)

@@ -69,6 +69,7 @@ from protocol import (
 )
 
 log = logging.getLogger("idf.sim")
+MAX_STEP_S = 60.0  # s of sim time one Step request may advance (the sim thread is busy meanwhile)
 
 
 @dataclass(frozen=True)
@@ -139,6 +140,7 @@ class SimService:
         self._obstacle_seq = 0
         self._goal_seq = 0
         self._last_state: JointState | None = None
+        self._last_state_put = time.monotonic()  # wall time of the last state put (new or re-published)
         self._was_done = False
         self._rebase = True
         self._rerun = None
@@ -194,6 +196,7 @@ class SimService:
             self._state_seq += 1
             self._last_state = self.joint_state()
         self._state_pub.put(self._last_state)
+        self._last_state_put = time.monotonic()
         self.stats["states"] += 1
 
     def publish_world(self) -> None:
@@ -238,6 +241,11 @@ class SimService:
             elif isinstance(a, Step):
                 if self.clock is not ClockMode.LOCKSTEP:
                     raise InvalidArgumentError("step: only with --clock lockstep (the realtime clock runs by itself)")
+                most = int(MAX_STEP_S / self.sim.config.control_period + 1e-9)
+                if a.periods > most:
+                    raise InvalidArgumentError(
+                        f"step.periods: {a.periods} periods of {self.sim.config.control_period:g} s, expected at "
+                        f"most {most} ({MAX_STEP_S:g} s of sim time per request; send several)")
                 for _ in range(a.periods):
                     self._advance_period()
             elif not isinstance(a, ReadMetrics):
@@ -310,12 +318,12 @@ class SimService:
             self._next_republish = now + self.config.republish_s
             self.publish_world()
             self.publish_metrics()
-            if self.clock is ClockMode.LOCKSTEP and now - self._last_activity >= self.config.republish_s:
+            # idle = no state went out (control polls and stale commands do not advance time)
+            if self.clock is ClockMode.LOCKSTEP and now - self._last_state_put >= self.config.republish_s:
                 self.publish_state(new=False)
 
     def _run_lockstep(self, stop: threading.Event) -> None:
         self._next_republish = time.monotonic() + self.config.republish_s
-        self._last_activity = time.monotonic()
         while not stop.is_set():
             try:
                 event = self.events.get(timeout=0.05)
@@ -323,7 +331,6 @@ class SimService:
                 event = None
             if event is not None:
                 self._dispatch(event)
-                self._last_activity = time.monotonic()
             self._periodic(time.monotonic())
 
     def _run_realtime(self, stop: threading.Event) -> None:
