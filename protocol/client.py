@@ -35,6 +35,7 @@ from protocol.transport import ReplyData, check_first_reply, encoding_for, spin_
 
 _QUERY_ENCODING = encoding_for(DistanceQuery)
 _UINT64 = (1 << 64) - 1
+MAX_TIMEOUT_S = 86_400.0  # a day; inf overflows Zenoh's Duration, > threading.TIMEOUT_MAX (~9.2e9 s) the queues' waits
 _TARGET, _CONSOLIDATION = zenoh.QueryTarget.BEST_MATCHING, zenoh.ConsolidationMode.NONE
 
 
@@ -182,8 +183,8 @@ class IdfClient:
         )
 
     def _build(self, q, points, mode, gradients, radii, links, timeout, argmin: bool = True) -> DistanceQuery:
-        if not isinstance(timeout, (int, float)) or not timeout > 0:
-            raise InvalidArgumentError(f"timeout: expected a number of seconds > 0, got {timeout!r}")
+        if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not 0 < timeout <= MAX_TIMEOUT_S:
+            raise InvalidArgumentError(f"timeout: expected a number of seconds in (0, {MAX_TIMEOUT_S}], got {timeout!r}")
         return DistanceQuery(q=q, points=points, mode=mode, radii=radii, gradients=gradients,
                              links=() if links is None else self._resolve_links(links, timeout),
                              request_id=next(self._ids) & _UINT64, omit_argmin=not argmin)

@@ -174,7 +174,11 @@ def _encode_answer(reply: DistanceReply) -> bytes:
 
 
 def encode_error(code: ErrorCode | int, message: str, request_id: int = 0, *, server_id: str = "", model_id: str = "") -> bytes:
-    """Server side: a DistanceReply carrying only an error (code must not be OK)."""
+    """Server side: a DistanceReply carrying only an error (code must not be OK); the message is cut
+    to SPEC §4.3's 1 MiB (receivers reject longer ones)."""
+    raw = message.encode("utf-8", "surrogatepass")
+    if len(raw) > DEFAULT_LIMITS.max_text_bytes:
+        message = raw[: DEFAULT_LIMITS.max_text_bytes - 3].decode("utf-8", "ignore") + "\u2026"
     return encode(DistanceReply(error=ErrorInfo(ErrorCode(code), message), request_id=request_id,
                                 server_id=server_id, model_id=model_id))
 

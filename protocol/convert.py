@@ -45,6 +45,7 @@ from protocol.tensors import FLOAT, INT, from_tensor, to_tensor
 PROTOCOL_VERSION = (1, 1)  # (major, minor); SPEC.md "Versioning" (1.1: DistanceQuery.omit_argmin)
 DEFAULT_DOF = 7            # the Panda arm
 DEFAULT_LINKS = 9          # link0..link7, hand
+REPLY_ENVELOPE_BYTES = 4096  # a reply's bytes besides its arrays: ids (<= 256 B each), tensor headers, version
 
 _MODES = {QueryMode.PAIRS: pb.QUERY_MODE_PAIRS, QueryMode.GRID: pb.QUERY_MODE_GRID, QueryMode.MIN: pb.QUERY_MODE_MIN}
 _COMMAND_MODES = {CommandMode.VELOCITY: pb.COMMAND_MODE_VELOCITY, CommandMode.ACCELERATION: pb.COMMAND_MODE_ACCELERATION}
@@ -252,6 +253,9 @@ def _query_from_pb(p: pb.DistanceQuery, ctx: Context) -> DistanceQuery:
         raise TooLargeError(f"q: {b[0]} configurations, limit {lim.max_configs}")
     if n and n[0] > lim.max_points:
         raise TooLargeError(f"points: {n[0]} points, limit {lim.max_points}")
+    if ctx.n_links is not None and len(p.links) > ctx.n_links:  # before the O(len) checks of each index
+        raise InvalidArgumentError(f"links: {len(p.links)} indices, expected at most the model's {ctx.n_links} "
+                                   f"(unique, each < {ctx.n_links})")
     query = DistanceQuery._from_fields(  # checks the values of q, points, radii
         q=_tensor(p, "q", FLOAT, 2, finite=False),
         points=_tensor(p, "points", FLOAT, 2, finite=False),
@@ -286,7 +290,7 @@ def check_query(query: DistanceQuery, ctx: Context = Context()) -> None:
             f"limit {lim.max_evaluations}; split the batch"
         )
     est = estimate_reply_bytes(query, ctx.n_links or DEFAULT_LINKS)
-    if est > lim.max_reply_bytes:
+    if est + REPLY_ENVELOPE_BYTES > lim.max_reply_bytes:  # the receiver's limit is on the whole payload
         raise TooLargeError(f"reply: estimated {est} bytes, limit {lim.max_reply_bytes}; split the batch or drop gradients")
 
 
@@ -390,7 +394,8 @@ def _status_from_pb(p: pb.ServerStatus, ctx: Context) -> ServerStatus:
     limits = DEFAULT_LIMITS  # absent = the documented defaults
     if p.HasField("limits"):
         try:
-            limits = Limits(**{name: getattr(p.limits, name) for name in pb.Limits.DESCRIPTOR.fields_by_name})
+            limits = Limits(**{name: getattr(p.limits, name) or getattr(DEFAULT_LIMITS, name)  # 0 = absent (proto3)
+                               for name in pb.Limits.DESCRIPTOR.fields_by_name})
         except InvalidArgumentError as exc:
             raise InvalidArgumentError(f"limits: {exc.message}") from None
     return ServerStatus(

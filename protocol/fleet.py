@@ -46,7 +46,7 @@ import zenoh
 from idf.errors import ConfigError
 from protocol.client import DistanceResult, IdfClient
 from protocol.codec import decode
-from protocol.convert import Context, check_query
+from protocol.convert import REPLY_ENVELOPE_BYTES, Context, check_query
 from protocol.errors import (
     ErrorCode,
     InternalError,
@@ -661,7 +661,8 @@ def max_rows(dq: DistanceQuery, status: ServerStatus) -> int:
     if pairs:
         rows = min(rows, lim.max_points)
     per_elem = 1 + (dq.dof if dq.gradients else 0) + (1 if dq.mode is QueryMode.MIN else 0)
-    rows = min(rows, lim.max_reply_bytes // (4 * per_elem * (k * p if dq.mode is QueryMode.GRID else k)))
+    rows = min(rows, max(0, lim.max_reply_bytes - REPLY_ENVELOPE_BYTES)
+               // (4 * per_elem * (k * p if dq.mode is QueryMode.GRID else k)))
     row_bytes = dq.q.itemsize * dq.dof
     fixed = _PAYLOAD_SLACK
     point_bytes = dq.points.nbytes + (0 if dq.radii is None else dq.radii.nbytes)

@@ -228,6 +228,8 @@ class DistanceReply(Message):
         d, g, a = self.distances, self.gradients, self.argmin
         assert d is not None
         k = d.shape[-1]
+        if k < 1:
+            raise InvalidArgumentError(f"distances: shape {d.shape} has no links (K = 0), expected K >= 1")
         if query.links:
             if k != len(query.links):
                 raise InvalidArgumentError(f"distances: K = {k}, expected {len(query.links)} (the requested links)")

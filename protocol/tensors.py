@@ -98,11 +98,13 @@ def from_tensor(
     if code not in allowed:
         want = " | ".join(datatype_name(a) for a in allowed)
         raise InvalidArgumentError(f"{name}: datatype {datatype_name(code)}, expected {want}")
-    shape = tuple(t.shape[:])  # (a slice of a repeated field is a list: cheaper than iterating it)
     ranks = (ndim,) if isinstance(ndim, int) else ndim
-    if len(shape) not in ranks:
+    rank = len(t.shape)  # before copying the dimensions: a 16 MiB payload may hold millions of them
+    if rank not in ranks:
         want = " or ".join(map(str, ranks))
-        raise InvalidArgumentError(f"{name}: shape {list(shape)} has rank {len(shape)}, expected rank {want}")
+        dims = list(t.shape[:8]) + (["..."] if rank > 8 else [])
+        raise InvalidArgumentError(f"{name}: shape {dims} has rank {rank}, expected rank {want}")
+    shape = tuple(t.shape[:])  # (a slice of a repeated field is a list: cheaper than iterating it)
     dtype = WIRE_DTYPES[code]
     raw = t.raw_contents  # each attribute read copies out of the protobuf arena: read once
     want_bytes = math.prod(shape) * dtype.itemsize

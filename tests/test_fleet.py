@@ -37,6 +37,7 @@ from protocol import (
     open_session,
     serve_distance,
 )
+from protocol.convert import REPLY_ENVELOPE_BYTES
 from protocol.fleet import FleetClient, FleetConfig, max_rows
 from protocol.messages import DistanceQuery, QueryMode, ServerStatus
 from services.orchestrate import free_port
@@ -326,7 +327,7 @@ def test_max_rows_follows_each_limit():
     assert max_rows(mn, status(max_evaluations=10_000)) == 500                       # evaluations / 20 points
     reply_row = 4 * 9 * (1 + 7 + 1)                                # K × (distance + 7 gradients + argmin) × 4 B
     with_grads = DistanceQuery(q=q, points=y, mode="min", gradients=True)
-    assert max_rows(with_grads, status(max_reply_bytes=50 * reply_row)) == 50
+    assert max_rows(with_grads, status(max_reply_bytes=50 * reply_row + REPLY_ENVELOPE_BYTES)) == 50
     assert max_rows(pairs, status(max_configs=1000)) == 1000 and max_rows(pairs, status(max_points=70)) == 70
     assert max_rows(mn, status(max_payload_bytes=4096 + 240 + 28 * 10)) == 10        # slack + points + rows × 28 B
 

@@ -363,3 +363,62 @@ def test_allocator_tuning_the_protocol_helpers_apply_is_idempotent_on_glibc():
     assert tune_allocator() is tune_allocator()
     if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
         assert tune_allocator() is True
+
+
+# ---------------------------------------------------------------- review: boundary cases
+
+
+def test_huge_repeated_fields_are_rejected_cheaply_with_short_messages():
+    """A 16 MiB payload may hold millions of link indices or tensor dimensions: rejected at once,
+    with an error message (and error reply) far below the 1 MiB text limit that receivers apply."""
+    import time
+
+    base = to_protobuf(DistanceQuery(q=np.zeros((1, 7), np.float32), points=np.zeros((1, 3), np.float32)))
+    many_links, high_rank = pb.DistanceQuery(), pb.DistanceQuery()
+    many_links.CopyFrom(base)
+    many_links.links[:] = [0] * 2_000_000
+    high_rank.CopyFrom(base)
+    high_rank.q.shape[:] = [1] * 2_000_000
+    for m in (many_links, high_rank):
+        t0 = time.perf_counter()
+        with pytest.raises(InvalidArgumentError) as info:
+            decode_query(m.SerializeToString())
+        assert time.perf_counter() - t0 < 0.5 and len(info.value.message) < 1000, info.value.message[:200]
+    reply = decode_reply(encode_error(ErrorCode.INVALID_ARGUMENT, "x" * (2 << 20), 5))  # any message: sent within the limit
+    assert reply.error.code is ErrorCode.INVALID_ARGUMENT and len(reply.error.message.encode()) <= Limits().max_text_bytes
+
+
+def test_an_admitted_query_has_a_reply_its_client_accepts():
+    """max_reply_bytes bounds the whole reply payload: a query is admitted only if its reply,
+    envelope included (ids of 256 bytes), decodes under that limit on the client."""
+    from protocol.convert import check_query, Context
+
+    lim = Limits(max_reply_bytes=40_000)
+    y = np.zeros((1000, 3), np.float32)
+    with pytest.raises(TooLargeError, match="reply"):  # 4 B × 10 × 1000 × 1 = the limit exactly: no room for the envelope
+        check_query(DistanceQuery(q=np.zeros((10, 7), np.float32), points=y, mode="grid", links=(0,)), Context(limits=lim))
+    q = DistanceQuery(q=np.zeros((8, 7), np.float32), points=y, mode="grid", links=(0,), request_id=2**64 - 1)
+    check_query(q, Context(limits=lim))
+    data = encode_reply(q, np.zeros((8, 1000, 1), np.float32), compute_time_s=1.0, model_id="m" * 256, server_id="s" * 256)
+    assert decode_reply(data, q, limits=lim).distances.shape == (8, 1000, 1)
+
+
+def test_status_limits_left_at_zero_are_the_defaults():
+    """proto3: a Limits field at 0 is absent on the wire; a server that sets only some limits is
+    still a valid server (its status must not be dropped)."""
+    from protocol.messages import ServerStatus
+
+    m = to_protobuf(ServerStatus(server_id="rs", ready=True, dof=7))
+    m.ClearField("limits")
+    m.limits.max_configs = 100
+    st = decode(m.SerializeToString(), ServerStatus)
+    assert st.limits == dataclasses.replace(Limits(), max_configs=100)
+
+
+def test_a_reply_without_links_does_not_answer():
+    from protocol.messages import DistanceReply
+
+    q = DistanceQuery(q=np.zeros((2, 7)), points=np.zeros((3, 3)))
+    empty = encode(DistanceReply(distances=np.zeros((2, 0), np.float32), argmin=np.zeros((2, 0), np.int32)))
+    with pytest.raises(InvalidArgumentError, match="K = 0"):
+        decode_reply(empty, q)

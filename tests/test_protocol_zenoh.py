@@ -265,6 +265,9 @@ def test_timeout_and_unavailable(server_session, client_session):
         assert time.perf_counter() - t0 < 1.0
     with pytest.raises(UnavailableError):
         IdfClient(client_session, keys=Keys("nobot", NS)).query(Q, Y, timeout=2.0)
+    for bad in (float("inf"), 1e20, True):  # typed errors, not Zenoh's "negative timeout" ValueError
+        with pytest.raises(InvalidArgumentError, match="timeout"):
+            IdfClient(client_session, keys=Keys("nobot", NS)).query(Q, Y, timeout=bad)
 
 
 def test_status_and_liveliness(client, client_session, server_session, keys):

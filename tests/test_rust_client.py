@@ -6,6 +6,7 @@ the torch reference and the Python client."""
 from __future__ import annotations
 
 import json
+import re
 import os
 import shutil
 import subprocess
@@ -57,7 +58,7 @@ def server():
 def test_cargo_tests_pass(binary):
     out = cargo("test")
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-4000:]
-    assert "7 passed" in out.stdout, out.stdout[-2000:]
+    assert re.search(r"\b7 passed", out.stdout), out.stdout[-2000:]
 
 
 def query(binary: Path, rdv: str, spec: dict, tmp_path: Path, *flags: str) -> subprocess.CompletedProcess:
@@ -176,3 +177,42 @@ def test_rust_client_waits_for_a_server_started_after_it(binary, tmp_path):
     assert early.returncode == 0, err
     ans = json.loads(out)
     assert ans["server_id"] == "late" and ans["distances"]["shape"] == [1, 9] and ans["gradients"]["shape"] == [1, 9, 7]
+
+
+def test_rust_client_rejects_replies_that_break_the_contract(binary, tmp_path):
+    """SPEC §6.2/§7.1 against a fake server: an error reply without ``error``, an ``error`` with
+    code OK, and a GRID reply carrying argmin are failures (MALFORMED), never answers."""
+    import zenoh
+
+    from protocol import Keys, ServerStatus, encode
+    from protocol import idf_pb2 as pb
+    from protocol.codec import decode_query
+    from protocol.tensors import to_tensor
+
+    rdv = f"tcp/127.0.0.1:{free_port()}"
+    cases = {"err_reply": "error reply without an error field", "ok_code": "ERROR_CODE_OK", "grid_argmin": "argmin"}
+    with open_session(ZenohOptions(rendezvous=rdv)) as session:
+        for ns, words in cases.items():
+            keys = Keys("panda", f"fake{ns.replace('_', '')}")
+
+            def on_query(q, ns=ns):
+                dq = decode_query(q.payload.to_bytes())
+                m = pb.DistanceReply(request_id=dq.request_id)
+                to_tensor(np.zeros(dq.distances_shape(9), np.float32), m.distances)
+                to_tensor(np.zeros((dq.batch, 9), np.int32), m.argmin)  # a full MIN answer (and GRID's stray argmin)
+                if ns == "ok_code":
+                    m.error.code = 0
+                m.version.major, m.version.minor = 1, 1
+                enc = zenoh.Encoding("application/protobuf").with_schema("idf.v1.DistanceReply")
+                (q.reply_err(m.SerializeToString(), encoding=enc) if ns == "err_reply"
+                 else q.reply(q.key_expr, m.SerializeToString(), encoding=enc))
+
+            decls = [session.declare_queryable(keys.distance, on_query, complete=True),
+                     session.declare_queryable(keys.status("fake"), lambda q, k=keys: q.reply(
+                         k.status("fake"), encode(ServerStatus(server_id="fake", ready=True, dof=7))), complete=True)]
+            mode = "grid" if ns == "grid_argmin" else "min"
+            spec = dict(mode=mode, q=[[0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]], points=[[0.5, 0.0, 0.5]])
+            out = query(binary, rdv, spec, tmp_path, "--namespace", keys.namespace, "--wait", "30")
+            assert out.returncode == 1 and "ERROR_CODE_MALFORMED" in out.stderr and words in out.stderr, (ns, out.stderr)
+            for d in decls:
+                d.undeclare()

@@ -424,10 +424,11 @@ pub fn check_version(v: Option<&pb::ProtocolVersion>, what: &str) -> Result<()> 
 pub fn check_reply(req: &DistanceRequest, request_id: u64, reply: &pb::DistanceReply) -> Result<DistanceAnswer> {
     check_version(reply.version.as_ref(), "DistanceReply")?;
     if let Some(e) = &reply.error {
-        if e.code != ErrorCode::Ok as i32 {
-            let code = ErrorCode::try_from(e.code).unwrap_or(ErrorCode::Internal);
-            return Err(Error::new(code, e.message.clone()));
+        if e.code == ErrorCode::Ok as i32 {
+            return Err(malformed("DistanceReply: an error field with ERROR_CODE_OK (SPEC §6.2)"));
         }
+        let code = ErrorCode::try_from(e.code).unwrap_or(ErrorCode::Internal);
+        return Err(Error::new(code, e.message.clone()));
     }
     if reply.request_id != request_id {
         return Err(Error::new(
@@ -468,7 +469,8 @@ pub fn check_reply(req: &DistanceRequest, request_id: u64, reply: &pb::DistanceR
             Some(g)
         }
         (None, true) => return Err(malformed("DistanceReply: gradients asked for, none sent")),
-        (_, false) => None,
+        (Some(_), false) => return Err(malformed("DistanceReply: gradients not asked for")),
+        (None, false) => None,
     };
     let argmin = match (&reply.argmin, req.mode == Mode::Min) {
         (Some(t), true) => {
@@ -489,6 +491,7 @@ pub fn check_reply(req: &DistanceRequest, request_id: u64, reply: &pb::DistanceR
             req.argmin.then_some(a)
         }
         (None, true) if req.argmin => return Err(malformed("DistanceReply: MIN reply without argmin")),
+        (Some(_), false) => return Err(malformed("DistanceReply: argmin in a reply to a PAIRS or GRID query")),
         _ => None,
     };
     Ok(DistanceAnswer {
@@ -717,6 +720,7 @@ impl Client {
                 ));
             }
         };
+        let is_error_reply = reply.result().is_err();
         let bytes = match reply.result() {
             Ok(sample) => sample.payload().to_bytes().into_owned(),
             Err(err) => {
@@ -736,6 +740,11 @@ impl Client {
         };
         let msg = pb::DistanceReply::decode(bytes.as_slice())
             .map_err(|e| malformed(format!("{}: the reply is not a DistanceReply ({e})", self.key)))?;
+        if is_error_reply && msg.error.is_none() {
+            // SPEC §7.1: an idf error reply carries `error`; never take its tensors as an answer
+            check_version(msg.version.as_ref(), "DistanceReply")?;
+            return Err(malformed(format!("{}: error reply without an error field", self.key)));
+        }
         check_reply(req, id, &msg)
     }
 }

@@ -204,6 +204,21 @@ fn corrupted_replies_are_rejected_with_the_right_code() {
         // P = 3
     };
     rejects(&out_of_range, ErrorCode::Malformed);
+    // SPEC §6.2: an error field is never OK; gradients iff asked for; argmin in MIN replies only
+    rejects(
+        &|m| m.error = Some(pb::Error { code: ErrorCode::Ok as i32, message: String::new() }),
+        ErrorCode::Malformed,
+    );
+    let no_gradients = req.clone().with_gradients(false);
+    assert_eq!(check_reply(&no_gradients, 7, &good).unwrap_err().code, ErrorCode::Malformed);
+    let (gj, _) = vector("distance_query_grid");
+    let (_, grid_bytes) = vector("distance_reply_grid");
+    let grid_req = request_of(&gj["content"]);
+    let grid_id = gj["content"]["request_id"].as_u64().unwrap();
+    let mut grid = pb::DistanceReply::decode(grid_bytes.as_slice()).unwrap();
+    assert!(check_reply(&grid_req, grid_id, &grid).is_ok());
+    grid.argmin = good.argmin.clone();
+    assert_eq!(check_reply(&grid_req, grid_id, &grid).unwrap_err().code, ErrorCode::Malformed);
     // a payload cut short: fails to parse, or parses without its version
     for cut in [bytes.len() - 1, bytes.len() / 2, 3] {
         match pb::DistanceReply::decode(&bytes[..cut]) {

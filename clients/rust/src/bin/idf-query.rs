@@ -172,6 +172,15 @@ fn request(a: &Args) -> Result<DistanceRequest, Error> {
         let q0 =
             a.q.as_ref()
                 .ok_or_else(|| bad(format!("give --input FILE or --q (a configuration)\n{}", usage())))?;
+        // SPEC §9: B and P are at most 65 536; refuse more before allocating (a wrapped product
+        // or a terabyte allocation otherwise)
+        const MAX_ROWS: usize = 65_536;
+        if a.configs == 0 || a.configs > MAX_ROWS || a.points == 0 || a.points > MAX_ROWS {
+            return Err(bad(format!(
+                "--configs {} / --points {}: expected 1 ..= {MAX_ROWS} each",
+                a.configs, a.points
+            )));
+        }
         let q = q0.iter().copied().cycle().take(a.configs * q0.len()).collect();
         let mut d = Draws(a.seed);
         let y = (0..a.points * 3).map(|_| d.uniform(-0.8, 0.8)).collect();
