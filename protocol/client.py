@@ -31,11 +31,10 @@ from protocol.errors import InternalError, InvalidArgumentError, MalformedError,
 from protocol.keys import DEFAULT_NAMESPACE, DEFAULT_ROBOT, Keys
 from protocol.liveliness import live
 from protocol.messages import DistanceQuery, QueryMode, ServerStatus
-from protocol.transport import ReplyData, check_first_reply, encoding_for, spin_until
+from protocol.transport import ReplyData, check_first_reply, check_timeout, encoding_for, spin_until
 
 _QUERY_ENCODING = encoding_for(DistanceQuery)
 _UINT64 = (1 << 64) - 1
-MAX_TIMEOUT_S = 86_400.0  # a day; inf overflows Zenoh's Duration, > threading.TIMEOUT_MAX (~9.2e9 s) the queues' waits
 _TARGET, _CONSOLIDATION = zenoh.QueryTarget.BEST_MATCHING, zenoh.ConsolidationMode.NONE
 
 
@@ -183,8 +182,7 @@ class IdfClient:
         )
 
     def _build(self, q, points, mode, gradients, radii, links, timeout, argmin: bool = True) -> DistanceQuery:
-        if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not 0 < timeout <= MAX_TIMEOUT_S:
-            raise InvalidArgumentError(f"timeout: expected a number of seconds in (0, {MAX_TIMEOUT_S}], got {timeout!r}")
+        check_timeout(timeout)
         return DistanceQuery(q=q, points=points, mode=mode, radii=radii, gradients=gradients,
                              links=() if links is None else self._resolve_links(links, timeout),
                              request_id=next(self._ids) & _UINT64, omit_argmin=not argmin)

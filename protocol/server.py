@@ -192,7 +192,10 @@ class DistanceService:
             return
         answers = self._answers([dq for _, dq, _ in decoded])
         for (zq, dq, t0), answer in zip(decoded, answers):
-            self._send(zq, dq, t0, answer)
+            try:
+                self._send(zq, dq, t0, answer)
+            except Exception:  # noqa: BLE001 - one failed reply (a querier gone) must not cost the others theirs
+                log.exception("request %d: reply not sent", dq.request_id)
 
     def _answers(self, queries: list[DistanceQuery]) -> list[Answer | BaseException]:
         if self._batch_handler is not None and len(queries) > 1:

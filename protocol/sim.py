@@ -32,7 +32,7 @@ from protocol.messages import (
     SimControlRequest,
     Step,
 )
-from protocol.transport import QueryWorker, ReplyData, check_first_reply, encoding_for, payload_bytes
+from protocol.transport import QueryWorker, ReplyData, check_first_reply, check_timeout, encoding_for, payload_bytes
 
 log = logging.getLogger("protocol.sim")
 _REQUEST_ENCODING = encoding_for(SimControlRequest)
@@ -58,6 +58,7 @@ class SimClient:
 
     def request(self, action: SimAction, timeout: float = 5.0) -> SimControlReply:
         """Send one action; raises the simulator's error (typed) or Unavailable/RequestTimeout."""
+        check_timeout(timeout)
         req = SimControlRequest(action=action, request_id=next(self._ids) & ((1 << 64) - 1))
         key = self.keys.sim_control
         t0 = time.perf_counter()

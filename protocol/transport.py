@@ -16,7 +16,7 @@ from typing import Callable
 import zenoh
 
 from protocol.codec import CODECS
-from protocol.errors import InternalError, RequestTimeoutError, UnavailableError
+from protocol.errors import InternalError, InvalidArgumentError, RequestTimeoutError, UnavailableError
 
 log = logging.getLogger("protocol")
 
@@ -54,6 +54,16 @@ class ReplyData:
     @property
     def is_protobuf(self) -> bool:
         return self.encoding.startswith(PROTOBUF)
+
+
+MAX_TIMEOUT_S = 86_400.0  # a day; inf overflows Zenoh's Duration, > threading.TIMEOUT_MAX (~9.2e9 s) the queues' waits
+
+
+def check_timeout(timeout: object) -> float:
+    """A request timeout in seconds, in (0, MAX_TIMEOUT_S] (InvalidArgumentError otherwise)."""
+    if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not 0 < timeout <= MAX_TIMEOUT_S:
+        raise InvalidArgumentError(f"timeout: expected a number of seconds in (0, {MAX_TIMEOUT_S:g}], got {timeout!r}")
+    return float(timeout)
 
 
 def check_first_reply(first: ReplyData | None, elapsed: float, timeout: float, key: str, request_id: int) -> ReplyData:

@@ -201,6 +201,9 @@ def test_lockstep_step_is_bounded(lockstep):
         lockstep.client.step(2**32 - 1, timeout=5.0)
     assert time.monotonic() - t0 < 5.0
     assert lockstep.client.metrics(timeout=2.0).metrics is not None  # still answering
+    for bad in (float("inf"), 0.0, True):  # typed errors before anything is sent
+        with pytest.raises(InvalidArgumentError, match="timeout"):
+            lockstep.client.metrics(timeout=bad)
 
 
 def test_rerun_recording_and_clean_shutdown(lockstep, rrd):
