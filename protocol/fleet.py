@@ -460,7 +460,11 @@ class FleetClient:
         attempt_timeout = max(1e-3, deadline - share.sent_at)
         sent = time.perf_counter()
 
+        once = iter((True,))  # (next() on it is atomic: the first caller wins)
+
         def on_first(reply: ReplyData | None) -> None:  # a Zenoh thread: no decoding here
+            if not next(once, False):  # the get failed after registering it: counted once
+                return
             self._release(sid)
             events.put(("reply", share, aid, sid, reply, sent, attempt_timeout))
 
