@@ -362,3 +362,27 @@ def test_server_refuses_a_model_that_does_not_fit_the_robot(tmp_path, arch):
     save_weights(path, IdfWeights.random(arch, seed=0, meta={"robot": "panda"}))
     with pytest.raises(ConfigError, match="joints"):
         IdfServer(None, ServerConfig(model=str(path), device="cpu", warmup=False))
+
+
+def test_server_admits_and_advertises_what_its_engine_evaluates(monkeypatch):
+    """An engine configured for fewer pairs per call (IDF_ENGINE=max_pairs=…) lowers the server's
+    max_evaluations: a larger query is TOO_LARGE at the boundary (the client splits it), not an
+    internal failure after decoding, and the status says so."""
+    from protocol.errors import TooLargeError
+
+    monkeypatch.setenv("IDF_ENGINE", "max_pairs=1000")
+    rdv = f"tcp/127.0.0.1:{free_port()}"
+    ns = f"maxpairs-{os.getpid()}"
+    session = open_session(ZenohOptions(rendezvous=rdv))
+    server = IdfServer(session, ServerConfig(device="cpu", warmup=False, namespace=ns, server_id="mp"))
+    try:
+        client = IdfClient(session, keys=Keys("panda", ns))
+        assert client.wait_for_server(timeout=30).limits.max_evaluations == 1000
+        q = np.tile(np.float32([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]), (10, 1))
+        d = client.query(q, np.zeros((100, 3), np.float32), mode="grid", timeout=30).distances  # 1000: admitted
+        assert d.shape == (10, 100, 9)
+        with pytest.raises(TooLargeError, match="evaluations"):
+            client.query(q, np.zeros((101, 3), np.float32), mode="grid", timeout=30)
+    finally:
+        server.close()
+        session.close()

@@ -18,6 +18,7 @@ from :mod:`protocol.server`; the numbers come from the engine. What this module 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import socket
@@ -32,6 +33,7 @@ from idf.errors import ConfigError, ValidationError
 from idf.model.weights import IdfWeights, load_weights
 from idf.robot import load_robot
 from protocol.keys import Keys
+from protocol.limits import DEFAULT_LIMITS
 from protocol.messages import DistanceQuery, QueryMode
 from protocol.server import DistanceAnswer, DistanceService, ServerInfo, serve_distance
 from services.idf_server.engine import IdfEngine
@@ -287,8 +289,12 @@ class IdfServer:
             joint_names=tuple(robot.joint_names),
             link_names=tuple(robot.link_names),
         )
+        # what the engine can evaluate in one call is what the server admits (and advertises, so
+        # clients and the fleet split larger queries instead of getting an internal failure)
+        limits = dataclasses.replace(
+            DEFAULT_LIMITS, max_evaluations=min(DEFAULT_LIMITS.max_evaluations, self.engine.config.max_pairs))
         self.service: DistanceService = serve_distance(
-            session, self.keys, self.handler, info,
+            session, self.keys, self.handler, info, limits=limits,
             batch_handler=self.handler.batch, max_batch=config.max_batch, max_wait_s=config.batch_wait_s,
             queue_size=config.queue_size, ready=False, spin_s=config.spin_s,
         )
