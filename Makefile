@@ -14,7 +14,7 @@ install: $(STAMP)
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	@$(PY) -m pip install -q uv || true
+	@$(PY) -m pip install -q uv==0.13.15 || true
 	@if [ -x $(VENV)/bin/uv ]; then \
 	  $(VENV)/bin/uv pip install -q --python $(PY) -e '.[dev]'; \
 	else \
@@ -26,17 +26,21 @@ test: install
 	$(PY) -m pytest -q tests
 
 # The shipped model's recipe (trained on an H200 with tools/device/train.sh; see README).
-data: install
+data: $(DATA)
+
+test-data: $(TEST_DATA)
+
+$(DATA): | $(STAMP)
 	$(VENV)/bin/idf-data --samples 6000000 --seed 0 --out $(DATA)
 
-test-data: install
+$(TEST_DATA): | $(STAMP)
 	$(VENV)/bin/idf-data --samples 300000 --seed 1 --out $(TEST_DATA)
 
-train: install
+train: install $(DATA) $(TEST_DATA)
 	$(VENV)/bin/idf-train --data $(DATA) --test-data $(TEST_DATA) --out $(MODEL) \
 	  --checkpoint data/panda.ckpt.pt --resume auto --epochs 200 --batch-size 8192 --lr 2e-3 --near-weight 9
 
-eval: install
+eval: install $(TEST_DATA)
 	$(VENV)/bin/idf-eval --model $(MODEL) --data $(TEST_DATA)
 
 demo: install

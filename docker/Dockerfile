@@ -9,7 +9,7 @@ COPY pyproject.toml README.md ./
 COPY idf ./idf
 COPY protocol ./protocol
 COPY services ./services
-RUN pip install uv && uv pip install --system .
+RUN pip install uv==0.13.15 && uv pip install --system .
 # Zenoh: services in different containers meet through the router (see compose.yaml).
 ENTRYPOINT []
 CMD ["idf-server", "--help"]

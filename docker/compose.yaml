@@ -1,6 +1,8 @@
-# The whole system on one host: a Zenoh router, the IDF server (GPU if the host has one), the
-# simulator and the QP-IK controller. Every service connects to the router in client mode.
+# The whole system on one host: a Zenoh router, the IDF server (CPU Warp), the simulator and the
+# QP-IK controller. Every service connects to the router in client mode.
 #   docker compose -f docker/compose.yaml up
+# On a host with the NVIDIA container toolkit, give the server the GPUs with the override file:
+#   docker compose -f docker/compose.yaml -f docker/compose.gpu.yaml up
 x-idf: &idf
   image: idf:latest
   build: { context: .., dockerfile: docker/Dockerfile }
@@ -15,10 +17,6 @@ services:
   idf-server:
     <<: *idf
     command: ["idf-server", "--mode", "client", "--connect", "tcp/router:7447", "--device", "auto"]
-    deploy:
-      resources:
-        reservations:
-          devices: [{ driver: nvidia, count: all, capabilities: [gpu] }]
   sim:
     <<: *idf
     command: ["idf-sim", "--mode", "client", "--connect", "tcp/router:7447", "--scenario", "fig2"]

@@ -75,10 +75,11 @@ class ZenohOptions:
         return os.environ.get(RENDEZVOUS_ENV) or DEFAULT_RENDEZVOUS
 
 
-def add_zenoh_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+def add_zenoh_args(parser: argparse.ArgumentParser, default_mode: str = "peer") -> argparse.ArgumentParser:
     """Add the shared Zenoh flags to ``parser`` (in a "zenoh" group); returns ``parser``."""
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--mode", dest="zenoh_mode", choices=MODES, default=None, help="session mode (default: peer)")
+    g.add_argument("--mode", dest="zenoh_mode", choices=MODES, default=None,
+                   help=f"session mode (default: {default_mode})")
     g.add_argument("--connect", dest="zenoh_connect", action="append", metavar="ENDPOINT",
                    help="endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable)")
     g.add_argument("--listen", dest="zenoh_listen", action="append", metavar="ENDPOINT",

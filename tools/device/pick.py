@@ -19,6 +19,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 
 def main() -> None:
+    if any(a in ("-h", "--help") for a in sys.argv[1:]):
+        print(__doc__)
+        return
+    if len(sys.argv) < 3:
+        raise SystemExit("usage: python3 tools/device/pick.py KERNEL_PROFILE.jsonl PRECISION [CASE]  (--help)")
     path, precision = sys.argv[1], sys.argv[2]
     case = sys.argv[3] if len(sys.argv) > 3 else "pairs1048576"
     rows = [json.loads(line) for line in open(path)]
