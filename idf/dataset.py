@@ -176,6 +176,8 @@ def load_dataset(path: str | os.PathLike) -> Dataset:
         params = json.loads(str(params))
     except json.JSONDecodeError as exc:
         raise ValidationError(f"{path}: params is not JSON ({exc})") from exc
+    if not isinstance(params, dict):
+        raise ValidationError(f"{path}: params must be a JSON object, got {type(params).__name__}")
     if params.get("format") != FORMAT:
         raise ValidationError(f"{path}: params.format is {params.get('format')!r}, expected {FORMAT!r}")
     n, k = len(q), len(links)

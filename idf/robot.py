@@ -140,6 +140,12 @@ class Robot:
                 f"robot {config.name!r}: reduced model has nq={self.model.nq}, "
                 f"expected {len(config.joints)} revolute joints"
             )
+        model_order = tuple(self.model.names[1:])
+        if model_order != tuple(config.joints):
+            raise ConfigError(
+                f"robot {config.name!r}: 'joints' must list the joints in the URDF's kinematic order "
+                f"(the order of q), expected {list(model_order)}, got {list(config.joints)}"
+            )
         self.dof = self.model.nq
         self.joint_names = tuple(config.joints)
         self.lower = np.array(self.model.lowerPositionLimit, dtype=np.float64)
@@ -195,6 +201,11 @@ class Robot:
             validate.within_limits(arr, self.lower, self.upper, name)
         return arr
 
+    def _one_q(self, q: object, name: str = "q") -> np.ndarray:
+        """One configuration (dof,) rad, not checked against the limits (kinematics is defined
+        everywhere)."""
+        return validate.array(q, name, (self.dof,))
+
     # ----------------------------------------------------------------------------- kinematics
     def _update(self, q: np.ndarray) -> None:
         pin.forwardKinematics(self.model, self.data, q)
@@ -202,14 +213,14 @@ class Robot:
 
     def geometry_placements(self, q: object) -> list[pin.SE3]:
         """World (base-frame) placement of every collision object of ``geom_model`` at ``q``."""
-        q = self.check_q(q, limits=False)
+        q = self._one_q(q)
         self._update(q)
         pin.updateGeometryPlacements(self.model, self.data, self.geom_model, self.geom_data)
         return [pin.SE3(p) for p in self.geom_data.oMg]
 
     def frame_pose(self, q: object, frame: str) -> np.ndarray:
         """Homogeneous transform (4, 4) of URDF frame ``frame`` in the base frame at ``q``."""
-        q = self.check_q(q, limits=False)
+        q = self._one_q(q)
         if not self.model.existFrame(frame):
             raise ConfigError(f"frame {frame!r} not in robot {self.name!r}")
         self._update(q)
@@ -217,14 +228,14 @@ class Robot:
 
     def ee_pose(self, q: object) -> np.ndarray:
         """End-effector (``ee_frame``) pose (4, 4) in the base frame."""
-        q = self.check_q(q, limits=False)
+        q = self._one_q(q)
         self._update(q)
         return self.data.oMf[self.ee_frame_id].homogeneous.copy()
 
     def ee_jacobian(self, q: object) -> np.ndarray:
         """Jacobian (6, dof) of the end-effector: rows [v_x, v_y, v_z, w_x, w_y, w_z] expressed in
         the base frame at the end-effector origin (pinocchio LOCAL_WORLD_ALIGNED)."""
-        q = self.check_q(q, limits=False)
+        q = self._one_q(q)
         pin.computeJointJacobians(self.model, self.data, q)
         pin.updateFramePlacements(self.model, self.data)
         return pin.getFrameJacobian(

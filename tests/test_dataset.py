@@ -192,3 +192,13 @@ def test_bad_files_and_arguments(tmp_path: Path) -> None:
         load_dataset(tmp_path / "other.npz")
     with pytest.raises(ValidationError, match="cannot read dataset"):
         load_dataset(tmp_path / "missing.npz")
+
+
+def test_summary_of_a_file_whose_params_are_not_an_object(tmp_path, capsys):
+    from idf.cli import data as data_cli
+
+    path = tmp_path / "bad.npz"
+    np.savez(path, q=np.zeros((2, 7), np.float32), y=np.zeros((2, 3), np.float32),
+             d=np.zeros((2, 9), np.float32), links=np.array(["l"] * 9), params=np.array("[1]"))
+    assert data_cli.main(["--summary", str(path)]) == 2
+    assert "JSON object" in capsys.readouterr().err

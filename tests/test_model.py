@@ -24,7 +24,7 @@ from idf.model.torch_model import IdfMLP, distances_and_jacobian_autograd, dista
 from idf.model.train import (NormalizedIdf, RunLimits, TrainConfig, fit, load_checkpoint, validation_metrics,
                              weighted_loss_sums)
 from idf.model.weights import Architecture, load_weights, save_weights
-from idf.robot import load_robot
+from idf.robot import ROBOTS_DIR, load_robot
 from services.idf_server.server import DEFAULT_MODEL
 
 ROBOT = load_robot("panda", shared=True)
@@ -380,3 +380,45 @@ def test_malformed_metadata_is_a_model_format_error(tmp_path, bad_meta):
     np.savez(tmp_path / "m.npz", **arrays)
     with pytest.raises(ModelFormatError):
         load_weights(tmp_path / "m.npz")
+
+
+def test_a_part_given_twice_is_refused(files):
+    from idf.model.data import load_dataset
+
+    with pytest.raises(ValidationError, match="same samples"):
+        load_dataset([files["a"], files["a"]])
+
+
+def test_test_data_equal_to_training_data_is_refused(files, tmp_path, capsys):
+    from idf.cli import train as train_cli
+
+    argv = ["--data", str(files["a"]), "--test-data", str(files["a"]), "--out", str(tmp_path / "m.npz"),
+            "--epochs", "1", "--warmup-epochs", "0", "--hidden", "8", "8", "--skip-layer", "1",
+            "--device", "cpu", "--no-progress", "--no-plot"]
+    assert train_cli.main(argv) == 2
+    assert "must not be trained on" in capsys.readouterr().err
+
+
+def test_data_made_with_a_robot_config_path_trains(files, tmp_path):
+    from idf.cli import train as train_cli
+
+    part = write(tmp_path / "p.npz", 300, 3,
+                 params=np.array(json.dumps({"robot": str(ROBOTS_DIR / "panda.toml")})))
+    argv = ["--data", str(part), "--out", str(tmp_path / "m.npz"), "--epochs", "1", "--warmup-epochs", "0",
+            "--hidden", "8", "8", "--skip-layer", "1", "--device", "cpu", "--no-progress", "--no-plot"]
+    assert train_cli.main(argv) == 0
+
+
+def test_cli_output_folders_are_checked_before_work(files, tmp_path, capsys):
+    from idf.cli import evaluate as eval_cli
+    from idf.cli import train as train_cli
+
+    base = ["--data", str(files["a"]), "--out", str(tmp_path / "m.npz"), "--epochs", "1", "--warmup-epochs", "0",
+            "--hidden", "8", "8", "--skip-layer", "1", "--device", "cpu", "--no-progress", "--no-plot"]
+    assert train_cli.main([*base, "--checkpoint", str(tmp_path / "missing" / "c.pt")]) == 2
+    assert "--checkpoint" in capsys.readouterr().err
+    assert train_cli.main(base) == 0
+    capsys.readouterr()
+    assert eval_cli.main(["--model", str(tmp_path / "m.npz"), "--data", str(files["a"]), "--device", "cpu",
+                          "--plot", str(tmp_path / "missing" / "e.png")]) == 2
+    assert "--plot" in capsys.readouterr().err

@@ -141,3 +141,21 @@ def test_unknown_robot_lists_the_known_ones() -> None:
         load_robot("ur5")
     with pytest.raises(ConfigError, match="robot config"):
         RobotConfig.from_file("/nonexistent/robot.toml")
+
+
+def test_joints_out_of_urdf_order_are_refused(tmp_path: Path) -> None:
+    src = (ROBOTS_DIR / "panda.toml").read_text().replace(
+        '"panda_joint1", "panda_joint2",', '"panda_joint2", "panda_joint1",')
+    path = tmp_path / "swapped.toml"
+    path.write_text(src)
+    with pytest.raises(ConfigError, match="kinematic order"):
+        Robot(RobotConfig.from_file(path))
+
+
+@pytest.mark.parametrize("method", ["ee_pose", "ee_jacobian", "geometry_placements"])
+def test_single_configuration_methods_refuse_batches(method: str) -> None:
+    robot = load_robot("panda", shared=True)
+    with pytest.raises(ValidationError, match=r"expected shape \(7\)"):
+        getattr(robot, method)(np.zeros((2, 7)))
+    with pytest.raises(ValidationError, match=r"expected shape \(7\)"):
+        robot.frame_pose(np.zeros((1, 7)), "panda_hand")

@@ -44,6 +44,10 @@ def run(args: argparse.Namespace) -> dict:
     from idf.model.evaluate import distance_metrics, plot_errors, predict
     from idf.model.weights import load_weights
 
+    from idf.errors import ConfigError
+
+    if args.plot and args.plot.lower() != "none" and not Path(args.plot).parent.is_dir():
+        raise ConfigError(f"--plot: folder {Path(args.plot).parent} does not exist")
     data = load_dataset(args.data, name="--data")
     model = load_weights(args.model, expect_links=data.links)
     if model.arch.dof != data.dof:

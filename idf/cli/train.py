@@ -91,6 +91,19 @@ CONFIG_KEYS = (
 )
 
 
+def _robot_name(spec: object) -> object:
+    """The robot name behind a dataset's ``robot`` parameter (a name, or a .toml config path)."""
+    from idf.errors import ConfigError
+    from idf.robot import RobotConfig
+
+    if isinstance(spec, str) and spec.endswith(".toml"):
+        try:
+            return RobotConfig.named(spec).name
+        except ConfigError:
+            return spec
+    return spec
+
+
 def main(argv: list[str] | None = None) -> int:
     started = time.monotonic()
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -121,6 +134,8 @@ def run(args: argparse.Namespace, argv: list[str], started: float) -> dict:
     if not out.parent.is_dir():
         raise ConfigError(f"--out: folder {out.parent} does not exist")
     ckpt_path = Path(args.checkpoint) if args.checkpoint else out.with_name(out.stem + ".ckpt.pt")
+    if not ckpt_path.parent.is_dir():
+        raise ConfigError(f"--checkpoint: folder {ckpt_path.parent} does not exist")
     given = {k: getattr(args, k) for k in CONFIG_KEYS if hasattr(args, k)}
     resume = None
     if args.resume == "auto":
@@ -145,11 +160,17 @@ def run(args: argparse.Namespace, argv: list[str], started: float) -> dict:
     data = load_dataset(args.data, expect_links=robot.link_names, expect_dof=robot.dof, name="--data")
     validate.within_limits(data.q, robot.lower, robot.upper, name="--data q", tol=1e-5)
     for src in data.sources:
-        if "robot" in src.params and src.params["robot"] != robot.name:
-            raise ConfigError(f"--data: {src.path} was made for robot {src.params['robot']!r}, training {robot.name!r}")
+        made_for = src.params.get("robot")
+        if made_for is not None and _robot_name(made_for) != robot.name:
+            raise ConfigError(f"--data: {src.path} was made for robot {made_for!r}, training {robot.name!r}")
     test = None
     if args.test_data:
         test = load_dataset(args.test_data, expect_links=robot.link_names, expect_dof=robot.dof, name="--test-data")
+        train_parts = {s.sha256: s.path for s in data.sources}
+        for s in test.sources:
+            if s.sha256 in train_parts:
+                raise ConfigError(f"--test-data: {s.path} holds the same samples as --data {train_parts[s.sha256]}; "
+                                  f"the test set must not be trained on")
 
     command = shlex.join(["idf-train", *argv])
     result = fit(config, data, limits, checkpoint=ckpt_path, resume=resume, command=command)

@@ -148,10 +148,17 @@ def load_dataset(
             raise ValidationError(f"{name}[{i}]: {path} has links {list(links)}, {paths[0]} has {list(links0)}")
         if qs and q.shape[1] != qs[0].shape[1]:
             raise ValidationError(f"{name}[{i}]: {path} has dof {q.shape[1]}, {paths[0]} has {qs[0].shape[1]}")
+        sha = arrays_sha256(q, y, d, links)
+        for j, s in enumerate(sources):
+            if s.sha256 == sha:
+                raise ValidationError(
+                    f"{name}[{i}]: {path} holds the same samples as {name}[{j}] ({s.path}); a part given "
+                    f"twice would put copies of validation samples in the training split"
+                )
         qs.append(q)
         ys.append(y)
         ds.append(d)
-        sources.append(DataSource(str(path), arrays_sha256(q, y, d, links), int(q.shape[0]), params))
+        sources.append(DataSource(str(path), sha, int(q.shape[0]), params))
     assert links0 is not None
     if expect_links is not None and list(links0) != list(expect_links):
         raise ValidationError(f"{name}: links {list(links0)} do not match expected {list(expect_links)}")
