@@ -161,6 +161,9 @@ def test_episode_control(lockstep):
         c.reset(np.full(7, 4.0))
     with pytest.raises(InvalidArgumentError, match="unknown; expected one of"):
         c.load_scenario("no-such-scene")
+    for path in (str(REPO / "services/sim/scenarios/table.toml"), "../scenarios/table"):  # names only, no paths
+        with pytest.raises(InvalidArgumentError, match="load_scenario.name"):
+            c.load_scenario(path)
     text = (REPO / "services/sim/scenarios/table.toml").read_text().replace('name = "table"', 'name = "mytable"')
     r = c.load_scenario(text=text)
     assert r.metrics.scenario == "mytable" and r.metrics.min_clearance_m > 0

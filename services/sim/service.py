@@ -44,7 +44,7 @@ import numpy as np
 
 from idf.errors import ConfigError, IdfError
 from idf.robot import load_robot
-from idf.sim import ClockMode, RealtimePacer, Scenario, SimConfig, Simulator, load_scenario
+from idf.sim import ClockMode, RealtimePacer, Scenario, SimConfig, Simulator, available_scenarios, load_scenario
 from protocol import (
     EpisodeMetrics,
     Goal,
@@ -119,6 +119,12 @@ def _ns(t: float) -> int:
 
 def _scenario_from(action: LoadScenario) -> Scenario:
     if action.name is not None:
+        # over the network, a name only: no paths into the sim host's file system (a file's
+        # content can be sent as text)
+        names = available_scenarios()
+        if action.name not in names:
+            raise InvalidArgumentError(f"load_scenario.name: {action.name!r} unknown; expected one of {names} "
+                                       "(or send a scenario file's content as text)")
         return load_scenario(action.name)
     return Scenario.from_toml(action.text, "<load_scenario text>")
 
