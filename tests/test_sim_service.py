@@ -255,5 +255,18 @@ def test_realtime_watchdog_and_sigint():
         assert stopped[-1].positions[5] > moving.positions[5]
         assert [s.sequence for s in stopped] == sorted({s.sequence for s in stopped})
         assert stopped[-1].stamp_ns > stopped[0].stamp_ns  # sim time keeps running in real time
+
+        # a command planned before a reset is not applied after it; one answering the new episode is
+        first = sim.client.reset().state.sequence
+        old = JointCommand(values=v, mode="velocity", state_sequence=moving.sequence)
+        for _ in range(10):
+            pub.put(old)
+            time.sleep(0.02)
+        states.drain()
+        assert np.allclose(states.recv(timeout=2.0).velocities, 0.0)
+        for _ in range(10):
+            pub.put(JointCommand(values=v, mode="velocity", state_sequence=first))
+            time.sleep(0.02)
+        assert states.latest().velocities[5] > 0.1
     finally:
         assert sim.stop(signal.SIGINT) == 0

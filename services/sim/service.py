@@ -25,6 +25,9 @@ Clocks:
   held command (the watchdog runs on sim time). While idle the latest state is re-published
   every ``republish_s`` wall seconds with the *same* sequence, so a late controller gets started.
 
+On either clock a command answering a state from before the latest reset/load/seed (its
+``state_sequence`` below that episode's first state) is ignored and counted as stale.
+
 Static obstacles and the goal are re-published every ``republish_s`` (late joiners) and right
 after every reset/load/seed; metrics every ``republish_s`` and when the episode ends.
 """
@@ -144,6 +147,7 @@ class SimService:
                       "slips": 0}
         self._state_seq = 0
         self._obstacle_seq = 0
+        self._episode_seq = 0  # sequence of the current episode's first state
         self._goal_seq = 0
         self._last_state: JointState | None = None
         self._last_state_put = time.monotonic()  # wall time of the last state put (new or re-published)
@@ -221,6 +225,7 @@ class SimService:
         self.publish_world()
         self.publish_metrics()
         self.publish_state()
+        self._episode_seq = self._state_seq  # commands answering an earlier episode's states are stale
 
     # ------------------------------------------------------------------------------ control
     def _on_control(self, req: SimControlRequest) -> SimControlReply:
@@ -284,6 +289,9 @@ class SimService:
                 self._apply(cmd)
                 self._advance_period()
             else:
+                if 0 < cmd.state_sequence < self._episode_seq:  # planned before the reset
+                    self.stats["stale_commands"] += 1
+                    return
                 self._apply(cmd)
         except IdfError as exc:
             self.stats["rejected_commands"] += 1
