@@ -361,6 +361,8 @@ def _obstacles_from_pb(p: pb.ObstacleSet, ctx: Context) -> ObstacleSet:
         )
         if len(spheres) > lim.max_spheres:
             raise TooLargeError(f"spheres: {len(spheres)} spheres, limit {lim.max_spheres}")
+    if len(p.clouds) > lim.max_spheres:  # before converting each (millions of empty clouds fit 16 MiB)
+        raise TooLargeError(f"clouds: {len(p.clouds)} clouds, limit {lim.max_spheres}")
     clouds = tuple(
         PointCloud(
             points=_tensor(c, "points", FLOAT, 2, f"clouds[{i}]."),

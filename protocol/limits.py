@@ -22,7 +22,7 @@ class Limits:
     max_points: int = 65_536            # P: points per query
     max_evaluations: int = 1 << 24      # B*P (GRID, MIN) or B (PAIRS)
     max_dof: int = 64                   # joints of any state / command
-    max_spheres: int = 65_536           # spheres per ObstacleSet
+    max_spheres: int = 65_536           # spheres per ObstacleSet (and clouds per ObstacleSet)
     max_cloud_points: int = 1 << 20     # points over all clouds of an ObstacleSet
     max_string_bytes: int = 256         # ids, names, frames (UTF-8)
     max_text_bytes: int = 1 * MiB       # LoadScenario.text, error messages

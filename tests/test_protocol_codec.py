@@ -226,6 +226,13 @@ def test_limits_are_enforced_at_decode():
             decode_query(encode(DistanceQuery(q=np.zeros(q), points=np.zeros(p))), limits=tight)
     with pytest.raises(TooLargeError, match="payload of"):
         decode_query(b"\x00" * 10_001, limits=tight)
+    # clouds per ObstacleSet are bounded like spheres, before each is converted
+    from protocol import ObstacleSet, PointCloud
+
+    few = ObstacleSet(clouds=tuple(PointCloud(np.zeros((1, 3))) for _ in range(3)))
+    assert len(decode(encode(few), ObstacleSet, limits=Limits(max_spheres=3)).clouds) == 3
+    with pytest.raises(TooLargeError, match="4 clouds, limit 3"):
+        decode(encode(ObstacleSet(clouds=few.clouds + few.clouds[:1])), ObstacleSet, limits=Limits(max_spheres=3))
 
 
 def test_reply_shape_checks_against_query():

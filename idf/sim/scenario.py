@@ -59,7 +59,8 @@ from idf.errors import ConfigError
 MOTIONS = ("static", "sinusoid", "linear")
 FACES = ("+x", "-x", "+y", "-y", "+z", "-z")
 CLOUD_SHAPES = ("box", "points")
-# what one ObstacleSet message may carry (protocol/limits.py: max_spheres, max_cloud_points; a
+# what one ObstacleSet message may carry (protocol/limits.py: max_spheres — spheres, and clouds —
+# and max_cloud_points; a
 # test keeps them equal): a scenario beyond them would be published but refused by every peer
 MAX_SPHERES = 65_536
 MAX_CLOUD_POINTS = 1 << 20
@@ -335,9 +336,9 @@ class Scenario:
             raise ConfigError(f"{where}.start: expected a list of joint angles (rad), got {start!r}") from None
         if start.ndim != 1 or len(start) == 0 or not np.all(np.isfinite(start)):
             raise ConfigError(f"{where}.start: expected a list of finite joint angles (rad), got {raw.get('start')!r}")
-        n_spheres = len(raw.get("spheres", []))
-        if n_spheres > MAX_SPHERES:
-            raise ConfigError(f"{where}.spheres: {n_spheres}, at most {MAX_SPHERES} (what one obstacle message carries)")
+        for key in ("spheres", "point_clouds"):  # (one obstacle message carries at most MAX_SPHERES of each)
+            if len(raw.get(key, [])) > MAX_SPHERES:
+                raise ConfigError(f"{where}.{key}: {len(raw[key])}, at most {MAX_SPHERES} (what one obstacle message carries)")
         scenario = Scenario(
             name=str(raw.get("name", Path(source).stem)),
             description=str(raw.get("description", "")),
