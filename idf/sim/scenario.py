@@ -60,8 +60,8 @@ MOTIONS = ("static", "sinusoid", "linear")
 FACES = ("+x", "-x", "+y", "-y", "+z", "-z")
 CLOUD_SHAPES = ("box", "points")
 # what one ObstacleSet message may carry (protocol/limits.py: max_spheres — spheres, and clouds —
-# and max_cloud_points; a
-# test keeps them equal): a scenario beyond them would be published but refused by every peer
+# and max_cloud_points; a test keeps them equal): a scenario beyond them would be published but
+# refused by every peer
 MAX_SPHERES = 65_536
 MAX_CLOUD_POINTS = 1 << 20
 
