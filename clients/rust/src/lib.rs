@@ -305,19 +305,36 @@ impl DistanceRequest {
     }
 
     pub fn configs(&self) -> usize {
-        self.q.shape[0]
+        self.q.shape.first().copied().unwrap_or(0)
     }
 
     pub fn dof(&self) -> usize {
-        self.q.shape[1]
+        self.q.shape.get(1).copied().unwrap_or(0)
     }
 
     pub fn n_points(&self) -> usize {
-        self.points.shape[0]
+        self.points.shape.first().copied().unwrap_or(0)
     }
 
     /// What the client can check before sending (the server checks again, against its model).
     pub fn check(&self) -> Result<()> {
+        // the fields are public: a shape edited after `new` must still fit its data
+        for (a, name, cols) in [(&self.q, "q", None), (&self.points, "points", Some(3))] {
+            let fits = a.shape.len() == 2
+                && a.shape[0] > 0
+                && a.shape[1] > 0
+                && cols.is_none_or(|c| a.shape[1] == c)
+                && a.shape[0].checked_mul(a.shape[1]) == Some(a.data.len());
+            if !fits {
+                return Err(invalid(format!(
+                    "{name}: shape {:?} does not fit {} values (expected ({}){})",
+                    a.shape,
+                    a.data.len(),
+                    if cols.is_some() { "P, 3" } else { "B, dof" },
+                    ", B, P, dof ≥ 1"
+                )));
+            }
+        }
         finite(&self.q.data, "q", self.fp64)?;
         finite(&self.points.data, "points", self.fp64)?;
         if self.mode == Mode::Pairs && self.configs() != self.n_points() {
@@ -425,7 +442,9 @@ pub fn check_reply(req: &DistanceRequest, request_id: u64, reply: &pb::DistanceR
     check_version(reply.version.as_ref(), "DistanceReply")?;
     if let Some(e) = &reply.error {
         if e.code == ErrorCode::Ok as i32 {
-            return Err(malformed("DistanceReply: an error field with ERROR_CODE_OK (SPEC §6.2)"));
+            return Err(malformed(
+                "DistanceReply: an error field with ERROR_CODE_OK (SPEC §6.2)",
+            ));
         }
         let code = ErrorCode::try_from(e.code).unwrap_or(ErrorCode::Internal);
         return Err(Error::new(code, e.message.clone()));

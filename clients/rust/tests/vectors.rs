@@ -206,11 +206,19 @@ fn corrupted_replies_are_rejected_with_the_right_code() {
     rejects(&out_of_range, ErrorCode::Malformed);
     // SPEC §6.2: an error field is never OK; gradients iff asked for; argmin in MIN replies only
     rejects(
-        &|m| m.error = Some(pb::Error { code: ErrorCode::Ok as i32, message: String::new() }),
+        &|m| {
+            m.error = Some(pb::Error {
+                code: ErrorCode::Ok as i32,
+                message: String::new(),
+            })
+        },
         ErrorCode::Malformed,
     );
     let no_gradients = req.clone().with_gradients(false);
-    assert_eq!(check_reply(&no_gradients, 7, &good).unwrap_err().code, ErrorCode::Malformed);
+    assert_eq!(
+        check_reply(&no_gradients, 7, &good).unwrap_err().code,
+        ErrorCode::Malformed
+    );
     let (gj, _) = vector("distance_query_grid");
     let (_, grid_bytes) = vector("distance_reply_grid");
     let grid_req = request_of(&gj["content"]);
@@ -218,7 +226,10 @@ fn corrupted_replies_are_rejected_with_the_right_code() {
     let mut grid = pb::DistanceReply::decode(grid_bytes.as_slice()).unwrap();
     assert!(check_reply(&grid_req, grid_id, &grid).is_ok());
     grid.argmin = good.argmin.clone();
-    assert_eq!(check_reply(&grid_req, grid_id, &grid).unwrap_err().code, ErrorCode::Malformed);
+    assert_eq!(
+        check_reply(&grid_req, grid_id, &grid).unwrap_err().code,
+        ErrorCode::Malformed
+    );
     // a payload cut short: fails to parse, or parses without its version
     for cut in [bytes.len() - 1, bytes.len() / 2, 3] {
         match pb::DistanceReply::decode(&bytes[..cut]) {
@@ -257,6 +268,15 @@ fn requests_are_checked_before_sending() {
     assert_eq!(code(ok.clone().with_links(vec![2, 2])), ErrorCode::InvalidArgument);
     let grid = DistanceRequest::new(Mode::Grid, 1, 7, q, y).unwrap();
     assert_eq!(code(grid.with_argmin(false)), ErrorCode::InvalidArgument);
+    // the fields are public: a shape edited after construction is refused, never a panic
+    for shape in [vec![], vec![1], vec![2, 7], vec![1, 0]] {
+        let mut edited = ok.clone();
+        edited.q.shape = shape;
+        assert_eq!(edited.check().unwrap_err().code, ErrorCode::InvalidArgument);
+    }
+    let mut edited = ok.clone();
+    edited.points.shape = vec![3, 1];
+    assert_eq!(edited.check().unwrap_err().code, ErrorCode::InvalidArgument);
     // FP64 carries what FP32 cannot
     assert!(ok.with_fp64(true).is_ok());
 }
