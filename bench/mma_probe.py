@@ -87,7 +87,7 @@ def main() -> None:
                                        max(a.repeats, 21 if B == 1 else 7))  # fmt: skip
                 dense = eng.min_runs_dense(B, P, 9, True)
                 emit(bench="min", impl=f"warp-{kern}", precision=prec, rows=rows, configs=B, points=P, gpu_ms=ms,
-                     wall_ms=wall * 1e3, dense=dense, x_torch=tw * 1e3 / ms)  # fmt: skip
+                     wall_ms=wall * 1e3, dense=dense, x_torch=tw / wall)  # wall against wall: torch-eager has no GPU time here  # fmt: skip
     a.out.parent.mkdir(parents=True, exist_ok=True)
     with open(a.out, "w") as f:
         for r in rows_out:

@@ -75,6 +75,7 @@ def end_to_end(weights_path: str, device: str, device_name: str, queries: int, c
                 points=points, pairs=configs * points, gradients=True, spin_ms=spin_s * 1e3,
                 server_cpus=cpus[0], client_cpus=cpus[1], keep_warm=keep_warm)
     local, _ = _timed(lambda: engine.min(q, y, gradients=True), queries, warmup=5)
+    local_tiny, _ = _timed(lambda: engine.min(q, y[:1]), queries, warmup=5)  # the tiny query's own baseline
     del engine
 
     rdv = f"tcp/127.0.0.1:{free_port()}"
@@ -93,14 +94,15 @@ def end_to_end(weights_path: str, device: str, device_name: str, queries: int, c
         proc.stop(grace_s=20)
         logs.cleanup()
     lp, rp, tp = latency_percentiles(local), latency_percentiles(remote), latency_percentiles(tiny)
+    ltp = latency_percentiles(local_tiny)
     return [
         {**base, "impl": "warp-inprocess", **lp, "pairs_per_s": configs * points / np.median(local), "x_baseline": 1.0},
         {**base, "impl": "warp-zenoh", **rp, "pairs_per_s": configs * points / np.median(remote),
          "server_compute_p50_ms": float(np.median(compute) * 1e3), "x_baseline": rp["p50_ms"] / lp["p50_ms"]},
         {**base, "impl": "warp-zenoh-tiny", "points": 1, "pairs": configs, "gradients": False, **tp,
          "pairs_per_s": configs / np.median(tiny), "server_compute_p50_ms": float(np.median(tiny_compute) * 1e3),
-         "x_baseline": tp["p50_ms"] / lp["p50_ms"]},
-    ] + [{**base, **r, "x_baseline": r["p50_ms"] / lp["p50_ms"]} for r in rust]
+         "x_baseline": tp["p50_ms"] / ltp["p50_ms"], "baseline_p50_ms": ltp["p50_ms"]},
+    ] + [{**base, **r, "x_baseline": r["p50_ms"] / (ltp if r["impl"].endswith("-tiny") else lp)["p50_ms"]} for r in rust]
 
 
 def _rust_rows(binary: Path, rdv: str, q: np.ndarray, y: np.ndarray, queries: int, tmp: Path) -> list[dict]:

@@ -107,7 +107,7 @@ def main() -> None:
             wall, ms = engine_time(lambda eng=eng: eng.min(qb, yb, rb, gradients=True), eng,
                                    max(a.repeats, 21 if B == 1 else 7))  # fmt: skip
             emit(bench="min", impl=f"warp-{kern}", precision="fp32", configs=B, points=P, gpu_ms=ms,
-                 wall_ms=wall * 1e3, x_torch=tw * 1e3 / ms)  # fmt: skip
+                 wall_ms=wall * 1e3, x_torch=tw / wall)  # wall against wall: torch-eager has no GPU time here  # fmt: skip
     out.close()
 
 

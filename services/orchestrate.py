@@ -448,11 +448,38 @@ class EpisodeResult:
 
     @property
     def success(self) -> bool:
-        """Reached without a single collision."""
-        return self.reached and self.collisions == 0
+        """Reached and held the goal (``end == "reached"``) without a single collision."""
+        return self.reached and self.end == "reached" and self.collisions == 0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self) | {"success": self.success}
+
+
+class GoalHold:
+    """Whether the goal has been held ``hold_s`` s of sim time, from metrics polls.
+
+    The simulator's ``reached`` is sticky (its ``time_to_goal_s`` is the first entry; a later
+    departure does not undo it), so each poll also says whether the end effector is inside the
+    goal's tolerances now. The hold runs from the first entry while every poll sees it inside; a
+    poll outside restarts it, from the next poll inside. Polls sample the state: a departure and
+    return between two polls goes unseen.
+    """
+
+    def __init__(self, hold_s: float):
+        self.hold_s = float(hold_s)
+        self.since: float | None = None  # sim s the current hold started
+        self.left = False  # a poll after the first entry saw the end effector outside
+
+    def update(self, reached_at: float | None, t: float, inside: bool) -> bool:
+        """One poll at sim time ``t`` (s); ``reached_at``: the first entry (None: not yet)."""
+        if reached_at is None:
+            return False
+        if not inside:
+            self.since, self.left = None, True
+            return False
+        if self.since is None:
+            self.since = t if self.left else reached_at
+        return t >= self.since + self.hold_s - 1e-12
 
 
 class EpisodeRunner:
@@ -488,6 +515,14 @@ class EpisodeRunner:
                  None if goal.position_only else np.asarray(goal.quaternion_xyzw, np.float64))
         return g.errors(self.robot.ee_pose(np.asarray(reply.state.positions, np.float64)))
 
+    def _at_goal(self, reply) -> bool:
+        """Whether the reply's state has the end effector within the goal's tolerances."""
+        goal = self._goals.latest()
+        pos, rot = self._errors(reply)
+        if goal is None or not np.isfinite(pos):
+            return False
+        return bool(pos <= goal.position_tolerance_m and (goal.position_only or rot <= goal.orientation_tolerance_rad))
+
     def run(self, seed: int | None, hold_s: float = 0.5, max_sim_s: float | None = None, timeout_s: float = 120.0,
             progress: Callable[[object], None] | None = None, progress_every_s: float = 1.0) -> EpisodeResult:
         """One episode with ``seed`` (None: keep the simulator's current randomization)."""
@@ -499,6 +534,7 @@ class EpisodeRunner:
         reply = sim.reset()
         next_progress = t0 + progress_every_s
         end = "wall_timeout"
+        hold = GoalHold(hold_s)
         while time.monotonic() - t0 < timeout_s:
             time.sleep(self.poll_s)
             self.stack.check_alive()
@@ -507,7 +543,8 @@ class EpisodeRunner:
             if progress is not None and time.monotonic() >= next_progress:
                 next_progress += progress_every_s
                 progress(m)
-            if m.reached and m.time_to_goal_s is not None and m.sim_time_s >= m.time_to_goal_s + hold_s:
+            reached_at = m.time_to_goal_s if m.reached else None
+            if hold.update(reached_at, m.sim_time_s, reached_at is not None and self._at_goal(reply)):
                 end = "reached"
                 break
             if m.sim_time_s >= limit - 1e-9:

@@ -223,3 +223,53 @@ def test_checkpoint_resume_and_report_merge(tmp_path):
     ])
     assert merged["stages"]["tick"] == {"count": 40, "mean_ms": 3.5, "p50_ms": 3.5}
     assert merged["control_rate_hz"] == 20.0
+
+
+def test_goal_must_be_held_not_just_touched():
+    """The simulator's ``reached`` is sticky: a trial succeeds only if the end effector stays at
+    the goal for the hold, every poll seeing it inside; a poll outside restarts the hold."""
+    from services.orchestrate import GoalHold
+
+    h = GoalHold(0.5)
+    assert not h.update(None, 0.9, False)
+    assert not h.update(1.0, 1.1, True) and not h.update(1.0, 1.3, True)
+    assert h.update(1.0, 1.5, True)  # held from the first entry at 1.0 s
+    h = GoalHold(0.5)
+    assert not h.update(1.0, 1.2, True) and not h.update(1.0, 1.4, False)  # touched, then left
+    assert not h.update(1.0, 1.6, True) and not h.update(1.0, 2.0, True)  # back at 1.6 s: held from there
+    assert h.update(1.0, 2.1, True)
+    # an episode that ends without holding the goal is not a success, though it touched it
+    left = dataclasses.replace(TRIALS[0], end="duration", final_position_error_m=0.2)
+    assert left.reached and not left.success and TRIALS[0].success
+
+
+def test_plot_rates_use_the_completed_trials(tmp_path, monkeypatch):
+    import numpy as np
+    from matplotlib.axes import Axes
+
+    heights = {}
+    orig = Axes.bar
+    monkeypatch.setattr(Axes, "bar", lambda self, x, h, *a, **k: heights.setdefault(k.get("label"), list(h)) and orig(self, x, h, *a, **k))
+    doc = {"trials": 100, "seed": 0, "scenario": "fig2"} | {n: summarize_trials(TRIALS) for n in ("with_idf", "without_idf")}
+    plot_results(doc, "qp-ik", tmp_path / "q.png")  # an incomplete run: 4 of 100 done, 1 collided
+    assert heights["trials with collision"] == [0.25, 0.25]
+    heights.clear()
+    nothing = [t for t in TRIALS if not t.success]
+    d = {"trials": 2, "seed": 0, "scenario": "fig2", "device": "cpu",
+         "original": summarize_mppi_arm(ArmResult(Arm("original", "mppi", ()), nothing, []), 0.01),
+         "modified": summarize_mppi_arm(ArmResult(Arm("modified", "mppi", ()), TRIALS, []), 0.01)}
+    plot_results(d, "mppi", tmp_path / "m.png")
+    assert np.isnan(heights["ours (cpu)"][0])  # no successful trial: no bar, not "0 iterations"
+
+
+def test_resume_identity_includes_the_server_device():
+    assert ExperimentConfig("qp-ik", device="cpu").identity() != ExperimentConfig("qp-ik", device="cuda").identity()
+
+
+def test_an_incomplete_run_compares_the_arms_on_the_seeds_both_ran():
+    from services.controller.experiments import keep_paired_seeds
+
+    a = ArmResult(Arm("original", "mppi", ()), [dataclasses.replace(TRIALS[0], seed=s) for s in range(3)], [])
+    b = ArmResult(Arm("modified", "mppi", ()), [dataclasses.replace(TRIALS[0], seed=s) for s in (1, 2, 3, 4)], [])
+    assert keep_paired_seeds([a, b]) == 2
+    assert [t.seed for t in a.trials] == [1, 2] and [t.seed for t in b.trials] == [1, 2]

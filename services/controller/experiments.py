@@ -188,6 +188,7 @@ class ExperimentConfig:
     def identity(self) -> dict:
         """What a checkpoint must have been made with to be resumed by this run."""
         return {"kind": self.kind, "seed": self.seed, "scenario": self.scenario, "model": Path(self.model).name,
+                "device": self.device,  # the server's device picks its default precision (fp16x3 on CUDA, fp32 on the CPU)
                 "control_period_s": self.period_s, "hold_s": self.hold_s, "max_sim_s": self.max_sim_s,
                 "arms": {a.name: list(a.flags) for a in arms_for(self)}}
 
@@ -547,6 +548,15 @@ def run_stacks(shared: _Shared) -> None:
         raise errors[0]
 
 
+def keep_paired_seeds(results: list[ArmResult]) -> int:
+    """Keep in every arm only the trials whose seed every arm ran (an incomplete run stops the
+    arms at different seeds); the number of seeds kept."""
+    paired = set.intersection(*({t.seed for t in r.trials} for r in results))
+    for r in results:
+        r.trials = [t for t in r.trials if t.seed in paired]
+    return len(paired)
+
+
 def run_experiment(cfg: ExperimentConfig, progress: Callable[[str], None]) -> dict:
     """Start ``cfg.jobs`` stacks, run every arm's trials across them, build the results document
     (not yet written)."""
@@ -580,8 +590,11 @@ def run_experiment(cfg: ExperimentConfig, progress: Callable[[str], None]) -> di
     complete = all(len(r.trials) == cfg.trials for r in results)
     if complete:
         checkpoint.remove()
+    completed = {r.arm.name: len(r.trials) for r in results}
+    if not complete and len(results) > 1:  # arms stopped at different seeds: compare them on the ones all ran
+        doc["paired_seeds"] = keep_paired_seeds(results)
     common = {
-        "complete": complete, "completed_trials": {r.arm.name: len(r.trials) for r in results},
+        "complete": complete, "completed_trials": completed,
         "scenario": cfg.scenario, "clock": "lockstep", "control_period_s": cfg.period_s, "hold_s": cfg.hold_s,
         "server": ({"device": status.device, "model_id": status.model_id, "server_id": status.server_id}
                    if status is not None else {"device": None, "model_id": None, "server_id": None}),
@@ -666,17 +679,17 @@ def plot_results(doc: dict, kind: str, path: Path) -> None:
         a.grid(alpha=0.3)
     if kind == "qp-ik":
         rates = [doc[n]["success_rate"] for n in arms]
-        coll = [doc[n]["collided_trials"] / doc["trials"] for n in arms]
+        coll = [doc[n]["collided_trials"] / max(len(doc[n]["per_trial"]), 1) for n in arms]  # as success_rate
         x = np.arange(len(arms))
         ax[2].bar(x - 0.2, rates, 0.4, label="success rate", color="tab:green")
         ax[2].bar(x + 0.2, coll, 0.4, label="trials with collision", color="tab:red")
         ax[2].set_xticks(x, arms)
-        ax[2].set(ylim=(0, 1.05), title=f"{doc['trials']} trials")
+        ax[2].set(ylim=(0, 1.05), title=f"{len(doc[arms[0]]['per_trial'])} of {doc['trials']} trials" if arms else "")
         ax[2].legend(fontsize=8)
     else:
         x = np.arange(len(arms))
         for a, key, title in ((ax[2], "iterations", "iterations to goal"), (ax[3], "freq_hz", "controller freq. [Hz]")):
-            ours = [doc[n][key] or 0.0 for n in arms]
+            ours = [np.nan if doc[n][key] is None else doc[n][key] for n in arms]  # none: no bar, not a 0
             paper = [PAPER_TABLE_I[n][key] for n in arms]
             a.bar(x - 0.2, ours, 0.4, label=f"ours ({doc['device']})", color=[colors[n] for n in arms])
             a.bar(x + 0.2, paper, 0.4, label="paper (2080 Ti)", color="lightgray")
