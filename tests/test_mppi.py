@@ -766,3 +766,25 @@ def test_service_flags_build_the_config():
     assert config_from_args(p.parse_args(["--rollout-impl", "torch"])).mppi.rollout_impl == "torch"
     with pytest.raises(SystemExit):
         p.parse_args(["--heuristic", "maybe"])
+
+
+def test_knot_noise_has_unit_variance_per_step():
+    """Each step's noise is a blend of knot draws: rows of unit norm, so Var(u_h) = σ_h²."""
+    from idf.control.mppi import _interpolation_matrix
+
+    for H, k in [(30, 8), (20, 5), (7, 7), (30, 2)]:
+        M = _interpolation_matrix(H, k)
+        np.testing.assert_allclose((M * M).sum(1), 1.0, atol=1e-12)
+
+
+def test_uninformative_weights_keep_sigma(robot):
+    """Equal weights carry no information: the covariance update must leave σ where it is (with
+    the blend's variance ½ midway between knots it shrank σ every iteration, to ≈ 0.7 here)."""
+    cfg = MppiConfig(particles=1000, horizon=30, temperature=1e12, relative_temperature=False,
+                     rollout_impl="torch", brake_particle=False, null_fraction=0.0)
+    m = Mppi(robot, config=cfg)
+    q = (robot.lower + robot.upper) / 2
+    goal = robot.ee_pose(q)[:3, 3]
+    for _ in range(30):
+        m.step(q, np.zeros(7), goal)
+    assert float(m.std.min()) > 0.9 * cfg.init_std

@@ -249,7 +249,10 @@ def _prediction_groups(dts: np.ndarray, tau: float) -> list[tuple[float, np.ndar
 
 
 def _interpolation_matrix(horizon: int, knots: int) -> np.ndarray:
-    """(H, knots) linear interpolation from equally spaced knots to the H steps."""
+    """(H, knots) linear interpolation from equally spaced knots to the H steps, each row scaled
+    to unit norm: a blend (1 − f) ε_a + f ε_b of unit-variance knots has variance (1 − f)² + f²
+    (½ midway), so unscaled, Var(u_h) = c_h σ_h² < σ_h² and the covariance update (which
+    estimates Var(u_h)) shrinks σ_h by c_h every iteration even with uninformative weights."""
     if knots == 0:
         return np.eye(horizon)
     pos = np.linspace(0, knots - 1, horizon)
@@ -258,7 +261,7 @@ def _interpolation_matrix(horizon: int, knots: int) -> np.ndarray:
     M = np.zeros((horizon, knots))
     M[np.arange(horizon), lo] = 1 - frac
     M[np.arange(horizon), lo + 1] = frac
-    return M
+    return M / np.sqrt((M * M).sum(1, keepdims=True))
 
 
 class _Stopwatch:

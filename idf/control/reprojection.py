@@ -89,6 +89,13 @@ headon 326 → 322 (1.01× [0.91, 1.13]), fig2-slow 489 → 535 among the reache
 13 wins / 10 losses, median 504 → 420, 21 of 24 reached in both; files
 mppi-pilot-cpu-{headon,fig2-slow}-prediction.json) — so it stays off by default.
 
+With the knot noise's per-step variance fixed (session 14: the blend of two knots had variance
+(1 − f)² + f², ½ midway, so the covariance update shrank σ every iteration whatever the weights;
+rows now of unit norm), same pilot, fig2, 24 seeds (bench/results/mppi-pilot-cpu-unit-knots.json,
+the run before the fix: mppi-pilot-cpu-blend-knots.json): the baseline 356 → 332 iterations
+(1.07× [0.97, 1.18], paired across the two runs), eq. (4) still neutral: 342 against 332, paired
+0.97× [0.91, 1.03]; init_std 1.0 instead of 1.5 changes nothing (332).
+
 With STORM's own sampler settings instead of ours (``fixed_samples``: one noise draw reused every
 iteration, σ₀ = 0.1 rad/s², α_μ = 0.98, α_Σ = 0.7; N = 500, H = 30, fig2, 12 seeds, 12 s cap;
 bench/results/mppi-pilot-cpu-fig2-storm-sampler-n500.json) the baseline comes closer to the paper's
