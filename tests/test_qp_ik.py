@@ -418,3 +418,23 @@ def test_bad_collision_pairs(robot):
 def test_bad_config(kwargs, match):
     with pytest.raises(ConfigError, match=match):
         QpIkConfig(**kwargs)
+
+
+@pytest.mark.parametrize("side", ["upper", "lower"])
+def test_joint_rate_box_brakes_before_the_margin(side):
+    """Driving every joint at its box's bound towards a limit (v for one period, then braking at
+    the acceleration limit) never passes the joint margin: the braking bound counts the distance
+    this period's v covers, not only the braking after it."""
+    from idf.control.qp_ik import _joint_rate_bounds
+
+    robot = load_robot("panda")
+    cfg = QpIkConfig()
+    sign = 1.0 if side == "upper" else -1.0
+    q, dq = (robot.lower + robot.upper) / 2, np.zeros(robot.dof)
+    target = robot.upper - cfg.joint_margin if side == "upper" else robot.lower + cfg.joint_margin
+    for _ in range(4000):
+        lo, hi = _joint_rate_bounds(robot, q, dq, cfg)
+        dq = hi if side == "upper" else lo
+        q = q + dq * cfg.dt
+        assert np.all(sign * (q - target) <= 1e-9), np.max(sign * (q - target))
+    assert np.all(np.abs(q - target) < 1e-3)  # and it got there

@@ -318,7 +318,8 @@ def _a_pattern(n: int, t: int, m: int, soft: bool) -> tuple[np.ndarray, np.ndarr
 
 def _joint_rate_bounds(robot: Robot, q: np.ndarray, dq: np.ndarray | None, cfg: QpIkConfig):
     """Box on v (rad/s): speed limits ∩ reachable by acceleration from ``dq`` ∩ position limits
-    with margin (including a braking bound v ≤ √(2 a (q⁺ − q))). Always non-empty: position
+    with margin (including a braking bound: v for this period, then braking at a, stops within
+    the room r = q⁺ − q: v dt + v² / (2a) ≤ r, v ≤ −a dt + √(a² dt² + 2 a r)). Always non-empty: position
     bounds are clipped into the speed/acceleration box, so a robot outside its margin is pushed
     back as fast as allowed rather than made infeasible."""
     vmax = cfg.velocity_fraction * robot.velocity_limits
@@ -337,8 +338,9 @@ def _joint_rate_bounds(robot: Robot, q: np.ndarray, dq: np.ndarray | None, cfg: 
     room_lo = q - (robot.lower + cfg.joint_margin)
     p_hi, p_lo = room_hi / cfg.dt, -room_lo / cfg.dt
     if amax is not None:
-        p_hi = np.minimum(p_hi, np.sqrt(2.0 * amax * np.maximum(room_hi, 0.0)))
-        p_lo = np.maximum(p_lo, -np.sqrt(2.0 * amax * np.maximum(room_lo, 0.0)))
+        ad = amax * cfg.dt
+        p_hi = np.minimum(p_hi, -ad + np.sqrt(ad * ad + 2.0 * amax * np.maximum(room_hi, 0.0)))
+        p_lo = np.maximum(p_lo, ad - np.sqrt(ad * ad + 2.0 * amax * np.maximum(room_lo, 0.0)))
     p_lo = np.minimum(p_lo, p_hi)
     return np.clip(p_lo, lo, hi), np.clip(p_hi, lo, hi)
 
