@@ -97,9 +97,33 @@ def _setup():
     return _CACHE
 
 
+def parse_mppi(text: str, what: str) -> dict:
+    """MppiConfig overrides ``field=value,...``; ``cost.field=value`` items go to its CostConfig
+    (as a dict under "cost", so the trial arguments stay JSON)."""
+    from idf.control.mppi import CostConfig, MppiConfig
+    from idf.overrides import parse_fields
+
+    main, cost = [], []
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        (cost if item.startswith("cost.") else main).append(item.removeprefix("cost."))
+    kw = parse_fields(MppiConfig, ",".join(main), what)
+    if cost:
+        kw["cost"] = parse_fields(CostConfig, ",".join(cost), what)
+    return kw
+
+
+def mppi_config(kw: dict):
+    """MppiConfig from :func:`parse_mppi`'s keywords (the "cost" dict made a CostConfig)."""
+    from idf.control.mppi import CostConfig, MppiConfig
+
+    kw = dict(kw)
+    kw["cost"] = CostConfig(**kw.get("cost", {}))
+    return MppiConfig(**kw)
+
+
 def run_trial(args: dict) -> dict:
     """One (variant, seed) episode; returns its record."""
-    from idf.control.mppi import Mppi, MppiConfig
+    from idf.control.mppi import Mppi
     from idf.control.reprojection import HeuristicConfig
     from idf.control.tasks import PoseGoal
     from idf.sim.simulator import SimConfig, Simulator
@@ -108,8 +132,8 @@ def run_trial(args: dict) -> dict:
     robot, provider = c["robot"], c["provider"]
     period = args["period"]
     heur = HeuristicConfig(**args["heuristic"])
-    cfg = MppiConfig(particles=args["particles"], horizon=args["horizon"], control_dt=period,
-                     overlap_query=False, seed=args["seed"], heuristic=heur, **args.get("mppi", {}))
+    cfg = mppi_config(dict(args.get("mppi", {}), particles=args["particles"], horizon=args["horizon"],
+                           control_dt=period, overlap_query=False, seed=args["seed"], heuristic=heur))
     mppi = Mppi(robot, provider, cfg, device="cpu")
     sim = Simulator(robot, c["scenario"], SimConfig(control_period=period), seed=args["seed"])
     g = sim.scenario.goal
@@ -124,6 +148,8 @@ def run_trial(args: dict) -> dict:
     path = [prev_ee.copy()]
     t0 = time.perf_counter()
     k = 0
+    reach_k, left_goal = None, False
+    hold_periods = int(round(args.get("hold_s", 0.0) / period))
     for k in range(1, max_periods + 1):
         pts, radii, vel = _obstacle_arrays(sim.obstacles())
         ts = time.perf_counter()
@@ -150,7 +176,13 @@ def run_trial(args: dict) -> dict:
         elapsed = period
         m = sim.metrics()
         if m.reached:
-            break
+            if reach_k is None:
+                reach_k = k
+            pos, rot = g.errors(robot.ee_pose(state.q))
+            if pos > g.position_tolerance or rot > g.orientation_tolerance:
+                left_goal = True  # the metric's reached is sticky; the hold is checked every period
+            if k - reach_k >= hold_periods:
+                break
     wall = time.perf_counter() - t0
     mppi.close()
     m = sim.metrics()
@@ -158,6 +190,9 @@ def run_trial(args: dict) -> dict:
     dev = path - path[0]
     return {
         "variant": args["variant"], "seed": args["seed"], "reached": bool(m.reached),
+        # held the goal for hold_s after reaching it (every period inside the tolerances; None: no hold asked
+        # for, or the episode ended before the hold did)
+        "held": (None if hold_periods == 0 or reach_k is None or k - reach_k < hold_periods else not left_goal),
         "time_to_goal_s": m.time_to_goal,
         "iterations": (m.time_to_goal / period) if m.time_to_goal is not None else None,
         "periods_run": k, "sim_time_s": m.sim_time,
@@ -185,8 +220,10 @@ def summarize(trials: list[dict]) -> dict:
     ok = [t for t in trials if t["reached"]]
     succ = [t for t in ok if t["collisions"] == 0]
     mean = lambda xs: float(np.mean(xs)) if xs else None  # noqa: E731
+    holds = [t["held"] for t in ok if t.get("held") is not None]
     return {
         "trials": n,
+        "held_rate": (sum(holds) / n if n else 0.0) if holds else None,  # reached and held the goal, of all trials
         "reached_rate": len(ok) / n if n else 0.0,
         "success_rate": len(succ) / n if n else 0.0,  # reached and collision-free
         "mean_iterations_reached": mean([t["iterations"] for t in ok]),
@@ -284,6 +321,9 @@ def main() -> int:
     p.add_argument("--horizon", type=int, default=20)
     p.add_argument("--control-period", type=float, default=0.01, help="sim s per MPPI step (experiments.py: 0.01)")
     p.add_argument("--max-sim", type=float, default=8.0, help="sim-time cap per trial, s")
+    p.add_argument("--hold", type=float, default=0.0,
+                   help="s to keep running after the goal is reached, checking every period that it stays within "
+                        "its tolerances (the trial's 'held'); 0: stop at the first reach")
     p.add_argument("--variants", nargs="+", default=["off", "on"], help="the first is the paired baseline")
     p.add_argument("--scenario", default="fig2", help="scenario name or TOML path")
     p.add_argument("--jobs", type=int, default=2, help="worker processes (each torch single-threaded)")
@@ -298,20 +338,20 @@ def main() -> int:
     from tqdm import tqdm
 
     variants = [parse_variant(v) for v in a.variants]
-    from idf.control.mppi import MppiConfig
     from idf.errors import ConfigError
-    from idf.overrides import parse_fields
 
     try:  # --mppi for all, then each variant's overrides after a "|" (off|obstacle_prediction=0.3)
-        mppi_kw = parse_fields(MppiConfig, a.mppi, "--mppi")
-        per_variant = {label: {**mppi_kw, **parse_fields(MppiConfig, label.partition("|")[2], label)}
-                       for label, _ in variants}
+        mppi_kw = parse_mppi(a.mppi, "--mppi")
+        per_variant = {}
+        for label, _ in variants:
+            own = parse_mppi(label.partition("|")[2], label)
+            per_variant[label] = {**mppi_kw, **own, "cost": {**mppi_kw.get("cost", {}), **own.get("cost", {})}}
         for kw in per_variant.values():
-            MppiConfig(**kw)  # its own checks, before any trial runs
+            mppi_config(kw)  # its own checks, before any trial runs
     except ConfigError as exc:
         raise SystemExit(str(exc)) from None
     jobs = [{"variant": label, "heuristic": kw, "seed": s, "particles": a.particles, "horizon": a.horizon,
-             "period": a.control_period, "max_sim_s": a.max_sim, "mppi": per_variant[label]}
+             "period": a.control_period, "max_sim_s": a.max_sim, "mppi": per_variant[label], "hold_s": a.hold}
             for s in range(a.first_seed, a.first_seed + a.trials) for label, kw in variants]
     t0 = time.perf_counter()
     results = []
@@ -335,7 +375,7 @@ def main() -> int:
     results.sort(key=lambda r: (order[r["variant"]], r["seed"]))
     doc = {
         "config": {"scenario": a.scenario, "particles": a.particles, "horizon": a.horizon,
-                   "control_period_s": a.control_period, "max_sim_s": a.max_sim,
+                   "control_period_s": a.control_period, "max_sim_s": a.max_sim, "hold_s": a.hold,
                    "seeds": list(range(a.first_seed, a.first_seed + a.trials)),
                    "variants": {label: kw for label, kw in variants}, "device": "cpu", "torch_threads": 1,
                    "mppi": mppi_kw, "jobs": a.jobs, "model": str(MODEL.relative_to(ROOT)), "overlap_query": False},
