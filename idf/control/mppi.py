@@ -88,7 +88,10 @@ class CostConfig:
     joint_limit_margin: float = 0.05  # [rad] soft limits this far inside the URDF limits
     stop: float = 100.0  # [cost]/[(rad/s)²] on velocity exceeding a_stop · (time left in horizon)
     stop_deceleration: float = 1.5  # [rad/s²] a_stop
-    terminal_velocity: float = 1.0  # [cost]/[(rad/s)²] on ‖q̇_H‖²
+    # [cost]/[(rad/s)²] on ‖q̇_H‖²: plans that end at rest, so the arm settles at the goal instead of
+    # overshooting its tolerance (CPU pilot, fig2, 48 seeds, goal held 0.5 s: 1 → 0.81, 30 → 0.94,
+    # iterations unchanged; bench/results/mppi-pilot-cpu-hold{,-2}.json, session 14)
+    terminal_velocity: float = 30.0
     collision: float = 5000.0  # [cost] per link and state at Γ − r = 0, linear hinge
     collision_margin: float = 0.05  # [m] the hinge starts at Γ − r = margin
     control: float = 0.0  # [cost]/[(rad/s²)²] on ‖u‖²
