@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
-from services.orchestrate import free_port
+from services.orchestrate import free_port, set_parent_death_signal
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
@@ -71,7 +71,9 @@ def start_server(sid: str, device: str, ns: str, port: int, precision: str, log_
            "--precision", precision, "--log-level", "WARNING", "--connect", f"tcp/127.0.0.1:{port}", "--no-rendezvous"]
     err = open(log_dir / f"{sid}.log", "wb")
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=err)
+    # SIGTERMed if this bench dies, however (PR_SET_PDEATHSIG): no orphan server left running
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=err,
+                            preexec_fn=set_parent_death_signal)
 
 
 def wait_ready(proc: subprocess.Popen, sid: str, timeout: float) -> None:

@@ -123,7 +123,7 @@ except (OSError, AttributeError):  # not Linux: rely on the process group and ou
 _PR_SET_PDEATHSIG = 1
 
 
-def _set_parent_death_signal() -> None:
+def set_parent_death_signal() -> None:
     """In the child: SIGTERM it when the orchestrator dies (Linux ``PR_SET_PDEATHSIG``), and
     SIGINT/SIGTERM back to their defaults: an orchestrator started in the background by a
     non-interactive shell inherits SIGINT ignored, and its services must still stop politely on
@@ -187,7 +187,7 @@ class ServiceProcess:
             self.proc = subprocess.Popen(
                 self.argv, cwd=cwd, env=full_env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE, text=True, errors="replace", bufsize=1,
-                start_new_session=True, preexec_fn=_set_parent_death_signal,
+                start_new_session=True, preexec_fn=set_parent_death_signal,
             )
         except OSError as exc:
             raise ServiceError(f"{name}: cannot start {self.argv[:3]}… ({exc})") from None
