@@ -178,8 +178,7 @@ def run_trial(args: dict) -> dict:
         if m.reached:
             if reach_k is None:
                 reach_k = k
-            pos, rot = g.errors(robot.ee_pose(state.q))
-            if pos > g.position_tolerance or rot > g.orientation_tolerance:
+            if not g.reached(robot.ee_pose(state.q)):
                 left_goal = True  # the metric's reached is sticky; the hold is checked every period
             if k - reach_k >= hold_periods:
                 break

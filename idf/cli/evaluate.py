@@ -40,11 +40,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(args: argparse.Namespace) -> dict:
+    from idf.errors import ConfigError
     from idf.model.data import load_dataset
     from idf.model.evaluate import distance_metrics, plot_errors, predict
     from idf.model.weights import load_weights
-
-    from idf.errors import ConfigError
 
     if args.plot and args.plot.lower() != "none" and not Path(args.plot).parent.is_dir():
         raise ConfigError(f"--plot: folder {Path(args.plot).parent} does not exist")

@@ -104,8 +104,8 @@ class IdfWeights:
                 raise ModelFormatError(
                     f"layer {i}: W{i} {w.shape} / b{i} {b.shape}, expected ({o}, {n}) / ({o},)"
                 )
-            if np.asarray(w).dtype.kind not in "fiu" or np.asarray(b).dtype.kind not in "fiu":
-                raise ModelFormatError(f"layer {i}: W{i} / b{i} are {np.asarray(w).dtype} / {np.asarray(b).dtype}, expected real numbers")
+            if w.dtype.kind not in "fiu" or b.dtype.kind not in "fiu":
+                raise ModelFormatError(f"layer {i}: W{i} / b{i} are {w.dtype} / {b.dtype}, expected real numbers")
         with np.errstate(over="ignore"):  # checked below: a float64 value beyond float32's range becomes inf
             self.weights = [np.ascontiguousarray(w, np.float32) for w in self.weights]
             self.biases = [np.ascontiguousarray(b, np.float32) for b in self.biases]

@@ -202,8 +202,6 @@ class PointCloudObstacle:
                 pts = np.array(raw.get("points", []), dtype=np.float64)
             except (TypeError, ValueError):
                 raise ConfigError(f"{where}.points: expected a list of [x, y, z]") from None
-            if len(pts) > MAX_CLOUD_POINTS:
-                raise ConfigError(f"{where}.points: {len(pts)} points, at most {MAX_CLOUD_POINTS}")
             if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0 or not np.all(np.isfinite(pts)):
                 raise ConfigError(f"{where}.points: expected a non-empty list of finite [x, y, z]")
             return PointCloudObstacle(name=name, points=pts, shape=shape)
