@@ -127,6 +127,7 @@ def run_trial(args: dict) -> dict:
     from idf.control.reprojection import HeuristicConfig
     from idf.control.tasks import PoseGoal
     from idf.sim.simulator import SimConfig, Simulator
+    from services.orchestrate import GoalHold
 
     c = _setup()
     robot, provider = c["robot"], c["provider"]
@@ -148,8 +149,10 @@ def run_trial(args: dict) -> dict:
     path = [prev_ee.copy()]
     t0 = time.perf_counter()
     k = 0
-    reach_k, left_goal = None, False
-    hold_periods = int(round(args.get("hold_s", 0.0) / period))
+    reach_k, left_goal, held_at = None, False, None
+    hold_s = float(args.get("hold_s", 0.0))
+    hold = GoalHold(hold_s)  # the experiments' rule: a departure restarts the hold
+    was_inside, departures, dodging, last_collision_k = False, 0, 0, -10**9
     for k in range(1, max_periods + 1):
         pts, radii, vel = _obstacle_arrays(sim.obstacles())
         ts = time.perf_counter()
@@ -159,6 +162,8 @@ def run_trial(args: dict) -> dict:
             fc_active += 1
         if step.closest is not None:
             min_pred = min(min_pred, float(step.closest.distance))
+        if step.best_terms.get("collision", 0.0) > 0:
+            last_collision_k = k  # the chosen plan pays collision cost: avoiding an obstacle
         p_ee = robot.ee_pose(state.q)[:3, 3]
         gd = float(np.linalg.norm(p_ee - g.position))
         near = float(provider.min_distances(state.q[None].astype(np.float32), pts, radii,
@@ -178,9 +183,17 @@ def run_trial(args: dict) -> dict:
         if m.reached:
             if reach_k is None:
                 reach_k = k
-            if not g.reached(robot.ee_pose(state.q)):
-                left_goal = True  # the metric's reached is sticky; the hold is checked every period
-            if k - reach_k >= hold_periods:
+            inside = bool(g.reached(robot.ee_pose(state.q)))  # the metric's reached is sticky
+            if not inside and held_at is None:
+                left_goal = True  # left before the first hold was complete
+            if was_inside and not inside:
+                departures += 1
+                dodging += k - last_collision_k <= int(round(0.2 / period))  # within 0.2 s of avoiding
+            was_inside = inside
+            if hold_s > 0 and hold.update(m.time_to_goal, sim.t, inside):
+                held_at = sim.t
+                break
+            if hold_s == 0:
                 break
     wall = time.perf_counter() - t0
     mppi.close()
@@ -189,9 +202,16 @@ def run_trial(args: dict) -> dict:
     dev = path - path[0]
     return {
         "variant": args["variant"], "seed": args["seed"], "reached": bool(m.reached),
-        # held the goal for hold_s after reaching it (every period inside the tolerances; None: no hold asked
-        # for, or the episode ended before the hold did)
-        "held": (None if hold_periods == 0 or reach_k is None or k - reach_k < hold_periods else not left_goal),
+        # held the goal for hold_s from its first entry, every period inside the tolerances (None: no
+        # hold asked for, or the goal never reached)
+        "held": (None if hold_s == 0 or reach_k is None else (held_at is not None and not left_goal)),
+        # the experiments' success rule (services.orchestrate.GoalHold): held hold_s at some point
+        # within max_sim_s, a departure restarting the hold; None: no hold asked for
+        "hold_complete": None if hold_s == 0 else held_at is not None,
+        "hold_complete_s": held_at,
+        # exits from the goal after the first entry, and those within 0.2 s of a period whose best
+        # plan paid collision cost (the arm left the goal to keep clear of an obstacle)
+        "goal_departures": departures, "goal_departures_dodging": dodging,
         "time_to_goal_s": m.time_to_goal,
         "iterations": (m.time_to_goal / period) if m.time_to_goal is not None else None,
         "periods_run": k, "sim_time_s": m.sim_time,
@@ -222,7 +242,10 @@ def summarize(trials: list[dict]) -> dict:
     holds = [t["held"] for t in ok if t.get("held") is not None]
     return {
         "trials": n,
-        "held_rate": (sum(holds) / n if n else 0.0) if holds else None,  # reached and held the goal, of all trials
+        "held_rate": (sum(holds) / n if n else 0.0) if holds else None,  # held from the first entry, of all trials
+        # the experiments' success: held at some point (a departure restarts the hold), no collision
+        "hold_success_rate": (sum(bool(t.get("hold_complete")) and t["collisions"] == 0 for t in trials) / n
+                              if n and any(t.get("hold_complete") is not None for t in trials) else None),
         "reached_rate": len(ok) / n if n else 0.0,
         "success_rate": len(succ) / n if n else 0.0,  # reached and collision-free
         "mean_iterations_reached": mean([t["iterations"] for t in ok]),
@@ -236,6 +259,8 @@ def summarize(trials: list[dict]) -> dict:
         "mean_hesitation_s": mean([t["hesitation_s"] for t in trials]),
         "mean_near_obstacle_s": mean([t["near_obstacle_s"] for t in trials]),
         "mean_settle_s": mean([t["settle_s"] for t in ok if t["settle_s"] is not None]),
+        "goal_departures": sum(t.get("goal_departures", 0) for t in trials),
+        "goal_departures_dodging": sum(t.get("goal_departures_dodging", 0) for t in trials),
     }
 
 
@@ -407,6 +432,10 @@ def main() -> int:
     for label, st in doc["summary"].items():
         print(f"  {label:<42} hesitation {st['mean_hesitation_s']:.2f} s, near obstacle "
               f"{st['mean_near_obstacle_s']:.2f} s, settle {st['mean_settle_s'] or float('nan'):.2f} s")
+        if st["held_rate"] is not None:
+            print(f"  {'':<42} held from the first entry {st['held_rate']:.2f}, held at some point (the "
+                  f"experiments' success) {st['hold_success_rate']:.2f}; goal departures "
+                  f"{st['goal_departures']} ({st['goal_departures_dodging']} while avoiding an obstacle)")
     print("per seed iterations (— = not reached):")
     for label, _ in variants:
         row = [("—" if r["iterations"] is None else f"{r['iterations']:.0f}") + ("C" if r["collisions"] else "")
