@@ -149,7 +149,7 @@ def run_trial(args: dict) -> dict:
     path = [prev_ee.copy()]
     t0 = time.perf_counter()
     k = 0
-    reach_k, left_goal, held_at = None, False, None
+    reach_k, held_at, held_first = None, None, False
     hold_s = float(args.get("hold_s", 0.0))
     hold = GoalHold(hold_s)  # the experiments' rule: a departure restarts the hold
     was_inside, departures, dodging, last_collision_k = False, 0, 0, -10**9
@@ -183,15 +183,13 @@ def run_trial(args: dict) -> dict:
         if m.reached:
             if reach_k is None:
                 reach_k = k
-            inside = bool(g.reached(robot.ee_pose(state.q)))  # the metric's reached is sticky
-            if not inside and held_at is None:
-                left_goal = True  # left before the first hold was complete
+            inside = m.at_goal_since is not None  # the metric's reached is sticky
             if was_inside and not inside:
                 departures += 1
                 dodging += k - last_collision_k <= int(round(0.2 / period))  # within 0.2 s of avoiding
             was_inside = inside
-            if hold_s > 0 and hold.update(m.time_to_goal, sim.t, inside):
-                held_at = sim.t
+            if hold_s > 0 and hold.update(m.sim_time, m.at_goal_since):
+                held_at, held_first = m.sim_time, hold.since == m.time_to_goal  # never left since the first entry
                 break
             if hold_s == 0:
                 break
@@ -204,7 +202,7 @@ def run_trial(args: dict) -> dict:
         "variant": args["variant"], "seed": args["seed"], "reached": bool(m.reached),
         # held the goal for hold_s from its first entry, every period inside the tolerances (None: no
         # hold asked for, or the goal never reached)
-        "held": (None if hold_s == 0 or reach_k is None else (held_at is not None and not left_goal)),
+        "held": (None if hold_s == 0 or reach_k is None else held_first),
         # the experiments' success rule (services.orchestrate.GoalHold): held hold_s at some point
         # within max_sim_s, a departure restarting the hold; None: no hold asked for
         "hold_complete": None if hold_s == 0 else held_at is not None,

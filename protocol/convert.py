@@ -42,7 +42,7 @@ from protocol.messages import (
 )
 from protocol.tensors import FLOAT, INT, from_tensor, to_tensor
 
-PROTOCOL_VERSION = (1, 1)  # (major, minor); SPEC.md "Versioning" (1.1: DistanceQuery.omit_argmin)
+PROTOCOL_VERSION = (1, 2)  # (major, minor); SPEC.md "Versioning" (1.1: DistanceQuery.omit_argmin, 1.2: EpisodeMetrics.at_goal_since_s)
 DEFAULT_DOF = 7            # the Panda arm
 DEFAULT_LINKS = 9          # link0..link7, hand
 REPLY_ENVELOPE_BYTES = 4096  # a reply's bytes besides its arrays: ids (<= 256 B each), tensor headers, version
@@ -196,6 +196,8 @@ def _metrics_to_pb(m: EpisodeMetrics, out: pb.EpisodeMetrics) -> None:
     out.collision_count, out.reached = m.collision_count, m.reached
     if m.time_to_goal_s is not None:
         out.time_to_goal_s = m.time_to_goal_s
+    if m.at_goal_since_s is not None:
+        out.at_goal_since_s = m.at_goal_since_s
     set_version(out)
 
 
@@ -431,6 +433,7 @@ def _metrics_from_pb(p: pb.EpisodeMetrics, ctx: Context) -> EpisodeMetrics:
         reached=p.reached,
         time_to_goal_s=p.time_to_goal_s if p.HasField("time_to_goal_s") else None,
         stamp_ns=p.stamp_ns,
+        at_goal_since_s=p.at_goal_since_s if p.HasField("at_goal_since_s") else None,
     )
 
 

@@ -71,7 +71,8 @@ def valid_messages() -> dict[str, tuple[str, Message]]:
     arg_min = (np.arange(2 * k, dtype=np.int32).reshape(2, k) % 3)
     state = JointState(positions=Q_HOME, velocities=np.linspace(-0.3, 0.3, 7), stamp_ns=1_700_000_000_123_456_789, sequence=42)
     metrics = EpisodeMetrics(scenario="two_spheres", seed=7, sim_time_s=3.5, steps=700, min_clearance_m=0.0425,
-                             collision_count=0, reached=True, time_to_goal_s=2.75, stamp_ns=3_500_000_000)
+                             collision_count=0, reached=True, time_to_goal_s=2.75, stamp_ns=3_500_000_000,
+                             at_goal_since_s=3.25)
     return {
         "distance_query_min": ("MIN mode, 2 configurations (FP32) x 3 spheres, gradients on, request 7",
                                DistanceQuery(q=_q(2), points=_points(3), mode="min", radii=np.array([0.05, 0.1, 0.0], np.float32),

@@ -556,6 +556,7 @@ class EpisodeMetrics(Message):
     reached: bool = False
     time_to_goal_s: float | None = None
     stamp_ns: int = 0
+    at_goal_since_s: float | None = None  # (1.2) while at the goal: its latest entry (s of sim time)
 
     def __post_init__(self) -> None:
         set_field(self, "scenario", check_str(self.scenario, "scenario"))
@@ -574,6 +575,14 @@ class EpisodeMetrics(Message):
         if self.time_to_goal_s is not None:
             set_field(self, "time_to_goal_s", check_float(self.time_to_goal_s, "time_to_goal_s", nonnegative=True))
         set_field(self, "stamp_ns", check_stamp(self.stamp_ns, "stamp_ns"))
+        if self.at_goal_since_s is not None:
+            since = check_float(self.at_goal_since_s, "at_goal_since_s", nonnegative=True)
+            if not self.reached or since < self.time_to_goal_s or since > self.sim_time_s:
+                raise InvalidArgumentError(
+                    f"at_goal_since_s: {since} s, expected only when reached, within [time_to_goal_s, "
+                    f"sim_time_s] = [{self.time_to_goal_s}, {self.sim_time_s}]"
+                )
+            set_field(self, "at_goal_since_s", since)
 
 
 @dataclass(frozen=True, eq=False)

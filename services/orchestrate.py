@@ -41,6 +41,7 @@ import contextlib
 import ctypes
 import dataclasses
 import json
+import math
 import os
 import signal
 import socket
@@ -431,7 +432,9 @@ class EpisodeResult:
     ``min_clearance_m`` None: no obstacle. ``time_to_goal_s`` None: not reached. ``collisions``:
     collision events (free → penetrating). ``final_*_error`` from the last state and goal.
     ``end``: why the episode ended — "reached" (goal held for ``hold_s``), "duration" (the
-    scenario's time ran out / ``max_sim_s``) or "wall_timeout".
+    scenario's time ran out / ``max_sim_s``) or "wall_timeout". ``held_since_s``: with "reached",
+    the entry into the goal the hold ran from (``time_to_goal_s`` when the end effector never left
+    after its first entry; later when it left and came back).
     """
 
     seed: int
@@ -445,6 +448,7 @@ class EpisodeResult:
     final_position_error_m: float
     final_orientation_error_rad: float
     end: str
+    held_since_s: float | None = None
 
     @property
     def success(self) -> bool:
@@ -456,30 +460,26 @@ class EpisodeResult:
 
 
 class GoalHold:
-    """Whether the goal has been held ``hold_s`` s of sim time, from metrics polls.
+    """Whether the goal has been held ``hold_s`` s of sim time.
 
     The simulator's ``reached`` is sticky (its ``time_to_goal_s`` is the first entry; a later
-    departure does not undo it), so each poll also says whether the end effector is inside the
-    goal's tolerances now. The hold runs from the first entry while every poll sees it inside; a
-    poll outside restarts it, from the next poll inside. Polls sample the state: a departure and
-    return between two polls goes unseen.
+    departure does not undo it); its ``at_goal_since_s`` (protocol 1.2) is, while the end
+    effector is within the goal's tolerances, the time of its latest entry, checked at every
+    physics step. The goal has been held once ``t − at_goal_since ≥ hold_s``: one continuous stay,
+    exact however seldom it is read (a departure and return between two polls restarts the hold).
     """
 
     def __init__(self, hold_s: float):
+        if not (math.isfinite(hold_s) and hold_s >= 0):
+            raise ConfigError(f"hold_s: expected a duration ≥ 0 s, got {hold_s!r}")
         self.hold_s = float(hold_s)
-        self.since: float | None = None  # sim s the current hold started
-        self.left = False  # a poll after the first entry saw the end effector outside
+        self.since: float | None = None  # the entry the goal is held from now (None: outside)
 
-    def update(self, reached_at: float | None, t: float, inside: bool) -> bool:
-        """One poll at sim time ``t`` (s); ``reached_at``: the first entry (None: not yet)."""
-        if reached_at is None:
-            return False
-        if not inside:
-            self.since, self.left = None, True
-            return False
-        if self.since is None:
-            self.since = t if self.left else reached_at
-        return t >= self.since + self.hold_s - 1e-12
+    def update(self, t: float, at_goal_since: float | None) -> bool:
+        """One reading at sim time ``t`` (s); ``at_goal_since``: the simulator's latest entry into
+        the goal while inside (None: outside). True once the goal has been held ``hold_s``."""
+        self.since = None if at_goal_since is None else float(at_goal_since)
+        return self.since is not None and t >= self.since + self.hold_s - 1e-12
 
 
 class EpisodeRunner:
@@ -522,11 +522,6 @@ class EpisodeRunner:
         gp = self._goal_and_pose(reply)
         return (float("nan"), float("nan")) if gp is None else gp[0].errors(gp[1])
 
-    def _at_goal(self, reply) -> bool:
-        """Whether the reply's state has the end effector within the goal's tolerances."""
-        gp = self._goal_and_pose(reply)
-        return gp is not None and bool(gp[0].reached(gp[1]))
-
     def run(self, seed: int | None, hold_s: float = 0.5, max_sim_s: float | None = None, timeout_s: float = 120.0,
             progress: Callable[[object], None] | None = None, progress_every_s: float = 1.0) -> EpisodeResult:
         """One episode with ``seed`` (None: keep the simulator's current randomization)."""
@@ -547,8 +542,7 @@ class EpisodeRunner:
             if progress is not None and time.monotonic() >= next_progress:
                 next_progress += progress_every_s
                 progress(m)
-            reached_at = m.time_to_goal_s if m.reached else None
-            if hold.update(reached_at, m.sim_time_s, reached_at is not None and self._at_goal(reply)):
+            if hold.update(m.sim_time_s, m.at_goal_since_s):
                 end = "reached"
                 break
             if m.sim_time_s >= limit - 1e-9:
@@ -560,5 +554,5 @@ class EpisodeRunner:
             seed=int(m.seed), reached=bool(m.reached), time_to_goal_s=m.time_to_goal_s,
             min_clearance_m=m.min_clearance_m, collisions=int(m.collision_count), sim_time_s=float(m.sim_time_s),
             periods=int(m.steps), wall_s=time.monotonic() - t0, final_position_error_m=float(pos),
-            final_orientation_error_rad=float(rot), end=end,
+            final_orientation_error_rad=float(rot), end=end, held_since_s=hold.since if end == "reached" else None,
         )

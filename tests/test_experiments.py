@@ -139,7 +139,7 @@ def _trial(seed, reached, ttg, clearance, collisions, periods=400, wall_s=4.0):
     return EpisodeResult(seed=seed, reached=reached, time_to_goal_s=ttg, min_clearance_m=clearance,
                          collisions=collisions, sim_time_s=periods * 0.005, periods=periods, wall_s=wall_s,
                          final_position_error_m=0.0 if reached else 0.3, final_orientation_error_rad=0.0,
-                         end="reached" if reached else "duration")
+                         end="reached" if reached else "duration", held_since_s=ttg if reached else None)
 
 
 TRIALS = [_trial(0, True, 2.0, 0.010, 0), _trial(1, True, 3.0, -0.02, 2), _trial(2, False, None, 0.05, 0),
@@ -150,6 +150,9 @@ def test_summary_statistics_follow_their_definitions():
     s = summarize_trials(TRIALS)
     assert s["success_rate"] == 0.5 and s["reached_rate"] == 0.75  # trial 1 reached but collided
     assert s["collisions"] == 2 and s["collided_trials"] == 1
+    assert s["held_after_leaving"] == 0
+    back = dataclasses.replace(TRIALS[0], held_since_s=2.5)  # left after 2.0 s, held from 2.5 s
+    assert summarize_trials([back, TRIALS[1]])["held_after_leaving"] == 1  # (trial 1 collided: no success)
     assert s["mean_time_to_goal_s"] == pytest.approx(2.0)  # over the reached trials
     assert s["min_clearance_m"] == -0.02 and len(s["per_trial"]) == 4
     assert s["per_trial"][1]["success"] is False
@@ -226,18 +229,23 @@ def test_checkpoint_resume_and_report_merge(tmp_path):
 
 
 def test_goal_must_be_held_not_just_touched():
-    """The simulator's ``reached`` is sticky: a trial succeeds only if the end effector stays at
-    the goal for the hold, every poll seeing it inside; a poll outside restarts the hold."""
+    """The simulator's ``reached`` is sticky: a trial succeeds only once the end effector has
+    stayed at the goal for the hold, read from the simulator's latest entry (at_goal_since)."""
     from services.orchestrate import GoalHold
 
     h = GoalHold(0.5)
-    assert not h.update(None, 0.9, False)
-    assert not h.update(1.0, 1.1, True) and not h.update(1.0, 1.3, True)
-    assert h.update(1.0, 1.5, True)  # held from the first entry at 1.0 s
+    assert not h.update(0.9, None)
+    assert not h.update(1.1, 1.0) and not h.update(1.3, 1.0)
+    assert h.update(1.5, 1.0) and h.since == 1.0  # held from the first entry at 1.0 s
     h = GoalHold(0.5)
-    assert not h.update(1.0, 1.2, True) and not h.update(1.0, 1.4, False)  # touched, then left
-    assert not h.update(1.0, 1.6, True) and not h.update(1.0, 2.0, True)  # back at 1.6 s: held from there
-    assert h.update(1.0, 2.1, True)
+    assert not h.update(1.2, 1.0) and not h.update(1.4, None)  # touched, then left
+    assert not h.update(1.6, 1.6) and not h.update(2.0, 1.6)  # back at 1.6 s: held from there
+    assert h.update(2.1, 1.6)
+    # left and came back between two readings: the hold runs from the return, not the first entry
+    h = GoalHold(0.5)
+    assert not h.update(1.2, 1.0) and not h.update(1.6, 1.45) and h.update(1.95, 1.45)
+    with pytest.raises(ConfigError, match="hold_s"):
+        GoalHold(float("nan"))
     # an episode that ends without holding the goal is not a success, though it touched it
     left = dataclasses.replace(TRIALS[0], end="duration", final_position_error_m=0.2)
     assert left.reached and not left.success and TRIALS[0].success

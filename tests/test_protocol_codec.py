@@ -171,6 +171,7 @@ def test_obstacles_goal_metrics_round_trip_edge_cases():
     _round_trip(ObstacleSet(spheres=Spheres(centers=np.zeros((0, 3)), radii=np.zeros(0))))
     _round_trip(Goal(position=[0.1, 0.2, 0.3], position_only=True))
     _round_trip(EpisodeMetrics(min_clearance_m=0.0, reached=True, time_to_goal_s=0.0))  # present zeros stay present
+    _round_trip(EpisodeMetrics(reached=True, time_to_goal_s=0.0, at_goal_since_s=0.0))
     _round_trip(EpisodeMetrics(min_clearance_m=-0.01))
     _round_trip(SimControlRequest(action=LoadScenario(text="")))
     _round_trip(SimControlRequest(action=Reset(positions=np.zeros(7))))
@@ -265,6 +266,12 @@ def test_misc_message_validation():
         ObstacleSet(frame="world")
     with pytest.raises(InvalidArgumentError, match="iff reached"):
         EpisodeMetrics(reached=True)
+    ok = dict(reached=True, time_to_goal_s=1.0, sim_time_s=2.0)
+    assert EpisodeMetrics(**ok, at_goal_since_s=1.5).at_goal_since_s == 1.5
+    for bad in ({"at_goal_since_s": 0.5}, {"at_goal_since_s": 2.5}, {"at_goal_since_s": float("nan")},
+                {"reached": False, "time_to_goal_s": None, "at_goal_since_s": 1.5}):
+        with pytest.raises(InvalidArgumentError, match="at_goal_since_s"):
+            EpisodeMetrics(**(ok | bad))  # before the first entry, after now, NaN, never reached
     with pytest.raises(InvalidArgumentError, match="exactly one"):
         LoadScenario(name="a", text="b")
     with pytest.raises(InvalidArgumentError, match="not a top-level message"):

@@ -479,10 +479,37 @@ def test_metrics_count_collision_events_and_goal(robot, exact):
     assert m.reached
     # Tolerance 1 mm at ~0.5 m/s tool speed: reached a few ms before t_goal.
     assert t_goal - 0.01 < m.time_to_goal <= t_goal + 1e-9
+    # ... and left again (the tool passes through at constant speed): reached stays, the hold is off
+    assert m.at_goal_since is None and m.position_error > 1e-3
     assert m.done and m.sim_time == pytest.approx(1.2)
     frozen = sim.metrics()
     sim.step(50)
     assert sim.metrics() == frozen  # the episode is over: metrics stop changing
+
+
+def test_metrics_at_goal_since_is_the_latest_entry_while_inside():
+    """at_goal_since: the time of the latest entry while inside the tolerances (None outside);
+    reached/time_to_goal keep the first entry."""
+    from idf.sim.metrics import MetricsTracker
+    from idf.sim.scenario import Goal
+
+    tr = MetricsTracker(Goal(np.zeros(3), None, position_tolerance=0.01), duration=10.0, num_links=9)
+
+    def at(t, x):
+        pose = np.eye(4)
+        pose[0, 3] = x
+        tr.update_goal(t, int(t * 1000), pose)
+        m = tr.snapshot()
+        return m.reached, m.time_to_goal, m.at_goal_since
+
+    assert at(0.9, 0.05) == (False, None, None)
+    assert at(1.0, 0.009) == (True, 1.0, 1.0)
+    assert at(1.1, -0.005) == (True, 1.0, 1.0)  # still inside: the stay runs from 1.0 s
+    assert at(1.2, 0.011) == (True, 1.0, None)  # left: reached stays, the stay ended
+    assert at(1.3, 0.0) == (True, 1.0, 1.3)  # back: a new stay from 1.3 s
+    assert at(1.4, 0.0) == (True, 1.0, 1.3)
+    tr.reset()
+    assert tr.snapshot().at_goal_since is None
 
 
 def test_simulator_rejects_bad_episodes(robot, exact):

@@ -11,6 +11,9 @@ Definitions (times in s of sim time, distances in m):
 * ``reached`` / ``time_to_goal`` — the first time the end-effector was within both the
   position and the orientation tolerance of the goal (``None`` until then). Reaching does not
   end the episode and a later departure does not undo it.
+* ``at_goal_since`` — while the end effector is within both tolerances, the time of its latest
+  entry (``None`` while outside): the goal has been held continuously (at every physics step)
+  for ``sim_time − at_goal_since``.
 * The episode ends at ``duration``; afterwards the metrics stop changing (``done``) while the
   simulation itself continues.
 """
@@ -42,6 +45,7 @@ class EpisodeMetrics:
     in_collision: bool = False
     reached: bool = False
     time_to_goal: float | None = None
+    at_goal_since: float | None = None
     position_error: float = float("nan")
     orientation_error: float = float("nan")
     evaluations: int = 0
@@ -83,8 +87,13 @@ class MetricsTracker:
         m["sim_time"], m["steps"] = float(t), int(steps)
         pos_err, rot_err = self.goal.errors(ee_pose)
         m["position_error"], m["orientation_error"] = pos_err, rot_err
-        if not m["reached"] and self.goal.reached(ee_pose):
+        inside = bool(self.goal.reached(ee_pose))
+        if inside and not m["reached"]:
             m["reached"], m["time_to_goal"] = True, float(t)
+        if not inside:
+            m["at_goal_since"] = None
+        elif m["at_goal_since"] is None:
+            m["at_goal_since"] = float(t)
         if t >= self.duration - 1e-12:
             m["done"] = True
 

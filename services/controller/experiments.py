@@ -9,7 +9,8 @@ One stack per run (:mod:`services.orchestrate`: an isolated loopback Zenoh, ``id
 trials. Trial ``i`` of every arm uses the same seed ``--seed + i``: the simulator re-randomizes
 the scene from it (goal position, sphere phases and frequencies, ``[randomize]`` of the scenario
 file) via episode control (set_seed + reset), then the controller drives it in lockstep until
-the goal has been held ``--hold`` s of sim time or the scenario's duration (15 s for fig2) is up.
+the goal has been held ``--hold`` s of sim time (one continuous stay, from the simulator's
+``at_goal_since_s``: exact at its physics steps) or the scenario's duration (15 s for fig2) is up.
 
 Arms:
 
@@ -318,6 +319,10 @@ def summarize_trials(trials: Sequence[EpisodeResult]) -> dict:
         "min_clearance_m": float(min(clearances)) if clearances else None,
         "median_min_clearance_m": float(np.median(clearances)) if clearances else None,
         "wall_timeouts": int(sum(t.end == "wall_timeout" for t in trials)),
+        # successes whose hold ran from a later entry: the end effector left the goal (e.g. making
+        # way for an obstacle) and came back
+        "held_after_leaving": int(sum(t.success and t.held_since_s is not None and t.time_to_goal_s is not None
+                                      and t.held_since_s > t.time_to_goal_s for t in trials)),
         "per_trial": [t.to_dict() for t in trials],
     }
 
@@ -350,6 +355,7 @@ def summarize_mppi_arm(res: ArmResult, period_s: float) -> dict:
         "freq_hz": freq,
         "collisions": base["collisions"],
         "collided_trials": base["collided_trials"],
+        "held_after_leaving": base["held_after_leaving"],
         "loop_hz": _mean(loop),
         "mean_time_to_goal_sim_s": base["mean_time_to_goal_s"],
         "min_clearance_m": base["min_clearance_m"],

@@ -196,6 +196,7 @@ class SimService:
             scenario=m.scenario, seed=m.seed or 0, sim_time_s=m.sim_time, steps=periods,
             min_clearance_m=m.min_clearance if np.isfinite(m.min_clearance) else None,
             collision_count=m.collisions, reached=m.reached, time_to_goal_s=m.time_to_goal,
+            at_goal_since_s=m.at_goal_since,
             stamp_ns=_ns(self.sim.t),
         )
 

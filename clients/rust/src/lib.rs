@@ -34,7 +34,7 @@ pub use pb::ErrorCode;
 
 /// The protocol version this client speaks (SPEC §5): major must match, minor is additive.
 pub const PROTOCOL_MAJOR: u32 = 1;
-pub const PROTOCOL_MINOR: u32 = 1;
+pub const PROTOCOL_MINOR: u32 = 2;
 /// The loopback rendezvous of SPEC §2 and the environment variable that moves it.
 pub const DEFAULT_RENDEZVOUS: &str = "tcp/127.0.0.1:7447";
 pub const RENDEZVOUS_ENV: &str = "IDF_ZENOH_RENDEZVOUS";
