@@ -184,6 +184,7 @@ def test_markdown_and_plot(tmp_path):
     md = mppi_markdown(doc)
     assert "| Original (heuristic off) | 0.50 | 150 | 1.50 | 100 | 2 | 100 |" in md
     assert md.count("| Paper,") == len(PAPER_TABLE_I) and "| tick |" in md
+    assert "later entry (" in md and "original 0, modified 0." in md
     plot_results(doc, "mppi", tmp_path / "m.png")
     qdoc = {"trials": 4, "seed": 0, "scenario": "fig2"} | {n: summarize_trials(TRIALS) for n in ("with_idf", "without_idf")}
     plot_results(qdoc, "qp-ik", tmp_path / "q.png")

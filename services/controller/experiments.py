@@ -645,6 +645,12 @@ def mppi_markdown(doc: dict) -> str:
     for name, r in PAPER_TABLE_I.items():
         lines.append(f"| Paper, {name} (2080 Ti) | {r['success_rate']:.2f} | {r['iterations']} | {r['time_s']:.2f} | "
                      f"{r['freq_hz']} | – | – |")
+    lines += ["", f"Success: the goal held {doc.get('hold_s', 0.5):g} s (one continuous stay, at every physics step) "
+              "within the episode, without a collision; Iterations count to the first entry."]
+    left = {n: doc[n].get("held_after_leaving") for n in ("original", "modified") if n in doc}
+    if any(v is not None for v in left.values()):
+        lines[-1] += (" Successes held from a later entry (the arm left the goal, e.g. for a passing sphere, and came "
+                      "back): " + ", ".join(f"{n} {v}" for n, v in left.items()) + ".")
     timing = {n: doc[n].get("timing_ms", {}) for n in ("original", "modified") if n in doc}
     if timing:
         stages = sorted({s for t in timing.values() for s in t})
