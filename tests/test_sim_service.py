@@ -171,6 +171,35 @@ def test_episode_control(lockstep):
     assert r.metrics.scenario == "fig2"
 
 
+def test_metrics_carry_the_goal_stay_over_zenoh(lockstep):
+    """at_goal_since_s over the wire: a scene whose goal is the start pose is at the goal from
+    t = 0 and stays there while the robot rests; the experiments' hold completes from it; a start
+    away from the goal is not at it."""
+    from services.orchestrate import GoalHold
+
+    c = lockstep.client
+    start = load_scenario("fig2").start
+    x, y, z = load_robot().ee_pose(start)[:3, 3]
+    text = (f'name = "athome"\nrobot = "panda"\nduration = 5.0\nstart = {list(map(float, start))}\n'
+            f"[goal]\nposition = [{x}, {y}, {z}]\nposition_tolerance = 0.01\n")
+    try:
+        r = c.load_scenario(text=text)
+        assert r.metrics.scenario == "athome"
+        r = c.reset()
+        assert r.metrics.reached and r.metrics.time_to_goal_s == 0.0 and r.metrics.at_goal_since_s == 0.0
+        hold = GoalHold(0.5)
+        r = c.step(60)  # 0.3 s at rest
+        assert r.metrics.at_goal_since_s == 0.0 and not hold.update(r.metrics.sim_time_s, r.metrics.at_goal_since_s)
+        r = c.step(60)
+        assert r.metrics.sim_time_s == pytest.approx(0.6) and hold.update(r.metrics.sim_time_s, r.metrics.at_goal_since_s)
+        q = np.array(start, float)
+        q[0] += 0.3  # 0.3 rad about the base: the hand ~15 cm from the goal
+        r = c.reset(q)
+        assert not r.metrics.reached and r.metrics.at_goal_since_s is None
+    finally:
+        c.load_scenario("fig2")
+
+
 def test_lockstep_idle_state_republished_while_metrics_are_polled(lockstep):
     """A controller that joins late (or restarts) mid-episode is started by the idle re-publish;
     episode-control polls (EpisodeRunner reads metrics every 50 ms) must not suppress it."""
