@@ -344,8 +344,10 @@ def main() -> int:
     p.add_argument("--control-period", type=float, default=0.01, help="sim s per MPPI step (experiments.py: 0.01)")
     p.add_argument("--max-sim", type=float, default=8.0, help="sim-time cap per trial, s")
     p.add_argument("--hold", type=float, default=0.0,
-                   help="s to keep running after the goal is reached, checking every period that it stays within "
-                        "its tolerances (the trial's 'held'); 0: stop at the first reach")
+                   help="s the goal must be held (one continuous stay, the simulator's at_goal_since, as in "
+                        "services/controller/experiments.py); a trial runs until then or --max-sim. 'held': from "
+                        "the first entry; 'hold_complete': at some point (the experiments' success). 0: stop at "
+                        "the first reach")
     p.add_argument("--variants", nargs="+", default=["off", "on"], help="the first is the paired baseline")
     p.add_argument("--scenario", default="fig2", help="scenario name or TOML path")
     p.add_argument("--jobs", type=int, default=2, help="worker processes (each torch single-threaded)")
