@@ -149,7 +149,7 @@ def run_trial(args: dict) -> dict:
     path = [prev_ee.copy()]
     t0 = time.perf_counter()
     k = 0
-    reach_k, held_at, held_first = None, None, False
+    held_at, held_first = None, False
     hold_s = float(args.get("hold_s", 0.0))
     hold = GoalHold(hold_s)  # the experiments' rule: a departure restarts the hold
     was_inside, departures, dodging, last_collision_k = False, 0, 0, -10**9
@@ -180,19 +180,14 @@ def run_trial(args: dict) -> dict:
         state = sim.advance_period(1)
         elapsed = period
         m = sim.metrics()
-        if m.reached:
-            if reach_k is None:
-                reach_k = k
-            inside = m.at_goal_since is not None  # the metric's reached is sticky
-            if was_inside and not inside:
-                departures += 1
-                dodging += k - last_collision_k <= int(round(0.2 / period))  # within 0.2 s of avoiding
-            was_inside = inside
-            if hold_s > 0 and hold.update(m.sim_time, m.at_goal_since):
-                held_at, held_first = m.sim_time, hold.since == m.time_to_goal  # never left since the first entry
-                break
-            if hold_s == 0:
-                break
+        inside = m.at_goal_since is not None  # (the metric's reached is sticky)
+        if was_inside and not inside:
+            departures += 1
+            dodging += k - last_collision_k <= int(round(0.2 / period))  # within 0.2 s of avoiding
+        was_inside = inside
+        if m.reached if hold_s == 0 else hold.update(m.sim_time, m.at_goal_since):  # hold 0: the first reach
+            held_at, held_first = m.sim_time, hold.since == m.time_to_goal  # never left since the first entry
+            break
     wall = time.perf_counter() - t0
     mppi.close()
     m = sim.metrics()
@@ -200,13 +195,13 @@ def run_trial(args: dict) -> dict:
     dev = path - path[0]
     return {
         "variant": args["variant"], "seed": args["seed"], "reached": bool(m.reached),
-        # held the goal for hold_s from its first entry, every period inside the tolerances (None: no
-        # hold asked for, or the goal never reached)
-        "held": (None if hold_s == 0 or reach_k is None else held_first),
+        # held the goal for hold_s from its first entry, never leaving its tolerances (None: no hold
+        # asked for, or the goal never reached)
+        "held": (None if hold_s == 0 or not m.reached else held_first),
         # the experiments' success rule (services.orchestrate.GoalHold): held hold_s at some point
         # within max_sim_s, a departure restarting the hold; None: no hold asked for
         "hold_complete": None if hold_s == 0 else held_at is not None,
-        "hold_complete_s": held_at,
+        "hold_complete_s": held_at if hold_s > 0 else None,
         # exits from the goal after the first entry, and those within 0.2 s of a period whose best
         # plan paid collision cost (the arm left the goal to keep clear of an obstacle)
         "goal_departures": departures, "goal_departures_dodging": dodging,

@@ -505,22 +505,17 @@ class EpisodeRunner:
     def close(self) -> None:
         self._goals.close()
 
-    def _goal_and_pose(self, reply):
-        """(the latest goal message as a scenario Goal, the end-effector pose of the reply's
-        state), or None before either is known."""
+    def _errors(self, reply) -> tuple[float, float]:
+        """(position m, orientation rad) errors of the reply's state to the latest goal message
+        (NaN before either is known)."""
         from idf.sim.scenario import Goal
 
         goal = self._goals.latest()
         if goal is None or reply.state is None:
-            return None
+            return float("nan"), float("nan")
         g = Goal(np.asarray(goal.position, np.float64),
-                 None if goal.position_only else np.asarray(goal.quaternion_xyzw, np.float64),
-                 goal.position_tolerance_m, goal.orientation_tolerance_rad)
-        return g, self.robot.ee_pose(np.asarray(reply.state.positions, np.float64))
-
-    def _errors(self, reply) -> tuple[float, float]:
-        gp = self._goal_and_pose(reply)
-        return (float("nan"), float("nan")) if gp is None else gp[0].errors(gp[1])
+                 None if goal.position_only else np.asarray(goal.quaternion_xyzw, np.float64))
+        return g.errors(self.robot.ee_pose(np.asarray(reply.state.positions, np.float64)))
 
     def run(self, seed: int | None, hold_s: float = 0.5, max_sim_s: float | None = None, timeout_s: float = 120.0,
             progress: Callable[[object], None] | None = None, progress_every_s: float = 1.0) -> EpisodeResult:

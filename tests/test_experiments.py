@@ -178,7 +178,7 @@ def test_mppi_columns_iterations_time_and_frequency():
 def test_markdown_and_plot(tmp_path):
     report = {"stages": {"tick": {"mean_ms": 12.0}, "state": {"mean_ms": 2.0}}}
     doc = {"trials": 4, "seed": 0, "device": "cpu", "particles": 8, "horizon": 3, "scenario": "fig2",
-           "control_period_s": 0.01, "server": {"device": "cpu"}}
+           "control_period_s": 0.01, "server": {"device": "cpu"}, "hold_s": 0.5}
     for name in ("original", "modified"):
         doc[name] = summarize_mppi_arm(ArmResult(Arm(name, "mppi", ()), TRIALS, [report]), 0.01)
     md = mppi_markdown(doc)

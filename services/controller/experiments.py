@@ -321,8 +321,8 @@ def summarize_trials(trials: Sequence[EpisodeResult]) -> dict:
         "wall_timeouts": int(sum(t.end == "wall_timeout" for t in trials)),
         # successes whose hold ran from a later entry: the end effector left the goal (e.g. making
         # way for an obstacle) and came back
-        "held_after_leaving": int(sum(t.success and t.held_since_s is not None and t.time_to_goal_s is not None
-                                      and t.held_since_s > t.time_to_goal_s for t in trials)),
+        "held_after_leaving": int(sum(t.success and t.held_since_s is not None and t.held_since_s > t.time_to_goal_s
+                                      for t in trials)),
         "per_trial": [t.to_dict() for t in trials],
     }
 
@@ -645,7 +645,7 @@ def mppi_markdown(doc: dict) -> str:
     for name, r in PAPER_TABLE_I.items():
         lines.append(f"| Paper, {name} (2080 Ti) | {r['success_rate']:.2f} | {r['iterations']} | {r['time_s']:.2f} | "
                      f"{r['freq_hz']} | – | – |")
-    lines += ["", f"Success: the goal held {doc.get('hold_s', 0.5):g} s (one continuous stay, at every physics step) "
+    lines += ["", f"Success: the goal held {doc['hold_s']:g} s (one continuous stay, at every physics step) "
               "within the episode, without a collision; Iterations count to the first entry."]
     left = {n: doc[n].get("held_after_leaving") for n in ("original", "modified") if n in doc}
     if any(v is not None for v in left.values()):
