@@ -424,6 +424,16 @@ class _Shared:
     lock: threading.Lock = field(default_factory=threading.Lock)
     status: object = None  # the first stack's ServerStatus
     stacks: list = field(default_factory=list)
+    begun: set = field(default_factory=set)  # arms whose first trial of this run started
+
+    def started(self, arm: str) -> None:
+        """An arm's first trial of this run begins: its bar's clock starts now, not when the bars
+        were made (arms run one after another on a stack, so a later arm's rate and ETA would
+        count the earlier arms' time)."""
+        with self.lock:
+            if arm not in self.begun:
+                self.begun.add(arm)
+                self.bars[arm].unpause()
 
     def finished(self, arm: str, trial: EpisodeResult) -> None:
         self.checkpoint.add_trial(arm, trial)
@@ -493,6 +503,7 @@ def run_stack(job: int, shared: _Shared) -> None:
                 if item is None:
                     break
                 arm, seed = item
+                shared.started(arm.name)
                 if current is None or arm.name != current.name:
                     if current is not None:
                         stop_controller()
