@@ -19,6 +19,10 @@ dev=.device
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 cat $(ls $dev/part*/chunk* | sort -V) | xz -dc | tar -C "$work" -x
+if ! compgen -G "$work/wheels/*.whl" >/dev/null; then
+  echo "slim_pack: no wheels in the bundle of .device/part* (already slim?): run ../shared/device/pack.sh --with-pinocchio first" >&2
+  exit 2
+fi
 python3 -m pip install -q --no-index --no-deps --no-compile --target "$work/site" --upgrade \
   --python-version 3.12 --implementation cp --only-binary=:all: \
   --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
