@@ -3,14 +3,13 @@
 # what nothing runs on the GPU machine: the wheels are installed here (for CPython 3.12, the GPU
 # machine's Python) into the bundle's site/, then C++ headers (boost alone: 150 MB), static
 # libraries and CMake files are dropped and identical shared-library copies (lib.so, lib.so.N,
-# lib.so.N.M: one file each in a wheel) become symlinks. 158 MB → 107 MB of xz, so it travels in
-# 3 parts of 36 MB beside a 14 MB tree (a call carries 64 MB in all), one call less than the 4
-# the original needs. .device/stage.sh works unchanged (no wheels left to install; it adds
-# site/cmeel.prefix/lib/python3*/site-packages to PYTHONPATH).
+# lib.so.N.M: one file each in a wheel) become symlinks. 158 MB → 107 MB of xz, in PARTS parts
+# (default 3; tools/device/README.md says when 2 fit). .device/stage.sh works unchanged (no wheels
+# left to install; it adds site/cmeel.prefix/lib/python3*/site-packages to PYTHONPATH).
 #
 #   source .venv/bin/activate && bash ../shared/device/pack.sh --with-pinocchio && bash tools/device/slim_pack.sh [PARTS]
 #
-# Takes ~10 minutes here (xz -9e on 2 cores). Session 16 checked the result with a local CPython
+# Takes ~5 minutes here (xz -9e on 2 cores). Session 16 checked the result with a local CPython
 # 3.12: pinocchio built the Panda with its 17 collision geometries, coal computed a distance,
 # zenoh, clarabel and warp imported.
 set -euo pipefail
