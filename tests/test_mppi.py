@@ -764,6 +764,7 @@ def test_service_flags_build_the_config():
     assert config_from_args(p.parse_args(["--heuristic-lookahead", "0.3"])).mppi.heuristic.lookahead == 0.3
     assert config_from_args(p.parse_args(["--fixed-samples"])).mppi.fixed_samples is True
     assert config_from_args(p.parse_args(["--rollout-impl", "torch"])).mppi.rollout_impl == "torch"
+    assert config_from_args(p.parse_args(["--min-std", "0.02"])).mppi.min_std == 0.02
     with pytest.raises(SystemExit):
         p.parse_args(["--heuristic", "maybe"])
 
