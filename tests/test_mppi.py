@@ -765,6 +765,7 @@ def test_service_flags_build_the_config():
     assert config_from_args(p.parse_args(["--fixed-samples"])).mppi.fixed_samples is True
     assert config_from_args(p.parse_args(["--rollout-impl", "torch"])).mppi.rollout_impl == "torch"
     assert config_from_args(p.parse_args(["--min-std", "0.02"])).mppi.min_std == 0.02
+    assert config_from_args(p.parse_args(["--precision-std", "0.1"])).mppi.precision_std == 0.1
     with pytest.raises(SystemExit):
         p.parse_args(["--heuristic", "maybe"])
 
@@ -789,3 +790,43 @@ def test_uninformative_weights_keep_sigma(robot):
     for _ in range(30):
         m.step(q, np.zeros(7), goal)
     assert float(m.std.min()) > 0.9 * cfg.init_std
+
+
+def test_sigma_floor_drops_to_precision_std_at_the_goal(robot):
+    """σ's floor is ``precision_std`` at the goal and ``min_std`` from ``precision_radius`` on: at
+    rest on the goal the adapted σ goes below min_std (never below precision_std); 30 cm away it
+    never goes below min_std."""
+    cfg = MppiConfig(particles=200, horizon=20, rollout_impl="torch")
+    q = Q_HOME.copy()
+    at_goal = Mppi(robot, config=cfg)
+    for _ in range(60):
+        at_goal.step(q, np.zeros(7), robot.ee_pose(q), elapsed=0.02)
+    assert cfg.precision_std - 1e-6 <= float(at_goal.std.min()) < cfg.min_std
+    far = Mppi(robot, config=cfg)
+    goal = robot.ee_pose(q)
+    goal[:3, 3] += [0.0, 0.3, 0.0]
+    for _ in range(60):
+        far.step(q, np.zeros(7), goal, elapsed=0.02)
+    assert float(far.std.min()) >= cfg.min_std - 1e-6
+    for bad in ({"precision_std": -0.1}, {"precision_std": 0.0}, {"precision_radius": 0.0}):
+        with pytest.raises(ConfigError):
+            replace(cfg, **bad)
+
+
+def test_mppi_settles_the_last_centimetres_from_rest(robot):
+    """From rest 1.5 cm off the goal (σ already adapted down at rest): within 5 mm in ≤ 150
+    iterations of 20 ms. With σ floored at min_std everywhere the mean creeps (8 mm short after
+    150, session 17) — the failure that left fig2 trials 1–2 cm short of the goal for 15 s."""
+    m = Mppi(robot, config=MppiConfig())
+    for _ in range(40):  # hold still on a goal first: σ adapts down to its floor there
+        m.step(Q_HOME, np.zeros(7), robot.ee_pose(Q_HOME), elapsed=0.02)
+    goal = robot.ee_pose(Q_HOME)
+    goal[:3, 3] += [0.0, 0.015, 0.0]
+    q, qd = Q_HOME.copy(), np.zeros(7)
+    for it in range(150):
+        step = m.step(q, qd, goal, elapsed=0.02)
+        q, qd = simulate(q, qd, step.action, 0.02, robot.velocity_limits)
+        err = np.linalg.norm(robot.ee_pose(q)[:3, 3] - goal[:3, 3])
+        if err < 0.005:
+            break
+    assert err < 0.005, f"{err * 1e3:.1f} mm short after {it + 1} iterations"

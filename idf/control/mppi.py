@@ -125,6 +125,14 @@ class MppiConfig:
     step_size_cov: float = 0.1  # α_Σ (0 keeps σ fixed)
     init_std: float = 1.5  # [rad/s²] initial σ
     min_std: float = 0.1  # [rad/s²]
+    # [rad/s²] σ's floor at the goal, rising linearly to min_std at ``precision_radius`` [m] from it.
+    # The 0.1 floor spreads the horizon's end by centimetres, which smooths the goal cone: the mean
+    # crept at ~4 mm/s in the last 1–2 cm, and goals a passing sphere pushes the arm off were not
+    # re-entered within the 1 cm tolerance in 15 s (fig2 seeds 43 and 80, H100 exp-mppi, session 17).
+    # A low floor everywhere slows the reach instead (session 14's pilot: 288 → 418 iterations).
+    # precision_std ≥ min_std turns this off.
+    precision_std: float = 0.02
+    precision_radius: float = 0.05
     max_std: float = 3.0  # [rad/s²]
     knots: int = 8  # noise knots over the horizon, at most H used (0: independent noise per step)
     # Draw the knot noise ε once (at reset) and reuse it every iteration, u = μ + σ ⊙ ε: STORM's
@@ -168,6 +176,9 @@ class MppiConfig:
             v = getattr(self, name)
             if not 0 <= v <= 1:
                 raise ConfigError(f"{name}: {v}, expected in [0, 1]")
+        if not (self.precision_std > 0 and self.precision_radius > 0):
+            raise ConfigError(f"precision_std: {self.precision_std} rad/s², precision_radius: {self.precision_radius} m; "
+                              f"expected both > 0")
         if not 0 < self.min_std <= self.init_std <= self.max_std:
             raise ConfigError(
                 f"min_std/init_std/max_std: {self.min_std}/{self.init_std}/{self.max_std} rad/s², "
@@ -650,7 +661,12 @@ class Mppi:
         if cfg.step_size_cov > 0:
             var = torch.einsum("n,nhj->hj", w, (u - self.mean) ** 2)
             var = (1 - cfg.step_size_cov) * self.std**2 + cfg.step_size_cov * var
-            self.std = var.sqrt().clamp(cfg.min_std, cfg.max_std)
+            # the floor: precision_std at the goal, min_std from precision_radius on (the mean
+            # particle's first state stands for the current end effector)
+            near = ((p_ee[0, 0] - p_goal).norm() / cfg.precision_radius).clamp(max=1.0)
+            low = min(cfg.precision_std, cfg.min_std)
+            floor = low + (cfg.min_std - low) * near
+            self.std = torch.maximum(var.sqrt(), floor).clamp(max=cfg.max_std)
         action = torch.maximum(torch.minimum(self.mean[0], self.a_max), -self.a_max)
         best_terms = torch.stack(list(terms.values()))[:, torch.argmin(total)]
         stats = torch.stack([cmin, total.mean(), dist.min() if dist is not None else total.new_tensor(math.inf)])

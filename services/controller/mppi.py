@@ -359,6 +359,8 @@ def add_mppi_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--temperature", type=float, default=m.temperature, help="λ, relative to the costs' median − min")
     g.add_argument("--init-std", type=float, default=m.init_std, help="initial sampling σ, rad/s²")
     g.add_argument("--min-std", type=float, default=m.min_std, help="floor of the adapted sampling σ, rad/s²")
+    g.add_argument("--precision-std", type=float, default=m.precision_std,
+                   help="σ's floor at the goal, rad/s² (rising to --min-std 5 cm from it; ≥ --min-std: off)")
     g.add_argument("--max-acceleration", type=float, default=m.max_acceleration, help="sampling bound, rad/s² (capped by the robot's)")
     g.add_argument("--seed", type=int, default=m.seed)
     g.add_argument("--obstacle-prediction", type=float, default=m.obstacle_prediction, metavar="S",
@@ -396,6 +398,7 @@ def config_from_args(args: argparse.Namespace) -> MppiServiceConfig:
                                collision_margin=args.collision_margin, orientation=args.orientation_weight)
     mppi = MppiConfig(particles=args.particles, horizon=args.horizon, dt=args.dt, control_dt=args.control_dt,
                       temperature=args.temperature, init_std=args.init_std, min_std=args.min_std,
+                      precision_std=args.precision_std,
                       max_acceleration=args.max_acceleration, seed=args.seed, fixed_samples=args.fixed_samples,
                       rollout_impl=args.rollout_impl, stage_sync=args.stage_sync,
                       obstacle_prediction=args.obstacle_prediction,
