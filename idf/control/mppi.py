@@ -30,7 +30,8 @@ horizon step, mean μ_h and standard deviation σ_h (H, dof). One :meth:`Mppi.st
    per predicted time); its hinge cost joins the sum;
 8. **update** (eq. 3): w_i ∝ exp(−(C_i − min C)/λ), with λ = temperature · (median C − min C) when
    ``relative_temperature`` (scale-free, robust to collision outliers), μ_h ← (1 − α_μ) μ_h + α_μ Σ w_i u_ih,
-   σ²_h ← (1 − α_Σ) σ²_h + α_Σ Σ w_i (u_ih − μ_h)², clamped to [σ_min², σ_max²];
+   σ²_h ← (1 − α_Σ) σ²_h + α_Σ Σ w_i (u_ih − μ_h)², clamped to [σ_floor², σ_max²], where σ_floor
+   is ``min_std`` from ``precision_radius`` off the goal and falls linearly to ``precision_std`` at it;
 9. return the first mean action μ_0 (rad/s²).
 
 Step durations: uniform ``dt`` = 0.05 s by default, so H = 30 looks ahead 1.5 s. The policy is
