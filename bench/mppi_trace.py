@@ -25,20 +25,20 @@ if str(ROOT) not in sys.path:
 
 def trace(seed: int, sim_s: float, overrides: str, scenario: str, heuristic: bool, particles: int, horizon: int,
           progress=print) -> dict:
-    os.environ["IDF_PILOT_SCENARIO"] = scenario
     from bench.mppi_pilot import _obstacle_arrays, _setup, mppi_config, parse_mppi
     from idf.control.mppi import Mppi
     from idf.control.reprojection import HeuristicConfig
     from idf.control.tasks import PoseGoal
+    from idf.sim.scenario import load_scenario
     from idf.sim.simulator import SimConfig, Simulator
 
-    c = _setup()
+    c = _setup()  # the robot and the torch provider (its scenario is the pilot's: not used here)
     robot, provider = c["robot"], c["provider"]
     period = 0.01
     cfg = mppi_config(dict(parse_mppi(overrides, "--mppi"), particles=particles, horizon=horizon, control_dt=period,
                            overlap_query=False, seed=seed, heuristic=HeuristicConfig(enabled=heuristic)))
     mppi = Mppi(robot, provider, cfg, device="cpu")
-    sim = Simulator(robot, c["scenario"], SimConfig(control_period=period), seed=seed)
+    sim = Simulator(robot, load_scenario(scenario), SimConfig(control_period=period), seed=seed)
     g = sim.scenario.goal
     goal = PoseGoal(np.asarray(g.position, np.float64), g.rotation())
     state, elapsed, rows, t0 = sim.reset(), None, [], time.perf_counter()

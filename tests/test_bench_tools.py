@@ -74,3 +74,23 @@ def test_gpu_probes_import_without_pinocchio():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
+
+
+def test_mppi_trace_records_every_period_and_plots(tmp_path):
+    """bench/mppi_trace.py: one row per 10 ms period, sim time increasing, the arm heading for the
+    goal (its distance falls from the start), clearances and σ finite; the PNG is written."""
+    import numpy as np
+
+    from bench.mppi_trace import plot, trace
+
+    doc = trace(seed=0, sim_s=0.5, overrides="", scenario="fig2", heuristic=False, particles=40, horizon=10,
+                progress=lambda _: None)
+    rows = doc["rows"]
+    assert len(rows) == 50
+    t = np.array([r["t"] for r in rows])
+    assert np.all(np.diff(t) > 0)
+    assert rows[-1]["goal_distance_m"] < rows[0]["goal_distance_m"] - 0.01
+    assert all(np.isfinite(r["min_clearance_m"]) and r["std_min"] > 0 for r in rows)
+    assert doc["collisions"] == 0 and doc["true_min_clearance_m"] > 0
+    plot(doc, tmp_path / "trace.png")
+    assert (tmp_path / "trace.png").stat().st_size > 10_000
