@@ -122,7 +122,8 @@ def mppi_config(kw: dict):
 
 
 def run_trial(args: dict) -> dict:
-    """One (variant, seed) episode; returns its record."""
+    """One (variant, seed) episode; returns its record. ``args["trace"]``: also one row per period
+    (``rows``) and no stop at the goal; ``args["scenario"]``: a scenario of its own."""
     from idf.control.mppi import Mppi
     from idf.control.reprojection import HeuristicConfig
     from idf.control.tasks import PoseGoal
@@ -136,7 +137,14 @@ def run_trial(args: dict) -> dict:
     cfg = mppi_config(dict(args.get("mppi", {}), particles=args["particles"], horizon=args["horizon"],
                            control_dt=period, overlap_query=False, seed=args["seed"], heuristic=heur))
     mppi = Mppi(robot, provider, cfg, device="cpu")
-    sim = Simulator(robot, c["scenario"], SimConfig(control_period=period), seed=args["seed"])
+    if "scenario" in args:  # a caller's own scenario (bench/mppi_trace.py); else the run's
+        from idf.sim.scenario import load_scenario
+
+        scenario = load_scenario(args["scenario"])
+    else:
+        scenario = c["scenario"]
+    sim = Simulator(robot, scenario, SimConfig(control_period=period), seed=args["seed"])
+    rows = [] if args.get("trace") else None  # per-period record; a traced trial runs all of max_sim_s
     g = sim.scenario.goal
     goal = PoseGoal(np.asarray(g.position, np.float64), g.rotation())
     state = sim.reset()
@@ -153,7 +161,12 @@ def run_trial(args: dict) -> dict:
     hold_s = float(args.get("hold_s", 0.0))
     hold = GoalHold(hold_s)  # the experiments' rule: a departure restarts the hold
     was_inside, departures, dodging, last_collision_k = False, 0, 0, -10**9
-    for k in range(1, max_periods + 1):
+    periods = range(1, max_periods + 1)
+    if rows is not None:  # a traced trial runs alone and long: show its progress
+        from tqdm import tqdm
+
+        periods = tqdm(periods, desc=f"trace seed {args['seed']}", unit="period")
+    for k in periods:
         pts, radii, vel = _obstacle_arrays(sim.obstacles())
         ts = time.perf_counter()
         step = mppi.step(state.q, state.qd, goal, pts, radii, elapsed=elapsed, velocities=vel)
@@ -174,6 +187,10 @@ def run_trial(args: dict) -> dict:
             near_s += period  # some link within 10 cm of a sphere
         if gd < 0.03 and first_close is None:
             first_close = sim.t
+        if rows is not None:
+            rows.append({"t": sim.t, "goal_distance_m": gd, "learned_clearance_m": near,
+                         "plan_collision_cost": float(step.best_terms.get("collision", 0.0)),
+                         "std_min": float(mppi.std.min())})
         prev_ee = p_ee
         path.append(p_ee.copy())
         sim.command("acceleration", step.action)
@@ -185,9 +202,10 @@ def run_trial(args: dict) -> dict:
             departures += 1
             dodging += k - last_collision_k <= int(round(0.2 / period))  # within 0.2 s of avoiding
         was_inside = inside
-        if m.reached if hold_s == 0 else hold.update(m.sim_time, m.at_goal_since):  # hold 0: the first reach
+        if held_at is None and (m.reached if hold_s == 0 else hold.update(m.sim_time, m.at_goal_since)):
             held_at, held_first = m.sim_time, hold.since == m.time_to_goal  # never left since the first entry
-            break
+            if rows is None:  # hold 0: the first reach
+                break
     wall = time.perf_counter() - t0
     mppi.close()
     m = sim.metrics()
@@ -224,7 +242,7 @@ def run_trial(args: dict) -> dict:
         "ee_path": path[::5].round(4).tolist(),  # every 5th control period
         "mean_step_ms": 1e3 * float(np.mean(step_s[1:] if len(step_s) > 1 else step_s)),
         "wall_s": wall,
-    }
+    } | ({"rows": rows} if rows is not None else {})
 
 
 def summarize(trials: list[dict]) -> dict:

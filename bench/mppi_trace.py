@@ -13,7 +13,6 @@ import argparse
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -23,46 +22,15 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 
-def trace(seed: int, sim_s: float, overrides: str, scenario: str, heuristic: bool, particles: int, horizon: int,
-          progress=print) -> dict:
-    from bench.mppi_pilot import _obstacle_arrays, _setup, mppi_config, parse_mppi
-    from idf.control.mppi import Mppi
-    from idf.control.reprojection import HeuristicConfig
-    from idf.control.tasks import PoseGoal
-    from idf.sim.scenario import load_scenario
-    from idf.sim.simulator import SimConfig, Simulator
+def trace(seed: int, sim_s: float, overrides: str, scenario: str, heuristic: bool, particles: int, horizon: int) -> dict:
+    """The pilot's trial (:func:`bench.mppi_pilot.run_trial`) run for ``sim_s`` with its per-period rows."""
+    from bench.mppi_pilot import parse_mppi, parse_variant, run_trial
 
-    c = _setup()  # the robot and the torch provider (its scenario is the pilot's: not used here)
-    robot, provider = c["robot"], c["provider"]
-    period = 0.01
-    cfg = mppi_config(dict(parse_mppi(overrides, "--mppi"), particles=particles, horizon=horizon, control_dt=period,
-                           overlap_query=False, seed=seed, heuristic=HeuristicConfig(enabled=heuristic)))
-    mppi = Mppi(robot, provider, cfg, device="cpu")
-    sim = Simulator(robot, load_scenario(scenario), SimConfig(control_period=period), seed=seed)
-    g = sim.scenario.goal
-    goal = PoseGoal(np.asarray(g.position, np.float64), g.rotation())
-    state, elapsed, rows, t0 = sim.reset(), None, [], time.perf_counter()
-    for k in range(1, int(round(sim_s / period)) + 1):
-        pts, radii, vel = _obstacle_arrays(sim.obstacles())
-        step = mppi.step(state.q, state.qd, goal, pts, radii, elapsed=elapsed, velocities=vel)
-        ee = robot.ee_pose(state.q)[:3, 3]
-        near = provider.min_distances(state.q[None].astype(np.float32), pts.astype(np.float32),
-                                      radii.astype(np.float32), gradients=False).distances[0]
-        rows.append({"t": sim.t, "goal_distance_m": float(np.linalg.norm(ee - g.position)),
-                     "min_clearance_m": float(near.min()), "closest_link": int(near.argmin()),
-                     "plan_collision_cost": float(step.best_terms.get("collision", 0.0)),
-                     "std_min": float(mppi.std.min())})
-        sim.command("acceleration", step.action)
-        state, elapsed = sim.advance_period(1), period
-        if k % 100 == 0:
-            r = rows[-1]
-            progress(f"t={r['t']:.2f} s  goal {r['goal_distance_m'] * 100:.2f} cm  clearance "
-                     f"{r['min_clearance_m'] * 100:.1f} cm  wall {time.perf_counter() - t0:.0f} s")
-    mppi.close()
-    m = sim.metrics()
-    return {"seed": seed, "scenario": scenario, "mppi": overrides, "heuristic": heuristic, "particles": particles,
-            "horizon": horizon, "reached": bool(m.reached), "time_to_goal_s": m.time_to_goal,
-            "true_min_clearance_m": float(m.min_clearance), "collisions": int(m.collisions), "rows": rows}
+    variant = "on" if heuristic else "off"
+    record = run_trial({"variant": variant, "seed": seed, "period": 0.01, "heuristic": parse_variant(variant)[1],
+                        "mppi": parse_mppi(overrides, "--mppi"), "particles": particles, "horizon": horizon,
+                        "max_sim_s": sim_s, "scenario": scenario, "trace": True})
+    return record | {"scenario": scenario, "mppi": overrides, "particles": particles, "horizon": horizon}
 
 
 def plot(doc: dict, path: Path, tolerance_m: float = 0.01) -> None:
@@ -77,7 +45,7 @@ def plot(doc: dict, path: Path, tolerance_m: float = 0.01) -> None:
     ax[0].axhline(tolerance_m * 100, color="k", lw=0.8, ls="--", label="tolerance")
     ax[0].set(ylabel="goal distance [cm]")
     ax[0].legend(fontsize=8)
-    ax[1].plot(t, [r["min_clearance_m"] * 100 for r in doc["rows"]], label="learned min clearance")
+    ax[1].plot(t, [r["learned_clearance_m"] * 100 for r in doc["rows"]], label="learned min clearance")
     ax[1].set(ylabel="clearance [cm]")
     ax[1].legend(fontsize=8)
     ax[2].plot(t, [r["std_min"] for r in doc["rows"]], label="min σ")
@@ -108,7 +76,7 @@ def main() -> int:
     out.write_text(json.dumps(doc) + "\n")
     plot(doc, out.with_suffix(".png"))
     print(f"reached {doc['reached']} (time to goal {doc['time_to_goal_s']}), true min clearance "
-          f"{doc['true_min_clearance_m'] * 100:.1f} cm → {out}, {out.with_suffix('.png')}")
+          f"{doc['min_clearance_m'] * 100:.1f} cm → {out}, {out.with_suffix('.png')}")
     return 0
 
 

@@ -83,14 +83,13 @@ def test_mppi_trace_records_every_period_and_plots(tmp_path):
 
     from bench.mppi_trace import plot, trace
 
-    doc = trace(seed=0, sim_s=0.5, overrides="", scenario="fig2", heuristic=False, particles=40, horizon=10,
-                progress=lambda _: None)
+    doc = trace(seed=0, sim_s=0.5, overrides="", scenario="fig2", heuristic=False, particles=40, horizon=10)
     rows = doc["rows"]
     assert len(rows) == 50
     t = np.array([r["t"] for r in rows])
     assert np.all(np.diff(t) > 0)
     assert rows[-1]["goal_distance_m"] < rows[0]["goal_distance_m"] - 0.01
-    assert all(np.isfinite(r["min_clearance_m"]) and r["std_min"] > 0 for r in rows)
-    assert doc["collisions"] == 0 and doc["true_min_clearance_m"] > 0
+    assert all(np.isfinite(r["learned_clearance_m"]) and r["std_min"] > 0 for r in rows)
+    assert doc["collisions"] == 0 and doc["min_clearance_m"] > 0 and doc["periods_run"] == 50
     plot(doc, tmp_path / "trace.png")
     assert (tmp_path / "trace.png").stat().st_size > 10_000
