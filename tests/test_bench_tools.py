@@ -93,3 +93,47 @@ def test_mppi_trace_records_every_period_and_plots(tmp_path):
     assert doc["collisions"] == 0 and doc["min_clearance_m"] > 0 and doc["periods_run"] == 50
     plot(doc, tmp_path / "trace.png")
     assert (tmp_path / "trace.png").stat().st_size > 10_000
+
+
+def test_mppi_pilot_variant_and_override_parsing():
+    """bench/mppi_pilot.py: a variant's heuristic fields are typed, its '|' tail stays in the label
+    for the MppiConfig overrides, 'cost.' items go to the CostConfig, and a bad field is refused."""
+    from bench.mppi_pilot import mppi_config, parse_mppi, parse_variant
+    from idf.errors import ConfigError
+
+    label, kw = parse_variant("on:activation_distance=0.3,steps=4|obstacle_prediction=0.3")
+    assert label == "on:activation_distance=0.3,steps=4|obstacle_prediction=0.3"
+    assert kw == {"enabled": True, "activation_distance": 0.3, "steps": 4}
+    assert parse_variant("off") == ("off", {"enabled": False})
+    with pytest.raises(SystemExit, match="expected on|off"):
+        parse_variant("maybe")
+    over = parse_mppi("obstacle_prediction=0.3,cost.collision_margin=0.04", "--mppi")
+    cfg = mppi_config(over)
+    assert cfg.obstacle_prediction == 0.3 and cfg.cost.collision_margin == 0.04
+    with pytest.raises(ConfigError):
+        parse_mppi("no_such_field=1", "--mppi")
+
+
+def test_mppi_pilot_paired_statistics_match_hand_computation():
+    """paired(): unreached trials count at the cap, the mean difference and its t interval, the
+    ratio of means, wins and losses, over the seeds both variants ran — checked by hand."""
+    import numpy as np
+    from scipy import stats
+
+    from bench.mppi_pilot import paired
+
+    def trial(seed, it):
+        return {"seed": seed, "iterations": it, "reached": it is not None}
+
+    base = [trial(0, 100.0), trial(1, 200.0), trial(2, 300.0), trial(3, 50.0)]
+    other = [trial(0, 110.0), trial(1, 190.0), trial(2, None)]  # seed 2 unreached → cap; seed 3 not run
+    st = paired(base, other, cap=1500.0)
+    diff = [10.0, -10.0, 1200.0]
+    m, sd = sum(diff) / 3, float(np.std(diff, ddof=1))
+    half = stats.t.ppf(0.975, 2) * sd / 3 ** 0.5
+    assert st["seeds"] == 3 and st["wins"] == 1 and st["losses"] == 2
+    assert st["mean_diff_iterations"] == pytest.approx(m)
+    assert st["diff_ci95"] == pytest.approx([m - half, m + half])
+    assert st["speedup"] == pytest.approx(600.0 / 1800.0)
+    lo, hi = st["speedup_ci95"]
+    assert lo <= st["speedup"] <= hi
