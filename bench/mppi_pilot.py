@@ -24,6 +24,9 @@ speed; see idf/control/reprojection.py).
     .venv/bin/python bench/mppi_pilot.py --scenario fig2-slow --trials 24 --max-sim 10 --jobs 2
     .venv/bin/python bench/mppi_pilot.py --trials 24 --variants off "off|obstacle_prediction=0.3" \
         "on|obstacle_prediction=0.3" --out bench/results/mppi-pilot-cpu-fig2-prediction.json
+
+Long runs can be sharded by seed (``--first-seed``, ``--trials``, one ``--out`` each) and merged,
+their configurations checked equal, into one result: ``--merge a.json b.json --out all.json``.
 """
 
 from __future__ import annotations
@@ -301,6 +304,42 @@ def paired(base: list[dict], other: list[dict], cap: float, seed: int = 0) -> di
     }
 
 
+def assemble(config: dict, results: list[dict], wall_s: float) -> dict:
+    """The result document: trials sorted by (variant in config order, seed), a summary per variant
+    and each variant paired against the first."""
+    labels = list(config["variants"])
+    results = sorted(results, key=lambda r: (labels.index(r["variant"]), r["seed"]))
+    by = {label: [r for r in results if r["variant"] == label] for label in labels}
+    cap = config["max_sim_s"] / config["control_period_s"]
+    return {
+        "config": config,
+        "wall_s": wall_s,
+        "summary": {label: summarize(by[label]) for label in labels},
+        "paired_vs": labels[0],
+        "paired": {label: paired(by[labels[0]], by[label], cap) for label in labels[1:]},
+        "trials": results,
+    }
+
+
+def merge(paths: list[Path]) -> dict:
+    """One document from pilot runs that differ only in their seeds (shards run apart); refuses
+    runs whose configurations differ otherwise, or that share a seed."""
+    docs = [json.loads(Path(p).read_text()) for p in paths]
+    strip = lambda c: {k: v for k, v in c.items() if k not in ("seeds", "jobs")}  # noqa: E731
+    ref = strip(docs[0]["config"])
+    seeds: list[int] = []
+    for p, d in zip(paths, docs):
+        if strip(d["config"]) != ref:
+            diff = sorted(k for k in set(ref) | set(strip(d["config"])) if ref.get(k) != d["config"].get(k))
+            raise SystemExit(f"{p}: its configuration differs from {paths[0]}'s in {diff}")
+        dup = set(seeds) & set(d["config"]["seeds"])
+        if dup:
+            raise SystemExit(f"{p}: seeds {sorted(dup)} are in an earlier file too")
+        seeds += d["config"]["seeds"]
+    config = {**docs[0]["config"], "seeds": sorted(seeds), "merged_from": [str(p) for p in paths]}
+    return assemble(config, [t for d in docs for t in d["trials"]], sum(d["wall_s"] for d in docs))
+
+
 def plot(doc: dict, path: Path) -> None:
     import matplotlib
 
@@ -330,6 +369,9 @@ def plot(doc: dict, path: Path) -> None:
     ax[1].set(xlabel="seed", ylabel="min true clearance [m]", xticks=range(len(seeds)), xticklabels=seeds,
               title="minimum ground-truth clearance")
     ax[0].legend(fontsize=8)
+    if len(seeds) > 16:  # many seeds (merged shards): small upright labels that don't overlap
+        for a_ in ax[:2]:
+            a_.tick_params(axis="x", labelsize=6, labelrotation=90)
     for i, v in enumerate(variants):  # end-effector paths, side view (y–z, base frame)
         color = f"C{i}"
         for t in doc["trials"]:
@@ -369,7 +411,17 @@ def main() -> int:
     p.add_argument("--out", default=None,
                    help="default bench/results/mppi-pilot-cpu.json (fig2), else mppi-pilot-cpu-<scenario>.json")
     p.add_argument("--png", default=None, help="default: --out with .png")
+    p.add_argument("--merge", nargs="+", type=Path, default=None, metavar="JSON",
+                   help="run nothing: merge these pilot results (the same configuration, disjoint seeds) "
+                        "into --out and its PNG, and print the report")
     a = p.parse_args()
+    if a.merge:
+        if not a.out:
+            raise SystemExit("--merge needs --out")
+        doc = merge(a.merge)
+        write(doc, Path(a.out), Path(a.png) if a.png else None)
+        report(doc)
+        return 0
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ["IDF_PILOT_SCENARIO"] = a.scenario  # read by the worker processes
     from tqdm import tqdm
@@ -408,30 +460,30 @@ def main() -> int:
                 bar.set_postfix_str(f"{r['variant']} s{r['seed']} it={r['iterations']}")
     bar.close()
     wall = time.perf_counter() - t0
-    order = {label: i for i, (label, _) in enumerate(variants)}
-    results.sort(key=lambda r: (order[r["variant"]], r["seed"]))
-    doc = {
-        "config": {"scenario": a.scenario, "particles": a.particles, "horizon": a.horizon,
-                   "control_period_s": a.control_period, "max_sim_s": a.max_sim, "hold_s": a.hold,
-                   "seeds": list(range(a.first_seed, a.first_seed + a.trials)),
-                   "variants": {label: kw for label, kw in variants}, "device": "cpu", "torch_threads": 1,
-                   "mppi": mppi_kw, "jobs": a.jobs, "model": str(MODEL.relative_to(ROOT)), "overlap_query": False},
-        "wall_s": wall,
-        "summary": {label: summarize([r for r in results if r["variant"] == label]) for label, _ in variants},
-    }
-    base = variants[0][0]
-    doc["paired_vs"] = base
-    doc["paired"] = {label: paired([r for r in results if r["variant"] == base],
-                                   [r for r in results if r["variant"] == label], a.max_sim / a.control_period)
-                     for label, _ in variants[1:]}
-    doc["trials"] = results
+    config = {"scenario": a.scenario, "particles": a.particles, "horizon": a.horizon,
+              "control_period_s": a.control_period, "max_sim_s": a.max_sim, "hold_s": a.hold,
+              "seeds": list(range(a.first_seed, a.first_seed + a.trials)),
+              "variants": {label: kw for label, kw in variants}, "device": "cpu", "torch_threads": 1,
+              "mppi": mppi_kw, "jobs": a.jobs, "model": str(MODEL.relative_to(ROOT)), "overlap_query": False}
+    doc = assemble(config, results, wall)
     stem = "mppi-pilot-cpu" if a.scenario == "fig2" else f"mppi-pilot-cpu-{Path(a.scenario).stem}"
-    out = Path(a.out or ROOT / f"bench/results/{stem}.json")
+    write(doc, Path(a.out or ROOT / f"bench/results/{stem}.json"), Path(a.png) if a.png else None)
+    report(doc)
+    return 0
+
+
+def write(doc: dict, out: Path, png: Path | None = None) -> None:
+    """The JSON at ``out`` and the PNG at ``png`` (default: ``out`` with .png)."""
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, indent=2, default=float) + "\n")
-    png = Path(a.png) if a.png else out.with_suffix(".png")
+    png = png or out.with_suffix(".png")
     plot(doc, png)
-    print(f"wall {wall:.1f} s → {out}, {png}")
+    print(f"wall {doc['wall_s']:.1f} s → {out}, {png}")
+
+
+def report(doc: dict) -> None:
+    """The summary table, the paired comparison and the per-seed iterations, on stdout."""
+    base = doc["paired_vs"]
     hdr = f"{'variant':<44} {'reach':>5} {'succ':>5} {'iters(mean)':>11} {'coll':>4} {'minclr':>7} {'ms/step':>7}"
     print(hdr)
     for label, s in doc["summary"].items():
@@ -450,12 +502,10 @@ def main() -> int:
                   f"experiments' success) {st['hold_success_rate']:.2f}; goal departures "
                   f"{st['goal_departures']} ({st['goal_departures_dodging']} while avoiding an obstacle)")
     print("per seed iterations (— = not reached):")
-    for label, _ in variants:
+    for label in doc["summary"]:
         row = [("—" if r["iterations"] is None else f"{r['iterations']:.0f}") + ("C" if r["collisions"] else "")
-               for r in results if r["variant"] == label]
+               for r in doc["trials"] if r["variant"] == label]
         print(f"  {label:<42} " + " ".join(f"{x:>5}" for x in row))
-    return 0
-
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -137,3 +137,36 @@ def test_mppi_pilot_paired_statistics_match_hand_computation():
     assert st["speedup"] == pytest.approx(600.0 / 1800.0)
     lo, hi = st["speedup_ci95"]
     assert lo <= st["speedup"] <= hi
+
+
+def test_mppi_pilot_shards_merge_into_the_whole_run(tmp_path):
+    """bench/mppi_pilot.py --merge: a real two-seed pilot split into one-seed shards merges back
+    into the same summary and paired statistics; shards of different configurations, or sharing a
+    seed, are refused with a message."""
+    from bench.mppi_pilot import merge
+
+    whole = tmp_path / "whole.json"
+    out = subprocess.run(
+        [sys.executable, "bench/mppi_pilot.py", "--trials", "2", "--particles", "30", "--horizon", "8",
+         "--max-sim", "0.2", "--jobs", "1", "--out", str(whole)],
+        capture_output=True, text=True, cwd=ROOT, timeout=240)
+    assert out.returncode == 0, out.stderr[-2000:]
+    doc = json.loads(whole.read_text())
+    assert [(t["variant"], t["seed"]) for t in doc["trials"]] == [("off", 0), ("off", 1), ("on", 0), ("on", 1)]
+    shards = []
+    for seed in (1, 0):  # out of order on purpose
+        part = {**doc, "config": {**doc["config"], "seeds": [seed]},
+                "trials": [t for t in doc["trials"] if t["seed"] == seed]}
+        shards.append(tmp_path / f"s{seed}.json")
+        shards[-1].write_text(json.dumps(part))
+    merged = merge(shards)
+    assert merged["config"]["seeds"] == [0, 1]
+    assert [(t["variant"], t["seed"]) for t in merged["trials"]] == [(t["variant"], t["seed"]) for t in doc["trials"]]
+    assert merged["summary"] == doc["summary"] and merged["paired"] == doc["paired"]
+    other = json.loads(shards[0].read_text())
+    other["config"]["particles"] = 31
+    shards[0].write_text(json.dumps(other))
+    with pytest.raises(SystemExit, match="particles"):
+        merge(shards)
+    with pytest.raises(SystemExit, match="earlier file"):
+        merge([shards[1], shards[1]])
