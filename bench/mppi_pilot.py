@@ -336,7 +336,7 @@ def merge(paths: list[Path]) -> dict:
         if dup:
             raise SystemExit(f"{p}: seeds {sorted(dup)} are in an earlier file too")
         seeds += d["config"]["seeds"]
-    config = {**docs[0]["config"], "seeds": sorted(seeds), "merged_from": [str(p) for p in paths]}
+    config = {**docs[0]["config"], "seeds": sorted(seeds), "merged_from": [Path(p).name for p in paths]}
     return assemble(config, [t for d in docs for t in d["trials"]], sum(d["wall_s"] for d in docs))
 
 
@@ -506,6 +506,7 @@ def report(doc: dict) -> None:
         row = [("—" if r["iterations"] is None else f"{r['iterations']:.0f}") + ("C" if r["collisions"] else "")
                for r in doc["trials"] if r["variant"] == label]
         print(f"  {label:<42} " + " ".join(f"{x:>5}" for x in row))
+
 
 if __name__ == "__main__":
     raise SystemExit(main())
