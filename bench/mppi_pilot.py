@@ -325,12 +325,15 @@ def merge(paths: list[Path]) -> dict:
     """One document from pilot runs that differ only in their seeds (shards run apart); refuses
     runs whose configurations differ otherwise, or that share a seed."""
     docs = [json.loads(Path(p).read_text()) for p in paths]
-    strip = lambda c: {k: v for k, v in c.items() if k not in ("seeds", "jobs")}  # noqa: E731
+    def strip(c: dict) -> dict:  # what may differ between shards (an earlier merge's sources too)
+        return {k: v for k, v in c.items() if k not in ("seeds", "jobs", "merged_from")}
+
     ref = strip(docs[0]["config"])
     seeds: list[int] = []
     for p, d in zip(paths, docs):
-        if strip(d["config"]) != ref:
-            diff = sorted(k for k in set(ref) | set(strip(d["config"])) if ref.get(k) != d["config"].get(k))
+        own = strip(d["config"])
+        if own != ref:
+            diff = sorted(k for k in set(ref) | set(own) if ref.get(k) != own.get(k))
             raise SystemExit(f"{p}: its configuration differs from {paths[0]}'s in {diff}")
         dup = set(seeds) & set(d["config"]["seeds"])
         if dup:

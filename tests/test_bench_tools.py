@@ -163,6 +163,9 @@ def test_mppi_pilot_shards_merge_into_the_whole_run(tmp_path):
     assert merged["config"]["seeds"] == [0, 1]
     assert [(t["variant"], t["seed"]) for t in merged["trials"]] == [(t["variant"], t["seed"]) for t in doc["trials"]]
     assert merged["summary"] == doc["summary"] and merged["paired"] == doc["paired"]
+    again = tmp_path / "merged.json"  # a merged result can be merged again
+    again.write_text(json.dumps(merged))
+    assert merge([again])["summary"] == doc["summary"]
     other = json.loads(shards[0].read_text())
     other["config"]["particles"] = 31
     shards[0].write_text(json.dumps(other))

@@ -360,7 +360,8 @@ def add_mppi_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--init-std", type=float, default=m.init_std, help="initial sampling σ, rad/s²")
     g.add_argument("--min-std", type=float, default=m.min_std, help="floor of the adapted sampling σ, rad/s²")
     g.add_argument("--precision-std", type=float, default=m.precision_std,
-                   help="σ's floor at the goal, rad/s² (rising to --min-std 5 cm from it; ≥ --min-std: off)")
+                   help=f"σ's floor at the goal, rad/s² (rising to --min-std {m.precision_radius * 100:g} cm from it; "
+                        "≥ --min-std: off)")
     g.add_argument("--max-acceleration", type=float, default=m.max_acceleration, help="sampling bound, rad/s² (capped by the robot's)")
     g.add_argument("--seed", type=int, default=m.seed)
     g.add_argument("--obstacle-prediction", type=float, default=m.obstacle_prediction, metavar="S",
