@@ -343,6 +343,14 @@ def merge(paths: list[Path]) -> dict:
     return assemble(config, [t for d in docs for t in d["trials"]], sum(d["wall_s"] for d in docs))
 
 
+def seed_ticks(seeds: list[int], most: int = 32) -> tuple[list[int], list[str]]:
+    """Bar positions and labels for a seed axis: every seed when there are at most ``most``,
+    else every k-th (k the smallest stride that keeps to ``most``), starting at the first."""
+    k = max(1, -(-len(seeds) // most))
+    pos = list(range(0, len(seeds), k))
+    return pos, [str(seeds[i]) for i in pos]
+
+
 def plot(doc: dict, path: Path) -> None:
     import matplotlib
 
@@ -372,8 +380,10 @@ def plot(doc: dict, path: Path) -> None:
     ax[1].set(xlabel="seed", ylabel="min true clearance [m]", xticks=range(len(seeds)), xticklabels=seeds,
               title="minimum ground-truth clearance")
     ax[0].legend(fontsize=8)
-    if len(seeds) > 16:  # many seeds (merged shards): small upright labels that don't overlap
+    if len(seeds) > 16:  # many seeds (merged shards): small upright labels, at most 32 of them
+        pos, labels = seed_ticks(seeds)
         for a_ in ax[:2]:
+            a_.set_xticks(pos, labels)
             a_.tick_params(axis="x", labelsize=6, labelrotation=90)
     for i, v in enumerate(variants):  # end-effector paths, side view (y–z, base frame)
         color = f"C{i}"
@@ -460,7 +470,8 @@ def main() -> int:
                 r = f.result()
                 results.append(r)
                 bar.update()
-                bar.set_postfix_str(f"{r['variant']} s{r['seed']} it={r['iterations']}")
+                its = "—" if r["iterations"] is None else f"{r['iterations']:.0f}"
+                bar.set_postfix_str(f"{r['variant']} s{r['seed']} it={its}")
     bar.close()
     wall = time.perf_counter() - t0
     config = {"scenario": a.scenario, "particles": a.particles, "horizon": a.horizon,

@@ -139,6 +139,22 @@ def test_mppi_pilot_paired_statistics_match_hand_computation():
     assert lo <= st["speedup"] <= hi
 
 
+def test_mppi_pilot_seed_ticks_label_every_seed_or_a_regular_subset():
+    """seed_ticks(): all seeds up to the limit; beyond it a regular stride from the first seed that
+    keeps to the limit, each label the seed at its bar."""
+    from bench.mppi_pilot import seed_ticks
+
+    assert seed_ticks([3, 5, 9]) == ([0, 1, 2], ["3", "5", "9"])
+    seeds = list(range(0, 10)) + list(range(40, 60)) + list(range(80, 100))  # 50 merged seeds
+    pos, labels = seed_ticks(seeds)
+    assert len(pos) <= 32 and pos[0] == 0 and len(set(pos[i + 1] - pos[i] for i in range(len(pos) - 1))) == 1
+    assert labels == [str(seeds[i]) for i in pos] and pos[1] - pos[0] == 2
+    pos, _ = seed_ticks(list(range(100)))
+    assert len(pos) == 25 and pos[-1] == 96
+    pos, _ = seed_ticks(list(range(33)), most=32)
+    assert pos == list(range(0, 33, 2))
+
+
 def test_mppi_pilot_shards_merge_into_the_whole_run(tmp_path):
     """bench/mppi_pilot.py --merge: a real two-seed pilot split into one-seed shards merges back
     into the same summary and paired statistics; shards of different configurations, or sharing a
