@@ -343,6 +343,11 @@ def merge(paths: list[Path]) -> dict:
     return assemble(config, [t for d in docs for t in d["trials"]], sum(d["wall_s"] for d in docs))
 
 
+def iterations_text(trial: dict) -> str:
+    """A trial's iterations to the goal, whole, or — when it never reached it."""
+    return "—" if trial["iterations"] is None else f"{trial['iterations']:.0f}"
+
+
 def seed_ticks(seeds: list[int], most: int = 32) -> tuple[list[int], list[str]]:
     """Bar positions and labels for a seed axis: every seed when there are at most ``most``,
     else every k-th (k the smallest stride that keeps to ``most``), starting at the first."""
@@ -374,16 +379,16 @@ def plot(doc: dict, path: Path) -> None:
                 ax[0].text(xi, its[seeds.index(s)] * 0.5, "C", ha="center", color="white", fontsize=8)
         ax[1].bar(x, [by[s]["min_clearance_m"] for s in seeds], w, label=v, color=bars.patches[0].get_facecolor())
     ax[0].axhline(cap, color="k", lw=0.6, ls="--")
-    ax[0].set(xlabel="seed", ylabel="iterations to goal", xticks=range(len(seeds)), xticklabels=seeds,
+    ax[0].set(xlabel="seed", ylabel="iterations to goal",
               title=f"iterations to goal (× = not reached by {doc['config']['max_sim_s']:g} s, C = collision)")
     ax[1].axhline(0, color="k", lw=0.6)
-    ax[1].set(xlabel="seed", ylabel="min true clearance [m]", xticks=range(len(seeds)), xticklabels=seeds,
+    ax[1].set(xlabel="seed", ylabel="min true clearance [m]",
               title="minimum ground-truth clearance")
     ax[0].legend(fontsize=8)
-    if len(seeds) > 16:  # many seeds (merged shards): small upright labels, at most 32 of them
-        pos, labels = seed_ticks(seeds)
-        for a_ in ax[:2]:
-            a_.set_xticks(pos, labels)
+    pos, labels = seed_ticks(seeds)
+    for a_ in ax[:2]:
+        a_.set_xticks(pos, labels)
+        if len(seeds) > 16:  # many seeds (merged shards): small upright labels
             a_.tick_params(axis="x", labelsize=6, labelrotation=90)
     for i, v in enumerate(variants):  # end-effector paths, side view (y–z, base frame)
         color = f"C{i}"
@@ -470,8 +475,7 @@ def main() -> int:
                 r = f.result()
                 results.append(r)
                 bar.update()
-                its = "—" if r["iterations"] is None else f"{r['iterations']:.0f}"
-                bar.set_postfix_str(f"{r['variant']} s{r['seed']} it={its}")
+                bar.set_postfix_str(f"{r['variant']} s{r['seed']} it={iterations_text(r)}")
     bar.close()
     wall = time.perf_counter() - t0
     config = {"scenario": a.scenario, "particles": a.particles, "horizon": a.horizon,
@@ -517,7 +521,7 @@ def report(doc: dict) -> None:
                   f"{st['goal_departures']} ({st['goal_departures_dodging']} while avoiding an obstacle)")
     print("per seed iterations (— = not reached):")
     for label in doc["summary"]:
-        row = [("—" if r["iterations"] is None else f"{r['iterations']:.0f}") + ("C" if r["collisions"] else "")
+        row = [iterations_text(r) + ("C" if r["collisions"] else "")
                for r in doc["trials"] if r["variant"] == label]
         print(f"  {label:<42} " + " ".join(f"{x:>5}" for x in row))
 
