@@ -282,26 +282,12 @@ def paired(base: list[dict], other: list[dict], cap: float, seed: int = 0) -> di
     """Paired comparison over the seeds both ran: iterations (unreached counted at the cap),
     mean difference other − base with a 95 % t interval, the ratio of mean iterations base / other
     with a 95 % bootstrap interval (10 000 resamples of the seeds), and wins/losses."""
-    from scipy import stats
+    from idf.stats import paired_ratio
 
-    b = {t["seed"]: (t["iterations"] if t["reached"] else cap) for t in base}
-    o = {t["seed"]: (t["iterations"] if t["reached"] else cap) for t in other}
-    seeds = sorted(set(b) & set(o))
-    x, y = np.array([b[s] for s in seeds]), np.array([o[s] for s in seeds])
-    diff = y - x
-    n = len(seeds)
-    half = float(stats.t.ppf(0.975, n - 1) * diff.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, n, size=(10000, n))
-    ratios = x[idx].mean(1) / y[idx].mean(1)
-    return {
-        "seeds": n,
-        "mean_diff_iterations": float(diff.mean()),
-        "diff_ci95": [float(diff.mean() - half), float(diff.mean() + half)],
-        "speedup": float(x.mean() / y.mean()),  # base mean iterations / other's
-        "speedup_ci95": [float(np.percentile(ratios, 2.5)), float(np.percentile(ratios, 97.5))],
-        "wins": int((diff < 0).sum()), "losses": int((diff > 0).sum()),
-    }
+    st = paired_ratio({t["seed"]: (t["iterations"] if t["reached"] else cap) for t in base},
+                      {t["seed"]: (t["iterations"] if t["reached"] else cap) for t in other}, seed=seed)
+    st["mean_diff_iterations"] = st.pop("mean_diff")
+    return st
 
 
 def assemble(config: dict, results: list[dict], wall_s: float) -> dict:

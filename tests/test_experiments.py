@@ -31,6 +31,7 @@ from services.controller.experiments import (
     merge_reports,
     iteration_time_ms,
     mppi_markdown,
+    paired_iterations,
     plot_results,
     summarize_mppi_arm,
     summarize_qpik_arm,
@@ -111,6 +112,7 @@ def test_mppi_harness_tiny_on_cpu_with_two_parallel_stacks(tmp_path):
         _check_trials(arm, [0, 1], 0.05, 0.01)  # merged from both stacks, in seed order
         assert arm["freq_hz"] > 0 and "mppi.total" in arm["timing_ms"] and "idf_query" in arm["timing_ms"]
     assert "--heuristic" in doc["arms"]["modified"] and doc["arms"]["modified"][-1] == "on"
+    assert doc["paired_iterations"]["seeds"] == 0  # 0.05 s of sim time: no trial succeeds
     # two stacks, each on its own rendezvous with its own services and logs
     # (progress bars share lines with the messages: search the whole stream)
     endpoints = set(re.findall(r"zenoh rendezvous (tcp/[0-9.]+:[0-9]+)", err))
@@ -189,6 +191,53 @@ def test_markdown_and_plot(tmp_path):
     qdoc = {"trials": 4, "seed": 0, "scenario": "fig2"} | {n: summarize_trials(TRIALS) for n in ("with_idf", "without_idf")}
     plot_results(qdoc, "qp-ik", tmp_path / "q.png")
     assert (tmp_path / "m.png").stat().st_size > 10_000 and (tmp_path / "q.png").stat().st_size > 10_000
+
+
+def test_paired_iterations_compare_the_seeds_both_arms_succeeded_on():
+    """Eq. (4)'s paired ratio: only seeds both arms succeeded on (seed 1 collided in the original,
+    seed 2 never reached, seed 4 only in the modified arm), iterations = time to goal / period."""
+    report = {"stages": {"tick": {"mean_ms": 12.0}, "state": {"mean_ms": 2.0}}}
+    orig = summarize_mppi_arm(ArmResult(Arm("original", "mppi", ()), TRIALS, [report]), 0.01)
+    mod_trials = [_trial(0, True, 1.0, 0.01, 0), _trial(1, True, 1.5, 0.01, 0), _trial(2, False, None, 0.05, 0),
+                  _trial(3, True, 2.0, 0.01, 0), _trial(4, True, 0.5, 0.01, 0)]
+    mod = summarize_mppi_arm(ArmResult(Arm("modified", "mppi", ()), mod_trials, [report]), 0.01)
+    st = paired_iterations(orig, mod, 0.01)
+    # seeds 0 and 3: original 200 and 100 iterations, modified 100 and 200
+    assert st["seeds"] == 2 and st["wins"] == 1 and st["losses"] == 1
+    assert st["speedup"] == pytest.approx(1.0) and st["mean_diff"] == pytest.approx(0.0)
+    lo, hi = st["speedup_ci95"]
+    assert 0.5 - 1e-12 <= lo < 1.0 < hi <= 2.0 + 1e-12  # resampled means of {200,100} / {100,200}
+    doc = {"trials": 4, "seed": 0, "device": "cpu", "particles": 8, "horizon": 3, "scenario": "fig2",
+           "control_period_s": 0.01, "server": {"device": "cpu"}, "hold_s": 0.5,
+           "original": orig, "modified": mod, "paired_iterations": st}
+    md = mppi_markdown(doc)
+    assert "paired over the 2 seeds both arms succeeded on" in md and "**1.00×**" in md
+    assert "the paper's 2.24×" in md
+
+
+def test_render_rewrites_a_result_without_running_a_trial(tmp_path, capsys):
+    """--render: the derived statistics recomputed from the per-trial records (an older result
+    lacks them), the other fields kept, Markdown and PNG beside; unreadable input → exit 2."""
+    from services.controller.experiments import main
+
+    report = {"stages": {"tick": {"mean_ms": 12.0}, "state": {"mean_ms": 2.0}}}
+    doc = {"trials": 4, "seed": 0, "device": "cpu", "particles": 8, "horizon": 3, "scenario": "fig2",
+           "control_period_s": 0.01, "server": {"device": "cpu"}, "hold_s": 0.5, "card": "a note kept"}
+    for name in ("original", "modified"):
+        doc[name] = summarize_mppi_arm(ArmResult(Arm(name, "mppi", ()), TRIALS, [report]), 0.01)
+    out = tmp_path / "old.json"
+    out.write_text(json.dumps(doc))
+    assert main(["mppi", "--render", "--out", str(out)]) == 0
+    new = json.loads(out.read_text())
+    assert new["card"] == "a note kept" and new["original"] == doc["original"]
+    assert new["paired_iterations"]["seeds"] == 2 and new["paired_iterations"]["speedup"] == pytest.approx(1.0)
+    assert "paired over the 2 seeds" in out.with_suffix(".md").read_text()
+    assert out.with_suffix(".png").stat().st_size > 10_000
+    (tmp_path / "bad.json").write_text("{not json")
+    assert main(["mppi", "--render", "--out", str(tmp_path / "bad.json")]) == 2
+    (tmp_path / "qp.json").write_text(json.dumps({"trials": 1}))
+    assert main(["mppi", "--render", "--out", str(tmp_path / "qp.json")]) == 2
+    assert "not an mppi result" in capsys.readouterr().err
 
 
 def test_arms_and_config_validation():

@@ -367,6 +367,20 @@ def summarize_mppi_arm(res: ArmResult, period_s: float) -> dict:
     return out
 
 
+def paired_iterations(original: dict, modified: dict, period_s: float) -> dict:
+    """Eq. (4)'s effect seed by seed: iterations to the goal (first entry) of the two arms over the
+    seeds both succeeded on, as :func:`idf.stats.paired_ratio` (``speedup`` = original / modified
+    mean iterations, the issue's "fewer iterations" ratio)."""
+    from idf.stats import paired_ratio
+
+    def iters(arm: dict) -> dict[int, float]:
+        return {t["seed"]: t["time_to_goal_s"] / period_s for t in arm["per_trial"]
+                if t["success"] and t["time_to_goal_s"] is not None}
+
+    return {"base": "original", "other": "modified", "over": "seeds both arms succeeded on",
+            **paired_ratio(iters(original), iters(modified))}
+
+
 def summarize_qpik_arm(res: ArmResult) -> dict:
     s = summarize_trials(res.trials)
     per_trial = s.pop("per_trial")
@@ -627,6 +641,8 @@ def run_experiment(cfg: ExperimentConfig, progress: Callable[[str], None]) -> di
         doc |= {"device": ", ".join(sorted(devices)) or cfg.device, "particles": cfg.particles, "horizon": cfg.horizon}
         for r in results:
             doc[r.arm.name] = summarize_mppi_arm(r, cfg.period_s)
+        if "original" in doc and "modified" in doc:
+            doc["paired_iterations"] = paired_iterations(doc["original"], doc["modified"], cfg.period_s)
         doc["paper_table_i"] = PAPER_TABLE_I
     return doc | common
 
@@ -656,6 +672,14 @@ def mppi_markdown(doc: dict) -> str:
     for name, r in PAPER_TABLE_I.items():
         lines.append(f"| Paper, {name} (2080 Ti) | {r['success_rate']:.2f} | {r['iterations']} | {r['time_s']:.2f} | "
                      f"{r['freq_hz']} | – | – |")
+    pi = doc.get("paired_iterations")
+    if pi and pi["speedup"] is not None:
+        lo, hi = pi["speedup_ci95"]
+        paper = PAPER_TABLE_I["original"]["iterations"] / PAPER_TABLE_I["modified"]["iterations"]
+        lines += ["", f"Eq. (4), paired over the {pi['seeds']} seeds both arms succeeded on: original / modified "
+                  f"iterations **{pi['speedup']:.2f}×** [{lo:.2f}, {hi:.2f}] (95 % bootstrap; > 1: eq. (4) needs "
+                  f"fewer), {pi['wins']} seeds faster with it, {pi['losses']} slower; the paper's "
+                  f"{paper:.2f}×, the issue's target ≥ 1.5×."]
     lines += ["", f"Success: the goal held {doc['hold_s']:g} s (one continuous stay, at every physics step) "
               "within the episode, without a collision; Iterations count to the first entry."]
     left = {n: doc[n].get("held_after_leaving") for n in ("original", "modified") if n in doc}
@@ -742,6 +766,22 @@ def write_outputs(doc: dict, cfg: ExperimentConfig) -> list[Path]:
     return paths
 
 
+def render(cfg: ExperimentConfig) -> list[Path]:
+    """Rewrite the Markdown and PNG of the results JSON at ``cfg.out`` (and its derived fields:
+    mppi's ``paired_iterations``, from the per-trial records) without running a trial: for a
+    result written by an older version, or one annotated by hand (card, date, note)."""
+    out = Path(cfg.out)
+    try:
+        doc = json.loads(out.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"--render: cannot read results JSON {out}: {exc}") from exc
+    if cfg.kind == "mppi":
+        if not all(isinstance(doc.get(n), dict) and "per_trial" in doc[n] for n in ("original", "modified")):
+            raise ConfigError(f"--render: {out} is not an mppi result with both arms' per-trial records")
+        doc["paired_iterations"] = paired_iterations(doc["original"], doc["modified"], doc["control_period_s"])
+    return write_outputs(doc, cfg)
+
+
 # ------------------------------------------------------------------------------- CLI
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m services.controller.experiments", description=__doc__.splitlines()[0],
@@ -779,6 +819,9 @@ def parser() -> argparse.ArgumentParser:
                    help="pin each stack's services to this many CPUs of their own, from CPU 1 on (0: no pinning)")
     p.add_argument("--keep-warm", action="store_true",
                    help="with --cpus-per-stack: each stack's server keeps its CPUs from halting (idf/cpus.py)")
+    p.add_argument("--render", action="store_true",
+                   help="run no trial: recompute the derived statistics of the results JSON at --out and "
+                        "rewrite it with its Markdown and PNG")
     return p
 
 
@@ -802,6 +845,15 @@ def main(argv: list[str] | None = None) -> int:
     except IdfError as exc:
         log(f"bad arguments: {exc}")
         return 2
+    if args.render:
+        try:
+            paths = render(cfg)
+        except IdfError as exc:
+            log(f"failed: {exc}")
+            return 2
+        for path in paths:
+            log(f"wrote {path}")
+        return 0
     try:
         with signals_as_interrupt():
             doc = run_experiment(cfg, log)
