@@ -28,7 +28,10 @@ MPPI columns, as in the paper's Table I: ``iterations`` = controller iterations 
 controller's own iteration rate (1 / mean iteration time, without the wait for the simulator's
 next state: the rate it sustains free-running), ``time_s`` = iterations / freq_hz, the wall
 time the reach takes at that rate. ``loop_hz`` is the measured lockstep cycle rate (controller +
-simulator + transport). Averages are over successful trials.
+simulator + transport). Averages are over successful trials. ``paired_iterations``: eq. (4)'s
+effect seed by seed, original / modified mean iterations over the seeds both arms succeeded on,
+with a 95 % bootstrap interval and wins/losses (:func:`idf.stats.paired_ratio`); ``--render``
+recomputes it for an existing result and rewrites its Markdown and PNG without running a trial.
 
 Long runs (MPPI at N = 500 on a machine that caps a command at 10 minutes): every finished
 trial is appended to ``<out>.trials.jsonl``; ``--time-budget S`` stops starting new trials after
