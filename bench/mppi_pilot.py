@@ -494,10 +494,14 @@ def report(doc: dict) -> None:
         it = "-" if s["mean_iterations_reached"] is None else f"{s['mean_iterations_reached']:.0f}"
         print(f"{label:<44} {s['reached_rate']:5.2f} {s['success_rate']:5.2f} {it:>11} "
               f"{s['collision_events']:4d} {s['min_min_clearance_m']:7.3f} {s['mean_step_ms']:7.1f}")
+    def num(v, spec: str) -> str:
+        return "-" if v is None else format(v, spec)
+
     for label, st in doc["paired"].items():
-        print(f"paired {label} vs {base}: speedup {st['speedup']:.2f} [{st['speedup_ci95'][0]:.2f}, "
-              f"{st['speedup_ci95'][1]:.2f}], diff {st['mean_diff_iterations']:+.0f} "
-              f"[{st['diff_ci95'][0]:+.0f}, {st['diff_ci95'][1]:+.0f}] it, wins/losses {st['wins']}/{st['losses']}")
+        (slo, shi), (dlo, dhi) = st["speedup_ci95"], st["diff_ci95"]
+        print(f"paired {label} vs {base} over {st['seeds']} seeds: speedup {num(st['speedup'], '.2f')} "
+              f"[{num(slo, '.2f')}, {num(shi, '.2f')}], diff {num(st['mean_diff_iterations'], '+.0f')} "
+              f"[{num(dlo, '+.0f')}, {num(dhi, '+.0f')}] it, wins/losses {st['wins']}/{st['losses']}")
     for label, st in doc["summary"].items():
         print(f"  {label:<42} hesitation {st['mean_hesitation_s']:.2f} s, near obstacle "
               f"{st['mean_near_obstacle_s']:.2f} s, settle {st['mean_settle_s'] or float('nan'):.2f} s")

@@ -16,7 +16,8 @@ def paired_ratio(base: Mapping[int, float], other: Mapping[int, float], *, resam
     Returns ``seeds``; ``mean_diff`` (other − base) with its 95 % Student-t interval ``diff_ci95``;
     ``speedup`` = mean(base) / mean(other) (> 1: other needs less) with a 95 % percentile bootstrap
     interval ``speedup_ci95`` (``resamples`` resamples of the seeds); ``wins`` (other below base)
-    and ``losses``. Intervals are NaN with fewer than two seeds.
+    and ``losses``. With no seed in common ``mean_diff`` and ``speedup`` are None, with fewer than
+    two the intervals are (None, None): the result is plain JSON (no NaN).
     """
     from scipy import stats
 
@@ -26,8 +27,8 @@ def paired_ratio(base: Mapping[int, float], other: Mapping[int, float], *, resam
     if not (np.isfinite(x).all() and np.isfinite(y).all()):
         raise ValidationError("paired_ratio: every value must be finite")
     n = len(seeds)
-    out = {"seeds": n, "mean_diff": None, "diff_ci95": [float("nan")] * 2, "speedup": None,
-           "speedup_ci95": [float("nan")] * 2, "wins": 0, "losses": 0}
+    out = {"seeds": n, "mean_diff": None, "diff_ci95": [None, None], "speedup": None,
+           "speedup_ci95": [None, None], "wins": 0, "losses": 0}
     if n == 0:
         return out
     diff = y - x

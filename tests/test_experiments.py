@@ -113,6 +113,7 @@ def test_mppi_harness_tiny_on_cpu_with_two_parallel_stacks(tmp_path):
         assert arm["freq_hz"] > 0 and "mppi.total" in arm["timing_ms"] and "idf_query" in arm["timing_ms"]
     assert "--heuristic" in doc["arms"]["modified"] and doc["arms"]["modified"][-1] == "on"
     assert doc["paired_iterations"]["seeds"] == 0  # 0.05 s of sim time: no trial succeeds
+    json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in the results JSON"))
     # two stacks, each on its own rendezvous with its own services and logs
     # (progress bars share lines with the messages: search the whole stream)
     endpoints = set(re.findall(r"zenoh rendezvous (tcp/[0-9.]+:[0-9]+)", err))
@@ -238,6 +239,10 @@ def test_render_rewrites_a_result_without_running_a_trial(tmp_path, capsys):
     (tmp_path / "qp.json").write_text(json.dumps({"trials": 1}))
     assert main(["mppi", "--render", "--out", str(tmp_path / "qp.json")]) == 2
     assert "not an mppi result" in capsys.readouterr().err
+    del doc["control_period_s"]
+    (tmp_path / "old2.json").write_text(json.dumps(doc))
+    assert main(["mppi", "--render", "--out", str(tmp_path / "old2.json")]) == 2
+    assert "malformed mppi result" in capsys.readouterr().err
 
 
 def test_arms_and_config_validation():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import json
 import math
 
 import numpy as np
@@ -44,6 +45,7 @@ def test_statistics_match_hand_computation_and_the_exact_bootstrap_range():
 def test_too_few_seeds_and_bad_values():
     assert paired_ratio({0: 1.0}, {1: 1.0})["seeds"] == 0 and paired_ratio({0: 1.0}, {1: 1.0})["speedup"] is None
     one = paired_ratio({0: 4.0}, {0: 2.0})
-    assert one["speedup"] == 2.0 and all(math.isnan(v) for v in one["speedup_ci95"] + one["diff_ci95"])
+    assert one["speedup"] == 2.0 and one["speedup_ci95"] == [None, None] and one["diff_ci95"] == [None, None]
+    json.dumps(one, allow_nan=False)  # plain JSON
     with pytest.raises(IdfError, match="finite"):
         paired_ratio({0: 1.0, 1: float("nan")}, {0: 1.0, 1: 2.0})

@@ -781,7 +781,10 @@ def render(cfg: ExperimentConfig) -> list[Path]:
     if cfg.kind == "mppi":
         if not all(isinstance(doc.get(n), dict) and "per_trial" in doc[n] for n in ("original", "modified")):
             raise ConfigError(f"--render: {out} is not an mppi result with both arms' per-trial records")
-        doc["paired_iterations"] = paired_iterations(doc["original"], doc["modified"], doc["control_period_s"])
+        try:
+            doc["paired_iterations"] = paired_iterations(doc["original"], doc["modified"], doc["control_period_s"])
+        except (KeyError, TypeError, ZeroDivisionError) as exc:
+            raise ConfigError(f"--render: {out}: malformed mppi result ({type(exc).__name__}: {exc})") from exc
     return write_outputs(doc, cfg)
 
 
