@@ -17,6 +17,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from idf.errors import ConfigError
@@ -214,6 +215,19 @@ def test_paired_iterations_compare_the_seeds_both_arms_succeeded_on():
     md = mppi_markdown(doc)
     assert "paired over the 2 seeds both arms succeeded on" in md and "**1.00×**" in md
     assert "the paper's 2.24×" in md
+    # the plot's per-seed panel shows exactly those pairs (original, modified)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from services.controller.experiments import _plot_paired_iterations
+
+    fig, a = plt.subplots()
+    _plot_paired_iterations(a, doc)
+    assert np.asarray(a.collections[0].get_offsets()).ravel().tolist() == pytest.approx([200.0, 100.0, 100.0, 200.0])
+    assert "1.00× (2 seeds)" in a.get_title()
+    plt.close(fig)
 
 
 def test_render_rewrites_a_result_without_running_a_trial(tmp_path, capsys):

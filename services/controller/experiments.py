@@ -376,12 +376,14 @@ def paired_iterations(original: dict, modified: dict, period_s: float) -> dict:
     mean iterations, the issue's "fewer iterations" ratio)."""
     from idf.stats import paired_ratio
 
-    def iters(arm: dict) -> dict[int, float]:
-        return {t["seed"]: t["time_to_goal_s"] / period_s for t in arm["per_trial"]
-                if t["success"] and t["time_to_goal_s"] is not None}
-
     return {"base": "original", "other": "modified", "over": "seeds both arms succeeded on",
-            **paired_ratio(iters(original), iters(modified))}
+            **paired_ratio(iterations_by_seed(original, period_s), iterations_by_seed(modified, period_s))}
+
+
+def iterations_by_seed(arm: dict, period_s: float) -> dict[int, float]:
+    """Iterations to the goal (first entry) of an arm's successful trials, by seed."""
+    return {t["seed"]: t["time_to_goal_s"] / period_s for t in arm["per_trial"]
+            if t["success"] and t["time_to_goal_s"] is not None}
 
 
 def summarize_qpik_arm(res: ArmResult) -> dict:
@@ -708,7 +710,7 @@ def plot_results(doc: dict, kind: str, path: Path) -> None:
 
     arms = [n for n in (("with_idf", "without_idf") if kind == "qp-ik" else ("original", "modified")) if n in doc]
     colors = {"with_idf": "tab:green", "without_idf": "tab:red", "original": "tab:orange", "modified": "tab:blue"}
-    ncols = 3 if kind == "qp-ik" else 4
+    ncols = 3 if kind == "qp-ik" else 5
     fig, ax = plt.subplots(1, ncols, figsize=(4.2 * ncols, 3.8))
     for name in arms:
         per = doc[name]["per_trial"]
@@ -746,10 +748,44 @@ def plot_results(doc: dict, kind: str, path: Path) -> None:
             a.set_xticks(x, arms)
             a.set(title=title)
             a.legend(fontsize=8)
+        _plot_paired_iterations(ax[4], doc)
     fig.suptitle(f"{kind} on {doc['scenario']}, {doc['trials']} randomized trials (seed {doc['seed']}), lockstep")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _plot_paired_iterations(a, doc: dict) -> None:
+    """Seed by seed: the modified arm's iterations against the original's, over the seeds both
+    succeeded on, with the lines of no effect, the issue's 1.5× and the paper's ratio."""
+    import matplotlib.ticker
+    a.set(xlabel="original: iterations to goal", ylabel="modified (eq. 4)", title="per seed (both succeeded)")
+    period = doc.get("control_period_s")
+    if "original" not in doc or "modified" not in doc or not period:
+        return
+    o, m = iterations_by_seed(doc["original"], period), iterations_by_seed(doc["modified"], period)
+    seeds = sorted(set(o) & set(m))
+    if not seeds:
+        return
+    x, y = np.array([o[k] for k in seeds]), np.array([m[k] for k in seeds])
+    lo, top = 0.9 * min(x.min(), y.min()), 1.05 * max(x.max(), y.max())
+    paper = PAPER_TABLE_I["original"]["iterations"] / PAPER_TABLE_I["modified"]["iterations"]
+    for ratio, style, label in ((1.0, "k-", "no effect"), (1.5, "g--", "1.5× fewer (target)"),
+                                (paper, "k:", f"{paper:.2f}× fewer (paper)")):
+        a.plot([lo, top], [lo / ratio, top / ratio], style, lw=0.8, label=label)
+    a.scatter(x, y, s=10, color="tab:blue")
+    pi = doc.get("paired_iterations") or {}
+    if pi.get("speedup") is not None:
+        a.set_title(f"per seed: {pi['speedup']:.2f}× ({len(seeds)} seeds)")
+    a.set(xlim=(lo, top), ylim=(lo, top), xscale="log", yscale="log")
+    ticks = [t for t in (50, 100, 150, 200, 300, 500, 700, 1000, 1500, 2000) if lo <= t <= top]
+    for axis in (a.xaxis, a.yaxis):
+        axis.set_major_locator(matplotlib.ticker.FixedLocator(ticks))
+        axis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        axis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    a.set_aspect("equal")
+    a.legend(fontsize=7, loc="upper left")
+    a.grid(alpha=0.3)
 
 
 def write_outputs(doc: dict, cfg: ExperimentConfig) -> list[Path]:
