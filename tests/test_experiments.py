@@ -21,15 +21,8 @@ import numpy as np
 import pytest
 
 from idf.errors import ConfigError
-from services.controller.experiments import (
+from services.controller.experiment_report import (
     PAPER_TABLE_I,
-    Arm,
-    ArmResult,
-    Checkpoint,
-    ExperimentConfig,
-    TrialQueue,
-    arms_for,
-    merge_reports,
     iteration_time_ms,
     mppi_markdown,
     paired_iterations,
@@ -37,6 +30,15 @@ from services.controller.experiments import (
     summarize_mppi_arm,
     summarize_qpik_arm,
     summarize_trials,
+)
+from services.controller.experiments import (
+    Arm,
+    ArmResult,
+    Checkpoint,
+    ExperimentConfig,
+    TrialQueue,
+    arms_for,
+    merge_reports,
 )
 from services.orchestrate import EpisodeResult
 
@@ -221,7 +223,7 @@ def test_paired_iterations_compare_the_seeds_both_arms_succeeded_on():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from services.controller.experiments import _plot_paired_iterations
+    from services.controller.experiment_report import _plot_paired_iterations
 
     fig, a = plt.subplots()
     _plot_paired_iterations(a, doc)
