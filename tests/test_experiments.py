@@ -352,3 +352,26 @@ def test_an_incomplete_run_compares_the_arms_on_the_seeds_both_ran():
     b = ArmResult(Arm("modified", "mppi", ()), [dataclasses.replace(TRIALS[0], seed=s) for s in (1, 2, 3, 4)], [])
     assert keep_paired_seeds([a, b]) == 2
     assert [t.seed for t in a.trials] == [1, 2] and [t.seed for t in b.trials] == [1, 2]
+
+
+@pytest.mark.filterwarnings("error")
+@pytest.mark.parametrize("orig,mod", [([0.0, 2.5], [2.4, 2.6]), ([2.5, 2.6], [2.55, 2.58])])
+def test_per_seed_panel_handles_a_zero_and_a_narrow_range(orig, mod):
+    """The log-axes panel: a goal reached at once (0 iterations) and a range narrower than the
+    fixed ticks both draw without warnings, with at least two ticks inside the limits."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from services.controller.experiment_report import _plot_paired_iterations
+
+    def arm(times):
+        return {"per_trial": [{"seed": i, "success": True, "time_to_goal_s": t} for i, t in enumerate(times)]}
+
+    fig, a = plt.subplots()
+    _plot_paired_iterations(a, {"control_period_s": 0.01, "original": arm(orig), "modified": arm(mod)})
+    fig.canvas.draw()
+    lo, hi = a.get_xlim()
+    assert lo >= 1.0 and len([t for t in a.get_xticks() if lo <= t <= hi]) >= 2
+    plt.close(fig)

@@ -231,6 +231,7 @@ def _plot_paired_iterations(a, doc: dict) -> None:
     """Seed by seed: the modified arm's iterations against the original's, over the seeds both
     succeeded on, with the lines of no effect, the issue's 1.5× and the paper's ratio."""
     import matplotlib.ticker
+
     a.set(xlabel="original: iterations to goal", ylabel="modified (eq. 4)", title="per seed (both succeeded)")
     period = doc.get("control_period_s")
     if "original" not in doc or "modified" not in doc or not period:
@@ -240,7 +241,7 @@ def _plot_paired_iterations(a, doc: dict) -> None:
     if not seeds:
         return
     x, y = np.array([o[k] for k in seeds]), np.array([m[k] for k in seeds])
-    lo, top = 0.9 * min(x.min(), y.min()), 1.05 * max(x.max(), y.max())
+    lo, top = max(0.9 * min(x.min(), y.min()), 1.0), max(1.05 * max(x.max(), y.max()), 2.0)  # log axes
     paper = PAPER_TABLE_I["original"]["iterations"] / PAPER_TABLE_I["modified"]["iterations"]
     for ratio, style, label in ((1.0, "k-", "no effect"), (1.5, "g--", "1.5× fewer (target)"),
                                 (paper, "k:", f"{paper:.2f}× fewer (paper)")):
@@ -250,7 +251,9 @@ def _plot_paired_iterations(a, doc: dict) -> None:
     if pi.get("speedup") is not None:
         a.set_title(f"per seed: {pi['speedup']:.2f}× ({len(seeds)} seeds)")
     a.set(xlim=(lo, top), ylim=(lo, top), xscale="log", yscale="log")
-    ticks = [t for t in (50, 100, 150, 200, 300, 500, 700, 1000, 1500, 2000) if lo <= t <= top]
+    ticks = [t for t in (1, 2, 5, 10, 20, 50, 100, 150, 200, 300, 500, 700, 1000, 1500, 2000, 3000) if lo <= t <= top]
+    if len(ticks) < 2:  # a narrow range: its ends
+        ticks = [math.ceil(lo), math.floor(top)]
     for axis in (a.xaxis, a.yaxis):
         axis.set_major_locator(matplotlib.ticker.FixedLocator(ticks))
         axis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
