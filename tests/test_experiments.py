@@ -217,6 +217,11 @@ def test_paired_iterations_compare_the_seeds_both_arms_succeeded_on():
     md = mppi_markdown(doc)
     assert "paired over the 2 seeds both arms succeeded on" in md and "**1.00×**" in md
     assert "the paper's 2.24×" in md
+    one = paired_iterations(summarize_mppi_arm(ArmResult(Arm("original", "mppi", ()), TRIALS[:1], [report]), 0.01),
+                            summarize_mppi_arm(ArmResult(Arm("modified", "mppi", ()), mod_trials[:1], [report]), 0.01),
+                            0.01)
+    assert one["seeds"] == 1 and one["speedup"] == pytest.approx(2.0)  # 200 → 100 iterations
+    assert "**2.00×** no interval from one seed" in mppi_markdown(doc | {"paired_iterations": one})
     # the plot's per-seed panel shows exactly those pairs (original, modified)
     import matplotlib
 

@@ -152,10 +152,11 @@ def mppi_markdown(doc: dict) -> str:
     pi = doc.get("paired_iterations")
     if pi and pi["speedup"] is not None:
         lo, hi = pi["speedup_ci95"]
+        interval = "no interval from one seed" if lo is None else f"[{lo:.2f}, {hi:.2f}] (95 % bootstrap)"
         paper = PAPER_TABLE_I["original"]["iterations"] / PAPER_TABLE_I["modified"]["iterations"]
         lines += ["", f"Eq. (4), paired over the {pi['seeds']} seeds both arms succeeded on: original / modified "
-                  f"iterations **{pi['speedup']:.2f}×** [{lo:.2f}, {hi:.2f}] (95 % bootstrap; > 1: eq. (4) needs "
-                  f"fewer), {pi['wins']} seeds faster with it, {pi['losses']} slower; the paper's "
+                  f"iterations **{pi['speedup']:.2f}×** {interval}; > 1: eq. (4) needs fewer; "
+                  f"{pi['wins']} seeds faster with it, {pi['losses']} slower; the paper's "
                   f"{paper:.2f}×, the issue's target ≥ 1.5×."]
     lines += ["", f"Success: the goal held {doc['hold_s']:g} s (one continuous stay, at every physics step) "
               "within the episode, without a collision; Iterations count to the first entry."]
