@@ -221,7 +221,8 @@ def test_paired_iterations_compare_the_seeds_both_arms_succeeded_on():
                             summarize_mppi_arm(ArmResult(Arm("modified", "mppi", ()), mod_trials[:1], [report]), 0.01),
                             0.01)
     assert one["seeds"] == 1 and one["speedup"] == pytest.approx(2.0)  # 200 → 100 iterations
-    assert "**2.00×** no interval from one seed" in mppi_markdown(doc | {"paired_iterations": one})
+    assert "over the 1 seed both arms succeeded on: original / modified iterations **2.00×** no interval from one seed" \
+        in mppi_markdown(doc | {"paired_iterations": one})
     # the plot's per-seed panel shows exactly those pairs (original, modified)
     import matplotlib
 

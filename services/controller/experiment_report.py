@@ -125,13 +125,17 @@ def summarize_qpik_arm(res: ArmResult) -> dict:
 
 
 # ------------------------------------------------------------------------------- outputs
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def _fmt(v, spec: str) -> str:
     return "–" if v is None else format(v, spec)
 
 
 def mppi_markdown(doc: dict) -> str:
     """Table I with our rows and the paper's."""
-    lines = [f"MPPI on {doc['scenario']}: {doc['trials']} trials (seed {doc['seed']}), N = {doc['particles']}, "
+    lines = [f"MPPI on {doc['scenario']}: {_count(doc['trials'], 'trial')} (seed {doc['seed']}), N = {doc['particles']}, "
              f"H = {doc['horizon']}, device {doc['device']}, server on {doc['server']['device']}, lockstep "
              f"{doc['control_period_s'] * 1e3:g} ms per iteration.", "",
              *([f"Run as {doc['jobs']} concurrent stacks (--jobs; each its own idf-server, idf-sim and "
@@ -154,7 +158,7 @@ def mppi_markdown(doc: dict) -> str:
         lo, hi = pi["speedup_ci95"]
         interval = "no interval from one seed" if lo is None else f"[{lo:.2f}, {hi:.2f}] (95 % bootstrap)"
         paper = PAPER_TABLE_I["original"]["iterations"] / PAPER_TABLE_I["modified"]["iterations"]
-        lines += ["", f"Eq. (4), paired over the {pi['seeds']} seeds both arms succeeded on: original / modified "
+        lines += ["", f"Eq. (4), paired over the {_count(pi['seeds'], 'seed')} both arms succeeded on: original / modified "
                   f"iterations **{pi['speedup']:.2f}×** {interval}; > 1: eq. (4) needs fewer; "
                   f"{pi['wins']} seeds faster with it, {pi['losses']} slower; the paper's "
                   f"{paper:.2f}×, the issue's target ≥ 1.5×."]
