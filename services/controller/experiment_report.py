@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from idf.stats import paired_ratio
 from services.orchestrate import EpisodeResult
 
 if TYPE_CHECKING:
@@ -70,8 +71,7 @@ def iteration_time_ms(report: dict) -> float | None:
 def summarize_mppi_arm(res: ArmResult, period_s: float) -> dict:
     """The Table I columns of one MPPI arm (see the module docstring for the definitions)."""
     base = summarize_trials(res.trials)
-    ok = [t for t in res.trials if t.success]
-    iters = [t.time_to_goal_s / period_s for t in ok if t.time_to_goal_s is not None]
+    iters = list(iterations_by_seed(base, period_s).values())
     it_ms = iteration_time_ms(res.report)
     freq = 1e3 / it_ms if it_ms else None
     loop = [t.periods / t.wall_s for t in res.trials if t.wall_s > 0 and t.periods > 0]
@@ -94,18 +94,25 @@ def summarize_mppi_arm(res: ArmResult, period_s: float) -> dict:
     return out
 
 
+def add_paired_iterations(doc: dict) -> dict:
+    """An mppi results document with both arms gets its ``paired_iterations`` (computed from the
+    per-trial records, so a run and ``--render`` derive it alike); ``doc``, changed in place."""
+    if "original" in doc and "modified" in doc:
+        doc["paired_iterations"] = paired_iterations(doc["original"], doc["modified"], doc["control_period_s"])
+    return doc
+
+
 def paired_iterations(original: dict, modified: dict, period_s: float) -> dict:
     """Eq. (4)'s effect seed by seed: iterations to the goal (first entry) of the two arms over the
     seeds both succeeded on, as :func:`idf.stats.paired_ratio` (``speedup`` = original / modified
     mean iterations, the issue's "fewer iterations" ratio)."""
-    from idf.stats import paired_ratio
-
     return {"base": "original", "other": "modified", "over": "seeds both arms succeeded on",
             **paired_ratio(iterations_by_seed(original, period_s), iterations_by_seed(modified, period_s))}
 
 
 def iterations_by_seed(arm: dict, period_s: float) -> dict[int, float]:
-    """Iterations to the goal (first entry) of an arm's successful trials, by seed."""
+    """Iterations to the goal (first entry: time to goal / control period) of an arm's successful
+    trials, by seed, from its ``per_trial`` records: the one definition of Table I's column."""
     return {t["seed"]: t["time_to_goal_s"] / period_s for t in arm["per_trial"]
             if t["success"] and t["time_to_goal_s"] is not None}
 

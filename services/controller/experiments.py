@@ -73,8 +73,8 @@ from idf.cpus import format_cpus, online_cpus
 from idf.errors import ConfigError, IdfError
 from services.controller.experiment_report import (
     PAPER_TABLE_I,
+    add_paired_iterations,
     mppi_markdown,
-    paired_iterations,
     plot_results,
     summarize_mppi_arm,
     summarize_qpik_arm,
@@ -551,9 +551,8 @@ def run_experiment(cfg: ExperimentConfig, progress: Callable[[str], None]) -> di
         doc |= {"device": ", ".join(sorted(devices)) or cfg.device, "particles": cfg.particles, "horizon": cfg.horizon}
         for r in results:
             doc[r.arm.name] = summarize_mppi_arm(r, cfg.period_s)
-        if "original" in doc and "modified" in doc:
-            doc["paired_iterations"] = paired_iterations(doc["original"], doc["modified"], cfg.period_s)
         doc["paper_table_i"] = PAPER_TABLE_I
+        return add_paired_iterations(doc | common)
     return doc | common
 
 
@@ -588,7 +587,7 @@ def render(cfg: ExperimentConfig) -> list[Path]:
         if not all(isinstance(doc.get(n), dict) and "per_trial" in doc[n] for n in ("original", "modified")):
             raise ConfigError(f"--render: {out} is not an mppi result with both arms' per-trial records")
         try:
-            doc["paired_iterations"] = paired_iterations(doc["original"], doc["modified"], doc["control_period_s"])
+            add_paired_iterations(doc)
         except (KeyError, TypeError, ZeroDivisionError) as exc:
             raise ConfigError(f"--render: {out}: malformed mppi result ({type(exc).__name__}: {exc})") from exc
     return write_outputs(doc, cfg)
