@@ -1,6 +1,6 @@
 """Where the fused kernel's time goes on the GPU: tile-layout variants and stage ablations.
 
-Each variant is an :class:`~services.idf_server.engine.EngineConfig` (one layout: small = large
+Each variant is an :class:`~services.idf_server.selection.EngineConfig` (one layout: small = large
 rows) in one precision; ablated variants skip a kernel stage (their results are wrong, only their
 time counts): "load" (weight tiles streamed from global memory), "matmul" (the hidden-layer
 products), "epilogue" (bias, ReLU, tangent masks). Cases, GPU time by CUDA events (median of 10):
@@ -83,7 +83,7 @@ VARIANTS: dict[str, tuple[str, dict]] = {
 
 def variant_kernels(weights, names: list[str] | None = None) -> list:
     """Every kernel of every variant, or of the ``names`` given (for tools/device/aot.py)."""
-    from services.idf_server.engine import EngineConfig, engine_kernels
+    from services.idf_server.selection import EngineConfig, engine_kernels
 
     unknown = set(names or ()) - set(VARIANTS)
     if unknown:

@@ -336,7 +336,7 @@ def test_reduced_precision_accuracy(weights, precision, kernel):
 def test_engine_kernels_are_what_the_engine_launches(weights):
     """The ahead-of-time build (tools/device/aot.py) compiles engine_kernels(...): the same
     variants the engine uses, on CPU here (CUDA layouts need no device to be listed)."""
-    from services.idf_server.engine import engine_kernels
+    from services.idf_server.selection import engine_kernels
 
     cfg = EngineConfig(epilogue="layer")
     eng = IdfEngine(weights, config=cfg)
@@ -351,7 +351,8 @@ def test_engine_kernels_are_what_the_engine_launches(weights):
 def test_cuda_designs_fit_and_yield_to_overrides(weights):
     """Every precision's measured CUDA design fits an H100 block (checked without a device); an
     explicit other epilogue gets that epilogue's whole-K tiles; explicit tiles win."""
-    from services.idf_server.engine import CUDA_DESIGNS, PRECISIONS, cuda_design, engine_layouts
+    from services.idf_server.kernels.mlp import PRECISIONS
+    from services.idf_server.selection import CUDA_DESIGNS, cuda_design, engine_layouts
 
     assert set(CUDA_DESIGNS) == set(PRECISIONS)
     for prec in PRECISIONS:
@@ -374,12 +375,12 @@ def test_layout_and_dense_min_choices_follow_the_cost_model(weights):
     with 64-row tiles (125 blocks, one wave on 132 SMs) and 527 µs with 16-row tiles (4 waves),
     while a 1 000-row forward wave is faster in 16-row tiles; min 1 × 1k then runs dense (one wave)
     rather than as two dependent waves, larger min batches as two waves."""
-    from services.idf_server.engine import _min_blocks, choose_layout, dense_min_is_faster, engine_layouts
+    from services.idf_server.selection import choose_layout, dense_min_is_faster, engine_layouts, min_blocks
 
     lays = engine_layouts(weights, "fp32", EngineConfig(), cuda=True).values()
     rows = lambda n, t1: (lambda l: -(-n // (l.rows // t1)))  # noqa: E731 - blocks of n samples
     assert choose_layout(lays, rows(1000, 8), 132)[0].rows == 64
-    assert choose_layout(lays, lambda l: _min_blocks(1, 1000, l.rows)[0], 132)[0].rows == 16
+    assert choose_layout(lays, lambda l: min_blocks(1, 1000, l.rows)[0], 132)[0].rows == 16
     assert choose_layout(lays, rows(1 << 20, 8), 132)[0].rows == 64 and choose_layout(lays, rows(1, 8), 132)[0].rows == 16
     assert dense_min_is_faster(1, 1000, 9, 7, lays, 132) and dense_min_is_faster(1, 100, 9, 7, lays, 132)
     assert not dense_min_is_faster(1, 10_000, 9, 7, lays, 132) and not dense_min_is_faster(1000, 1000, 9, 7, lays, 132)
@@ -449,7 +450,7 @@ def test_mma_kernel_choice_layouts_and_bad_configurations(weights):
     """CUDA defaults to the mma kernel for the half-precision storage types (rows 16 for forward
     waves only, 64 for Jacobians too), the tile kernel otherwise and on the CPU; the mma
     kernel refuses fp32/tf32 and layouts that cannot hold its tangent rows."""
-    from services.idf_server.engine import MMA_ROWS_CUDA, engine_kernels, engine_layouts, kernel_choice
+    from services.idf_server.selection import MMA_ROWS_CUDA, engine_kernels, engine_layouts, kernel_choice
     from services.idf_server.kernels.mma import MmaLayout, mma_kernel
 
     for prec in MMA_PRECISIONS:
@@ -480,7 +481,7 @@ def test_mma_kernel_choice_layouts_and_bad_configurations(weights):
 def test_auto_precision_and_the_half_precision_point_bound(weights):
     """"auto" is fp32 on the CPU (fp16x3, fp32-equivalent on the mma kernel, on CUDA); the half
     storage types refuse points they cannot represent instead of answering inf, fp32 takes them."""
-    from services.idf_server.engine import AUTO_PRECISION, HALF_POINT_LIMIT_M
+    from services.idf_server.selection import AUTO_PRECISION, HALF_POINT_LIMIT_M
 
     assert IdfEngine(weights, precision="auto").precision == "fp32" and AUTO_PRECISION["cuda"] == "fp16x3"
     far = np.array([[2 * HALF_POINT_LIMIT_M, 0.0, 0.0]])
@@ -500,7 +501,7 @@ def test_auto_precision_and_the_half_precision_point_bound(weights):
 def test_auto_precision_falls_back_to_fp32_where_the_mma_kernel_cannot_run():
     """"auto" on CUDA is fp16x3 for the shipped architecture, fp32 for a model the mma kernel
     cannot hold (hidden 96: not a multiple of 64; 9 joints: 10 rows a pair, no 8 pairs in 64 rows)."""
-    from services.idf_server.engine import resolve_precision
+    from services.idf_server.selection import resolve_precision
 
     cfg = EngineConfig()
     assert resolve_precision("auto", IdfWeights.random(seed=0), cfg, cuda=True) == "fp16x3"
@@ -538,7 +539,7 @@ def test_simt_kernel_choice_layouts_and_bad_configurations(weights):
     """The simt kernel is opt-in (fp32 only) with 16 threads per 8 rows on CUDA; it refuses other
     precisions, prefetch depths other than 1 and 3, hidden widths it cannot hold in registers and
     layouts beyond shared memory."""
-    from services.idf_server.engine import SIMT_ROWS_CUDA, engine_kernels, engine_layouts, kernel_choice
+    from services.idf_server.selection import SIMT_ROWS_CUDA, engine_kernels, engine_layouts, kernel_choice
     from services.idf_server.kernels.simt import CUDA_SHARED_BYTES, SimtLayout, simt_kernel, simt_layout_for
 
     cfg = EngineConfig(kernel="simt")

@@ -62,7 +62,7 @@ def main() -> None:
     wp.config.quiet = True
     wp.init()
     from idf.model.weights import load_weights
-    from services.idf_server.engine import EngineConfig, engine_kernels
+    from services.idf_server.selection import EngineConfig, engine_kernels
     from services.idf_server.kernels import mlp as mlp_module
     from services.idf_server.kernels import reduce as reduce_module
     import idf.control.rollout_warp  # noqa: F401 - registers MPPI's kernel module
