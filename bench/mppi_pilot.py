@@ -32,7 +32,6 @@ their configurations checked equal, into one result: ``--merge a.json b.json --o
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys

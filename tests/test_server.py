@@ -7,12 +7,10 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-import zenoh
 
 from idf.model.torch_model import reference
 from idf.model.weights import Architecture, IdfWeights, load_weights, save_weights
