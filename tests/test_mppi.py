@@ -129,7 +129,10 @@ def test_projection_is_orthogonal_and_repulsion_points_away(mode):
         u = torch.randn(50, 7, generator=gen, dtype=torch.float64) * 4
         n, u_tau, g_hat = decompose(u, g)
         assert torch.allclose(u_tau @ g, torch.zeros(50, dtype=torch.float64), atol=1e-10)  # u_τ ⟂ g
-        assert torch.allclose(u_tau + n[:, None] * g_hat, u, atol=1e-12)
+        # against the textbook projection onto g: n = u·g/‖g‖, u_τ = u − (u·g/g·g) g
+        assert torch.allclose(n, u @ g / g.norm(), atol=1e-10)
+        assert torch.allclose(u_tau, u - (u @ g / (g @ g))[:, None] * g, atol=1e-10)
+        assert torch.allclose(g_hat, g / g.norm(), atol=1e-12)
         assert torch.all(repulsion(n, g_hat, cfg) @ g >= 0)  # u_rep points to growing Γ
 
 
@@ -346,9 +349,10 @@ def test_step_durations_and_shift(robot):
     assert torch.allclose(m2.mean[:, 0], torch.tensor([1.0, 1, 1, 0, 0]))
 
 
-def test_fixed_samples_reuse_the_noise_and_reset_redraws_it(robot):
-    """STORM's fixed_samples: u − μ = σ ⊙ ε with the same ε every iteration (and after reset);
-    by default every iteration draws new noise."""
+def test_fixed_samples_reuse_the_noise_and_reset_reseeds_it(robot):
+    """STORM's fixed_samples: u − μ = σ ⊙ ε with the same ε every iteration; reset re-seeds the
+    generator, so the ε after it is a fresh controller's (the same seed's); by default every
+    iteration draws new noise."""
     cfg = MppiConfig(particles=16, horizon=6, brake_particle=False, null_fraction=0.0)
     qd0 = torch.zeros(7)
     fixed = Mppi(robot, config=replace(cfg, fixed_samples=True))
@@ -661,7 +665,10 @@ def test_service_message_handling(robot, provider):
 
     rep = ctrl.report()
     assert {"mppi.rollout", "mppi.fk", "mppi.collision", "mppi.update", "idf_query"} <= set(rep["stages"])
-    assert rep["heuristic"]["active_fraction"] >= 0 and rep["safe_stop"]["stops"] == 3
+    # eq. (4) ran on every iteration that reached the rollout (obstacles within reach)
+    its = ctrl.counts["iterations"]
+    assert its >= 3 and ctrl.counts["heuristic_active"] == its and rep["heuristic"]["active_fraction"] == 1.0
+    assert 0.0 < rep["heuristic"]["mean_fc"] <= 1.0 and rep["safe_stop"]["stops"] == 3
     json_safe = __import__("json").dumps(rep, default=float)
     assert "idf_unavailable" in json_safe
     ctrl.close()

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from idf.distances import ExactDistance
-from idf.errors import ConfigError, IdfError, ValidationError
+from idf.errors import ConfigError, ValidationError
 from idf.robot import load_robot
 from idf.sim import (
     ClockMode,
@@ -109,7 +109,17 @@ def test_command_limits_are_enforced(limits):
         it.step()
         assert np.all(np.abs(it.qd) <= limits.velocity * (1 + 1e-12))
         assert np.all(np.abs(it.qdd) <= limits.acceleration * (1 + 1e-9))
-    assert np.allclose(it.qd[4:], -limits.velocity[4:]) or np.any(it.q <= limits.lower + 1e-9)
+    # After 1 s: a joint beyond its braking distance to the lower limit (v²/2a) runs at -v_max
+    # exactly; the others have stopped on the limit (joints 1, 3 and 5 from Q_MID)
+    room = it.q - limits.lower
+    free = room > limits.velocity**2 / (2 * limits.acceleration)
+    assert free.sum() == 4 and not free[[1, 3, 5]].any()
+    assert np.allclose(it.qd[free], -limits.velocity[free], atol=1e-12, rtol=0)
+    assert np.allclose(it.qd[~free], 0.0, atol=1e-9) and np.allclose(room[~free], 0.0, atol=1e-9)
+    for _ in range(2000):  # every joint then ends at rest on its lower limit, never beyond it
+        it.step()
+        assert np.all(it.q >= limits.lower)
+    assert np.allclose(it.q, limits.lower, atol=1e-9, rtol=0) and np.allclose(it.qd, 0.0, atol=1e-9)
 
 
 @pytest.mark.parametrize("side", ["upper", "lower"])
@@ -374,9 +384,12 @@ def test_sphere_clearance_is_exact_distance_minus_radius(robot, exact):
         ref = ExactDistance(robot).points(sim.state().q, obs.sphere_centers) - obs.sphere_radii[:, None]
         assert np.allclose(got.links, ref.min(axis=0), atol=0, rtol=0)
         assert np.array_equal(got.obstacle, ref.argmin(axis=0))
-        # The simulator's latest evaluation is for this very step when close, never stale by
-        # more than its schedule allows.
-        assert sim.clearance.t <= sim.t
+        # The simulator's latest evaluation is at most check_every steps old, and the schedule
+        # missed no new minimum below exact_below in between: the exact clearance now is no lower
+        # than the floor of the episode's minimum so far
+        age = sim.t - sim.clearance.t
+        assert 0.0 <= age <= sim.config.check_every * sim.config.dt + 1e-12
+        assert ref.min() >= sim.schedule.floor(sim.metrics_tracker.min_clearance) - 1e-12
 
 
 def test_cloud_clearance_matches_brute_force(robot, exact):
@@ -518,8 +531,9 @@ def test_simulator_rejects_bad_episodes(robot, exact):
         sim.reset(np.full(7, 5.0))
     with pytest.raises(ConfigError, match="robot"):
         sim.load(dataclasses.replace(load_scenario("fig2"), robot="ur5"))
-    with pytest.raises(IdfError):
-        sim.step(-1)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ConfigError, match="n: expected a non-negative number of steps"):
+            sim.step(bad)
 
 
 def test_realtime_pacer_with_a_fake_clock():
