@@ -90,7 +90,9 @@ def assert_dist(d, ref):
 
 
 def assert_grad(g, ref, keep):
-    """Element-wise relative check on the pairs selected by ``keep`` (leading axis)."""
+    """Element-wise relative check on the pairs selected by ``keep`` (leading axis), which must
+    be most of them (a check on a near-empty selection would prove nothing)."""
+    assert np.mean(keep) >= 0.8, f"only {np.mean(keep):.0%} of the pairs away from ReLU kinks"
     g, ref = g[keep], ref[keep]
     tol = GRAD_RTOL * np.maximum(np.abs(ref), GRAD_FLOOR)
     worst = np.max(np.abs(g - ref) / tol) if g.size else 0.0
@@ -180,6 +182,7 @@ def test_min_matches_brute_force(engine, weights, B, P, dense):
     keep = relu_margin(weights, qq, yy).reshape(B, P)
     keep = np.stack([[keep[b, a[b, k]] > RELU_MARGIN for k in range(9)] for b in range(B)])
     tol = GRAD_RTOL * np.maximum(np.abs(g_ref), GRAD_FLOOR)
+    assert np.mean(keep) >= 0.8, f"only {np.mean(keep):.0%} of the arg-min pairs away from ReLU kinks"
     assert np.all((np.abs(g - g_ref) <= tol) | ~keep[..., None])
     # without gradients min mode always runs (small P: several configurations packed per tile)
     d0, a0, g0 = engine.min(q, y, r, gradients=False)
@@ -316,6 +319,10 @@ REDUCED = {
     "fp16x3": (2e-5, 1e-4),  # compensated: close to fp32
     "bf16x3": (5e-4, 0.03),
 }
+# The CPU's scalar branches (what CI runs), where the compensated types' errors are known: 3–5×
+# the measured ones (fp16x3 tile 2.9e-6 / 6.4e-7, mma 5.0e-6 / 9.5e-7; bf16x3 4.3e-5 / 9.6e-6,
+# 5.3e-5 / 1.0e-5), so a compensation that lost a term fails; tf32 is plain fp32 there (checked bit for bit)
+REDUCED_CPU = REDUCED | {"tf32": (1e-5, 1e-5), "fp16x3": (2e-5, 5e-6), "bf16x3": (2e-4, 5e-5)}
 
 
 @pytest.mark.parametrize("precision,kernel", [(p, "tile") for p in REDUCED] + [(p, "mma") for p in MMA_PRECISIONS])
@@ -326,7 +333,12 @@ def test_reduced_precision_accuracy(weights, precision, kernel):
     assert eng.kernel == kernel
     d, g = eng.pairs(q, y, gradients=True)
     rd, rg = reference(weights, q, y)
-    dist_bound, grad_bound = REDUCED[precision]
+    cuda = eng.is_cuda
+    dist_bound, grad_bound = (REDUCED if cuda else REDUCED_CPU)[precision]
+    if precision == "tf32" and not cuda:  # no TF32 on the CPU: the fp32 kernel's results, bit for bit
+        d32, g32 = IdfEngine(weights, device="cpu", precision="fp32", config=EngineConfig(kernel=kernel)).pairs(
+            q, y, gradients=True)
+        assert np.array_equal(d, d32) and np.array_equal(g, g32)
     dist_err = np.abs(d - rd).max()
     grad_rel = np.linalg.norm(g - rg) / np.linalg.norm(rg)  # relative Frobenius over the batch
     assert dist_err <= dist_bound, f"{precision}: distance error {dist_err:.3g}"

@@ -222,7 +222,9 @@ def test_fused_batch_equals_separate_queries():
     launches = handler.launches
     fused = handler.batch(queries)
     assert handler.launches - launches == 2  # one pairs launch, one min launch
-    assert isinstance(fused[-1], Exception)
+    # the bad query fails alone, for its own reason; the others are served
+    assert isinstance(fused[-1], ValidationError) and "outside joint" in str(fused[-1])
+    assert not any(isinstance(a, Exception) for a in fused[:-1])
     for dq, a in zip(queries[:-1], fused[:-1]):
         alone = handler(dq)
         np.testing.assert_allclose(a.distances, alone.distances, atol=1e-6)
