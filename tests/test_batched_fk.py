@@ -40,15 +40,16 @@ def test_ee_pose_matches_pinocchio(robot, fk, device):
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_float32_batch_shape_and_accuracy(robot, fk, device):
-    """(N, H, dof) batches keep their shape; float32 is within 1e-5 m of pinocchio."""
+    """(N, H, dof) batches keep their shape; float32 is within 2e-6 m of pinocchio (measured on
+    the CPU: 1.4e-7 m), at every state of the batch."""
     rng = np.random.default_rng(1)
     q = robot.random_configurations(5 * 6, rng).reshape(5, 6, 7)
     p, R = fk.ee_pose(torch.tensor(q, dtype=torch.float32, device=device))
     assert p.shape == (5, 6, 3) and R.shape == (5, 6, 3, 3) and p.dtype == torch.float32
-    for n, h in [(0, 0), (2, 3), (4, 5)]:
+    for n, h in np.ndindex(5, 6):
         T = robot.ee_pose(q[n, h])
-        np.testing.assert_allclose(p[n, h].cpu().numpy(), T[:3, 3], atol=1e-5)
-        np.testing.assert_allclose(R[n, h].cpu().numpy(), T[:3, :3], atol=1e-5)
+        np.testing.assert_allclose(p[n, h].cpu().numpy(), T[:3, 3], atol=2e-6)
+        np.testing.assert_allclose(R[n, h].cpu().numpy(), T[:3, :3], atol=2e-6)
 
 
 def test_every_frame_matches_pinocchio(robot, fk):

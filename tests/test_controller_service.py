@@ -236,7 +236,8 @@ def test_realtime_commands_reach_goal_and_safe_stop_on_stale_inputs(robot):
     assert report["event"] == "final" and report["controller"] == "qp-ik"
     assert report["control_rate_hz"] > 0 and report["commands"] > 100
     for stage in ("state", "idf", "qp", "publish", "tick"):
-        assert report["stages"][stage]["count"] > 0 and report["stages"][stage]["p50_ms"] >= 0
+        st = report["stages"][stage]
+        assert st["count"] > 0 and 0 < st["p50_ms"] <= st["p99_ms"], (stage, st)
     reasons = report["safe_stop"]["ticks_by_reason"]
     assert reasons.get("state_stale", 0) > 0 and reasons.get("idf_unavailable", 0) > 0
     assert reasons.get("obstacles_stale", 0) > 0 and report["obstacles_rejected"] == 1

@@ -105,16 +105,22 @@ def test_server_process_runs_pinned_and_rejects_a_missing_cpu():
         proc.wait(30)
 
 
-def test_experiment_stacks_get_disjoint_cpu_sets():
+def test_experiment_stacks_get_disjoint_cpu_sets(monkeypatch):
+    from services.controller import experiments
     from services.controller.experiments import ExperimentConfig
 
     n = len(online_cpus())
-    if n < 3:
-        cfg = ExperimentConfig(kind="mppi", jobs=1, cpus_per_stack=1)
-        assert cfg.stack_cpus(0) == "1"
-    else:
-        cfg = ExperimentConfig(kind="mppi", jobs=2, cpus_per_stack=1)
-        assert [cfg.stack_cpus(j) for j in range(2)] == ["1", "2"]
+    # on an 8-CPU host (the check reads the module's online_cpus): CPU 0 left to the system,
+    # then each stack its own contiguous block
+    monkeypatch.setattr(experiments, "online_cpus", lambda: frozenset(range(8)))
+    cfg = ExperimentConfig(kind="mppi", jobs=3, cpus_per_stack=2)
+    sets = [cfg.stack_cpus(j) for j in range(3)]
+    assert sets == ["1-2", "3-4", "5-6"]
+    with pytest.raises(ConfigError, match="need CPUs 1-8, this machine has 8"):
+        ExperimentConfig(kind="mppi", jobs=4, cpus_per_stack=2)
+    monkeypatch.undo()
+    if n >= 2:  # the real host (CI: 2 CPUs)
+        assert ExperimentConfig(kind="mppi", jobs=1, cpus_per_stack=1).stack_cpus(0) == "1"
     assert ExperimentConfig(kind="mppi").stack_cpus(0) == ""
     with pytest.raises(ConfigError, match="cpus_per_stack"):
         ExperimentConfig(kind="mppi", jobs=n, cpus_per_stack=2)

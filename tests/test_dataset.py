@@ -66,9 +66,10 @@ def test_distances_are_exact_and_configurations_within_limits(ds: Dataset) -> No
     idx = np.random.default_rng(0).choice(len(ds), 200, replace=False)
     q, y = ds.q[idx].astype(np.float64), ds.y[idx].astype(np.float64)
     np.testing.assert_allclose(ed.pairs(q, y), ds.d[idx], atol=2e-7)  # float32 rounding of d
-    for i in idx[:6]:
+    # against the independent brute force (point-triangle, analytic boxes): float32 storage only
+    for i in idx[:50]:
         bf = brute_force_distances(ds.q[i].astype(np.float64), ds.y[i : i + 1].astype(np.float64))
-        np.testing.assert_allclose(ds.d[i], bf[0], atol=1e-4)
+        np.testing.assert_allclose(ds.d[i], bf[0], atol=1e-6)
 
 
 def test_deterministic_for_a_seed_and_any_worker_count(ds: Dataset) -> None:
@@ -139,10 +140,19 @@ def test_interrupted_run_resumes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 
 def test_summary(ds: Dataset) -> None:
     s = summarize_dataset(ds)
-    assert s["samples"] == N and s["collided"] + s["far"] == N
+    m = ds.d.astype(np.float64).min(axis=1)
+    near = m < 0.03  # the dataset's threshold
+    assert s["samples"] == N and s["collided"] == near.sum() and s["far"] == (~near).sum()
+    assert s["inside"] == (m < 0).sum() > 0
     assert s["collided_fraction"] == pytest.approx(0.5, abs=0.02)
-    assert sum(s["closest_link_collided"].values()) == s["collided"]
-    assert sum(s["min_distance"]["near_histogram"]["counts"]) == s["collided"]
+    per_link = np.bincount(ds.d[near].argmin(axis=1), minlength=9)
+    assert list(s["closest_link_collided"].values()) == per_link.tolist()
+    hist = s["min_distance"]["near_histogram"]
+    e = np.array(hist["edges"])
+    assert e[-1] == pytest.approx(0.03) and e[0] <= m.min() and np.allclose(np.diff(e), 0.005)
+    assert hist["counts"] == [int(((m >= lo) & (m < hi)).sum()) for lo, hi in zip(e[:-1], e[1:])]
+    assert sum(hist["counts"]) == near.sum()
+    assert s["min_distance"]["min"] == m.min() and s["min_distance"]["max"] == m.max()
     assert s["q_within_limits"] is True
     json.dumps(s)
 

@@ -15,7 +15,7 @@ from tests.conftest_ground_truth import (
     surface_points,
 )
 
-TOL = 1e-4  # m
+TOL = 1e-9  # m (measured against the brute force: < 1e-15; a 50 µm placement bug must fail)
 INF_Q = np.tile(READY, (2, 1))
 INF_Q[1, 2] = np.inf
 
@@ -80,8 +80,10 @@ def test_points_just_inside_finger_boxes(ed: ExactDistance) -> None:
                 y = T[:3, :3] @ local + T[:3, 3]
                 d = ed.points(q, y[None])[0, hand]
                 # This box alone gives -min(depth, smallest half size); an overlapping object
-                # (another box, the hand mesh) can only make it deeper.
+                # (another box, the hand mesh) can only make it deeper; and the value is the
+                # independent brute force's
                 assert d <= -min(depth, col.half.min()) + 1e-9
+                assert d == pytest.approx(brute_force_distances(q, y[None])[0, hand], abs=TOL)
 
 
 def test_winding_number_of_a_box() -> None:

@@ -369,7 +369,7 @@ def test_weights_that_overflow_float32_are_refused(tmp_path):
     {"architecture": ["abc"]},
     {"architecture": {"dof": "7"}},
 ], ids=["meta-list", "arch-list", "dof-string"])
-def test_malformed_metadata_is_a_model_format_error(tmp_path, bad_meta):
+def test_malformed_metadata_is_a_model_format_error(tmp_path, bad_meta, request):
     arrays, meta = _shipped_arrays()
     if isinstance(bad_meta, dict):
         if isinstance(bad_meta["architecture"], dict):
@@ -378,7 +378,10 @@ def test_malformed_metadata_is_a_model_format_error(tmp_path, bad_meta):
             bad_meta = {**meta, **bad_meta}
     arrays["meta"] = np.array(json.dumps(bad_meta))
     np.savez(tmp_path / "m.npz", **arrays)
-    with pytest.raises(ModelFormatError):
+    blame = {"meta-list": "meta is a JSON list, expected an object",
+             "arch-list": r"bad architecture metadata \(architecture: expected an object, got list\)",
+             "dof-string": r"bad architecture metadata \(architecture: dof '7'.*expected positive integers"}
+    with pytest.raises(ModelFormatError, match=blame[request.node.callspec.id]):
         load_weights(tmp_path / "m.npz")
 
 

@@ -78,6 +78,28 @@ def test_valid_vector_both_ways(name):
     assert msg == make_vectors.valid_messages()[name][1]
 
 
+# What each invalid vector's error message must start with (the field at fault, or the message
+# type for whole-message errors): a vector rejected for another reason than the one it was built
+# for, with the right code, fails here (the code alone is shared by 19 of the 31)
+INVALID_BLAME = {
+    "command_mode_unspecified": "mode:", "command_nan": "values:", "goal_quaternion_not_unit": "quaternion_xyzw:",
+    "goal_unknown_frame": "frame:", "query_datatype_unknown": "q: datatype <unknown 99>",
+    "query_duplicate_links": "links: expected unique", "query_empty": "DistanceQuery: no version",
+    "query_fp32_bytes_labelled_fp64": "q: raw_contents has 56 bytes", "query_garbage": "DistanceQuery: payload",
+    "query_inf_radius": "radii: expected finite", "query_int_q": "q: datatype INT32",
+    "query_link_out_of_range": "links: index 9", "query_mode_unknown": "mode: unknown",
+    "query_mode_unspecified": "mode: required", "query_nan": "q: expected finite", "query_negative_radius": "radii: expected values >= 0",
+    "query_no_points": "points: required", "query_no_version": "DistanceQuery: no version",
+    "query_pairs_mismatch": "mode 'pairs':", "query_points_rank_3": "points: shape [1, 3, 3]",
+    "query_radii_count": "radii: expected shape", "query_reply_too_large": "reply: estimated",
+    "query_shape_6dof": "q: 6 joints", "query_truncated_before_version": "DistanceQuery: no version",
+    "query_truncated_middle": "DistanceQuery: payload", "query_version_0": "DistanceQuery: protocol version 0.",
+    "query_version_2": "DistanceQuery: protocol version 2.", "sim_control_no_action": "action: required",
+    "sim_control_step_zero": "step.periods:", "state_dof_6": "positions: 6 joints",
+    "state_velocity_shape": "velocities: expected shape",
+}
+
+
 @pytest.mark.parametrize("name", sorted(p.stem for p in (VECTORS / "invalid").glob("*.json")))
 def test_invalid_vector_is_rejected_with_its_code(name):
     doc = json.loads((VECTORS / "invalid" / f"{name}.json").read_text())
@@ -86,6 +108,11 @@ def test_invalid_vector_is_rejected_with_its_code(name):
     with pytest.raises(ProtocolError) as info:
         decode(data, BY_PB_NAME[doc["message"]], dof=ctx["dof"], n_links=ctx["n_links"])
     assert info.value.code.wire_name == doc["expected_error"], info.value
+    assert info.value.message.startswith(INVALID_BLAME[name]), info.value.message
+
+
+def test_every_invalid_vector_says_what_it_blames():
+    assert set(INVALID_BLAME) == {p.stem for p in (VECTORS / "invalid").glob("*.json")}
 
 
 def test_version_is_the_last_field_on_the_wire():
@@ -384,20 +411,20 @@ def test_allocator_tuning_the_protocol_helpers_apply_is_idempotent_on_glibc():
 
 def test_huge_repeated_fields_are_rejected_cheaply_with_short_messages():
     """A 16 MiB payload may hold millions of link indices or tensor dimensions: rejected at once,
-    with an error message (and error reply) far below the 1 MiB text limit that receivers apply."""
-    import time
-
+    with an error message (and error reply) far below the 1 MiB text limit that receivers apply:
+    the count and the rank are checked before any element is looked at (the message says so;
+    no timing here: tests assert no speed)."""
     base = to_protobuf(DistanceQuery(q=np.zeros((1, 7), np.float32), points=np.zeros((1, 3), np.float32)))
     many_links, high_rank = pb.DistanceQuery(), pb.DistanceQuery()
     many_links.CopyFrom(base)
     many_links.links[:] = [0] * 2_000_000
     high_rank.CopyFrom(base)
     high_rank.q.shape[:] = [1] * 2_000_000
-    for m in (many_links, high_rank):
-        t0 = time.perf_counter()
+    for m, blame in ((many_links, "links: 2000000 indices, expected at most the model's 9"),
+                     (high_rank, "q: shape [1, 1, 1, 1, 1, 1, 1, 1, '...'] has rank 2000000")):
         with pytest.raises(InvalidArgumentError) as info:
             decode_query(m.SerializeToString())
-        assert time.perf_counter() - t0 < 0.5 and len(info.value.message) < 1000, info.value.message[:200]
+        assert info.value.message.startswith(blame) and len(info.value.message) < 1000, info.value.message[:200]
     reply = decode_reply(encode_error(ErrorCode.INVALID_ARGUMENT, "x" * (2 << 20), 5))  # any message: sent within the limit
     assert reply.error.code is ErrorCode.INVALID_ARGUMENT and len(reply.error.message.encode()) <= Limits().max_text_bytes
 

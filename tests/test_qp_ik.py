@@ -357,7 +357,7 @@ def test_penetrating_the_margin_soft_escapes_hard_fails_when_too_slow(robot):
     pairs = CollisionPairs.from_min_distances(md)
     slow = QpIkConfig(velocity_fraction=0.02, collision_mode="hard")
     res = solve_qp_ik(robot, READY, p0, slow, pairs)
-    assert not res.ok  # asks for more than v_max allows
+    assert not res.ok and "Infeasible" in res.status, res.status  # asks for more than v_max allows
     cfg = QpIkConfig(velocity_fraction=0.02)
     res = solve_qp_ik(robot, READY, p0, cfg, pairs)
     assert res.ok and res.collision_violation > 0

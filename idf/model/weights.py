@@ -194,6 +194,9 @@ def load_weights(
             f"{path}: format {meta.get('format')!r} v{meta.get('format_version')}, "
             f"expected {FORMAT!r} v{FORMAT_VERSION}"
         )
+    if not isinstance(meta.get("architecture"), dict):
+        raise ModelFormatError(f"{path}: bad architecture metadata (architecture: expected an object, "
+                               f"got {type(meta.get('architecture')).__name__})")
     try:
         a = dict(meta["architecture"])
         a["hidden"] = tuple(a["hidden"])
