@@ -11,6 +11,7 @@ hand-made trials against their definitions.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 import re
 import subprocess
@@ -40,7 +41,7 @@ from services.controller.experiments import (
     arms_for,
     merge_reports,
 )
-from services.orchestrate import EpisodeResult
+from services.orchestrate import EpisodeResult, EpisodeRunner
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(240)
@@ -55,14 +56,42 @@ def _harness(*args: str) -> tuple[dict, str]:
     return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
 
 
+# The harness's EpisodeRunner reads the metrics every POLL_S wall seconds (plus a round trip) and
+# ends a trial at the first reading at or past the limit.
+POLL_S = inspect.signature(EpisodeRunner).parameters["poll_s"].default
+
+
 def _check_trials(arm: dict, seeds: list[int], max_sim_s: float, period_s: float) -> None:
     per = arm["per_trial"]
     assert [t["seed"] for t in per] == seeds
     for t in per:
-        # lockstep: sim time only advances on controller commands, one period per command
-        assert t["periods"] >= 0.8 * max_sim_s / period_s and t["end"] == "duration"
-        assert max_sim_s - 1e-9 <= t["sim_time_s"] <= max_sim_s + 0.25  # polled: may overshoot a little
+        # lockstep: the sim advances whole control periods, one per command, and a metrics read is
+        # served between two of them, so sim time is exactly periods · period (free-running at
+        # 1 kHz physics it would be off a period boundary at 4 readings in 5 (qp-ik), 9 in 10 (mppi))
+        assert t["sim_time_s"] == pytest.approx(t["periods"] * period_s, abs=1e-9), t
+        assert t["end"] == "duration" and t["sim_time_s"] >= max_sim_s - 1e-9, t
+        # ended at the first reading past the limit: what the sim ran on within one poll interval
+        # (POLL_S plus a metrics round trip); lockstep on the 2-core CI VM runs at 0.3-0.7 sim s
+        # per wall s (qp-ik, mppi), so 4·POLL_S leaves room for a machine ~3× faster
+        assert t["sim_time_s"] <= max_sim_s + 4 * POLL_S + 1e-9, t
         assert t["min_clearance_m"] is not None and t["wall_s"] > 0
+
+
+def _final_json(path: Path, event: str) -> dict:
+    """The last ``{"event": event, …}`` line a service printed to its stdout log."""
+    recs = [json.loads(ln) for ln in path.read_text().splitlines() if ln.startswith("{")]
+    recs = [r for r in recs if r.get("event") == event]
+    assert recs, f"no {event!r} line in {path}"
+    return recs[-1]
+
+
+def _check_lockstep(trials: list[dict], outs: list[Path]) -> dict:
+    """Every control period of ``trials`` took a command of this arm's controller(s) (their final
+    reports, one per stack that ran the arm): the sim never advanced on its own."""
+    reports = [_final_json(p, "final") for p in outs]
+    commands = sum(r["commands"] for r in reports)
+    assert 0 < sum(t["periods"] for t in trials) <= commands, (commands, trials)
+    return {"commands": commands, "idf_queries": sum(r["counts"].get("idf_queries", 0) for r in reports)}
 
 
 def test_qpik_harness_runs_both_arms_over_the_real_services_and_resumes(tmp_path):
@@ -84,6 +113,16 @@ def test_qpik_harness_runs_both_arms_over_the_real_services_and_resumes(tmp_path
         assert doc[name]["success_rate"] == 0.0  # 0.3 s is too short to reach the goal
     assert doc["with_idf"]["idf_query_p50_ms"] > 0
     assert doc["without_idf"]["idf_query_p50_ms"] is None  # the ablation asks the server nothing
+    for logs, seed in (("logs1", 5), ("logs2", 6)):  # each run: one stack, both arms on its one server
+        logs = tmp_path / logs
+        with_idf, without_idf = (
+            _check_lockstep([t for t in doc[name]["per_trial"] if t["seed"] == seed],
+                            [logs / f"qp-ik-{name.replace('_', '-')}.out"]) for name in ("with_idf", "without_idf"))
+        served = _final_json(logs / "idf-server.out", "stopped")
+        # every distance query the server answered (fig2: spheres only, one GRID query per tick)
+        # was one of the with_idf arm's; the ablation's controller sent none
+        assert without_idf["idf_queries"] == 0 and with_idf["idf_queries"] > 0
+        assert served["requests_ok"] + served["requests_invalid"] + served["requests_failed"] == with_idf["idf_queries"]
     assert "--no-collision-avoidance" in doc["arms"]["without_idf"]
     assert out.with_suffix(".png").stat().st_size > 10_000
     assert "qp-ik with_idf" in err and "100%" in err  # the progress bars
@@ -113,6 +152,7 @@ def test_mppi_harness_tiny_on_cpu_with_two_parallel_stacks(tmp_path):
         arm = doc[name]
         assert ARM_KEYS_MPPI <= set(arm)
         _check_trials(arm, [0, 1], 0.05, 0.01)  # merged from both stacks, in seed order
+        _check_lockstep(arm["per_trial"], list((tmp_path / "logs").glob(f"job*/mppi-{name}.out")))
         assert arm["freq_hz"] > 0 and "mppi.total" in arm["timing_ms"] and "idf_query" in arm["timing_ms"]
     assert "--heuristic" in doc["arms"]["modified"] and doc["arms"]["modified"][-1] == "on"
     assert doc["paired_iterations"]["seeds"] == 0  # 0.05 s of sim time: no trial succeeds

@@ -204,6 +204,29 @@ def test_reply_checks_on_both_sides():
         DistanceReply._from_fields(distances=d)
 
 
+class Formula:
+    """A handler whose answer is a function of the query (:func:`formula`), batched or not."""
+
+    def one(self, query: DistanceQuery) -> DistanceAnswer:
+        return formula(query)
+
+    def many(self, queries: list[DistanceQuery]) -> list[DistanceAnswer]:
+        return [formula(q) for q in queries]
+
+
+def formula(query: DistanceQuery) -> DistanceAnswer:
+    """MIN over the points of ``d[b, p, k] = (k + 1)·Σq[b] + y[p]·q[b, k:k+3] − r[p]`` (float32),
+    its argmin, and gradients ``(k + 1)·q[b, j] + argmin``: every output depends on q, y and r."""
+    q, y = np.asarray(query.q, np.float32), np.asarray(query.points, np.float32)
+    r = np.zeros(len(y), np.float32) if query.radii is None else np.asarray(query.radii, np.float32)
+    k1 = np.arange(1, K + 1, dtype=np.float32)
+    w = np.stack([q[:, k:k + 3] for k in range(K)], axis=2)  # (B, 3, K)
+    d = q.sum(1)[:, None, None] * k1 + y @ w - r[None, :, None]  # (B, P, K)
+    arg = d.argmin(1).astype(np.int32)
+    g = q[:, None, :] * k1[None, :, None] + arg[:, :, None].astype(np.float32)  # (B, K, dof)
+    return DistanceAnswer(d.min(1), g if query.gradients else None, arg)
+
+
 def test_polling_server_and_client_answer_like_blocking_ones(sessions):
     """spin_s on both sides (poll before blocking): the same answers, batching of what queued
     the client still validates before sending, a client with nothing to answer it still fails
@@ -211,13 +234,22 @@ def test_polling_server_and_client_answer_like_blocking_ones(sessions):
     from protocol.transport import spin_until
     import queue as queue_mod
 
-    gate = Gate()
-    gate.release.set()
-    svc, client = _serve(sessions, "spin", gate, max_batch=4, spin_s=0.05)
+    rng = np.random.default_rng(7)
+    inputs = [(rng.uniform(-2, 2, (2, 7)).astype(np.float32), rng.uniform(-1, 1, (4, 3)).astype(np.float32),
+               rng.uniform(0, 0.2, 4).astype(np.float32)) for _ in range(3)]
+    svc, client = _serve(sessions, "spin", Formula(), max_batch=4, spin_s=0.05)
+    blocking_svc, _ = _serve(sessions, "block", Formula(), max_batch=4)  # spin_s = 0
     spinning = IdfClient(sessions[1], keys=client.keys, spin_s=0.05)
-    for c in (client, spinning):
-        r = c.query(Q, Y, mode="min", gradients=True, timeout=10)
-        assert r.distances.shape == (1, K) and r.gradients.shape == (1, K, 7) and r.argmin.shape == (1, K)
+    on_blocking_server = [IdfClient(sessions[1], keys=blocking_svc.keys, spin_s=s) for s in (0.0, 0.05)]
+    for q, y, r in inputs:  # in turn, so a reply of another query (or a stale one) would not match
+        want = formula(DistanceQuery(q=q, points=y, radii=r, mode="min", gradients=True))
+        assert len(np.unique(want.argmin)) > 1 and np.ptp(want.distances) > 0  # not a constant answer
+        for c in (client, spinning, *on_blocking_server):
+            got = c.query(q, y, radii=r, mode="min", gradients=True, timeout=10)
+            for name in ("distances", "gradients", "argmin"):
+                a, b = getattr(got, name), getattr(want, name)
+                assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), (name, c.spin_s)
+    blocking_svc.close()
     with pytest.raises(InvalidArgumentError):
         spinning.query(np.full((1, 7), np.nan, np.float32), Y, timeout=10)
     nobody = IdfClient(sessions[1], keys=Keys("panda", f"{NS}/nobody"), spin_s=0.05)

@@ -238,11 +238,33 @@ def test_lockstep_step_is_bounded(lockstep):
             lockstep.client.metrics(timeout=bad)
 
 
+def _last_episode(store, entity: str) -> tuple[np.ndarray, np.ndarray]:
+    """(sim times s, values) of a scalar entity's rows in the recording's last episode: rows in
+    logging order (their RowIds grow), the episode starting after the last jump back of sim time
+    (the module's sim served earlier tests' episodes too)."""
+    rows = []
+    for chunk in store.stream().to_chunks():
+        if chunk.entity_path == entity:
+            batch = chunk.to_record_batch()
+            col = [n for n in batch.schema.names if n.endswith("Scalars:scalars")][0]
+            rows += zip(batch.column("rerun.controls.RowId").to_pylist(), batch.column("sim_time").to_pylist(),
+                        (v[0] for v in batch.column(col).to_pylist()))
+    rows.sort(key=lambda r: r[0])  # a TUID: big-endian time, then counter
+    t = np.array([r[1].total_seconds() for r in rows])
+    start = int(np.flatnonzero(np.diff(t) <= 0)[-1]) + 1 if np.any(np.diff(t) <= 0) else 0
+    return t[start:], np.array([r[2] for r in rows[start:]])
+
+
 def test_rerun_recording_and_clean_shutdown(lockstep, rrd):
     from rerun.chunk import RrdReader
 
-    _run_episode(lockstep, [np.array([0.3, 0, 0.2, 0, 0, 0, 0])] * 30)
+    from idf.sim.schedule import joint_reach, obstacle_speed
+
+    v = np.array([0.3, 0, 0.2, 0, 0, 0, 0])
+    n_cmd = 120  # 0.6 s of sim time: 18 frames at 30 Hz, the clearance falls by ~5 cm
+    _run_episode(lockstep, [v] * n_cmd)
     final = lockstep.client.metrics().metrics
+    assert final.sim_time_s == pytest.approx(n_cmd * DT_PERIOD)
     token_key = lockstep.keys
     assert len(live(lockstep.session, token_key, "sim")) == 1
     assert lockstep.stop(signal.SIGTERM) == 0
@@ -254,15 +276,22 @@ def test_rerun_recording_and_clean_shutdown(lockstep, rrd):
     for entity in ("/world/obstacles/spheres", "/world/goal", "/metrics/min_clearance", "/metrics/in_collision",
                    "/clearance/hand"):
         assert entity in summary, entity
-    values = []
-    for chunk in store.stream().to_chunks():
-        if chunk.entity_path == "/metrics/min_clearance":
-            batch = chunk.to_record_batch()
-            col = [n for n in batch.schema.names if n.endswith("Scalars:scalars")][0]
-            values += [v[0] for v in batch.column(col).to_pylist()]
-    # 30 Hz of sim time over the episodes logged; every logged clearance ≥ the episode minimum.
-    assert len(values) >= 5
-    assert min(values[-4:]) >= final.min_clearance_m - 1e-9
+    t, values = _last_episode(store, "/metrics/min_clearance")
+    # 30 Hz of sim time: a frame after the episode's first physics step (1 ms), then one at the
+    # first step at least 1/30 s after the previous frame
+    dt = 1e-3
+    assert t[0] == pytest.approx(dt) and t[-1] <= final.sim_time_s + 1e-9
+    assert np.all(np.diff(t) >= 1 / 30 - 1e-9) and np.all(np.diff(t) <= 1 / 30 + dt + 1e-9), np.diff(t)
+    assert abs(len(values) - 30 * final.sim_time_s) <= 1, len(values)
+    # Each frame logs an exact evaluation of the episode, so none is below the episode minimum; the
+    # minimum's evaluation is at most a frame interval plus an evaluation interval (check_every =
+    # 20 steps) from a logged one, over which the clearance changes at most at the schedule's speed
+    # bound (|qd| ≤ |v| here, ramping up to it).
+    sc = load_scenario("fig2").randomized(SEED)
+    speed = float(joint_reach(robot) @ np.abs(v)) + obstacle_speed(sc.spheres)  # m/s
+    gap = speed * (1 / 30 + dt + 20 * dt)
+    assert final.min_clearance_m - 1e-9 <= values.min() <= final.min_clearance_m + gap, (values, final.min_clearance_m)
+    assert np.ptp(values) > gap  # the series moved more than the allowance: a constant one would fail
 
 
 def test_realtime_watchdog_and_sigint():
