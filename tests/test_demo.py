@@ -65,6 +65,15 @@ def _started_pids(stderr: str) -> dict[str, int]:
     return {m[1]: int(m[2]) for m in re.finditer(r"started (\S+) \(pid (\d+)\)", stderr)}
 
 
+def _fig2_start_position_error() -> float:
+    """The end effector's distance (m) to the goal at the start of the nominal fig2 episode."""
+    from idf.robot import load_robot
+    from idf.sim import load_scenario
+
+    scenario = load_scenario("fig2")
+    return scenario.goal.errors(load_robot(scenario.robot).ee_pose(scenario.start))[0]
+
+
 # ------------------------------------------------------------------------------- the demo
 def test_demo_runs_three_processes_over_zenoh_and_prints_the_summary(tmp_path):
     rrd, logs = tmp_path / "demo.rrd", tmp_path / "logs"
@@ -83,7 +92,10 @@ def test_demo_runs_three_processes_over_zenoh_and_prints_the_summary(tmp_path):
     assert summary["reached"] is False and summary["time_to_goal_s"] is None
     assert summary["collisions"] == 0
     assert 0.0 < summary["min_true_clearance_m"] < 0.5
-    assert 0.05 < summary["final_position_error_m"] < 0.75  # it moved towards the goal
+    # it moved towards the goal: the nominal fig2 start (seed None) is 0.700 m from it; 0.6 s of
+    # lockstep control closes ~0.09 m of that (final ≈ 0.61 m), so an arm that stands still fails
+    start_error = _fig2_start_position_error()
+    assert 0.05 < summary["final_position_error_m"] < start_error - 0.05, (summary, start_error)
     assert summary["control_rate_hz"] > 0
     assert 0 < summary["idf_query_p50_ms"] <= summary["idf_query_p99_ms"]
     # the sim applied the controller's commands: ~120 periods of 5 ms, one command each
@@ -312,9 +324,17 @@ def test_per_sphere_pairs_constrain_every_link_and_sphere():
     pipe = PipelinedProvider(GridField(), max_age_s=1.0, timeout_s=1.0, now=lambda: 0.0)
     piped = QpIkController(robot, QpIkServiceConfig(obstacle_pairs="per-sphere", idf_pipeline=True), pipe)
     first = piped._per_sphere_pairs(READY, obs, pts, radii, speeds)  # waits for its own answers
+    assert pipe.blocked == 2  # the grid query (spheres) and the min query (cloud) each waited once
     np.testing.assert_allclose(first.distances, pairs.distances)
     moved = READY + 0.002
     second = piped._per_sphere_pairs(moved, obs, pts, radii, speeds)  # previous answers, to first order
+    assert pipe.blocked == 2 and pipe.last_age_s == 0.0  # answered from READY's answers, without waiting
+    # exactly READY's answers moved along their gradients (gradients kept): a fresh answer for
+    # `moved` differs from this by ~1e-5 m (the second-order term)
+    np.testing.assert_array_equal(second.gradients, first.gradients)
+    np.testing.assert_array_equal(second.obstacles, first.obstacles)
+    np.testing.assert_allclose(second.distances, first.distances + first.gradients @ (moved - READY),
+                               rtol=0, atol=1e-12)
     exact = ctrl._per_sphere_pairs(moved, obs, pts, radii, speeds)
     err = np.abs(second.distances - exact.distances).max()
     assert err < 1e-4 and err < 0.2 * np.abs(exact.distances - pairs.distances).max()

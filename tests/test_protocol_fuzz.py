@@ -3,6 +3,8 @@ ProtocolError with a code — never another exception, never a silent reinterpre
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
@@ -91,34 +93,117 @@ def bad_tensors(draw):
     return t
 
 
+@st.composite
+def good_tensor(draw, shape: tuple[int, ...], nonnegative: bool = False):
+    """A well-formed FP32/FP64 Tensor of ``shape`` with finite values (≥ 0 if ``nonnegative``)."""
+    t = pb.Tensor()
+    t.datatype = draw(st.sampled_from([pb.DATA_TYPE_FP32, pb.DATA_TYPE_FP64]))
+    dtype = WIRE_DTYPES[t.datatype]
+    n = int(np.prod(shape))
+    vals = draw(st.lists(st.floats(min_value=0.0 if nonnegative else None, allow_nan=False, allow_infinity=False,
+                                   width=8 * dtype.itemsize), min_size=n, max_size=n))
+    t.shape[:] = shape
+    t.raw_contents = np.array(vals, dtype).tobytes()
+    return t
+
+
+def _assert_decoded_as_sent(arr: np.ndarray, t: pb.Tensor) -> None:
+    """``arr`` holds exactly the values of ``t``'s bytes: shape, dtype and every byte."""
+    sent = np.frombuffer(t.raw_contents, WIRE_DTYPES[t.datatype]).reshape(tuple(t.shape))
+    sent = sent.astype(sent.dtype.newbyteorder("="))
+    assert arr.shape == sent.shape and arr.dtype == sent.dtype
+    assert arr.tobytes() == sent.tobytes()
+
+
 QUERY_TENSORS = ["q", "points", "radii"]
+WIRE_MODES = {pb.QUERY_MODE_PAIRS: QueryMode.PAIRS, pb.QUERY_MODE_GRID: QueryMode.GRID,
+              pb.QUERY_MODE_MIN: QueryMode.MIN}
+ACCEPTED: Counter = Counter()  # decoded messages per fuzz test (a test asserts it saw acceptances)
+
+
+@st.composite
+def query_case(draw):
+    """(tensor replacements — None clears the field —, mode, gradients, links, well-formed): half
+    the cases are a well-formed query (consistent (B, 7) / (P, 3) / (P,) FP32 or FP64 tensors, a
+    valid mode and unique links of the 9), which the decoder must accept; the rest mix bad tensors
+    with any mode and links."""
+    if draw(st.booleans()):
+        b, mode = draw(st.integers(1, 4)), draw(st.sampled_from(list(WIRE_MODES)))
+        p = b if mode == pb.QUERY_MODE_PAIRS else draw(st.integers(1, 5))
+        replacements = [("q", draw(good_tensor((b, 7)))), ("points", draw(good_tensor((p, 3)))),
+                        ("radii", draw(st.none() | good_tensor((p,), nonnegative=True)))]
+        return replacements, mode, draw(st.booleans()), draw(st.lists(st.integers(0, 8), unique=True, max_size=4)), True
+    return (draw(st.lists(st.tuples(st.sampled_from(QUERY_TENSORS), bad_tensors()), min_size=1, max_size=3)),
+            draw(st.sampled_from([0, 1, 2, 3, 7])), draw(st.booleans()), draw(st.lists(st.integers(0, 12), max_size=4)),
+            False)
 
 
 @FUZZ
-@given(st.lists(st.tuples(st.sampled_from(QUERY_TENSORS), bad_tensors()), min_size=1, max_size=3),
-       st.sampled_from([0, 1, 2, 3, 7]), st.booleans(), st.lists(st.integers(0, 12), max_size=4))
-def test_query_with_bad_tensors(replacements, mode, gradients, links):
+@given(query_case())
+def _fuzz_query_tensors(case):
+    replacements, mode, gradients, links, well_formed = case
     m = to_protobuf(make_vectors.valid_messages()["distance_query_min"][1])
     for field, tensor in replacements:
-        getattr(m, field).CopyFrom(tensor)
+        if tensor is None:
+            m.ClearField(field)
+        else:
+            getattr(m, field).CopyFrom(tensor)
     m.mode, m.gradients = mode, gradients
     m.links[:] = links
     msg = _decode_typed(m.SerializeToString(), DistanceQuery)
+    assert msg is not None or not well_formed, "a well-formed query was rejected"
     if msg is not None:  # accepted only if it is exactly what the bytes say
-        assert msg.q.shape == tuple(m.q.shape) and msg.q.dtype == WIRE_DTYPES[m.q.datatype].newbyteorder("=")
-        assert np.array_equal(msg.q.tobytes(), np.frombuffer(m.q.raw_contents, WIRE_DTYPES[m.q.datatype]).tobytes())
+        ACCEPTED["query"] += 1
+        _assert_decoded_as_sent(msg.q, m.q)
+        _assert_decoded_as_sent(msg.points, m.points)
+        if m.HasField("radii"):
+            _assert_decoded_as_sent(msg.radii, m.radii)
+        else:
+            assert msg.radii is None
         assert np.isfinite(msg.q).all() and np.isfinite(msg.points).all()
-        assert msg.mode in QueryMode and msg.q.shape[1] == 7 and msg.points.shape[1] == 3
+        assert msg.q.shape[1] == 7 and msg.points.shape[1] == 3
+        assert msg.mode is WIRE_MODES[m.mode] and msg.links == tuple(m.links) and msg.gradients is m.gradients
+        assert msg.request_id == m.request_id and msg.omit_argmin is m.omit_argmin
+
+
+def test_query_with_bad_tensors():
+    ACCEPTED.clear()
+    _fuzz_query_tensors()
+    assert ACCEPTED["query"] >= FUZZ.max_examples // 10, ACCEPTED  # ~1/3 of the cases are well-formed
+
+
+@st.composite
+def state_case(draw):
+    """(field, tensor, well-formed): half a well-formed (7,) FP32/FP64 tensor, half a bad one."""
+    field = draw(st.sampled_from(["positions", "velocities"]))
+    if draw(st.booleans()):
+        return field, draw(good_tensor((7,))), True
+    return field, draw(bad_tensors()), False
 
 
 @FUZZ
-@given(st.sampled_from(["positions", "velocities"]), bad_tensors())
-def test_state_with_bad_tensors(field, tensor):
-    m = to_protobuf(make_vectors.valid_messages()["joint_state"][1])
+@given(state_case())
+def _fuzz_state_tensors(case):
+    field, tensor, well_formed = case
+    base = make_vectors.valid_messages()["joint_state"][1]
+    m = to_protobuf(base)
     getattr(m, field).CopyFrom(tensor)
     msg = _decode_typed(m.SerializeToString(), JointState)
-    if msg is not None:
+    assert msg is not None or not well_formed, "a well-formed state was rejected"
+    if msg is not None:  # the replaced field is exactly its bytes, the other one untouched
+        ACCEPTED["state"] += 1
         assert msg.positions.shape == msg.velocities.shape == (7,)
+        _assert_decoded_as_sent(getattr(msg, field), tensor)
+        other = "velocities" if field == "positions" else "positions"
+        _assert_decoded_as_sent(getattr(msg, other), getattr(m, other))
+        np.testing.assert_array_equal(getattr(msg, other), getattr(base, other))
+        assert (msg.stamp_ns, msg.sequence) == (base.stamp_ns, base.sequence)
+
+
+def test_state_with_bad_tensors():
+    ACCEPTED.clear()
+    _fuzz_state_tensors()
+    assert ACCEPTED["state"] >= FUZZ.max_examples // 10, ACCEPTED
 
 
 @FUZZ

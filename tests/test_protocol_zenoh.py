@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from idf.errors import IdfError, ValidationError
+from idf.errors import ValidationError
 from protocol import (
     DistanceAnswer,
     DistanceQuery,
@@ -152,13 +152,14 @@ def test_min_mode_matches_brute_force_and_finite_differences(client):
     np.testing.assert_array_equal(r.argmin, d.argmin(axis=1))
     assert r.gradients.shape == (4, K, 7) and r.model_id == "analytic-v1" and r.server_id == "analytic0"
     assert r.latency_s >= r.compute_time_s > 0
-    eps = 1e-6  # the reply's gradient is the derivative of the reply's distance w.r.t. q
+    b, k = np.meshgrid(np.arange(len(Q)), np.arange(K), indexing="ij")
+    np.testing.assert_allclose(r.gradients, g[b, r.argmin, k], atol=1e-6)  # the arg-min point's gradient
+    eps = 1e-6  # the reply's gradient is the derivative of the reply's distance w.r.t. q, every row
     for j in range(7):
         dq = np.zeros(7)
         dq[j] = eps
-        fd = (euclid(Q + dq, Y[r.argmin[0]])[0][0, np.arange(K), np.arange(K)]
-              - euclid(Q - dq, Y[r.argmin[0]])[0][0, np.arange(K), np.arange(K)]) / (2 * eps)
-        np.testing.assert_allclose(r.gradients[0, :, j], fd, atol=1e-5)
+        fd = (euclid(Q + dq, Y)[0][b, r.argmin, k] - euclid(Q - dq, Y)[0][b, r.argmin, k]) / (2 * eps)
+        np.testing.assert_allclose(r.gradients[..., j], fd, atol=1e-5)
 
 
 def test_pairs_and_grid_modes_and_link_subsets(client):
@@ -185,6 +186,7 @@ def test_async_query(client):
     a, b = asyncio.run(both())
     np.testing.assert_allclose(a.distances, euclid(Q, Y)[0].min(axis=1), atol=1e-6)
     assert b.distances.shape == (2, 5, K)
+    np.testing.assert_allclose(b.distances, euclid(Q[:2], Y)[0], atol=1e-6)
 
 
 def test_provider_sends_groups_at_once_with_the_same_answers(client):
@@ -202,7 +204,8 @@ def test_provider_sends_groups_at_once_with_the_same_answers(client):
         np.testing.assert_allclose(got, (euclid(q, y)[0] - radii[None, :, None]).min(axis=1), atol=1e-6)
     assert prov.last_compute_s > 0 and prov.last_latency_s > 0
     before = client.status().requests_ok
-    with pytest.raises(IdfError):  # a bad group (radii of the wrong length) fails the call ...
+    # a bad group (radii of the wrong length) fails the call ...
+    with pytest.raises(InvalidArgumentError, match=r"radii: expected shape \(2\), got \(5,\)"):
         prov.min_distance_values_many(groups, radii)
     assert client.status().requests_ok - before == 2  # ... after the good ones were answered
     # each calling thread keeps one event loop (asyncio.run per call cost tens of ms on the main
@@ -398,11 +401,24 @@ def test_example_controller_as_a_process(port, server_session, keys, service):
     """protocol/examples/controller.py answers states with velocity commands using the server."""
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": str(root)}
+    q_goal, gain, margin, repulsion, max_speed = np.array([0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8]), 1.0, 5.0, 2.0, 2.0
     proc = subprocess.Popen(
         [sys.executable, "-m", "protocol.examples.controller", "--connect", f"tcp/127.0.0.1:{port}",
-         "--no-rendezvous", "--robot", "panda", "--margin", "5.0"],
+         "--no-rendezvous", "--robot", "panda", "--q-goal", *map(str, q_goal), "--gain", str(gain),
+         "--margin", str(margin), "--repulsion", str(repulsion), "--max-speed", str(max_speed)],
         cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
     )
+    # the example's command for state Q[0] and spheres (Y[:2], R[:2]), from the analytic model:
+    # toward q_goal, plus per link the gradient of its distance to the closest sphere, weighted by
+    # how far inside the margin it is (every link here: the margin is 5 m), clipped to max_speed
+    d, g = euclid(Q[:1], Y[:2])
+    d = d[0] - R[:2, None]                                                   # (P, K)
+    arg, k = d.argmin(axis=0), np.arange(K)
+    push = np.clip((margin - d[arg, k]) / margin, 0.0, None)
+    goal_only = np.clip(gain * (q_goal - Q[0]), -max_speed, max_speed)      # no obstacles (yet)
+    expected = np.clip(gain * (q_goal - Q[0]) + repulsion * (push[:, None] * g[0, arg, k]).sum(axis=0),
+                       -max_speed, max_speed)
+    assert np.abs(expected - goal_only).max() > 0.1 and 0 < np.sum(np.abs(expected) == max_speed) < 7
     # the example uses the default namespace: serve the analytic model there too
     topics = Topics(server_session)
     got: list[JointCommand] = []
@@ -416,12 +432,22 @@ def test_example_controller_as_a_process(port, server_session, keys, service):
                 seq += 1
                 op.put(ObstacleSet(spheres=Spheres(centers=Y[:2], radii=R[:2])))
                 sp.put(JointState(positions=Q[0], velocities=np.zeros(7), sequence=seq))
-                return svc.status().requests_ok >= 1 and len(got) >= 2  # it queried distances and commanded
+                # a command from a state answered with distances: neither the goal term alone (no
+                # obstacle set received yet) nor the stand-still of a failed query
+                return any(not (np.allclose(c.values, goal_only, rtol=0, atol=1e-5) or not c.values.any())
+                           for c in list(got))
 
-            _wait(tick, timeout=60)
+            try:
+                _wait(tick, timeout=60)
+            except AssertionError:
+                raise AssertionError(f"no command from the server's distances in 60 s: expected {expected}, "
+                                     f"got {[c.values for c in got[-3:]]}") from None
             assert svc.status().requests_ok >= 1
-            c = got[-1]
-            assert c.mode.value == "velocity" and c.values.shape == (7,) and np.all(np.abs(c.values) <= 1.0)
+            c = next(c for c in list(got) if not (np.allclose(c.values, goal_only, rtol=0, atol=1e-5)
+                                                  or not c.values.any()))
+            assert c.mode.value == "velocity" and c.values.shape == (7,)
+            np.testing.assert_allclose(c.values, expected, rtol=0, atol=1e-5)  # the server's gradients, used
+            assert 1 <= c.state_sequence <= seq and c.sequence == c.state_sequence  # the state it answers
     finally:
         proc.terminate()
         out = proc.communicate(timeout=10)[0].decode()

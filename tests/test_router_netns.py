@@ -23,6 +23,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -249,6 +250,16 @@ def test_killing_a_server_behind_the_router_loses_no_query(session, keys, server
             t.start()
         try:
             wait_until(lambda: len(results) > 4, what="the stream runs on both servers")
+            # freeze r1 (SIGSTOP) so that a share sent to it stays in flight until the SIGKILL. A
+            # reply r1 sent before it stopped arrives long before the 0.3 s pause ends, so a share
+            # in flight on r1 after it can only end by the kill (a stream's query sends its two
+            # shares to the servers with the fewest in flight: r1 keeps getting shares until one
+            # is stuck there, and that stream then waits on it).
+            servers["r1"].send_signal(signal.SIGSTOP)
+            time.sleep(0.3)
+            wait_until(lambda: any(v.server_id == "r1" and v.in_flight for v in fleet.servers()),
+                       what="a share in flight on the stopped r1")
+            assert fleet.stats().retries == 0, fleet.stats()
             servers["r1"].send_signal(signal.SIGKILL)
             servers["r1"].wait(5)
             wait_until(lambda: "r1" not in fleet.live_servers(), what="r1 leaves the live set")
@@ -260,7 +271,9 @@ def test_killing_a_server_behind_the_router_loses_no_query(session, keys, server
                 t.join(30)
         assert not errors, errors[:3]
         assert "r1" in ",".join(results[:4]) and set(results[-4:]) == {"r0"}
-        assert fleet.stats().queries == len(results)
+        stats = fleet.stats()
+        assert stats.queries == len(results)
+        assert stats.retries >= 1, stats  # the shares lost with r1 were sent again (to r0)
 
 
 def documented_config(name: str) -> str:
