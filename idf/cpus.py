@@ -42,6 +42,9 @@ while True:
 """
 
 
+MAX_CPUS = 8192  # Linux's largest NR_CPUS
+
+
 def parse_cpus(text: str) -> frozenset[int]:
     """A Linux CPU list ("3", "2-3", "0,4-5") → the set of CPU indices; ConfigError if malformed."""
     cpus: set[int] = set()
@@ -54,6 +57,9 @@ def parse_cpus(text: str) -> frozenset[int]:
             raise ConfigError(f"--cpus: cannot read {text!r}, expected a CPU list like 2-3 or 0,4-5") from None
         if a < 0 or b < a:
             raise ConfigError(f"--cpus: bad range {part!r} in {text!r} (expected 0 ≤ first ≤ last)")
+        if b >= MAX_CPUS:  # before building the set: "0-100000000000" must not exhaust memory
+            raise ConfigError(f"--cpus: CPU {b} in {text!r} is beyond any machine (Linux numbers at most "
+                              f"{MAX_CPUS} CPUs)")
         cpus.update(range(a, b + 1))
     return frozenset(cpus)
 

@@ -31,11 +31,23 @@ from protocol.errors import InternalError, InvalidArgumentError, MalformedError,
 from protocol.keys import DEFAULT_NAMESPACE, DEFAULT_ROBOT, Keys
 from protocol.liveliness import live
 from protocol.messages import DistanceQuery, QueryMode, ServerStatus
-from protocol.transport import ReplyData, check_first_reply, check_timeout, encoding_for, spin_until
+from protocol.transport import MAX_TIMEOUT_S, ReplyData, check_first_reply, check_timeout, encoding_for, spin_until
 
 _QUERY_ENCODING = encoding_for(DistanceQuery)
 _UINT64 = (1 << 64) - 1
 _TARGET, _CONSOLIDATION = zenoh.QueryTarget.BEST_MATCHING, zenoh.ConsolidationMode.NONE
+
+
+def check_seconds(value: object, name: str = "timeout") -> float:
+    """``value`` s as :func:`~protocol.transport.check_timeout` checks a timeout, in (0, MAX_TIMEOUT_S];
+    InvalidArgumentError naming ``name`` and the value otherwise (NaN, inf, <= 0, not a number)."""
+    try:
+        return check_timeout(value)
+    except InvalidArgumentError:
+        if name == "timeout":
+            raise
+        raise InvalidArgumentError(f"{name}: expected a number of seconds in (0, {MAX_TIMEOUT_S:g}], "
+                                   f"got {value!r}") from None
 
 
 @dataclass(frozen=True)
@@ -229,6 +241,7 @@ class IdfClient:
 
     def statuses(self, timeout: float = 1.0) -> list[ServerStatus]:
         """Status of every server that answers within ``timeout`` s (sorted by server id)."""
+        timeout = check_timeout(timeout)
         out = []
         for reply in self.session.get(self.keys.status_all, timeout=timeout, target=zenoh.QueryTarget.ALL,
                                       consolidation=zenoh.ConsolidationMode.NONE):
@@ -241,6 +254,7 @@ class IdfClient:
 
     def status(self, timeout: float = 1.0) -> ServerStatus:
         """Status of one server (the first ready one by id); UnavailableError if none answers."""
+        timeout = check_timeout(timeout)
         all_ = self.statuses(timeout)
         if not all_:
             raise UnavailableError(f"no server answered on {self.keys.status_all!r} within {timeout} s")
@@ -248,6 +262,7 @@ class IdfClient:
 
     def wait_for_server(self, timeout: float = 10.0, poll_s: float = 0.1) -> ServerStatus:
         """Block until a ready server answers its status (services starting in any order)."""
+        timeout, poll_s = check_timeout(timeout), check_seconds(poll_s, "poll_s")
         deadline = time.monotonic() + timeout
         while True:
             try:
@@ -258,14 +273,16 @@ class IdfClient:
                 pass
             if time.monotonic() >= deadline:
                 raise UnavailableError(f"no ready distance server on {self.keys.prefix!r} within {timeout} s")
-            time.sleep(poll_s)
+            time.sleep(min(poll_s, max(0.0, deadline - time.monotonic())))
 
     def live_servers(self, timeout: float = 1.0) -> list[str]:
         """Ids of servers holding a liveliness token."""
+        timeout = check_timeout(timeout)
         return live(self.session, self.keys, "server", timeout)
 
     def link_names(self, timeout: float = 1.0) -> tuple[str, ...]:
         """The model's link names (index = link index), from a server status, cached."""
+        timeout = check_timeout(timeout)
         if self._link_names is None:
             names = self.status(timeout).link_names
             if not names:
@@ -274,4 +291,4 @@ class IdfClient:
         return self._link_names
 
 
-__all__ = ["DistanceResult", "IdfClient"]
+__all__ = ["DistanceResult", "IdfClient", "check_seconds"]

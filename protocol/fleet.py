@@ -44,12 +44,13 @@ import numpy as np
 import zenoh
 
 from idf.errors import ConfigError
-from protocol.client import DistanceResult, IdfClient
+from protocol.client import DistanceResult, IdfClient, check_seconds
 from protocol.codec import decode
 from protocol.convert import REPLY_ENVELOPE_BYTES, Context, check_query
 from protocol.errors import (
     ErrorCode,
     InternalError,
+    InvalidArgumentError,
     ProtocolError,
     RequestTimeoutError,
     TooLargeError,
@@ -59,7 +60,7 @@ from protocol.keys import DEFAULT_NAMESPACE, DEFAULT_ROBOT, Keys, check_chunk
 from protocol.limits import DEFAULT_LIMITS
 from protocol.liveliness import watch_alive
 from protocol.messages import DistanceQuery, QueryMode, ServerStatus
-from protocol.transport import ReplyData
+from protocol.transport import MAX_TIMEOUT_S, ReplyData, check_timeout
 
 log = logging.getLogger("protocol.fleet")
 
@@ -67,6 +68,11 @@ POLICIES = ("least_loaded", "round_robin")
 RETRY_CODES = frozenset({ErrorCode.UNAVAILABLE, ErrorCode.TIMEOUT})
 _PAYLOAD_SLACK = 4096  # bytes of a DistanceQuery besides its tensors (ids, shapes, version)
 _MAX_BACKOFF_S = 0.2   # longest pause before retrying a share on a server that failed it
+
+
+def _is_seconds(v: object) -> bool:
+    """A real, finite number (not a bool): NaN and inf fail every later comparison or overflow."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 @dataclass(frozen=True)
@@ -109,15 +115,16 @@ class FleetConfig:
                 raise ConfigError(f"{name}: got {v!r}, expected an int >= 1")
         for name in ("status_period_s", "status_timeout_s"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not v > 0:
-                raise ConfigError(f"{name}: got {v!r}, expected seconds > 0")
+            if not _is_seconds(v) or not 0 < v <= MAX_TIMEOUT_S:
+                raise ConfigError(f"{name}: got {v!r}, expected finite seconds in (0, {MAX_TIMEOUT_S:g}]")
         for name in ("suspend_s", "retry_backoff_s"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not v >= 0:
-                raise ConfigError(f"{name}: got {v!r}, expected seconds >= 0")
+            if not _is_seconds(v) or not 0 <= v <= MAX_TIMEOUT_S:
+                raise ConfigError(f"{name}: got {v!r}, expected finite seconds in [0, {MAX_TIMEOUT_S:g}]")
         hedge = self.hedge_after_s
-        if hedge is not None and not (isinstance(hedge, (int, float)) and hedge > 0):
-            raise ConfigError(f"hedge_after_s: got {self.hedge_after_s!r}, expected seconds > 0 or None")
+        if hedge is not None and not (_is_seconds(hedge) and 0 < hedge <= MAX_TIMEOUT_S):
+            raise ConfigError(f"hedge_after_s: got {self.hedge_after_s!r}, "
+                              f"expected finite seconds in (0, {MAX_TIMEOUT_S:g}] or None")
         if self.servers is not None:
             if isinstance(self.servers, str) or not self.servers:
                 raise ConfigError(f"servers: got {self.servers!r}, expected a non-empty tuple of server ids or None")
@@ -233,11 +240,15 @@ class FleetClient:
 
     def live_servers(self, timeout: float = 1.0) -> list[str]:
         """Ids of the servers whose liveliness token this client currently sees (``timeout`` unused)."""
+        check_timeout(timeout)
         with self._lock:
             return sorted(self._servers)
 
     def wait_for_servers(self, count: int = 1, timeout: float = 10.0) -> list[str]:
         """Block until ``count`` live servers of one model are ready; their ids."""
+        if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+            raise InvalidArgumentError(f"count: expected an int >= 1, got {count!r}")
+        timeout = check_timeout(timeout)
         deadline = time.monotonic() + timeout
         while True:
             with self._lock:
@@ -251,6 +262,7 @@ class FleetClient:
 
     def wait_for_server(self, timeout: float = 10.0, poll_s: float = 0.1) -> ServerStatus:
         """Block until a ready server is known; its status (as :meth:`IdfClient.wait_for_server`)."""
+        check_seconds(poll_s, "poll_s")  # kept for IdfClient's signature; servers are followed by events
         sid = self.wait_for_servers(1, timeout)[0]
         with self._lock:
             status = self._servers[sid].status

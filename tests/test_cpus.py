@@ -26,6 +26,10 @@ def test_cpu_lists_parse_like_linux_and_bad_ones_are_named():
     for bad in ("", "a", "3-1", "-1", "1-", "2,,3", "1.5"):
         with pytest.raises(ConfigError, match="--cpus"):
             parse_cpus(bad)
+    # refused before the set is built (this one would need terabytes)
+    with pytest.raises(ConfigError, match="CPU 100000000000 in '0-100000000000' is beyond any machine"):
+        parse_cpus("0-100000000000")
+    assert len(parse_cpus("0-8191")) == 8192
 
 
 def _affinity_of_every_thread() -> set[frozenset[int]]:

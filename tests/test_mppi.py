@@ -248,6 +248,31 @@ def test_closest_pair_picks_min_link_and_obstacle():
         closest_pair(MinDistances(md.distances, md.argmin, None))
 
 
+def test_mppi_and_cost_configs_refuse_non_finite_values_and_unbounded_sizes():
+    """NaN passes every `x <= 0` check: each knob that shapes a command must be finite (a NaN
+    temperature gave NaN commands), and N·H is bounded (10^8 particles exhausted the memory)."""
+    nan, inf = float("nan"), float("inf")
+    for name in ("temperature", "dt", "control_dt", "max_acceleration", "min_std", "init_std", "max_std",
+                 "precision_std", "precision_radius"):
+        for bad in (nan, inf):
+            with pytest.raises(ConfigError, match=f"^{name}: "):
+                MppiConfig(**{name: bad})
+    for name in ("collision", "position", "terminal_velocity", "collision_margin"):
+        for bad in (nan, inf):
+            with pytest.raises(ConfigError, match=f"cost.{name}: "):
+                CostConfig(**{name: bad})
+    for name in ("repulsion", "direction_exponent", "activation_distance"):
+        with pytest.raises(ConfigError, match=f"heuristic.{name}: nan"):
+            HeuristicConfig(**{name: nan})
+    for n, h in ((10**8, 30), (500, 10**8)):
+        with pytest.raises(ConfigError, match="particles · horizon ≤ 2097152"):
+            MppiConfig(particles=n, horizon=h)
+    for bad in (-1, 2**63, 10**23, True, 1.5):
+        with pytest.raises(ConfigError, match="seed: "):
+            MppiConfig(seed=bad)
+    MppiConfig(particles=2048, horizon=1024, seed=2**63 - 1)  # the largest accepted
+
+
 def test_heuristic_config_is_validated():
     with pytest.raises(ConfigError, match="mode"):
         HeuristicConfig(mode="bounce")

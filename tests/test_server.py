@@ -329,6 +329,21 @@ def test_min_queries_without_gradients_over_different_points_fuse():
             np.testing.assert_array_equal(a.argmin, alone.argmin)
 
 
+def test_a_non_finite_joint_tolerance_is_refused_not_a_disabled_limit_check():
+    """NaN or inf limits would accept every q (NaN comparisons are False): refused, in the
+    config and in the handler."""
+    engine = IdfEngine(WEIGHTS, device="cpu")
+    for bad in (float("nan"), float("inf"), -0.01, 1.5):
+        with pytest.raises(ConfigError, match="q_tolerance: expected a value in \\[0, 1\\] rad"):
+            ServerConfig(q_tolerance=bad)
+        with pytest.raises(ConfigError, match="q_tolerance"):
+            DistanceHandler(engine, ROBOT.lower, ROBOT.upper, q_tolerance=bad)
+    out = subprocess.run([sys.executable, "-m", "services.idf_server", "--q-tolerance", "nan", "--device", "cpu"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "q_tolerance: expected a value in [0, 1] rad, got nan" in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr
+
+
 def test_float32_states_are_checked_against_the_float64_limits():
     """The handler compares float32 states with float32 limits rounded outwards: a state just
     inside a limit (in float64) passes, one a float32 ulp beyond the rounded limit fails."""

@@ -73,6 +73,9 @@ from idf.control.reprojection import (
 from idf.errors import ConfigError, ValidationError
 from idf.robot import Robot
 
+# Most N·H states one step may roll out (STORM's Franka default: 500 × 30 = 15 000): beyond it the
+# batches of sampling, FK and the collision query would not fit a step's memory or time.
+MAX_ROLLOUT_STATES = 1 << 21
 # Per-step timing (MppiStep.timing). With the one-launch path (rollout_impl "warp") "sampling" is the
 # noise draw only and "rollout" holds the particles, eq. (4) and the clamp too; "heuristic" is f_c.
 STAGES = ("shift", "sampling", "state_query", "heuristic", "rollout", "fk", "cost", "collision", "update")
@@ -101,9 +104,9 @@ class CostConfig:
     def __post_init__(self) -> None:
         for name in ("position", "orientation", "terminal", "joint_limit", "joint_limit_margin", "stop",
                      "stop_deceleration", "terminal_velocity", "collision", "control"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"cost.{name}: {getattr(self, name)}, expected ≥ 0")
-        if not self.collision_margin > 0:
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):  # NaN, inf refused
+                raise ConfigError(f"cost.{name}: {getattr(self, name)}, expected finite and ≥ 0")
+        if not (math.isfinite(self.collision_margin) and self.collision_margin > 0):
             raise ConfigError(f"cost.collision_margin: {self.collision_margin} m, expected > 0")
         if not 0 < self.discount <= 1:
             raise ConfigError(f"cost.discount: {self.discount}, expected in (0, 1]")
@@ -160,10 +163,17 @@ class MppiConfig:
     heuristic: HeuristicConfig = field(default_factory=HeuristicConfig)
 
     def __post_init__(self) -> None:
-        if self.particles < 2 or self.horizon < 1:
+        if self.particles < 2 or self.horizon < 1 or self.particles * self.horizon > MAX_ROLLOUT_STATES:
             raise ConfigError(
-                f"particles/horizon: {self.particles}/{self.horizon}, expected particles ≥ 2, horizon ≥ 1"
+                f"particles/horizon: {self.particles}/{self.horizon}, expected particles ≥ 2, horizon ≥ 1 and "
+                f"particles · horizon ≤ {MAX_ROLLOUT_STATES} rollout states"
             )
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**63:
+            raise ConfigError(f"seed: {self.seed!r}, expected an integer in [0, 2^63)")
+        for name in ("dt", "max_dt", "control_dt", "temperature", "max_acceleration", "min_std", "init_std",
+                     "max_std", "precision_std", "precision_radius"):
+            if not math.isfinite(getattr(self, name)):
+                raise ConfigError(f"{name}: {getattr(self, name)}, expected a finite value")
         if not (self.dt > 0 and self.control_dt > 0 and (self.base_ratio >= 1 or self.max_dt >= self.dt)):
             raise ConfigError(
                 f"dt/max_dt/control_dt: {self.dt}/{self.max_dt}/{self.control_dt} s, expected "

@@ -106,6 +106,7 @@ not change that: 5 of 12 reached, 598 iterations, paired speed-up 1.01 [0.85, 1.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -145,6 +146,9 @@ class HeuristicConfig:
             raise ConfigError(f"heuristic.fraction: {self.fraction}, expected in [0, 1]")
         if self.mode not in MODES:
             raise ConfigError(f"heuristic.mode: {self.mode!r} unknown; expected one of {list(MODES)}")
+        for name in ("activation_distance", "full_distance", "direction_exponent", "repulsion"):
+            if not math.isfinite(getattr(self, name)):
+                raise ConfigError(f"heuristic.{name}: {getattr(self, name)}, expected a finite value")
         if not self.activation_distance > self.full_distance:
             raise ConfigError(
                 f"heuristic.activation_distance: {self.activation_distance} m must exceed "

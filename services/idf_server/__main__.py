@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "latency for frequent queries, a busy core while they come")
     p.add_argument("--q-tolerance", type=float, default=d.q_tolerance, help="rad accepted beyond the joint limits")
     p.add_argument("--no-warmup", action="store_true", help="report ready before compiling the kernels")
-    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"), type=str.upper)
     add_cpu_args(p)
     add_zenoh_args(p)
     return p

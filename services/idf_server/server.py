@@ -70,8 +70,9 @@ class ServerConfig:
             raise ConfigError(f"batch_wait_s: expected in [0, 1] s, got {self.batch_wait_s}")
         if not (0.0 <= self.spin_s <= 1.0):
             raise ConfigError(f"spin_s: expected in [0, 1] s, got {self.spin_s}")
-        if self.q_tolerance < 0:
-            raise ConfigError(f"q_tolerance: expected ≥ 0 rad, got {self.q_tolerance}")
+        if not (isinstance(self.q_tolerance, (int, float)) and 0 <= self.q_tolerance <= 1.0) \
+                or isinstance(self.q_tolerance, bool):  # NaN or inf would turn the limit check off
+            raise ConfigError(f"q_tolerance: expected a value in [0, 1] rad, got {self.q_tolerance!r}")
 
     def resolved_server_id(self) -> str:
         return self.server_id or f"{socket.gethostname()}-{os.getpid()}"
@@ -82,6 +83,8 @@ class DistanceHandler:
 
     def __init__(self, engine: IdfEngine, lower: np.ndarray, upper: np.ndarray, q_tolerance: float = 0.02):
         self.engine = engine
+        if not 0.0 <= q_tolerance <= 1.0:  # (NaN fails this too)
+            raise ConfigError(f"q_tolerance: expected a value in [0, 1] rad, got {q_tolerance!r}")
         self.lower = np.asarray(lower, np.float64) - q_tolerance
         self.upper = np.asarray(upper, np.float64) + q_tolerance
         # float32 states are compared with float32 limits rounded outwards (no float64 upcast of

@@ -74,7 +74,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun-spawn", action="store_true", help="stream to a spawned rerun viewer")
     p.add_argument("--rerun-rate-hz", type=float, default=d.rerun_rate_hz, help="rerun frames per second of sim time")
     p.add_argument("--id", default="", dest="sim_id", help="liveliness id (default: host-pid)")
-    p.add_argument("--log-level", default="INFO", help="python logging level")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"), type=str.upper, help="python logging level")
     add_cpu_args(p)
     return add_zenoh_args(p)
 
