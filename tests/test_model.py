@@ -165,6 +165,11 @@ def test_config_errors_list_the_choices():
         TrainConfig(val_fraction=1.0)
     with pytest.raises(ConfigError, match="unknown keys"):
         TrainConfig.from_json({"epochs": 3, "momentum": 0.9})
+    for bad in (-1, 2**32, 1.5, True):  # (-1 was a numpy traceback from the split)
+        with pytest.raises(ConfigError, match=r"seed: expected an integer in \[0, 2\^32\)"):
+            TrainConfig(seed=bad)
+    with pytest.raises(ConfigError, match="lr: expected finite"):
+        TrainConfig(lr=float("inf"))
 
 
 # ------------------------------------------------------------------------ model and export

@@ -79,7 +79,9 @@ class TrainConfig:
         checks: list[tuple[bool, str]] = [
             (self.epochs >= 1, f"epochs: expected ≥ 1, got {self.epochs}"),
             (self.batch_size >= 1, f"batch_size: expected ≥ 1, got {self.batch_size}"),
-            (self.lr > 0, f"lr: expected > 0, got {self.lr}"),
+            (self.lr > 0 and self.lr < float("inf"), f"lr: expected finite and > 0, got {self.lr}"),
+            (isinstance(self.seed, int) and not isinstance(self.seed, bool) and 0 <= self.seed < 2**32,
+             f"seed: expected an integer in [0, 2^32), got {self.seed!r}"),
             (self.weight_decay >= 0, f"weight_decay: expected ≥ 0, got {self.weight_decay}"),
             (self.schedule in SCHEDULES, f"schedule: {self.schedule!r} unknown; expected one of {SCHEDULES}"),
             (0 <= self.warmup_epochs < self.epochs,
