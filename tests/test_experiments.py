@@ -421,3 +421,108 @@ def test_per_seed_panel_handles_a_zero_and_a_narrow_range(orig, mod):
     lo, hi = a.get_xlim()
     assert lo >= 1.0 and len([t for t in a.get_xticks() if lo <= t <= hi]) >= 2
     plt.close(fig)
+
+
+# ------------------------------------------------------------ bad paths, damaged checkpoints
+def _no_trial(*_a, **_k):
+    raise AssertionError("a trial ran although the arguments were bad")
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "inf", "nan"])
+def test_trial_timeout_must_be_positive_and_finite(value, tmp_path, capsys, monkeypatch):
+    import services.controller.experiments as exp
+
+    with pytest.raises(ConfigError, match="trial_timeout_s: expected a positive"):
+        ExperimentConfig("qp-ik", trial_timeout_s=float(value))
+    monkeypatch.setattr(exp, "run_experiment", _no_trial)
+    assert exp.main(["qp-ik", "--trial-timeout", value, "--out", str(tmp_path / "r.json")]) == 2
+    assert "bad arguments: trial_timeout_s" in capsys.readouterr().err
+
+
+def test_unwritable_out_or_log_dir_fails_before_any_trial(tmp_path, capsys, monkeypatch):
+    """--out a directory, in an unwritable place or under a file, --log-dir a file: exit 2 before
+    a service starts (the trials would otherwise be lost at the end)."""
+    import services.controller.experiments as exp
+
+    monkeypatch.setattr(exp, "run_experiment", _no_trial)
+    (tmp_path / "x.npz").mkdir()
+    (tmp_path / "file").write_text("")
+    for args, match in (
+        (["--out", str(tmp_path / "x.npz")], "is a directory"),
+        (["--out", str(tmp_path)], "is a directory"),
+        (["--out", "/proc/e.json"], "not writable"),
+        (["--out", str(tmp_path / "file" / "r.json")], "is not a directory"),
+        (["--out", str(tmp_path / "r.json"), "--log-dir", str(tmp_path / "file")], "log_dir: .* not a directory"),
+        (["--out", str(tmp_path / "r.json"), "--log-dir", str(tmp_path / "file" / "logs")], "log_dir: .* not a directory"),
+    ):
+        assert exp.main(["qp-ik", "--trials", "1", *args]) == 2, args
+        err = capsys.readouterr().err
+        assert "bad arguments:" in err and re.search(match, err) and "Traceback" not in err, (args, err)
+    # a results folder still to be made, a log folder still to be made: fine
+    ExperimentConfig("qp-ik", out=str(tmp_path / "new" / "deep" / "r.json"),
+                     log_dir=str(tmp_path / "logs" / "a")).check_paths()
+    assert not (tmp_path / "new").exists() and not list(tmp_path.glob(".exp-probe-*"))
+
+
+def test_checkpoint_is_removed_only_after_the_outputs_are_written(tmp_path, capsys, monkeypatch):
+    import services.controller.experiments as exp
+
+    out = tmp_path / "r.json"
+    cfg = ExperimentConfig("qp-ik", out=str(out))
+
+    def fake_run(cfg, progress):
+        Checkpoint(cfg).add_trial("with_idf", TRIALS[0])
+        return {"complete": True, "trials": 1}
+
+    def failing_write(doc, cfg):
+        raise PermissionError(13, "Permission denied", cfg.out)
+
+    monkeypatch.setattr(exp, "run_experiment", fake_run)
+    monkeypatch.setattr(exp, "write_outputs", failing_write)
+    assert exp.main(["qp-ik", "--trials", "1", "--out", str(out)]) == 2
+    assert "kept in" in capsys.readouterr().err
+    assert len(cfg.checkpoint_path.read_text().splitlines()) == 2  # the trial survives
+    monkeypatch.setattr(exp, "write_outputs", lambda doc, cfg: [Path(cfg.out)])
+    assert exp.main(["qp-ik", "--trials", "1", "--out", str(out)]) == 0
+    assert not cfg.checkpoint_path.exists()
+
+
+def test_resume_drops_a_truncated_last_line_and_rejects_other_damage(tmp_path, capsys, monkeypatch):
+    cfg = ExperimentConfig("qp-ik", out=str(tmp_path / "r.json"))
+    ck = Checkpoint(cfg)
+    ck.add_trial("with_idf", TRIALS[0])
+    ck.add_trial("with_idf", TRIALS[1])
+    path = cfg.checkpoint_path
+    good = path.read_text()
+    path.write_text(good[:-25])  # killed mid-write: the last record cut short
+    again = Checkpoint(dataclasses.replace(cfg, resume=True))
+    assert again.trials == {"with_idf": [TRIALS[0]]}
+    assert "truncated last line" in capsys.readouterr().err
+    again.add_trial("with_idf", TRIALS[1])  # the dropped trial ran again: the file is whole
+    assert Checkpoint(dataclasses.replace(cfg, resume=True)).trials == {"with_idf": TRIALS[:2]}
+
+    lines = good.splitlines()
+    header_only = json.dumps({"type": "header"})
+    for text, match in (
+        ("\n".join([lines[0], lines[1][:-20], lines[2]]) + "\n", "line 2 is not JSON"),
+        (good[:-1] + "garbage\n", "line 3 is not JSON"),  # a bad last line that is not a cut-short write
+        ("\n".join([header_only, lines[1]]) + "\n", "header has no identity"),
+        (lines[0][:-10], "no header line|line 1 is not JSON"),
+        ("\n".join([lines[0], json.dumps({"type": "trial", "arm": "with_idf", "trial": {"seed": 0}})]) + "\n",
+         "line 2 is not a checkpoint record"),
+        ("\n".join([lines[0], json.dumps({"type": "trial"})]) + "\n", "line 2 is not a checkpoint record"),
+        ("[1, 2]\n", "no header line"),
+    ):
+        path.write_text(text)
+        with pytest.raises(ConfigError, match=match):
+            Checkpoint(dataclasses.replace(cfg, resume=True))
+        assert path.read_text() == text  # left as it was
+
+    # through the CLI: exit 2, no traceback, before any service starts
+    import services.controller.experiments as exp
+
+    path.write_text("\n".join([header_only, lines[1]]) + "\n")
+    monkeypatch.setattr(exp, "run_stacks", _no_trial)
+    assert exp.main(["qp-ik", "--resume", "--out", cfg.out]) == 2
+    err = capsys.readouterr().err
+    assert "header has no identity" in err and "Traceback" not in err

@@ -38,7 +38,8 @@ Long runs (MPPI at N = 500 on a machine that caps a command at 10 minutes): ever
 trial is appended to ``<out>.trials.jsonl``; ``--time-budget S`` stops starting new trials after
 S wall seconds (the JSON is then written with ``"complete": false`` and the exit code is 3), and
 ``--resume`` continues from that file, skipping the trials already done (the settings must
-match). The file is removed once a run is complete.
+match; a last line cut short by a killed run is dropped, that trial runs again). The file is removed
+once a complete run has written its outputs.
 
 Parallel runs (``--jobs K``): K independent stacks at once, each with its own loopback Zenoh
 rendezvous (a free port), ``idf-server``, ``idf-sim --clock lockstep`` and controller, driven by
@@ -63,6 +64,7 @@ import math
 import os
 import platform
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -167,10 +169,14 @@ class ExperimentConfig:
             raise ConfigError(f"seed: expected a non-negative integer, got {self.seed!r}")
         if self.particles < 2 or self.horizon < 1:
             raise ConfigError(f"particles/horizon: expected ≥ 2 / ≥ 1, got {self.particles}/{self.horizon}")
-        for name in ("hold_s", "trial_timeout_s", "server_timeout_s", "time_budget_s"):
+        for name in ("hold_s", "time_budget_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name}: expected a time ≥ 0 s, got {v!r}")
+        for name in ("trial_timeout_s", "server_timeout_s"):  # 0 would end every trial / start at once
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name}: expected a positive, finite time in s, got {v!r}")
         for name in ("control_period_s", "max_sim_s"):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v > 0):
@@ -192,12 +198,51 @@ class ExperimentConfig:
     def checkpoint_path(self) -> Path:
         return Path(self.out).with_suffix(".trials.jsonl")
 
+    def check_paths(self) -> None:
+        """Before any trial runs: ``out`` (and the checkpoint, Markdown and PNG beside it) can be
+        written, ``log_dir`` is not a file. A run that fails here loses nothing."""
+        out = Path(self.out)
+        if not out.name or out.name in (".", ".."):
+            raise ConfigError(f"out: {self.out!r} names no file")
+        for path in (out, self.checkpoint_path, out.with_suffix(".md"), out.with_suffix(".png")):
+            if path.is_dir():
+                raise ConfigError(f"out: {str(path)!r} is a directory; expected a results file path")
+            if path.exists() and not os.access(path, os.W_OK):
+                raise ConfigError(f"out: {str(path)!r} is not writable")
+        parent = out.parent  # made by the run if missing: its nearest existing ancestor must allow that
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+        if not parent.is_dir():
+            raise ConfigError(f"out: {str(parent)!r} (in the path of {self.out!r}) is not a directory")
+        if not _can_create_in(parent):
+            raise ConfigError(f"out: directory {str(parent)!r} is not writable (for {self.out!r})")
+        if self.log_dir is not None:
+            log_dir = Path(self.log_dir)
+            if log_dir.exists() and not log_dir.is_dir():
+                raise ConfigError(f"log_dir: {self.log_dir!r} exists and is not a directory")
+            anc = log_dir
+            while not anc.exists() and anc != anc.parent:
+                anc = anc.parent
+            if not anc.is_dir():
+                raise ConfigError(f"log_dir: {str(anc)!r} (in the path of {self.log_dir!r}) is not a directory")
+            if not _can_create_in(anc):
+                raise ConfigError(f"log_dir: directory {str(anc)!r} is not writable")
+
     def identity(self) -> dict:
         """What a checkpoint must have been made with to be resumed by this run."""
         return {"kind": self.kind, "seed": self.seed, "scenario": self.scenario, "model": Path(self.model).name,
                 "device": self.device,  # the server's device picks its default precision (fp16x3 on CUDA, fp32 on the CPU)
                 "control_period_s": self.period_s, "hold_s": self.hold_s, "max_sim_s": self.max_sim_s,
                 "arms": {a.name: list(a.flags) for a in arms_for(self)}}
+
+
+def _can_create_in(directory: Path) -> bool:
+    """Whether a file can be created in ``directory`` (tried: permission bits mislead root, /proc)."""
+    try:
+        with tempfile.NamedTemporaryFile(dir=directory, prefix=".exp-probe-"):
+            return True
+    except OSError:
+        return False
 
 
 @dataclass(frozen=True)
@@ -273,19 +318,53 @@ class Checkpoint:
             self._write({"type": "header", "identity": self.identity}, mode="w")
 
     def _load(self) -> None:
-        lines = [json.loads(ln) for ln in self.path.read_text().splitlines() if ln.strip()]
-        if not lines or lines[0].get("type") != "header":
+        """Read a checkpoint for ``--resume``. A truncated last line (a run killed mid-write) is
+        dropped with a warning, and the file rewritten without it (its trial runs again); any
+        other damage is a :class:`ConfigError`."""
+        try:
+            text = self.path.read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"resume: cannot read checkpoint {self.path}: {exc}") from exc
+        raw = [ln for ln in text.splitlines() if ln.strip()]
+        unterminated = bool(text) and not text.endswith("\n")  # a write cut short: no newline yet
+        rewrite = unterminated  # so that the next append starts a line of its own
+        lines: list = []
+        for i, ln in enumerate(raw):
+            try:
+                lines.append(json.loads(ln))
+            except ValueError as exc:
+                if i == len(raw) - 1 and i > 0 and unterminated:
+                    log(f"warning: resume: {self.path}: ignoring its truncated last line ({exc}); "
+                        "that trial runs again")
+                    raw = raw[:-1]
+                    break
+                raise ConfigError(f"resume: {self.path} line {i + 1} is not JSON ({exc}); "
+                                  "delete the file or drop --resume") from exc
+        head = lines[0] if lines else None
+        if not isinstance(head, dict) or head.get("type") != "header":
             raise ConfigError(f"resume: {self.path} is not a harness checkpoint (no header line)")
-        if lines[0]["identity"] != self.identity:
-            raise ConfigError(f"resume: {self.path} was made with {lines[0]['identity']}, "
+        if not isinstance(head.get("identity"), dict):
+            raise ConfigError(f"resume: {self.path} is not a harness checkpoint (its header has no identity)")
+        if head["identity"] != self.identity:
+            raise ConfigError(f"resume: {self.path} was made with {head['identity']}, "
                               f"this run has {self.identity}; use the same settings or drop --resume")
         names = {f.name for f in dataclasses.fields(EpisodeResult)}
-        for rec in lines[1:]:
-            if rec["type"] == "trial":
-                self.trials.setdefault(rec["arm"], []).append(
-                    EpisodeResult(**{k: v for k, v in rec["trial"].items() if k in names}))
-            elif rec["type"] == "report":
-                self.reports.setdefault(rec["arm"], []).append(rec["report"])
+        for i, rec in enumerate(lines[1:], start=2):
+            try:
+                if rec["type"] == "trial":
+                    trial = EpisodeResult(**{k: v for k, v in rec["trial"].items() if k in names})
+                    self.trials.setdefault(str(rec["arm"]), []).append(trial)
+                elif rec["type"] == "report":
+                    if not isinstance(rec["report"], dict):
+                        raise TypeError("report is not an object")
+                    self.reports.setdefault(str(rec["arm"]), []).append(rec["report"])
+                else:
+                    raise ValueError(f"unknown record type {rec['type']!r}")
+            except (KeyError, TypeError, ValueError, AttributeError) as exc:
+                raise ConfigError(f"resume: {self.path} line {i} is not a checkpoint record "
+                                  f"({type(exc).__name__}: {exc}); delete the file or drop --resume") from exc
+        if rewrite:
+            self.path.write_text("".join(r + "\n" for r in raw))
 
     def _write(self, record: dict, mode: str = "a") -> None:
         with open(self.path, mode) as f:
@@ -303,6 +382,10 @@ class Checkpoint:
 
     def remove(self) -> None:
         self.path.unlink(missing_ok=True)
+
+    @staticmethod
+    def remove_file(cfg: ExperimentConfig) -> None:
+        cfg.checkpoint_path.unlink(missing_ok=True)
 
 
 # ------------------------------------------------------------------------------- running
@@ -528,9 +611,7 @@ def run_experiment(cfg: ExperimentConfig, progress: Callable[[str], None]) -> di
     status = shared.status
     doc: dict = {"trials": cfg.trials, "seed": cfg.seed, "jobs": cfg.jobs,
                  "cpus_per_stack": cfg.cpus_per_stack, "keep_warm": cfg.keep_warm}
-    complete = all(len(r.trials) == cfg.trials for r in results)
-    if complete:
-        checkpoint.remove()
+    complete = all(len(r.trials) == cfg.trials for r in results)  # main removes the checkpoint once written
     completed = {r.arm.name: len(r.trials) for r in results}
     if not complete and len(results) > 1:  # arms stopped at different seeds: compare them on the ones all ran
         doc["paired_seeds"] = keep_paired_seeds(results)
@@ -666,6 +747,11 @@ def main(argv: list[str] | None = None) -> int:
             log(f"wrote {path}")
         return 0
     try:
+        cfg.check_paths()  # before any trial: a results path that cannot be written would lose them
+    except IdfError as exc:
+        log(f"bad arguments: {exc}")
+        return 2
+    try:
         with signals_as_interrupt():
             doc = run_experiment(cfg, log)
     except KeyboardInterrupt:
@@ -674,8 +760,15 @@ def main(argv: list[str] | None = None) -> int:
     except IdfError as exc:
         log(f"failed: {type(exc).__name__}: {exc}")
         return 2
-    for path in write_outputs(doc, cfg):
+    try:
+        paths = write_outputs(doc, cfg)
+    except OSError as exc:
+        log(f"failed to write the results: {exc}; the finished trials are kept in {cfg.checkpoint_path} (--resume)")
+        return 2
+    for path in paths:
         log(f"wrote {path}")
+    if doc["complete"]:  # only now: until the outputs exist, the checkpoint is the only copy
+        Checkpoint.remove_file(cfg)
     if cfg.kind == "mppi":
         print(mppi_markdown(doc), file=sys.stderr)
     summary = {k: v for k, v in doc.items() if not isinstance(v, dict)}
