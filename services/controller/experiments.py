@@ -209,9 +209,7 @@ class ExperimentConfig:
                 raise ConfigError(f"out: {str(path)!r} is a directory; expected a results file path")
             if path.exists() and not os.access(path, os.W_OK):
                 raise ConfigError(f"out: {str(path)!r} is not writable")
-        parent = out.parent  # made by the run if missing: its nearest existing ancestor must allow that
-        while not parent.exists() and parent != parent.parent:
-            parent = parent.parent
+        parent = _nearest_existing(out.parent)  # made by the run if missing: this must allow that
         if not parent.is_dir():
             raise ConfigError(f"out: {str(parent)!r} (in the path of {self.out!r}) is not a directory")
         if not _can_create_in(parent):
@@ -220,9 +218,7 @@ class ExperimentConfig:
             log_dir = Path(self.log_dir)
             if log_dir.exists() and not log_dir.is_dir():
                 raise ConfigError(f"log_dir: {self.log_dir!r} exists and is not a directory")
-            anc = log_dir
-            while not anc.exists() and anc != anc.parent:
-                anc = anc.parent
+            anc = _nearest_existing(log_dir)
             if not anc.is_dir():
                 raise ConfigError(f"log_dir: {str(anc)!r} (in the path of {self.log_dir!r}) is not a directory")
             if not _can_create_in(anc):
@@ -234,6 +230,13 @@ class ExperimentConfig:
                 "device": self.device,  # the server's device picks its default precision (fp16x3 on CUDA, fp32 on the CPU)
                 "control_period_s": self.period_s, "hold_s": self.hold_s, "max_sim_s": self.max_sim_s,
                 "arms": {a.name: list(a.flags) for a in arms_for(self)}}
+
+
+def _nearest_existing(path: Path) -> Path:
+    """``path`` or its nearest ancestor that exists (what creating ``path`` would write into)."""
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return path
 
 
 def _can_create_in(directory: Path) -> bool:
