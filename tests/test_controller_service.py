@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import signal
+import os
 import subprocess
 import sys
 import threading
@@ -282,6 +283,29 @@ def test_cli_rejects_bad_flags():
     out = subprocess.run([sys.executable, "-m", "services.controller", "nope"], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "unknown controller 'nope'" in out.stderr
+    for kind, flag in (("qp-ik", "--report-file"), ("mppi", "--report-file"), ("mppi", "--iteration-log")):
+        out = subprocess.run([sys.executable, "-m", "services.controller", kind, "--device", "cpu", flag,
+                              "/nonexistent-dir/r.json"] if kind == "mppi" else
+                             [sys.executable, "-m", "services.controller", kind, flag, "/nonexistent-dir/r.json"],
+                             cwd=ROOT, capture_output=True, text=True, timeout=120)
+        # refused at start (it was a traceback at exit, the report lost)
+        assert out.returncode == 2 and f"{flag}: cannot write '/nonexistent-dir/r.json'" in out.stderr, out.stderr
+        assert "Traceback" not in out.stderr
+
+
+def test_report_file_holds_the_final_report(tmp_path):
+    """A controller with no peers (isolated rendezvous, its own namespace) runs its --duration in
+    safe stop and writes the final report it prints to --report-file."""
+    from services.orchestrate import free_port
+
+    path = tmp_path / "r.json"
+    out = subprocess.run([sys.executable, "-m", "services.controller", "qp-ik", "--namespace", f"rep{os.getpid()}",
+                          "--rendezvous", f"tcp/127.0.0.1:{free_port()}", "--duration", "0.3",
+                          "--report-file", str(path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    printed = json.loads([ln for ln in out.stdout.splitlines() if ln.strip()][-1])
+    written = json.loads(path.read_text())
+    assert written == printed and written["event"] == "final" and written["safe_stop"]["ticks_by_reason"]["state_stale"] > 0
 
 
 # ------------------------------------------------------------------------------- loop utilities

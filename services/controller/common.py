@@ -264,6 +264,17 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def open_output(path: str | None, flag: str) -> IO[str] | None:
+    """``path`` opened for writing now, before the run: a bad path is a ConfigError naming the flag
+    at start, not a traceback at exit that loses the report (None: no file asked for)."""
+    if not path:
+        return None
+    try:
+        return open(path, "w")
+    except OSError as exc:
+        raise ConfigError(f"{flag}: cannot write {path!r} ({exc.strerror or exc})") from None
+
+
 def install_stop_signals(event: threading.Event | None = None) -> threading.Event:
     """SIGINT and SIGTERM set (and return) ``event``; the loop checks it and exits cleanly."""
     event = event or threading.Event()

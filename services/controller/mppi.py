@@ -64,6 +64,7 @@ from services.controller.common import (
     install_stop_signals,
     log_line,
     obstacle_points,
+    open_output,
     run_control_loop,
 )
 
@@ -417,16 +418,17 @@ def config_from_args(args: argparse.Namespace) -> MppiServiceConfig:
 def run_mppi(args: argparse.Namespace) -> int:
     """Entry of ``idf-controller mppi`` (parsed arguments → exit code)."""
     cfg = config_from_args(args)
+    report = open_output(args.report_file, "--report-file")
+    log_file = open_output(args.iteration_log, "--iteration-log")
     stop = install_stop_signals()
-    log_file = open(args.iteration_log, "w") if args.iteration_log else None
     try:
         final = serve(cfg, args, stop, log_file)
+        if report is not None:
+            json.dump(final, report, indent=2, default=float)
     finally:
-        if log_file is not None:
-            log_file.close()
-    if args.report_file:
-        with open(args.report_file, "w") as f:
-            json.dump(final, f, indent=2, default=float)
+        for f in (log_file, report):
+            if f is not None:
+                f.close()
     return 0
 
 

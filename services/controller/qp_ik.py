@@ -49,6 +49,7 @@ from services.controller.common import (
     install_stop_signals,
     log_line,
     obstacle_points,
+    open_output,
     run_control_loop,
 )
 
@@ -285,7 +286,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate-hz", type=float, default=d.rate_hz, help=f"tick rate, Hz (≥ {MIN_RATE_HZ:g})")
     p.add_argument("--clock", choices=CLOCKS, default=d.clock,
                    help="realtime: fixed rate; lockstep: one command per received state")
-    p.add_argument("--dt", type=float, default=None, help="QP step, s (default 1/rate; lockstep: the sim's control period)")
+    p.add_argument("--dt", type=float, default=None, help="QP step, s (default 1/rate, in lockstep too: there it should be the sim's "
+                        "control period, 5 ms = the default 200 Hz)")
     p.add_argument("--state-timeout", type=float, default=d.state_timeout_s, help="s before the state is stale")
     p.add_argument("--idf-timeout", type=float, default=d.idf_timeout_s, help="s for one distance query")
     p.add_argument("--obstacle-timeout", type=float, default=d.obstacle_timeout_s,
@@ -341,9 +343,13 @@ def config_from_args(args: argparse.Namespace) -> QpIkServiceConfig:
 def run(args: argparse.Namespace) -> int:
     """Entry of ``idf-controller qp-ik`` (parsed arguments → exit code)."""
     cfg = config_from_args(args)
+    report = open_output(args.report_file, "--report-file")
     stop = install_stop_signals()
-    final = serve(cfg, args, stop)
-    if args.report_file:
-        with open(args.report_file, "w") as f:
-            json.dump(final, f, indent=2, default=float)
+    try:
+        final = serve(cfg, args, stop)
+        if report is not None:
+            json.dump(final, report, indent=2, default=float)
+    finally:
+        if report is not None:
+            report.close()
     return 0
