@@ -344,6 +344,11 @@ def test_a_non_finite_joint_tolerance_is_refused_not_a_disabled_limit_check():
     assert "Traceback" not in out.stderr
 
 
+def test_an_empty_queue_is_refused():
+    with pytest.raises(ConfigError, match="queue_size: expected ≥ 1 queued queries, got 0"):
+        ServerConfig(queue_size=0)
+
+
 def test_float32_states_are_checked_against_the_float64_limits():
     """The handler compares float32 states with float32 limits rounded outwards: a state just
     inside a limit (in float64) passes, one a float32 ulp beyond the rounded limit fails."""

@@ -328,3 +328,18 @@ def test_realtime_watchdog_and_sigint():
         assert states.latest().velocities[5] > 0.1
     finally:
         assert sim.stop(signal.SIGINT) == 0
+
+
+def test_bad_service_settings_are_refused_at_start(tmp_path):
+    """Settings the service would trip over later (the recording opens after the Zenoh session)
+    are refused when the config is built, naming the flag; the CLI exits 2 without a traceback."""
+    from idf.errors import ConfigError
+    from services.sim.service import SimServiceConfig
+
+    for bad in (str(tmp_path / "no-dir" / "x.rrd"), str(tmp_path)):
+        with pytest.raises(ConfigError, match="rerun-save: cannot write"):
+            SimServiceConfig(rerun_save=bad)
+    SimServiceConfig(rerun_save=str(tmp_path / "x.rrd"))  # a new file in an existing directory
+    out = subprocess.run([sys.executable, "-m", "services.sim", "--rerun-save", str(tmp_path / "no-dir" / "x.rrd")],
+                         cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "rerun-save: cannot write" in out.stderr and "Traceback" not in out.stderr

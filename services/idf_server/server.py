@@ -66,6 +66,8 @@ class ServerConfig:
     def __post_init__(self) -> None:
         if self.max_batch < 1:
             raise ConfigError(f"max_batch: expected ≥ 1, got {self.max_batch}")
+        if self.queue_size < 1:  # (0 used to become 1 silently)
+            raise ConfigError(f"queue_size: expected ≥ 1 queued queries, got {self.queue_size}")
         if not (0.0 <= self.batch_wait_s <= 1.0):
             raise ConfigError(f"batch_wait_s: expected in [0, 1] s, got {self.batch_wait_s}")
         if not (0.0 <= self.spin_s <= 1.0):

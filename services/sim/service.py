@@ -108,6 +108,11 @@ class SimServiceConfig:
                 raise ConfigError(f"{name.replace('_', '-')}: expected a positive number, got {v!r}")
         if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0):
             raise ConfigError(f"seed: expected a non-negative integer, got {self.seed!r}")
+        if self.rerun_save:  # at start, not when the recording opens (a RuntimeError from rerun)
+            parent = os.path.dirname(os.path.abspath(self.rerun_save))
+            if os.path.isdir(self.rerun_save) or not os.path.isdir(parent) or not os.access(parent, os.W_OK):
+                raise ConfigError(f"rerun-save: cannot write {self.rerun_save!r} (expected a file path in an "
+                                  f"existing, writable directory)")
 
     @property
     def sim_config(self) -> SimConfig:
