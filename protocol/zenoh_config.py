@@ -33,6 +33,16 @@ EPHEMERAL_LISTEN = "tcp/127.0.0.1:0"
 MODES = ("peer", "client", "router")
 
 
+def _port_ok(endpoint: str) -> bool:
+    """Whether an IP endpoint (tcp/udp/tls/quic/ws) has a host and a port in 0..65535 (Zenoh itself
+    accepts "tcp/127.0.0.1:abc" for --connect and only fails to reach it, silently)."""
+    proto, _, rest = endpoint.partition("/")
+    if proto not in ("tcp", "udp", "tls", "quic", "ws"):
+        return True
+    host, sep, port = rest.split("#", 1)[0].split("?", 1)[0].rpartition(":")
+    return bool(sep and host and port.isdigit() and int(port) <= 65535)
+
+
 @dataclass(frozen=True)
 class ZenohOptions:
     """Typed form of the flags. ``rendezvous``: endpoint, ``None`` = default rule, ``""`` = off."""
@@ -48,7 +58,7 @@ class ZenohOptions:
             raise ConfigError(f"--mode: got {self.mode!r}, expected one of {', '.join(MODES)}")
         for name in ("connect", "listen"):
             for ep in getattr(self, name):
-                if not isinstance(ep, str) or "/" not in ep:
+                if not isinstance(ep, str) or "/" not in ep or not _port_ok(ep):
                     raise ConfigError(f"--{name}: got {ep!r}, expected an endpoint like tcp/127.0.0.1:7447")
         if self.config_file is not None and not os.path.isfile(self.config_file):
             raise ConfigError(f"--config: {self.config_file!r} is not a file")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -370,6 +371,14 @@ def test_config_flags(monkeypatch, tmp_path):
         zenoh_config(ZenohOptions(mode="client", listen=("tcp/127.0.0.1:1",)))
     with pytest.raises(ConfigError, match="--mode"):
         ZenohOptions(mode="broker")
+    # an IP endpoint needs a host and a port (zenoh takes "tcp/127.0.0.1:abc" for --connect and
+    # then silently never reaches it)
+    for bad in ("tcp/127.0.0.1:abc", "tcp/127.0.0.1", "tcp/:7447", "udp/10.0.0.1:70000", "nothing"):
+        for flag in ("connect", "listen"):
+            with pytest.raises(ConfigError, match=f"--{flag}: got '{re.escape(bad)}', expected an endpoint"):
+                ZenohOptions(**{flag: (bad,)})
+    for good in ("tcp/[::1]:7447", "tcp/0.0.0.0:7448#iface=lo", "tcp/localhost:0", "unixsock-stream//tmp/z.sock"):
+        assert ZenohOptions(connect=(good,)).connect == (good,)
 
 
 def test_fast_answer_encoding_is_byte_identical_to_protobuf():
