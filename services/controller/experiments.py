@@ -383,12 +383,6 @@ class Checkpoint:
             self.reports.setdefault(arm, []).append(report)
             self._write({"type": "report", "arm": arm, "report": report})
 
-    def remove(self) -> None:
-        self.path.unlink(missing_ok=True)
-
-    @staticmethod
-    def remove_file(cfg: ExperimentConfig) -> None:
-        cfg.checkpoint_path.unlink(missing_ok=True)
 
 
 # ------------------------------------------------------------------------------- running
@@ -771,7 +765,7 @@ def main(argv: list[str] | None = None) -> int:
     for path in paths:
         log(f"wrote {path}")
     if doc["complete"]:  # only now: until the outputs exist, the checkpoint is the only copy
-        Checkpoint.remove_file(cfg)
+        cfg.checkpoint_path.unlink(missing_ok=True)
     if cfg.kind == "mppi":
         print(mppi_markdown(doc), file=sys.stderr)
     summary = {k: v for k, v in doc.items() if not isinstance(v, dict)}
