@@ -168,7 +168,7 @@ class MppiConfig:
                 f"particles/horizon: {self.particles}/{self.horizon}, expected particles ≥ 2, horizon ≥ 1 and "
                 f"particles · horizon ≤ {MAX_ROLLOUT_STATES} rollout states"
             )
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**63:
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2**63:
             raise ConfigError(f"seed: {self.seed!r}, expected an integer in [0, 2^63)")
         for name in ("dt", "max_dt", "control_dt", "temperature", "max_acceleration", "min_std", "init_std",
                      "max_std", "precision_std", "precision_radius"):
