@@ -56,3 +56,29 @@ def within_limits(
             f"{name}: joint {j} value {q[idx]:.6g} rad at index {list(idx)} is outside its limits "
             f"[{lower[j]:.6g}, {upper[j]:.6g}] rad"
         )
+
+
+def output_path(path, flag: str, suffixes: Sequence[str] = ()) -> None:
+    """Raise ConfigError unless a file can be written at ``path`` (checked before a long run, so
+    its result is not lost to a bad path at the end): not a directory, its folder exists and takes
+    a new file (tried: permission bits mislead root), and its suffix one of ``suffixes`` if given."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    from idf.errors import ConfigError
+
+    p = Path(path)
+    if suffixes and p.suffix.lower() not in suffixes:
+        raise ConfigError(f"{flag}: {str(p)!r} should end in one of {list(suffixes)}")
+    if p.is_dir():
+        raise ConfigError(f"{flag}: {str(p)!r} is a directory, expected a file path")
+    if not p.parent.is_dir():
+        raise ConfigError(f"{flag}: folder {str(p.parent)!r} does not exist")
+    if p.exists() and not os.access(p, os.W_OK):
+        raise ConfigError(f"{flag}: {str(p)!r} is not writable")
+    try:
+        with tempfile.NamedTemporaryFile(dir=p.parent, prefix=".idf-probe-"):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"{flag}: cannot create files in {str(p.parent)!r} ({exc.strerror or exc})") from None

@@ -430,3 +430,11 @@ def test_cli_output_folders_are_checked_before_work(files, tmp_path, capsys):
     assert eval_cli.main(["--model", str(tmp_path / "m.npz"), "--data", str(files["a"]), "--device", "cpu",
                           "--plot", str(tmp_path / "missing" / "e.png")]) == 2
     assert "--plot" in capsys.readouterr().err
+    # a directory where the file should go, or a plot format matplotlib cannot write: refused at
+    # start (they were tracebacks after the training / evaluation, the result lost)
+    (tmp_path / "adir.npz").mkdir()
+    assert train_cli.main([*base[:2], "--out", str(tmp_path / "adir.npz"), *base[4:]]) == 2
+    assert "--out: " in (err := capsys.readouterr().err) and "is a directory" in err
+    assert eval_cli.main(["--model", str(tmp_path / "m.npz"), "--data", str(files["a"]), "--device", "cpu",
+                          "--plot", str(tmp_path / "e.txt")]) == 2
+    assert "--plot: " in (err := capsys.readouterr().err) and "should end in one of ['.png']" in err

@@ -40,13 +40,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from idf.errors import ConfigError
     from idf.model.data import load_dataset
     from idf.model.evaluate import distance_metrics, plot_errors, predict
     from idf.model.weights import load_weights
 
-    if args.plot and args.plot.lower() != "none" and not Path(args.plot).parent.is_dir():
-        raise ConfigError(f"--plot: folder {Path(args.plot).parent} does not exist")
+    if args.plot and args.plot.lower() != "none":  # before evaluating, not after it
+        from idf import validate
+
+        validate.output_path(args.plot, "--plot", suffixes=(".png",))
     data = load_dataset(args.data, name="--data")
     model = load_weights(args.model, expect_links=data.links)
     if model.arch.dof != data.dof:

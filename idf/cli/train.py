@@ -131,11 +131,9 @@ def run(args: argparse.Namespace, argv: list[str], started: float) -> dict:
     from idf.robot import load_robot
 
     out = Path(args.out)
-    if not out.parent.is_dir():
-        raise ConfigError(f"--out: folder {out.parent} does not exist")
+    validate.output_path(out, "--out")  # before training, not after it
     ckpt_path = Path(args.checkpoint) if args.checkpoint else out.with_name(out.stem + ".ckpt.pt")
-    if not ckpt_path.parent.is_dir():
-        raise ConfigError(f"--checkpoint: folder {ckpt_path.parent} does not exist")
+    validate.output_path(ckpt_path, "--checkpoint")
     given = {k: getattr(args, k) for k in CONFIG_KEYS if hasattr(args, k)}
     resume = None
     if args.resume == "auto":
