@@ -58,12 +58,34 @@ def within_limits(
         )
 
 
-def output_path(path, flag: str, suffixes: Sequence[str] = ()) -> None:
-    """Raise ConfigError unless a file can be written at ``path`` (checked before a long run, so
-    its result is not lost to a bad path at the end): not a directory, its folder exists and takes
-    a new file (tried: permission bits mislead root), and its suffix one of ``suffixes`` if given."""
-    import os
+
+def writable_folder(folder, flag: str) -> None:
+    """Raise ConfigError unless files can be created in ``folder``, or, where it does not exist
+    yet, in its nearest existing ancestor (which must be a folder): tried with a probe file, as
+    permission bits mislead root (and /proc)."""
     import tempfile
+    from pathlib import Path
+
+    from idf.errors import ConfigError
+
+    p = Path(folder)
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    if not p.is_dir():
+        raise ConfigError(f"{flag}: {str(p)!r} (in the path of {str(folder)!r}) is not a directory")
+    try:
+        with tempfile.NamedTemporaryFile(dir=p, prefix=".idf-probe-"):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"{flag}: folder {str(p)!r} is not writable ({exc.strerror or exc})") from None
+
+
+def output_path(path, flag: str, suffixes: Sequence[str] = (), make_folder: bool = False) -> None:
+    """Raise ConfigError unless a file can be written at ``path`` (checked before a long run, so
+    its result is not lost to a bad path at the end): not a directory, writable if it exists, its
+    folder existing (or, with ``make_folder``, one the run may create: :func:`writable_folder`)
+    and taking a new file, its suffix one of ``suffixes`` if given."""
+    import os
     from pathlib import Path
 
     from idf.errors import ConfigError
@@ -73,12 +95,8 @@ def output_path(path, flag: str, suffixes: Sequence[str] = ()) -> None:
         raise ConfigError(f"{flag}: {str(p)!r} should end in one of {list(suffixes)}")
     if p.is_dir():
         raise ConfigError(f"{flag}: {str(p)!r} is a directory, expected a file path")
-    if not p.parent.is_dir():
+    if not make_folder and not p.parent.is_dir():
         raise ConfigError(f"{flag}: folder {str(p.parent)!r} does not exist")
     if p.exists() and not os.access(p, os.W_OK):
         raise ConfigError(f"{flag}: {str(p)!r} is not writable")
-    try:
-        with tempfile.NamedTemporaryFile(dir=p.parent, prefix=".idf-probe-"):
-            pass
-    except OSError as exc:
-        raise ConfigError(f"{flag}: cannot create files in {str(p.parent)!r} ({exc.strerror or exc})") from None
+    writable_folder(p.parent, flag)

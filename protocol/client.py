@@ -31,23 +31,11 @@ from protocol.errors import InternalError, InvalidArgumentError, MalformedError,
 from protocol.keys import DEFAULT_NAMESPACE, DEFAULT_ROBOT, Keys
 from protocol.liveliness import live
 from protocol.messages import DistanceQuery, QueryMode, ServerStatus
-from protocol.transport import MAX_TIMEOUT_S, ReplyData, check_first_reply, check_timeout, encoding_for, spin_until
+from protocol.transport import ReplyData, check_first_reply, check_timeout, encoding_for, spin_until
 
 _QUERY_ENCODING = encoding_for(DistanceQuery)
 _UINT64 = (1 << 64) - 1
 _TARGET, _CONSOLIDATION = zenoh.QueryTarget.BEST_MATCHING, zenoh.ConsolidationMode.NONE
-
-
-def check_seconds(value: object, name: str = "timeout") -> float:
-    """``value`` s as :func:`~protocol.transport.check_timeout` checks a timeout, in (0, MAX_TIMEOUT_S];
-    InvalidArgumentError naming ``name`` and the value otherwise (NaN, inf, <= 0, not a number)."""
-    try:
-        return check_timeout(value)
-    except InvalidArgumentError:
-        if name == "timeout":
-            raise
-        raise InvalidArgumentError(f"{name}: expected a number of seconds in (0, {MAX_TIMEOUT_S:g}], "
-                                   f"got {value!r}") from None
 
 
 @dataclass(frozen=True)
@@ -262,7 +250,7 @@ class IdfClient:
 
     def wait_for_server(self, timeout: float = 10.0, poll_s: float = 0.1) -> ServerStatus:
         """Block until a ready server answers its status (services starting in any order)."""
-        timeout, poll_s = check_timeout(timeout), check_seconds(poll_s, "poll_s")
+        timeout, poll_s = check_timeout(timeout), check_timeout(poll_s, "poll_s")
         deadline = time.monotonic() + timeout
         while True:
             try:
@@ -291,4 +279,4 @@ class IdfClient:
         return self._link_names
 
 
-__all__ = ["DistanceResult", "IdfClient", "check_seconds"]
+__all__ = ["DistanceResult", "IdfClient"]

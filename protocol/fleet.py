@@ -44,7 +44,7 @@ import numpy as np
 import zenoh
 
 from idf.errors import ConfigError
-from protocol.client import DistanceResult, IdfClient, check_seconds
+from protocol.client import DistanceResult, IdfClient
 from protocol.codec import decode
 from protocol.convert import REPLY_ENVELOPE_BYTES, Context, check_query
 from protocol.errors import (
@@ -262,7 +262,7 @@ class FleetClient:
 
     def wait_for_server(self, timeout: float = 10.0, poll_s: float = 0.1) -> ServerStatus:
         """Block until a ready server is known; its status (as :meth:`IdfClient.wait_for_server`)."""
-        check_seconds(poll_s, "poll_s")  # kept for IdfClient's signature; servers are followed by events
+        check_timeout(poll_s, "poll_s")  # kept for IdfClient's signature; servers are followed by events
         sid = self.wait_for_servers(1, timeout)[0]
         with self._lock:
             status = self._servers[sid].status

@@ -59,10 +59,11 @@ class ReplyData:
 MAX_TIMEOUT_S = 86_400.0  # a day; inf overflows Zenoh's Duration, > threading.TIMEOUT_MAX (~9.2e9 s) the queues' waits
 
 
-def check_timeout(timeout: object) -> float:
-    """A request timeout in seconds, in (0, MAX_TIMEOUT_S] (InvalidArgumentError otherwise)."""
+def check_timeout(timeout: object, name: str = "timeout") -> float:
+    """A duration in seconds (a request timeout, a poll interval: ``name`` in the message), in
+    (0, MAX_TIMEOUT_S] (InvalidArgumentError otherwise: NaN, inf, ≤ 0, not a number)."""
     if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not 0 < timeout <= MAX_TIMEOUT_S:
-        raise InvalidArgumentError(f"timeout: expected a number of seconds in (0, {MAX_TIMEOUT_S:g}], got {timeout!r}")
+        raise InvalidArgumentError(f"{name}: expected a number of seconds in (0, {MAX_TIMEOUT_S:g}], got {timeout!r}")
     return float(timeout)
 
 

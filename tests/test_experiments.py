@@ -461,7 +461,7 @@ def test_unwritable_out_or_log_dir_fails_before_any_trial(tmp_path, capsys, monk
     # a results folder still to be made, a log folder still to be made: fine
     ExperimentConfig("qp-ik", out=str(tmp_path / "new" / "deep" / "r.json"),
                      log_dir=str(tmp_path / "logs" / "a")).check_paths()
-    assert not (tmp_path / "new").exists() and not list(tmp_path.glob(".exp-probe-*"))
+    assert not (tmp_path / "new").exists() and not list(tmp_path.glob(".idf-probe-*"))
 
 
 def test_checkpoint_is_removed_only_after_the_outputs_are_written(tmp_path, capsys, monkeypatch):

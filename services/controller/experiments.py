@@ -64,13 +64,13 @@ import math
 import os
 import platform
 import sys
-import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
+from idf import validate
 from idf.cpus import format_cpus, online_cpus
 from idf.errors import ConfigError, IdfError
 from services.controller.experiment_report import (
@@ -200,29 +200,17 @@ class ExperimentConfig:
 
     def check_paths(self) -> None:
         """Before any trial runs: ``out`` (and the checkpoint, Markdown and PNG beside it) can be
-        written, ``log_dir`` is not a file. A run that fails here loses nothing."""
+        written, its folder made if missing; ``log_dir`` is not a file. A run that fails here loses
+        nothing."""
         out = Path(self.out)
         if not out.name or out.name in (".", ".."):
             raise ConfigError(f"out: {self.out!r} names no file")
         for path in (out, self.checkpoint_path, out.with_suffix(".md"), out.with_suffix(".png")):
-            if path.is_dir():
-                raise ConfigError(f"out: {str(path)!r} is a directory; expected a results file path")
-            if path.exists() and not os.access(path, os.W_OK):
-                raise ConfigError(f"out: {str(path)!r} is not writable")
-        parent = _nearest_existing(out.parent)  # made by the run if missing: this must allow that
-        if not parent.is_dir():
-            raise ConfigError(f"out: {str(parent)!r} (in the path of {self.out!r}) is not a directory")
-        if not _can_create_in(parent):
-            raise ConfigError(f"out: directory {str(parent)!r} is not writable (for {self.out!r})")
+            validate.output_path(path, "out", make_folder=True)
         if self.log_dir is not None:
-            log_dir = Path(self.log_dir)
-            if log_dir.exists() and not log_dir.is_dir():
+            if Path(self.log_dir).exists() and not Path(self.log_dir).is_dir():
                 raise ConfigError(f"log_dir: {self.log_dir!r} exists and is not a directory")
-            anc = _nearest_existing(log_dir)
-            if not anc.is_dir():
-                raise ConfigError(f"log_dir: {str(anc)!r} (in the path of {self.log_dir!r}) is not a directory")
-            if not _can_create_in(anc):
-                raise ConfigError(f"log_dir: directory {str(anc)!r} is not writable")
+            validate.writable_folder(self.log_dir, "log_dir")
 
     def identity(self) -> dict:
         """What a checkpoint must have been made with to be resumed by this run."""
@@ -230,22 +218,6 @@ class ExperimentConfig:
                 "device": self.device,  # the server's device picks its default precision (fp16x3 on CUDA, fp32 on the CPU)
                 "control_period_s": self.period_s, "hold_s": self.hold_s, "max_sim_s": self.max_sim_s,
                 "arms": {a.name: list(a.flags) for a in arms_for(self)}}
-
-
-def _nearest_existing(path: Path) -> Path:
-    """``path`` or its nearest ancestor that exists (what creating ``path`` would write into)."""
-    while not path.exists() and path != path.parent:
-        path = path.parent
-    return path
-
-
-def _can_create_in(directory: Path) -> bool:
-    """Whether a file can be created in ``directory`` (tried: permission bits mislead root, /proc)."""
-    try:
-        with tempfile.NamedTemporaryFile(dir=directory, prefix=".exp-probe-"):
-            return True
-    except OSError:
-        return False
 
 
 @dataclass(frozen=True)
