@@ -84,10 +84,10 @@ def _serve(args: argparse.Namespace) -> int:
         trace.append({"cb": pc()})
         return on_query(self, query)
 
-    def traced_handle(self, queries):
+    def traced_handle(self, queries, received):
         record = trace[-1]  # (after the reply the client's next query may append the next one)
         record["handle"] = pc()
-        out = handle(self, queries)
+        out = handle(self, queries, received)
         record["done"] = pc()
         return out
 

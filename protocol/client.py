@@ -96,7 +96,8 @@ class IdfClient:
 
         ``mode``: "min" → (B, K) + argmin, "pairs" (B == P) → (B, K), "grid" → (B, P, K).
         ``links``: indices or names (names are looked up in the server status once).
-        ``timeout`` s bounds the whole round trip.
+        ``timeout`` s bounds the whole round trip; the query carries it (``timeout_s``), so a
+        server answers TIMEOUT rather than compute a query this client no longer waits for.
         ``server_id``: None sends on the shared key (one of the servers answers); an id sends on
         that server's own key ``<ns>/<robot>/distance/<server_id>``.
         ``argmin=False`` (mode "min"): the reply leaves the arg-min indices out (``argmin`` None),
@@ -166,7 +167,8 @@ class IdfClient:
 
     def _send(self, dq: DistanceQuery, key: str, timeout: float, on_first: Callable[[ReplyData | None], None]) -> None:
         """Send ``dq`` on ``key`` without blocking; ``on_first`` is called once, from a Zenoh thread,
-        with the first reply or with None when the get ends without one."""
+        with the first reply or with None when the get ends without one. The query states
+        ``timeout`` as its ``timeout_s`` (a retried share of a fleet query: the time left)."""
         lock, called = threading.Lock(), [False]
 
         def once(value: ReplyData | None) -> None:
@@ -176,6 +178,8 @@ class IdfClient:
                 called[0] = True
             on_first(value)
 
+        if dq.timeout_s != timeout:
+            dq = dataclasses.replace(dq, timeout_s=timeout)
         self.session.get(
             key, zenoh.handlers.Callback(lambda reply: once(ReplyData.of(reply)), lambda: once(None), indirect=False),
             payload=encode(dq), encoding=_QUERY_ENCODING, timeout=timeout, target=_TARGET, consolidation=_CONSOLIDATION,
@@ -185,7 +189,7 @@ class IdfClient:
         check_timeout(timeout)
         return DistanceQuery(q=q, points=points, mode=mode, radii=radii, gradients=gradients,
                              links=() if links is None else self._resolve_links(links, timeout),
-                             request_id=next(self._ids) & _UINT64, omit_argmin=not argmin)
+                             request_id=next(self._ids) & _UINT64, omit_argmin=not argmin, timeout_s=timeout)
 
     def _finish(self, dq: DistanceQuery, first: ReplyData | None, t0: float, timeout: float,
                 key: str | None = None) -> DistanceResult:

@@ -42,7 +42,8 @@ from protocol.messages import (
 )
 from protocol.tensors import FLOAT, INT, from_tensor, to_tensor
 
-PROTOCOL_VERSION = (1, 2)  # (major, minor); SPEC.md "Versioning" (1.1: DistanceQuery.omit_argmin, 1.2: EpisodeMetrics.at_goal_since_s)
+PROTOCOL_VERSION = (1, 3)  # (major, minor); SPEC.md "Versioning" (1.1: DistanceQuery.omit_argmin,
+# 1.2: EpisodeMetrics.at_goal_since_s, 1.3: DistanceQuery.timeout_s)
 DEFAULT_DOF = 7            # the Panda arm
 DEFAULT_LINKS = 9          # link0..link7, hand
 REPLY_ENVELOPE_BYTES = 4096  # a reply's bytes besides its arrays: ids (<= 256 B each), tensor headers, version
@@ -125,6 +126,7 @@ def _query_to_pb(m: DistanceQuery, out: pb.DistanceQuery) -> None:
     out.gradients = m.gradients
     out.links[:] = list(m.links)
     out.omit_argmin = m.omit_argmin
+    out.timeout_s = m.timeout_s
 
 
 def _reply_to_pb(m: DistanceReply, out: pb.DistanceReply) -> None:
@@ -177,7 +179,7 @@ def _goal_to_pb(m: Goal, out: pb.Goal) -> None:
 def _status_to_pb(m: ServerStatus, out: pb.ServerStatus) -> None:
     out.stamp_ns = m.stamp_ns
     for name in ("server_id", "robot", "model_id", "device", "software_version", "ready", "uptime_s",
-                 "requests_ok", "requests_invalid", "requests_failed", "dof"):
+                 "requests_ok", "requests_invalid", "requests_failed", "requests_expired", "dof"):
         setattr(out, name, getattr(m, name))
     lat = m.compute_latency
     for name in ("count", "mean_s", "p50_s", "p90_s", "p99_s", "max_s"):
@@ -267,6 +269,7 @@ def _query_from_pb(p: pb.DistanceQuery, ctx: Context) -> DistanceQuery:
         links=tuple(p.links),
         request_id=p.request_id,
         omit_argmin=p.omit_argmin,
+        timeout_s=p.timeout_s,
     )
     check_query(query, ctx)
     return query
@@ -413,6 +416,7 @@ def _status_from_pb(p: pb.ServerStatus, ctx: Context) -> ServerStatus:
         requests_ok=p.requests_ok,
         requests_invalid=p.requests_invalid,
         requests_failed=p.requests_failed,
+        requests_expired=p.requests_expired,
         compute_latency=LatencyStats(lat.count, lat.mean_s, lat.p50_s, lat.p90_s, lat.p99_s, lat.max_s),
         dof=p.dof,
         joint_names=tuple(_string(n, "joint_names[]", ms) for n in p.joint_names),

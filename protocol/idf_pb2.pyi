@@ -90,7 +90,7 @@ class Error(_message.Message):
     def __init__(self, code: _Optional[_Union[ErrorCode, str]] = ..., message: _Optional[str] = ...) -> None: ...
 
 class DistanceQuery(_message.Message):
-    __slots__ = ("request_id", "mode", "q", "points", "radii", "gradients", "links", "omit_argmin", "version")
+    __slots__ = ("request_id", "mode", "q", "points", "radii", "gradients", "links", "omit_argmin", "timeout_s", "version")
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
     Q_FIELD_NUMBER: _ClassVar[int]
@@ -99,6 +99,7 @@ class DistanceQuery(_message.Message):
     GRADIENTS_FIELD_NUMBER: _ClassVar[int]
     LINKS_FIELD_NUMBER: _ClassVar[int]
     OMIT_ARGMIN_FIELD_NUMBER: _ClassVar[int]
+    TIMEOUT_S_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     request_id: int
     mode: QueryMode
@@ -108,8 +109,9 @@ class DistanceQuery(_message.Message):
     gradients: bool
     links: _containers.RepeatedScalarFieldContainer[int]
     omit_argmin: bool
+    timeout_s: float
     version: ProtocolVersion
-    def __init__(self, request_id: _Optional[int] = ..., mode: _Optional[_Union[QueryMode, str]] = ..., q: _Optional[_Union[Tensor, _Mapping]] = ..., points: _Optional[_Union[Tensor, _Mapping]] = ..., radii: _Optional[_Union[Tensor, _Mapping]] = ..., gradients: _Optional[bool] = ..., links: _Optional[_Iterable[int]] = ..., omit_argmin: _Optional[bool] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
+    def __init__(self, request_id: _Optional[int] = ..., mode: _Optional[_Union[QueryMode, str]] = ..., q: _Optional[_Union[Tensor, _Mapping]] = ..., points: _Optional[_Union[Tensor, _Mapping]] = ..., radii: _Optional[_Union[Tensor, _Mapping]] = ..., gradients: _Optional[bool] = ..., links: _Optional[_Iterable[int]] = ..., omit_argmin: _Optional[bool] = ..., timeout_s: _Optional[float] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
 
 class DistanceReply(_message.Message):
     __slots__ = ("request_id", "error", "distances", "gradients", "argmin", "compute_time_s", "model_id", "server_id", "version")
@@ -250,7 +252,7 @@ class Limits(_message.Message):
     def __init__(self, max_payload_bytes: _Optional[int] = ..., max_reply_bytes: _Optional[int] = ..., max_configs: _Optional[int] = ..., max_points: _Optional[int] = ..., max_evaluations: _Optional[int] = ...) -> None: ...
 
 class ServerStatus(_message.Message):
-    __slots__ = ("stamp_ns", "server_id", "robot", "model_id", "device", "software_version", "ready", "uptime_s", "requests_ok", "requests_invalid", "requests_failed", "compute_latency", "dof", "joint_names", "link_names", "limits", "version")
+    __slots__ = ("stamp_ns", "server_id", "robot", "model_id", "device", "software_version", "ready", "uptime_s", "requests_ok", "requests_invalid", "requests_failed", "compute_latency", "dof", "joint_names", "link_names", "limits", "requests_expired", "version")
     STAMP_NS_FIELD_NUMBER: _ClassVar[int]
     SERVER_ID_FIELD_NUMBER: _ClassVar[int]
     ROBOT_FIELD_NUMBER: _ClassVar[int]
@@ -267,6 +269,7 @@ class ServerStatus(_message.Message):
     JOINT_NAMES_FIELD_NUMBER: _ClassVar[int]
     LINK_NAMES_FIELD_NUMBER: _ClassVar[int]
     LIMITS_FIELD_NUMBER: _ClassVar[int]
+    REQUESTS_EXPIRED_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     stamp_ns: int
     server_id: str
@@ -284,8 +287,9 @@ class ServerStatus(_message.Message):
     joint_names: _containers.RepeatedScalarFieldContainer[str]
     link_names: _containers.RepeatedScalarFieldContainer[str]
     limits: Limits
+    requests_expired: int
     version: ProtocolVersion
-    def __init__(self, stamp_ns: _Optional[int] = ..., server_id: _Optional[str] = ..., robot: _Optional[str] = ..., model_id: _Optional[str] = ..., device: _Optional[str] = ..., software_version: _Optional[str] = ..., ready: _Optional[bool] = ..., uptime_s: _Optional[float] = ..., requests_ok: _Optional[int] = ..., requests_invalid: _Optional[int] = ..., requests_failed: _Optional[int] = ..., compute_latency: _Optional[_Union[LatencyStats, _Mapping]] = ..., dof: _Optional[int] = ..., joint_names: _Optional[_Iterable[str]] = ..., link_names: _Optional[_Iterable[str]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
+    def __init__(self, stamp_ns: _Optional[int] = ..., server_id: _Optional[str] = ..., robot: _Optional[str] = ..., model_id: _Optional[str] = ..., device: _Optional[str] = ..., software_version: _Optional[str] = ..., ready: _Optional[bool] = ..., uptime_s: _Optional[float] = ..., requests_ok: _Optional[int] = ..., requests_invalid: _Optional[int] = ..., requests_failed: _Optional[int] = ..., compute_latency: _Optional[_Union[LatencyStats, _Mapping]] = ..., dof: _Optional[int] = ..., joint_names: _Optional[_Iterable[str]] = ..., link_names: _Optional[_Iterable[str]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., requests_expired: _Optional[int] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
 
 class Reset(_message.Message):
     __slots__ = ("positions", "velocities")

@@ -12,6 +12,9 @@ from dataclasses import dataclass, fields
 from protocol.errors import InvalidArgumentError
 
 MiB = 1 << 20
+# The longest duration any timeout may state (s): a day. inf overflows Zenoh's Duration, and more
+# than threading.TIMEOUT_MAX (~9.2e9 s) the queues' waits.
+MAX_TIMEOUT_S = 86_400.0
 
 
 @dataclass(frozen=True)

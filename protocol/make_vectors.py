@@ -74,9 +74,10 @@ def valid_messages() -> dict[str, tuple[str, Message]]:
                              collision_count=0, reached=True, time_to_goal_s=2.75, stamp_ns=3_500_000_000,
                              at_goal_since_s=3.25)
     return {
-        "distance_query_min": ("MIN mode, 2 configurations (FP32) x 3 spheres, gradients on, request 7",
+        "distance_query_min": ("MIN mode, 2 configurations (FP32) x 3 spheres, gradients on, request 7, "
+                               "the client waits 0.25 s (timeout_s)",
                                DistanceQuery(q=_q(2), points=_points(3), mode="min", radii=np.array([0.05, 0.1, 0.0], np.float32),
-                                             gradients=True, request_id=7)),
+                                             gradients=True, request_id=7, timeout_s=0.25)),
         "distance_query_pairs": ("PAIRS mode, FP64, B = P = 2, links 0 and 8 only, no gradients",
                                  DistanceQuery(q=_q(2, np.float64), points=_points(2, np.float64), mode="pairs",
                                                links=(0, 8), request_id=8)),
@@ -108,10 +109,10 @@ def valid_messages() -> dict[str, tuple[str, Message]]:
         "goal": ("end-effector pose goal: position m and quaternion (x, y, z, w)",
                  Goal(position=np.array([0.5, 0.0, 0.4]), quaternion_xyzw=np.array([1.0, 0.0, 0.0, 0.0]),
                       position_tolerance_m=0.01, orientation_tolerance_rad=0.05, stamp_ns=5, sequence=1)),
-        "server_status": ("status of one ready CUDA server",
+        "server_status": ("status of one ready CUDA server (2 failed requests, 1 of them expired: TIMEOUT)",
                           ServerStatus(server_id="gpu0", robot="panda", model_id="idf-mlp-0123456789ab", device="cuda:0",
                                        software_version="idf 0.1.0", ready=True, uptime_s=12.5, requests_ok=1000,
-                                       requests_invalid=3, requests_failed=0,
+                                       requests_invalid=3, requests_failed=2, requests_expired=1,
                                        compute_latency=LatencyStats(1000, 0.0003, 0.00025, 0.0005, 0.001, 0.002),
                                        dof=7, joint_names=JOINTS, link_names=LINKS, stamp_ns=1_700_000_000_000_000_000)),
         "sim_control_reset": ("reset to a configuration with zero velocity",

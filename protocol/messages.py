@@ -35,7 +35,7 @@ from protocol.fields import (
     same,
     set_field,
 )
-from protocol.limits import DEFAULT_LIMITS, Limits
+from protocol.limits import DEFAULT_LIMITS, MAX_TIMEOUT_S, Limits
 
 
 def _store(msg: object, **values: object) -> None:
@@ -98,6 +98,9 @@ class DistanceQuery(Message):
     links: tuple[int, ...] = ()
     request_id: int = 0
     omit_argmin: bool = False  # MIN only: the reply carries no argmin
+    # (1.3) s the client waits for the reply, from sending it (its get timeout); 0 = not said. A
+    # server answers TIMEOUT rather than compute a query it has held longer (SPEC.md §7.1)
+    timeout_s: float = 0.0
 
     def __post_init__(self) -> None:
         if (self.q.ndim if type(self.q) is np.ndarray else np.ndim(self.q)) != 2:
@@ -128,8 +131,11 @@ class DistanceQuery(Message):
         gradients = check_bool(self.gradients, "gradients")
         request_id = check_int(self.request_id, "request_id", 0, UINT64_MAX)
         omit_argmin = check_bool(self.omit_argmin, "omit_argmin")
+        timeout_s = check_float(self.timeout_s, "timeout_s", nonnegative=True)
+        if timeout_s > MAX_TIMEOUT_S:
+            raise InvalidArgumentError(f"timeout_s: expected at most {MAX_TIMEOUT_S:g} s (0 = not said), got {timeout_s}")
         _store(self, q=q, points=points, mode=mode, radii=radii, gradients=gradients, links=links,
-               request_id=request_id, omit_argmin=omit_argmin)
+               request_id=request_id, omit_argmin=omit_argmin, timeout_s=timeout_s)
         if omit_argmin and mode is not QueryMode.MIN:
             raise InvalidArgumentError(f"omit_argmin: only in mode 'min', got mode {mode.value!r}")
 
@@ -444,13 +450,14 @@ class ServerStatus(Message):
     link_names: tuple[str, ...] = ()
     limits: Limits = DEFAULT_LIMITS
     stamp_ns: int = 0
+    requests_expired: int = 0  # (1.3) of requests_failed: answered TIMEOUT, the query's timeout_s passed
 
     def __post_init__(self) -> None:
         for name in ("server_id", "robot", "model_id", "device", "software_version"):
             set_field(self, name, check_str(getattr(self, name), name))
         set_field(self, "ready", check_bool(self.ready, "ready"))
         set_field(self, "uptime_s", check_float(self.uptime_s, "uptime_s", nonnegative=True))
-        for name in ("requests_ok", "requests_invalid", "requests_failed"):
+        for name in ("requests_ok", "requests_invalid", "requests_failed", "requests_expired"):
             set_field(self, name, check_int(getattr(self, name), name, 0, UINT64_MAX))
         if not isinstance(self.compute_latency, LatencyStats):
             raise InvalidArgumentError(f"compute_latency: expected LatencyStats, got {self.compute_latency!r}")

@@ -16,6 +16,13 @@ The handler returns a :class:`DistanceAnswer` or a tuple ``(distances, gradients
 (None for what was not asked). With ``batch_handler``, up to ``max_batch`` queued queries are
 handed over together (Triton-style dynamic batching) and it returns one answer per query, or an
 exception instance for a query that failed.
+
+Deadlines (SPEC.md §7.1): a query that states ``timeout_s`` and has waited longer than that since
+it arrived is answered TIMEOUT without reaching the handler (its client gave up: computing it
+would only delay the others). With ``pass_deadlines=True`` the handlers also get each query's
+deadline — ``handler(query, deadline)``, ``batch_handler(queries, deadlines)``, in
+``time.monotonic()`` seconds, ``math.inf`` for a query without ``timeout_s`` — so they can stop
+a long computation once it has passed (raising :class:`~protocol.errors.RequestTimeoutError`).
 """
 
 from __future__ import annotations
@@ -23,6 +30,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -117,14 +125,16 @@ class DistanceService:
         queue_size: int = 64,
         ready: bool = True,
         spin_s: float = 0.0,
+        pass_deadlines: bool = False,
     ):
         tune_allocator()  # large payloads: no page faults per message (idf/alloc.py)
         self.keys, self.info, self.limits = keys, info, limits
         self._handler, self._batch_handler = handler, batch_handler
+        self._pass_deadlines = bool(pass_deadlines)
         self._started = time.monotonic()
         self._ready = ready
         self._lock = threading.Lock()
-        self._counts = {"ok": 0, "invalid": 0, "failed": 0}
+        self._counts = {"ok": 0, "invalid": 0, "failed": 0, "expired": 0}
         self.latency = LatencyWindow()
         self._worker = QueryWorker(session, keys.distance, self._handle, self._reject,
                                    max_batch=max_batch if batch_handler else 1, max_wait_s=max_wait_s,
@@ -151,6 +161,7 @@ class DistanceService:
             server_id=i.server_id, robot=self.keys.robot, model_id=i.model_id, device=i.device,
             software_version=i.software_version, ready=self._ready, uptime_s=time.monotonic() - self._started,
             requests_ok=counts["ok"], requests_invalid=counts["invalid"], requests_failed=counts["failed"],
+            requests_expired=counts["expired"],
             compute_latency=self.latency.stats(), dof=i.dof, joint_names=i.joint_names, link_names=i.link_names,
             limits=self.limits, stamp_ns=time.time_ns(),
         )
@@ -161,6 +172,8 @@ class DistanceService:
         key = "ok" if code is ErrorCode.OK else "invalid" if code in _CLIENT_CODES else "failed"
         with self._lock:
             self._counts[key] += 1
+            if code is ErrorCode.TIMEOUT:  # the query's timeout_s passed (queued, or stopped by the handler)
+                self._counts["expired"] += 1
 
     def _reply_error(self, query: zenoh.Query, code: ErrorCode, message: str, request_id: int) -> None:
         self._count(code)
@@ -175,9 +188,10 @@ class DistanceService:
         log.warning("%s: rejected a query: %s", self.keys.distance, reason)
         self._reply_error(query, ErrorCode.UNAVAILABLE, reason, 0)
 
-    def _handle(self, queries: list[zenoh.Query]) -> None:
+    def _handle(self, queries: list[zenoh.Query], received: list[float]) -> None:
         decoded: list[tuple[zenoh.Query, DistanceQuery, float]] = []
-        for zq in queries:
+        deadlines: list[float] = []
+        for zq, t_in in zip(queries, received):
             t0 = time.perf_counter()
             if not self._ready:
                 self._reply_error(zq, ErrorCode.UNAVAILABLE, f"server {self.info.server_id} is not ready", 0)
@@ -187,20 +201,30 @@ class DistanceService:
             except ProtocolError as exc:
                 self._reply_error(zq, exc.code, exc.message, exc.request_id)
                 continue
+            deadline = t_in + dq.timeout_s if dq.timeout_s > 0 else math.inf
+            if time.monotonic() >= deadline:  # its client gave up: computing it only delays the others
+                self._expired(zq, dq, time.monotonic() - t_in)
+                continue
             decoded.append((zq, dq, t0))
+            deadlines.append(deadline)
         if not decoded:
             return
-        answers = self._answers([dq for _, dq, _ in decoded])
+        answers = self._answers([dq for _, dq, _ in decoded], deadlines)
         for (zq, dq, t0), answer in zip(decoded, answers):
             try:
                 self._send(zq, dq, t0, answer)
             except Exception:  # noqa: BLE001 - one failed reply (a querier gone) must not cost the others theirs
                 log.exception("request %d: reply not sent", dq.request_id)
 
-    def _answers(self, queries: list[DistanceQuery]) -> list[Answer | BaseException]:
+    def _expired(self, zq: zenoh.Query, dq: DistanceQuery, waited_s: float) -> None:
+        self._reply_error(zq, ErrorCode.TIMEOUT, f"request {dq.request_id} waited {waited_s:.3g} s in the queue of server "
+                          f"{self.info.server_id}, beyond its timeout_s {dq.timeout_s:g} s; not computed", dq.request_id)
+
+    def _answers(self, queries: list[DistanceQuery], deadlines: list[float]) -> list[Answer | BaseException]:
+        extra = (deadlines,) if self._pass_deadlines else ()
         if self._batch_handler is not None and len(queries) > 1:
             try:
-                answers = list(self._batch_handler(queries))
+                answers = list(self._batch_handler(queries, *extra))
             except Exception as exc:  # noqa: BLE001 - every query of the batch fails with it
                 return [exc] * len(queries)
             if len(answers) != len(queries):
@@ -208,9 +232,9 @@ class DistanceService:
                 return [err] * len(queries)
             return answers
         out: list[Answer | BaseException] = []
-        for q in queries:
+        for q, deadline in zip(queries, deadlines):
             try:
-                out.append(self._handler(q))
+                out.append(self._handler(q, deadline) if self._pass_deadlines else self._handler(q))
             except Exception as exc:  # noqa: BLE001 - becomes an error reply
                 out.append(exc)
         return out

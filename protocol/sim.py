@@ -113,7 +113,7 @@ class SimControlService:
     def _reject(self, query: zenoh.Query, reason: str) -> None:
         self._error(query, ErrorCode.UNAVAILABLE, reason, 0)
 
-    def _handle(self, queries: list[zenoh.Query]) -> None:
+    def _handle(self, queries: list[zenoh.Query], received: list[float]) -> None:  # (no deadlines here)
         for zq in queries:
             request_id = 0
             try:

@@ -17,6 +17,7 @@ import zenoh
 
 from protocol.codec import CODECS
 from protocol.errors import InternalError, InvalidArgumentError, RequestTimeoutError, UnavailableError
+from protocol.limits import MAX_TIMEOUT_S
 
 log = logging.getLogger("protocol")
 
@@ -56,7 +57,6 @@ class ReplyData:
         return self.encoding.startswith(PROTOBUF)
 
 
-MAX_TIMEOUT_S = 86_400.0  # a day; inf overflows Zenoh's Duration, > threading.TIMEOUT_MAX (~9.2e9 s) the queues' waits
 
 
 def check_timeout(timeout: object, name: str = "timeout") -> float:
@@ -99,8 +99,9 @@ def spin_until(box: queue.SimpleQueue, seconds: float) -> bool:
 class QueryWorker:
     """A queryable whose queries are handled on one worker thread, never on a Zenoh thread.
 
-    Zenoh's callback only enqueues; the worker takes up to ``max_batch`` queued queries at a time
-    and calls ``handle(queries)``, which must reply to each one. Every query is dropped
+    Zenoh's callback only enqueues, stamping each query with ``time.monotonic()``; the worker takes
+    up to ``max_batch`` queued queries at a time and calls ``handle(queries, received)`` (the
+    stamps, s, for deadlines), which must reply to each one. Every query is dropped
     (finalized) after ``handle`` returns, even if it raised. When ``queue_size`` queries wait,
     ``reject`` replies to a new one immediately (e.g. UNAVAILABLE) so the client is not left
     waiting. ``extra_keys`` declare more queryables feeding the same queue (a server's own
@@ -120,7 +121,7 @@ class QueryWorker:
         self,
         session: zenoh.Session,
         key: str,
-        handle: Callable[[list[zenoh.Query]], None],
+        handle: Callable[[list[zenoh.Query], list[float]], None],
         reject: Callable[[zenoh.Query, str], None],
         *,
         max_batch: int = 1,
@@ -139,7 +140,7 @@ class QueryWorker:
         self._queue_size = max(1, int(queue_size))
         # A SimpleQueue (C, one wake-up per put) and a lock for the bound, instead of queue.Queue
         # (Python locks and conditions): the enqueue/dequeue hop is on every query's path.
-        self._queue: queue.SimpleQueue[zenoh.Query | None] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[tuple[zenoh.Query, float] | None] = queue.SimpleQueue()
         self._enqueue_lock = threading.Lock()
         self._closing = False
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
@@ -152,7 +153,7 @@ class QueryWorker:
                       else f"server queue full ({self._queue_size} queries waiting)" if self._queue.qsize() >= self._queue_size
                       else None)
             if reason is None:
-                self._queue.put(query)
+                self._queue.put((query, time.monotonic()))
                 return
         self._finish(query, reason)
 
@@ -164,7 +165,7 @@ class QueryWorker:
         finally:
             query.drop()
 
-    def _next_batch(self) -> list[zenoh.Query] | None:
+    def _next_batch(self) -> list[tuple[zenoh.Query, float]] | None:
         """The next batch: the first query (blocking), what else is queued, and with ``max_wait_s``
         what comes within that time after the first; None once :meth:`close` was called."""
         if self._spin_s > 0:
@@ -172,7 +173,7 @@ class QueryWorker:
         first = self._queue.get()
         if first is None or self._closing:
             if first is not None:
-                self._finish(first, "server is shutting down")
+                self._finish(first[0], "server is shutting down")
             return None
         batch = [first]
         deadline = time.monotonic() + self._max_wait_s if self._max_wait_s > 0 else 0.0
@@ -194,12 +195,13 @@ class QueryWorker:
 
     def _run(self) -> None:
         while (batch := self._next_batch()) is not None:
+            queries = [q for q, _ in batch]
             try:
-                self._handle(batch)
+                self._handle(queries, [t for _, t in batch])
             except Exception:  # noqa: BLE001 - keep serving; handle() should have replied
                 log.exception("%s: handler failed on a batch of %d", self.key, len(batch))
             finally:
-                for q in batch:
+                for q in queries:
                     q.drop()
 
     def close(self) -> None:
@@ -213,9 +215,9 @@ class QueryWorker:
         self._queue.put(None)
         self._thread.join(timeout=5.0)
         while not self._queue.empty():
-            query = self._queue.get_nowait()
-            if query is not None:
-                self._finish(query, "server is shutting down")
+            item = self._queue.get_nowait()
+            if item is not None:
+                self._finish(item[0], "server is shutting down")
         self._queue.put(None)  # a worker still in handle() after the join timeout stops next
 
     def __enter__(self) -> "QueryWorker":

@@ -273,6 +273,51 @@ def test_timeout_and_unavailable(server_session, client_session):
             IdfClient(client_session, keys=Keys("nobot", NS)).query(Q, Y, timeout=bad)
 
 
+def test_a_query_that_expired_in_the_queue_is_not_computed(server_session, client_session):
+    """A query whose timeout_s passed while it waited behind a slow one is answered TIMEOUT without
+    reaching the handler (its client gave up), counted in requests_expired; handlers built with
+    pass_deadlines get each query's deadline (arrival + timeout_s; inf when it states none)."""
+    keys = Keys("queuebot", NS)
+    started, seen = threading.Event(), []
+
+    def slow(query, deadline):
+        seen.append((query.request_id, query.timeout_s, deadline, time.monotonic()))
+        started.set()
+        time.sleep(0.6)
+        return analytic_handler(query)
+
+    with serve_distance(server_session, keys, slow, ServerInfo("queue0", "m", link_names=LINKS), pass_deadlines=True):
+        c = IdfClient(client_session, keys=keys)
+        c.wait_for_server(timeout=10)
+        first: list = []
+        t = threading.Thread(target=lambda: first.append(c.query(Q, Y, timeout=5.0)))
+        t.start()
+        assert started.wait(5)
+        with pytest.raises(RequestTimeoutError):  # queued behind the first for 0.6 s, beyond its 0.2 s
+            c.query(Q, Y, timeout=0.2)
+        t.join(10)
+        assert len(first) == 1 and first[0].distances.shape == (4, K)
+        s = _wait_status(c, lambda s: s.requests_expired == 1)
+        assert s.requests_failed == 1 and s.requests_ok == 1
+        assert [r[1] for r in seen] == [5.0]  # the expired one never reached the handler
+        _, _, deadline, t_in = seen[0]
+        assert 0 < deadline - t_in <= 5.0  # the deadline counts from the query's arrival
+        # a query stating no timeout_s (an older client) has no deadline
+        dq = DistanceQuery(q=Q, points=Y, request_id=5)
+        assert dq.timeout_s == 0.0
+        replies = list(client_session.get(keys.distance, payload=encode(dq), timeout=5))
+        assert replies and replies[0].ok is not None
+        assert seen[-1][0] == 5 and seen[-1][2] == float("inf")
+
+
+def _wait_status(client: IdfClient, predicate, timeout: float = 5.0):
+    deadline = time.monotonic() + timeout
+    while not predicate(s := client.status()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert predicate(s), s
+    return s
+
+
 def test_status_and_liveliness(client, client_session, server_session, keys):
     s = client.status()
     assert s.server_id == "analytic0" and s.ready and s.link_names == LINKS and s.dof == 7

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,7 @@ from idf.model.torch_model import reference
 from idf.model.weights import Architecture, IdfWeights, load_weights, save_weights
 from idf.robot import load_robot
 from protocol import IdfClient
-from protocol.errors import ErrorCode, ProtocolError
+from protocol.errors import ErrorCode, ProtocolError, RequestTimeoutError
 from protocol.keys import Keys
 from protocol.messages import DistanceQuery, QueryMode
 from protocol.zenoh_config import ZenohOptions, open_session
@@ -406,3 +407,115 @@ def test_server_admits_and_advertises_what_its_engine_evaluates(monkeypatch):
     finally:
         server.close()
         session.close()
+
+
+# ---------------------------------------------------------------- deadlines
+
+
+def _deadline_queries(rng) -> list[DistanceQuery]:
+    q, y = sample(rng, 13, 13)
+    _, pts = sample(rng, 1, 7)
+    radii = rng.uniform(0, 0.05, 7)
+    return [
+        DistanceQuery(q=q, points=y, mode=QueryMode.PAIRS, gradients=True, links=(8, 0, 3)),
+        DistanceQuery(q=q, points=pts, radii=radii, mode=QueryMode.GRID, gradients=True),
+        DistanceQuery(q=q, points=pts, radii=radii, mode=QueryMode.MIN, gradients=True),
+        DistanceQuery(q=q, points=pts, mode=QueryMode.MIN, omit_argmin=True, links=(2,)),
+    ]
+
+
+def test_a_query_with_a_deadline_runs_in_slices_with_the_whole_answer():
+    """Above slice_evaluations a query with a deadline runs in slices of its rows; the answer is the
+    unsliced one (argmin indices over all the points) in every mode, with gradients, radii, links."""
+    engine = IdfEngine(WEIGHTS, device="cpu")
+    sliced = DistanceHandler(engine, ROBOT.lower, ROBOT.upper, slice_evaluations=10)
+    whole = DistanceHandler(engine, ROBOT.lower, ROBOT.upper, slice_evaluations=0)
+    for dq in _deadline_queries(np.random.default_rng(11)):
+        per_row = 1 if dq.mode is QueryMode.PAIRS else dq.n_points
+        n0 = sliced.launches
+        a = sliced(dq, time.monotonic() + 600)
+        assert sliced.launches - n0 == -(-dq.batch // max(1, 10 // per_row)) > 1, dq.mode
+        n0 = sliced.launches
+        sliced(dq)  # no deadline: one launch
+        assert sliced.launches - n0 == 1
+        b = whole(dq, time.monotonic() + 600)
+        np.testing.assert_allclose(a.distances, b.distances, atol=1e-6)
+        assert (a.gradients is None) == (b.gradients is None) and (a.argmin is None) == (b.argmin is None)
+        if b.gradients is not None:
+            np.testing.assert_allclose(a.gradients, b.gradients, atol=1e-5)
+        if b.argmin is not None:
+            np.testing.assert_array_equal(a.argmin, b.argmin)
+
+
+def test_a_query_stops_once_its_deadline_passed():
+    """Past the deadline before its first slice: nothing launched; between slices: it stops there.
+    Both raise RequestTimeoutError (TIMEOUT: its client no longer waits)."""
+    engine = IdfEngine(WEIGHTS, device="cpu")
+    handler = DistanceHandler(engine, ROBOT.lower, ROBOT.upper, slice_evaluations=20)
+    dq = _deadline_queries(np.random.default_rng(12))[1]  # grid, 13 x 7: 7 slices of 2 rows
+    n0 = handler.launches
+    with pytest.raises(RequestTimeoutError, match="after 0 of its 13"):
+        handler(dq, time.monotonic() - 1.0)
+    assert handler.launches == n0
+    run = handler._run
+
+    def slow_run(*args, **kwargs):  # the first slice outlasts the deadline
+        out = run(*args, **kwargs)
+        time.sleep(0.3)
+        return out
+
+    handler._run = slow_run
+    with pytest.raises(RequestTimeoutError) as err:
+        handler(dq, time.monotonic() + 0.2)
+    assert err.value.code is ErrorCode.TIMEOUT and "after 2 of its 13" in str(err.value)
+    assert handler.launches == n0 + 1
+
+
+def test_a_batch_skips_the_queries_whose_deadline_passed():
+    engine = IdfEngine(WEIGHTS, device="cpu")
+    handler = DistanceHandler(engine, ROBOT.lower, ROBOT.upper, slice_evaluations=20)
+    qs = _deadline_queries(np.random.default_rng(13))
+    small = DistanceQuery(q=qs[0].q[:2], points=qs[0].points[:2], mode=QueryMode.PAIRS)
+    now = time.monotonic()
+    out = handler.batch([small, qs[1], qs[2], small], [now + 600, now - 1, now + 600, now - 1])
+    assert isinstance(out[1], RequestTimeoutError) and isinstance(out[3], RequestTimeoutError)
+    np.testing.assert_allclose(out[0].distances, handler(small).distances, atol=1e-6)
+    np.testing.assert_allclose(out[2].distances, handler(qs[2]).distances, atol=1e-6)
+    with pytest.raises(ValueError, match="deadlines"):
+        handler.batch([small], [])
+
+
+@pytest.mark.parametrize("bad", [-1, True, 1.5, "big"])
+def test_slice_evaluations_is_checked(bad):
+    with pytest.raises(ConfigError, match="slice_evaluations"):
+        ServerConfig(slice_evaluations=bad)
+    with pytest.raises(ConfigError, match="slice_evaluations"):
+        DistanceHandler(IdfEngine(WEIGHTS, device="cpu"), ROBOT.lower, ROBOT.upper, slice_evaluations=bad)
+
+
+def test_the_server_stops_a_query_its_client_gave_up_on(stack):
+    """The real server: a large query whose client waits 0.3 s is dropped between slices (TIMEOUT,
+    counted in requests_expired) rather than computed to the end; the server answers the next."""
+    _, _, client, _ = stack
+    rng = np.random.default_rng(14)
+    q, y = sample(rng, 2048, 1024)  # 2^21 evaluations with gradients: tens of seconds on a CPU
+    before = client.status()
+    with pytest.raises(RequestTimeoutError):
+        client.query(q, y, mode="min", gradients=True, timeout=0.3)
+    q2, y2 = sample(rng, 2, 4)
+    res = client.query(q2, y2, mode="min", timeout=60)
+    d, _ = reference(WEIGHTS, np.repeat(q2, 4, 0), np.tile(y2, (2, 1)))
+    assert np.max(np.abs(res.distances - d.reshape(2, 4, 9).min(1))) <= D_TOL
+    after = client.status()
+    assert after.requests_expired - before.requests_expired == 1
+    assert after.requests_failed - before.requests_failed == 1
+
+
+def test_a_second_server_with_a_live_id_is_refused(stack):
+    rdv, session, _, _ = stack  # the stack's server holds the id t0
+    with pytest.raises(ConfigError, match="'t0'.*already serves"):
+        IdfServer(session, ServerConfig(device="cpu", warmup=False, server_id="t0"))
+    out = subprocess.run([sys.executable, "-m", "services.idf_server", "--device", "cpu", "--no-warmup",
+                          "--server-id", "t0"], cwd=ROOT, env=dict(os.environ, IDF_ZENOH_RENDEZVOUS=rdv),
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode != 0 and "already serves" in out.stderr and "Traceback" not in out.stderr

@@ -37,6 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="after each query, poll this long for the next before blocking (ms; 0: off): lower "
                         "latency for frequent queries, a busy core while they come")
     p.add_argument("--q-tolerance", type=float, default=d.q_tolerance, help="rad accepted beyond the joint limits")
+    p.add_argument("--slice-evaluations", type=int, default=None,
+                   help="a query stating its timeout and costing more evaluations than this runs in slices, "
+                        "stopping once its client's timeout passed (default: 32768 on the CPU, 4194304 on CUDA; 0: never)")
     p.add_argument("--no-warmup", action="store_true", help="report ready before compiling the kernels")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"), type=str.upper)
     add_cpu_args(p)
@@ -58,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
             model=args.model, device=args.device, precision=args.precision, namespace=args.namespace,
             server_id=args.server_id, max_batch=args.max_batch, batch_wait_s=args.batch_wait_ms / 1e3,
             queue_size=args.queue_size, q_tolerance=args.q_tolerance, warmup=not args.no_warmup,
-            spin_s=args.spin_ms / 1e3,
+            spin_s=args.spin_ms / 1e3, slice_evaluations=args.slice_evaluations,
         )
         with open_session(args) as session:
             server = IdfServer(session, config)
@@ -72,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
                 status = server.service.status()
                 server.close()
         print(json.dumps({"event": "stopped", "requests_ok": status.requests_ok,
-                          "requests_invalid": status.requests_invalid, "requests_failed": status.requests_failed}),
+                          "requests_invalid": status.requests_invalid, "requests_failed": status.requests_failed,
+                          "requests_expired": status.requests_expired}),
               flush=True)
         return 0
     except IdfError as exc:

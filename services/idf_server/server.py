@@ -13,6 +13,11 @@ from :mod:`protocol.server`; the numbers come from the engine. What this module 
   engine runs them dense, and small distances-only ``min`` queries over different point sets are
   expanded to pairs and run as one ``pairs`` launch (reduced on the host); the rest run one after
   another;
+* deadlines: a query that states ``timeout_s`` (its client's wait) and costs more than
+  ``slice_evaluations`` runs in slices along its configurations (rows), its deadline checked
+  between them; once it has passed the query stops with TIMEOUT (its client gave up) instead of
+  holding the server up for the others. A batch checks each query's deadline before its launch;
+  :mod:`protocol.server` already answers a query that expired in the queue;
 * engine warm-up (kernel compilation) before the server reports ready.
 """
 
@@ -20,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import os
 import socket
 import time
@@ -33,7 +39,9 @@ from idf.errors import ConfigError, ValidationError
 from idf.model.weights import IdfWeights, load_weights
 from idf.robot import load_robot
 from protocol.keys import Keys
+from protocol.errors import RequestTimeoutError
 from protocol.limits import DEFAULT_LIMITS
+from protocol.liveliness import live
 from protocol.messages import DistanceQuery, QueryMode
 from protocol.server import DistanceAnswer, DistanceService, ServerInfo, serve_distance
 from services.idf_server.engine import IdfEngine
@@ -41,6 +49,7 @@ from services.idf_server.engine import IdfEngine
 log = logging.getLogger("idf.server")
 
 DEFAULT_MODEL = Path(__file__).parent / "models" / "panda.npz"
+ID_CHECK_TIMEOUT_S = 0.5  # s the start waits for the liveliness tokens of servers of the same id
 
 
 @dataclass(frozen=True)
@@ -62,8 +71,16 @@ class ServerConfig:
     # After each query, poll for the next one this long (s) before blocking: keeps the core awake
     # for latency-critical clients at the cost of a busy core while they query (0: off).
     spin_s: float = 0.0
+    # A query with a timeout_s and more evaluations than this runs in slices of about this many,
+    # its deadline checked between them (None: by device, SLICE_EVALUATIONS; 0: never sliced)
+    slice_evaluations: int | None = None
 
     def __post_init__(self) -> None:
+        if self.slice_evaluations is not None and (
+                isinstance(self.slice_evaluations, bool) or not isinstance(self.slice_evaluations, int)
+                or self.slice_evaluations < 0):
+            raise ConfigError(f"slice_evaluations: expected an integer ≥ 0 (0: never slice) or None, "
+                              f"got {self.slice_evaluations!r}")
         if self.max_batch < 1:
             raise ConfigError(f"max_batch: expected ≥ 1, got {self.max_batch}")
         if self.queue_size < 1:  # (0 used to become 1 silently)
@@ -80,13 +97,27 @@ class ServerConfig:
         return self.server_id or f"{socket.gethostname()}-{os.getpid()}"
 
 
-class DistanceHandler:
-    """Turns decoded :class:`DistanceQuery` objects into engine launches (transport-free, testable)."""
+# Evaluations per slice of a query with a deadline, by device kind: ~0.4 s on a 2-core CPU (grid
+# with gradients), tens of ms on an H100
+SLICE_EVALUATIONS = {"cpu": 1 << 15, "cuda": 1 << 22}
 
-    def __init__(self, engine: IdfEngine, lower: np.ndarray, upper: np.ndarray, q_tolerance: float = 0.02):
+
+class DistanceHandler:
+    """Turns decoded :class:`DistanceQuery` objects into engine launches (transport-free, testable).
+
+    Deadlines are ``time.monotonic()`` seconds (``math.inf``: none); ``slice_evaluations`` None
+    takes :data:`SLICE_EVALUATIONS` for the engine's device, 0 never slices."""
+
+    def __init__(self, engine: IdfEngine, lower: np.ndarray, upper: np.ndarray, q_tolerance: float = 0.02,
+                 slice_evaluations: int | None = None):
         self.engine = engine
         if not 0.0 <= q_tolerance <= 1.0:  # (NaN fails this too)
             raise ConfigError(f"q_tolerance: expected a value in [0, 1] rad, got {q_tolerance!r}")
+        if slice_evaluations is None:
+            slice_evaluations = SLICE_EVALUATIONS["cuda" if str(engine.device).startswith("cuda") else "cpu"]
+        if isinstance(slice_evaluations, bool) or not isinstance(slice_evaluations, int) or slice_evaluations < 0:
+            raise ConfigError(f"slice_evaluations: expected an integer ≥ 0, got {slice_evaluations!r}")
+        self.slice_evaluations = slice_evaluations
         self.lower = np.asarray(lower, np.float64) - q_tolerance
         self.upper = np.asarray(upper, np.float64) + q_tolerance
         # float32 states are compared with float32 limits rounded outwards (no float64 upcast of
@@ -112,9 +143,43 @@ class DistanceHandler:
         if dq.links and max(dq.links) >= self.engine.n_links:
             raise ValidationError(f"links: index {max(dq.links)} out of range; the model has {self.engine.n_links} links")
 
-    def __call__(self, dq: DistanceQuery) -> DistanceAnswer:
+    def __call__(self, dq: DistanceQuery, deadline: float = math.inf) -> DistanceAnswer:
         self._check(dq)
+        if self._sliced(dq, deadline):
+            return self._answer_sliced(dq, deadline)
         return self._answer(dq)
+
+    # ---------------------------------------------------------------- deadlines
+    def _sliced(self, dq: DistanceQuery, deadline: float) -> bool:
+        """Whether ``dq`` runs in slices: it has a deadline, costs more than a slice, has rows to cut."""
+        return deadline < math.inf and 0 < self.slice_evaluations < dq.evaluations and dq.batch > 1
+
+    @staticmethod
+    def _expired(dq: DistanceQuery, deadline: float, done: str = "") -> RequestTimeoutError | None:
+        if time.monotonic() < deadline:
+            return None
+        return RequestTimeoutError(f"request {dq.request_id}: its timeout_s {dq.timeout_s:g} s passed{done}; "
+                                   "not computed further (its client no longer waits)", dq.request_id)
+
+    def _answer_sliced(self, dq: DistanceQuery, deadline: float) -> DistanceAnswer:
+        """``dq`` in slices of its rows (configurations; and points for pairs), each of at most
+        ``slice_evaluations`` evaluations (at least one row), the deadline checked before each.
+        Rows are independent, so the concatenation is the whole query's answer; min's argmin
+        indices refer to all of the query's points (they are never cut)."""
+        pairs = dq.mode is QueryMode.PAIRS
+        rows = max(1, self.slice_evaluations // (1 if pairs else dq.n_points))
+        parts: list[DistanceAnswer] = []
+        for start in range(0, dq.batch, rows):
+            if (exc := self._expired(dq, deadline, f" after {start} of its {dq.batch} configurations")) is not None:
+                raise exc
+            stop = min(dq.batch, start + rows)
+            points, radii = dq.points, dq.radii
+            if pairs:
+                points = points[start:stop]
+                radii = None if radii is None else radii[start:stop]
+            parts.append(self._run(dq.mode, dq.q[start:stop], points, radii, dq.gradients, dq.links, dq.omit_argmin))
+        join = lambda name: None if getattr(parts[0], name) is None else np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
+        return DistanceAnswer(join("distances"), join("gradients"), join("argmin"))
 
     def _answer(self, dq: DistanceQuery) -> DistanceAnswer:
         """One checked query, one launch."""
@@ -148,17 +213,27 @@ class DistanceHandler:
         radii = b"" if dq.radii is None or not np.any(dq.radii) else dq.radii.tobytes()
         return (dq.mode,) + base + (dq.points.shape, dq.points.tobytes(), radii)
 
-    def batch(self, queries: Sequence[DistanceQuery]) -> list[DistanceAnswer | BaseException]:
-        """One answer (or the exception) per query, in order, with compatible queries fused."""
+    def batch(self, queries: Sequence[DistanceQuery],
+              deadlines: Sequence[float] | None = None) -> list[DistanceAnswer | BaseException]:
+        """One answer (or the exception) per query, in order, with compatible queries fused.
+        A query whose deadline passes before its launch gets a RequestTimeoutError; one that runs
+        in slices (see :meth:`__call__`) runs alone."""
+        deadlines = [math.inf] * len(queries) if deadlines is None else list(deadlines)
+        if len(deadlines) != len(queries):
+            raise ValueError(f"batch: {len(deadlines)} deadlines for {len(queries)} queries")
         out: list[DistanceAnswer | BaseException | None] = [None] * len(queries)
         groups: dict[tuple, list[int]] = {}
+        solo: list[int] = []
         for i, dq in enumerate(queries):
             try:
                 self._check(dq)
             except Exception as exc:  # noqa: BLE001 - this query alone fails
                 out[i] = exc
                 continue
-            groups.setdefault(self._group_key(dq), []).append(i)
+            if self._sliced(dq, deadlines[i]):
+                solo.append(i)
+            else:
+                groups.setdefault(self._group_key(dq), []).append(i)
         self._merge_point_sets(queries, groups)
         chunks = []
         for key, members in groups.items():  # fused launches stay within the engine's max_pairs
@@ -173,6 +248,15 @@ class DistanceHandler:
                 pairs += n
             chunks.append((dense, chunk))
         for dense, members in chunks:
+            live = []
+            for i in members:  # (a long launch before this one may have used up their time)
+                if (exc := self._expired(queries[i], deadlines[i], " before its launch")) is not None:
+                    out[i] = exc
+                else:
+                    live.append(i)
+            if not live:
+                continue
+            members = live
             try:
                 answers = self._fused([queries[i] for i in members], dense)
             except Exception as exc:  # noqa: BLE001 - the fused launch failed: retry one by one
@@ -180,11 +264,16 @@ class DistanceHandler:
                 answers = []
                 for i in members:
                     try:
-                        answers.append(self(queries[i]))
+                        answers.append(self(queries[i], deadlines[i]))
                     except Exception as e:  # noqa: BLE001
                         answers.append(e)
             for i, a in zip(members, answers):
                 out[i] = a
+        for i in solo:
+            try:
+                out[i] = self._answer_sliced(queries[i], deadlines[i])
+            except Exception as exc:  # noqa: BLE001 - this query alone fails
+                out[i] = exc
         return out  # type: ignore[return-value]
 
     @staticmethod
@@ -283,11 +372,20 @@ class IdfServer:
                 f"{config.model}: the model has {weights.arch.dof} joints / {weights.arch.outputs} outputs, robot "
                 f"{robot_name!r} has {len(robot.joint_names)} joints / {len(robot.link_names)} links"
             )
+        keys = Keys(robot=robot_name, namespace=config.namespace)
+        server_id = config.resolved_server_id()
+        if server_id in live(session, keys, "server", timeout=ID_CHECK_TIMEOUT_S):
+            raise ConfigError(
+                f"server_id {server_id!r}: a server with this id already serves {keys.prefix} (its liveliness "
+                f"token {keys.alive('server', server_id)} is held); give each server its own id (a server that "
+                "just died loses its token when its connections close, at most a 10 s lease later)"
+            )
         self.engine = IdfEngine(weights, device=config.device, precision=config.precision)
-        self.handler = DistanceHandler(self.engine, robot.lower, robot.upper, config.q_tolerance)
-        self.keys = Keys(robot=robot_name, namespace=config.namespace)
+        self.handler = DistanceHandler(self.engine, robot.lower, robot.upper, config.q_tolerance,
+                                       config.slice_evaluations)
+        self.keys = keys
         info = ServerInfo(
-            server_id=config.resolved_server_id(),
+            server_id=server_id,
             model_id=weights.model_id,
             device=f"{self.engine.device} ({self.engine.device_name}, {self.engine.precision})",
             dof=weights.arch.dof,
@@ -301,7 +399,7 @@ class IdfServer:
         self.service: DistanceService = serve_distance(
             session, self.keys, self.handler, info, limits=limits,
             batch_handler=self.handler.batch, max_batch=config.max_batch, max_wait_s=config.batch_wait_s,
-            queue_size=config.queue_size, ready=False, spin_s=config.spin_s,
+            queue_size=config.queue_size, ready=False, spin_s=config.spin_s, pass_deadlines=True,
         )
         if config.warmup:
             self.engine.warmup()

@@ -4,6 +4,7 @@
 //! right error code when corrupted.
 
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use idf_client::{check_reply, pb, DistanceRequest, ErrorCode, Mode, ZenohOptions};
 use prost::Message;
@@ -112,7 +113,8 @@ fn the_client_encodes_the_query_vectors_byte_for_byte() {
         let c = &json["content"];
         let req = request_of(c);
         let id = c["request_id"].as_u64().unwrap();
-        assert_eq!(req.to_message(id).encode_to_vec(), bytes, "{name}");
+        let timeout = Duration::from_secs_f64(c["timeout_s"].as_f64().unwrap_or(0.0));
+        assert_eq!(req.to_message(id, timeout).encode_to_vec(), bytes, "{name}");
     }
 }
 
