@@ -35,6 +35,7 @@ plus ``format``, ``version``, ``links``, ``joint_names``, ``idf_version``.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 from dataclasses import asdict, dataclass, field
@@ -47,7 +48,10 @@ from tqdm.auto import tqdm
 from idf import __version__, validate
 from idf.distances import ExactDistance, default_workers, worker_pool
 from idf.errors import ConfigError, IdfError, ValidationError
+from idf.model.data import KEYS, Q_LIMIT_TOL, check_fields, check_limits, read_npz
 from idf.robot import Robot, RobotConfig
+
+log = logging.getLogger("idf.dataset")
 
 FORMAT = "idf-dataset"
 FORMAT_VERSION = 1
@@ -160,33 +164,21 @@ class Dataset:
 
 
 def load_dataset(path: str | os.PathLike) -> Dataset:
-    """Read and check a dataset file written by :func:`write_dataset`."""
+    """Read and check a dataset file written by :func:`write_dataset`: every field (shapes,
+    float32, finite, link names, params) and q within the joint limits of its robot."""
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            missing = {"q", "y", "d", "links", "params"} - set(f.files)
-            if missing:
-                raise ValidationError(f"{path}: not an idf dataset, missing arrays {sorted(missing)}")
-            q, y, d, links, params = f["q"], f["y"], f["d"], f["links"], f["params"]
-    except (OSError, ValueError) as exc:
-        if isinstance(exc, IdfError):
-            raise
-        raise ValidationError(f"{path}: cannot read dataset ({exc})") from exc
-    try:
-        params = json.loads(str(params))
-    except json.JSONDecodeError as exc:
-        raise ValidationError(f"{path}: params is not JSON ({exc})") from exc
-    if not isinstance(params, dict):
-        raise ValidationError(f"{path}: params must be a JSON object, got {type(params).__name__}")
+    raw = read_npz(path, lambda why: ValidationError(f"{path}: cannot read dataset ({why})"), KEYS)
+    missing = sorted(set(KEYS) - raw.keys())
+    if missing:
+        raise ValidationError(f"{path}: not an idf dataset, missing arrays {missing}")
+    for key in ("q", "y", "d"):
+        if raw[key].dtype != np.float32:
+            raise ValidationError(f"{path} {key}: expected dtype float32, got {raw[key].dtype}")
+    q, y, d, links, params = check_fields(raw, str(path))
     if params.get("format") != FORMAT:
         raise ValidationError(f"{path}: params.format is {params.get('format')!r}, expected {FORMAT!r}")
-    n, k = len(q), len(links)
-    for name, arr, cols in (("q", q, None), ("y", y, 3), ("d", d, k)):
-        if arr.ndim != 2 or len(arr) != n or (cols is not None and arr.shape[1] != cols):
-            raise ValidationError(f"{path}: {name} has shape {arr.shape}, expected ({n}, {cols or 'dof'})")
-        if arr.dtype != np.float32:
-            raise ValidationError(f"{path}: {name} has dtype {arr.dtype}, expected float32")
-    return Dataset(q=q, y=y, d=d, links=tuple(str(s) for s in links), params=params)
+    check_limits(q, params, str(path))
+    return Dataset(q=q, y=y, d=d, links=links, params=params)
 
 
 # ------------------------------------------------------------------------------------ sampling
@@ -393,12 +385,15 @@ def write_dataset(
     Finished chunks go to ``<out>.parts/`` as they complete; the final file is written to a
     temporary name and renamed, then the parts folder is removed. With ``resume`` (default) a
     parts folder left by an interrupted run with the same parameters is reused; one made with
-    other parameters is an error (``resume=False`` discards it).
+    other parameters is an error (``resume=False`` discards it); a corrupt chunk in it is
+    regenerated, with a warning. The output paths are checked before any work.
     """
     out = Path(out)
     if out.suffix != ".npz":
         raise ValidationError(f"out: expected a path ending in .npz, got {str(out)!r}")
-    parts = out.with_name(out.stem + ".parts")
+    validate.output_path(out, "out", make_folder=True)
+    parts = parts_folder(out)
+    check_parts_folder(parts, "out")
     ds = _generate(config, workers, progress, parts=(parts, resume))
     ds.save(out)
     for f in [*parts.glob("chunk-*.npz"), *parts.glob("chunk-*.npz.tmp"), parts / "params.json"]:
@@ -406,6 +401,22 @@ def write_dataset(
     if not any(parts.iterdir()):  # never remove files this module did not write
         parts.rmdir()
     return out
+
+
+def parts_folder(out: str | os.PathLike) -> Path:
+    """Where :func:`write_dataset` keeps the finished chunks of ``out`` until it is complete."""
+    out = Path(out)
+    return out.with_name(out.stem + ".parts")
+
+
+def check_parts_folder(folder: Path, flag: str) -> None:
+    """Raise ConfigError unless the parts folder can be created, or exists as a writable folder."""
+    if folder.exists() and not folder.is_dir():
+        raise ConfigError(
+            f"{flag}: {str(folder)!r} (the folder of partial results) exists and is not a directory; "
+            f"move or delete it"
+        )
+    validate.writable_folder(folder, flag)
 
 
 def _generate(
@@ -423,7 +434,7 @@ def _generate(
     folder = None
     if parts is not None:
         folder, resume = parts
-        done = _open_parts(folder, params, resume, config, (q, y, d))
+        done = _open_parts(folder, params, resume, config, (q, y, d), (robot.lower, robot.upper))
     todo = [i for i in range(config.num_chunks) if i not in done]
     bar = tqdm(
         total=n,
@@ -448,9 +459,17 @@ def _generate(
 
 
 def _open_parts(
-    folder: Path, params: dict[str, Any], resume: bool, config: DatasetConfig, arrays: tuple[np.ndarray, ...]
+    folder: Path,
+    params: dict[str, Any],
+    resume: bool,
+    config: DatasetConfig,
+    arrays: tuple[np.ndarray, ...],
+    limits: tuple[np.ndarray, np.ndarray],
 ) -> set[int]:
-    """Prepare the parts folder; load the chunks finished by an earlier run into ``arrays``."""
+    """Prepare the parts folder; load the chunks finished by an earlier run into ``arrays``.
+
+    A chunk file that is torn, foreign or fails a check (:func:`_read_chunk`) is deleted, with a
+    warning, and regenerated: chunk ``i`` depends only on the seed, so the output is the same."""
     folder.mkdir(parents=True, exist_ok=True)
     meta = folder / "params.json"
     old = json.loads(meta.read_text()) if meta.exists() else None
@@ -469,20 +488,42 @@ def _open_parts(
     done = set()
     for f in sorted(folder.glob("chunk-*.npz")):
         try:
-            i = int(f.name[6:12])
+            i = _chunk_index(f, config)
             s, e = config.chunk_bounds(i)
-            with np.load(f, allow_pickle=False) as z:
-                parts = (z["q"], z["y"], z["d"])
-            shapes_ok = all(p.shape == (e - s,) + a.shape[1:] for p, a in zip(parts, arrays))
-            if i >= config.num_chunks or not shapes_ok:
-                raise ValueError("wrong shape")
-        except (ValueError, OSError, KeyError):
-            f.unlink()  # a torn or foreign chunk file: recompute it
+            parts = _read_chunk(f, [(e - s,) + a.shape[1:] for a in arrays], limits)
+        except ValidationError as exc:
+            log.warning("idf-data: %s: bad chunk file (%s); deleted, it is regenerated", f, exc)
+            f.unlink()
             continue
         for a, p in zip(arrays, parts):
             a[s:e] = p
         done.add(i)
     return done
+
+
+def _chunk_index(path: Path, config: DatasetConfig) -> int:
+    """``i`` of ``chunk-<i:06d>.npz``, one of the chunks of ``config``."""
+    stem = path.name[len("chunk-") : -len(".npz")]
+    if not (len(stem) == 6 and stem.isdigit() and int(stem) < config.num_chunks):
+        raise ValidationError(f"not one of chunk-000000.npz .. chunk-{config.num_chunks - 1:06d}.npz of this run")
+    return int(stem)
+
+
+def _read_chunk(
+    path: Path, shapes: list[tuple[int, ...]], limits: tuple[np.ndarray, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """q, y, d of a chunk file: float32 arrays of ``shapes``, finite, q within ``limits``."""
+    raw = read_npz(path, ValidationError, ("q", "y", "d"))
+    out = []
+    for key, shape in zip(("q", "y", "d"), shapes):
+        if key not in raw:
+            raise ValidationError(f"no array {key!r}; a chunk has q, y, d")
+        if raw[key].dtype != np.float32:
+            raise ValidationError(f"{key}: expected dtype float32, got {raw[key].dtype}")
+        out.append(validate.array(raw[key], key, shape, np.float32))
+    validate.within_limits(out[0], *limits, name="q", tol=Q_LIMIT_TOL)
+    q, y, d = out
+    return q, y, d
 
 
 # ------------------------------------------------------------------------------------ summary

@@ -20,6 +20,7 @@ from idf.dataset import (
 )
 from idf.distances import ExactDistance
 from idf.errors import ConfigError, ValidationError
+from idf.robot import load_robot
 from tests.conftest_ground_truth import brute_force_distances
 
 N = 1800
@@ -212,3 +213,150 @@ def test_summary_of_a_file_whose_params_are_not_an_object(tmp_path, capsys):
              d=np.zeros((2, 9), np.float32), links=np.array(["l"] * 9), params=np.array("[1]"))
     assert data_cli.main(["--summary", str(path)]) == 2
     assert "JSON object" in capsys.readouterr().err
+
+
+def _resave(path: Path, src: Path, **over) -> Path:
+    """A copy of the dataset file ``src`` at ``path`` with some arrays replaced."""
+    with np.load(src, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    arrays.update(over)
+    np.savez(path, **arrays)
+    return path
+
+
+def test_cli_checks_every_output_path_before_any_work(
+    tmp_path: Path, ds: Dataset, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from idf.cli import data as data_cli
+
+    calls = []
+    monkeypatch.setattr(data_cli, "write_dataset", lambda *a, **k: calls.append(a))
+    monkeypatch.setattr(data_cli, "load_dataset", lambda *a, **k: calls.append(a) or ds)
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "adir.npz").mkdir()
+    (tmp_path / "set.parts").write_text("x")  # where set.npz keeps its partial results
+    (tmp_path / "plotdir.png").mkdir()  # where plotdir.npz's default overview would go
+    base = ["--samples", "90", "--workers", "1", "--quiet"]
+    for argv, blame in [
+        (["--out", str(tmp_path / "adir.npz")], ("--out: ", "is a directory")),
+        (["--out", str(tmp_path / "afile" / "x.npz")], ("--out: ", "is not a directory")),
+        (["--out", str(tmp_path / "x.h5")], ("--out: ", "should end in one of ['.npz']")),
+        (["--out", str(tmp_path / "set.npz")], ("--out: ", "set.parts", "not a directory")),
+        (["--out", str(tmp_path / "ok.npz"), "--plot", str(tmp_path / "p.txt")], ("--plot: ", "['.png']")),
+        (["--out", str(tmp_path / "ok.npz"), "--plot", str(tmp_path / "afile" / "p.png")], ("--plot: ",)),
+        (["--out", str(tmp_path / "plotdir.npz")], ("--plot: ", "plotdir.png", "is a directory")),
+        (["--summary", str(tmp_path / "s.npz"), "--plot", str(tmp_path / "afile" / "s.png")], ("--plot: ",)),
+    ]:
+        assert idf_data([*base, *argv]) == 2, argv
+        err = capsys.readouterr().err
+        assert all(b in err for b in blame) and err.startswith("idf-data: error: "), (argv, err)
+        assert calls == [], argv  # refused before generating (or loading) anything
+    # --no-plot: the overview path is not needed, so not checked
+    assert idf_data([*base, "--out", str(tmp_path / "plotdir.npz"), "--no-plot"]) == 0
+    assert len(calls) == 2
+
+
+def _corrupt_files(tmp_path: Path, ds: Dataset) -> dict[str, tuple[Path, str]]:
+    good = ds.save(tmp_path / "good.npz")
+    raw = good.read_bytes()
+    (tmp_path / "text.npz").write_text("hello\n")
+    (tmp_path / "cut.npz").write_bytes(raw[: len(raw) // 2])
+    (tmp_path / "empty.npz").write_bytes(b"")
+    (tmp_path / "dir.npz").mkdir()
+    np.save(tmp_path / "single.npy", np.zeros(3))
+    q50 = ds.q.copy()
+    q50[5, 2] = 50.0
+    d_nan = ds.d.copy()
+    d_nan[3, 4] = np.nan
+    r = lambda name, **over: _resave(tmp_path / name, good, **over)  # noqa: E731
+    return {
+        "text": (tmp_path / "text.npz", "no .npz (zip) signature"),
+        "truncated": (tmp_path / "cut.npz", "truncated or corrupt"),
+        "empty": (tmp_path / "empty.npz", "the file is empty"),
+        "directory": (tmp_path / "dir.npz", "is a directory"),
+        "npy": (tmp_path / "single.npy", "single .npy array"),
+        "d-nan": (r("dnan.npz", d=d_nan), r"d: expected finite values, got nan at index [3, 4]"),
+        "links-scalar": (r("l0.npz", links=np.array("link0")), "links: expected a 1-D array of link names"),
+        "links-2d": (r("l2.npz", links=np.array([list(ds.links)])), "links: expected a 1-D array of link names"),
+        "links-numbers": (r("ln.npz", links=np.arange(9)), "links: expected a 1-D array of link names"),
+        "q-1d": (r("q1.npz", q=ds.q[:, 0].copy()), "q: expected shape (N, N), got (1800,)"),
+        "y-columns": (r("y2.npz", y=ds.y[:, :2].copy()), "y: expected shape (1800, 3), got (1800, 2)"),
+        "d-float64": (r("d64.npz", d=ds.d.astype(np.float64)), "d: expected dtype float32, got float64"),
+        "q-strings": (r("qs.npz", q=np.array("abc")), "q: expected dtype float32, got <U3"),
+        "q-outside-limits": (r("q50.npz", q=q50), "q (robot 'panda'): joint 2 value 50 rad at index [5, 2] "
+                                                   "is outside its limits [-2.8973, 2.8973] rad"),
+        "params-not-json": (r("pj.npz", params=np.array("{oops")), "params: not JSON"),
+    }
+
+
+CORRUPT = ["text", "truncated", "empty", "directory", "npy", "d-nan", "links-scalar", "links-2d", "links-numbers",
+           "q-1d", "y-columns", "d-float64", "q-strings", "q-outside-limits", "params-not-json"]
+
+
+@pytest.mark.parametrize("case", CORRUPT)
+def test_summary_of_a_corrupt_file_is_a_clear_error(
+    case: str, tmp_path: Path, ds: Dataset, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path, blame = _corrupt_files(tmp_path, ds)[case]
+    with pytest.raises(ValidationError) as exc:
+        load_dataset(path)
+    assert blame in str(exc.value) and str(path) in str(exc.value) and "pickled" not in str(exc.value)
+    assert idf_data(["--summary", str(path)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err.startswith("idf-data: error: ") and blame in captured.err
+
+
+def test_q_rounded_to_float32_at_a_joint_limit_loads(tmp_path: Path, ds: Dataset) -> None:
+    q = ds.q.copy()
+    upper = load_robot("panda", shared=True).upper
+    q[0] = upper.astype(np.float32)  # float32 rounding may cross a limit by ~1e-7 rad
+    assert np.any(q[0] > upper)
+    assert len(load_dataset(_resave(tmp_path / "edge.npz", ds.save(tmp_path / "good.npz"), q=q))) == N
+
+
+def test_resume_regenerates_corrupt_chunks(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    config = DatasetConfig(samples=500, seed=5, chunk_size=100)
+    out = tmp_path / "set.npz"
+    real = dataset_module._run_chunks
+
+    def interrupted(config, todo, labels, workers, robot):
+        for n, item in enumerate(real(config, todo, labels, workers, robot)):
+            if n == 4:
+                raise KeyboardInterrupt
+            yield item
+
+    monkeypatch.setattr(dataset_module, "_run_chunks", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        write_dataset(config, out, workers=1, progress=False)
+    parts = tmp_path / "set.parts"
+    chunk = [parts / f"chunk-{i:06d}.npz" for i in range(4)]
+    raw = chunk[0].read_bytes()
+    chunk[0].write_bytes(raw[: len(raw) // 2])  # torn write
+    chunk[1].write_text("hello")  # garbage
+    with np.load(chunk[2]) as z:
+        np.savez(chunk[2], q=z["q"][:50], y=z["y"][:50], d=z["d"][:50])  # wrong shapes
+    with np.load(chunk[3]) as z:
+        d = z["d"].copy()
+        d[7, 1] = np.nan
+        np.savez(chunk[3], q=z["q"], y=z["y"], d=d)  # right shapes, a NaN distance
+
+    computed = []
+
+    def recording(config, todo, labels, workers, robot):
+        computed.extend(todo)
+        yield from real(config, todo, labels, workers, robot)
+
+    monkeypatch.setattr(dataset_module, "_run_chunks", recording)
+    with caplog.at_level("WARNING", logger="idf.dataset"):
+        write_dataset(config, out, workers=1, progress=False)
+    assert computed == [0, 1, 2, 3, 4] and not parts.exists()
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warned) == 4
+    for f, why in zip(chunk, ("truncated or corrupt", "no .npz (zip) signature", "expected shape (100, 7)",
+                              "expected finite values")):
+        assert any(str(f) in w and why in w and "regenerat" in w for w in warned), (f, warned)
+    fresh = generate_dataset(config, workers=1)  # the regenerated chunks are those of the seed
+    for key in ("q", "y", "d"):
+        np.testing.assert_array_equal(getattr(load_dataset(out), key), getattr(fresh, key))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import warnings
 import sys
@@ -438,3 +439,62 @@ def test_cli_output_folders_are_checked_before_work(files, tmp_path, capsys):
     assert eval_cli.main(["--model", str(tmp_path / "m.npz"), "--data", str(files["a"]), "--device", "cpu",
                           "--plot", str(tmp_path / "e.txt")]) == 2
     assert "--plot: " in (err := capsys.readouterr().err) and "should end in one of ['.png']" in err
+
+
+def test_eval_refuses_configurations_outside_the_joint_limits(files, tmp_path, capsys):
+    from idf.cli import evaluate as eval_cli
+    from idf.model.weights import IdfWeights
+
+    model = tmp_path / "m.npz"
+    save_weights(model, IdfWeights.random(Architecture(hidden=(8, 8), skip_layer=1),
+                                          meta={"robot": "panda", "link_names": list(LINKS)}))
+    arrays = synthetic(50, 6)
+    arrays["q"][7, 0] = 50.0
+    np.savez(tmp_path / "q50.npz", **arrays)
+    blame = ("q (robot 'panda'): joint 0 value 50 rad at index [7, 0] is outside its limits "
+             "[-2.8973, 2.8973] rad")
+    with pytest.raises(ValidationError, match=re.escape(blame)):
+        load_dataset(tmp_path / "q50.npz")
+    assert eval_cli.main(["--model", str(model), "--data", str(tmp_path / "q50.npz"), "--device", "cpu",
+                          "--plot", "none"]) == 2
+    captured = capsys.readouterr()
+    assert captured.err.startswith("idf-eval: error: --data[0]") and blame in captured.err and captured.out == ""
+    # float32 rounding of a configuration at a limit is tolerated
+    arrays = synthetic(50, 6)
+    arrays["q"][:] = ROBOT.upper.astype(np.float32)
+    np.savez(tmp_path / "edge.npz", **arrays)
+    assert eval_cli.main(["--model", str(model), "--data", str(tmp_path / "edge.npz"), "--device", "cpu",
+                          "--plot", "none"]) == 0
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("case", ["text", "truncated", "empty", "directory", "missing", "npy"])
+def test_a_file_that_is_not_an_npz_is_a_clear_weights_error(tmp_path, case):
+    good = tmp_path / "good.npz"
+    save_weights(good, _tiny_weights())
+    raw = good.read_bytes()
+    path = tmp_path / "m.npz"
+    why = {"text": "no .npz (zip) signature", "truncated": "truncated or corrupt", "empty": "the file is empty",
+           "directory": "is a directory", "missing": "no such file", "npy": "single .npy array"}[case]
+    if case == "text":
+        path.write_text("hello")
+    elif case == "truncated":
+        path.write_bytes(raw[: len(raw) // 2])
+    elif case == "empty":
+        path.write_bytes(b"")
+    elif case == "directory":
+        path.mkdir()
+    elif case == "npy":
+        path = tmp_path / "m.npy"
+        np.save(path, np.zeros(3))
+    with pytest.raises(ModelFormatError) as exc:
+        load_weights(path)
+    msg = str(exc.value)
+    assert msg.startswith(f"{path}: not a readable .npz weights file (") and why in msg, msg
+    assert "pickled" not in msg
+
+
+def _tiny_weights():
+    from idf.model.weights import IdfWeights
+
+    return IdfWeights.random(Architecture(hidden=(8, 8), skip_layer=1), meta={"robot": "panda"})

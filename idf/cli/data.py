@@ -6,6 +6,7 @@
 Generation writes finished chunks to ``<out>.parts/`` and renames the final file into place, so
 an interrupted run leaves no corrupt output; rerunning the same command resumes. At the end it
 prints the summary (JSON) and saves a PNG overview next to the output (``--no-plot`` to skip).
+Every output path (the dataset, its parts folder, the overview) is checked before any work.
 """
 
 from __future__ import annotations
@@ -15,7 +16,16 @@ import json
 import sys
 from pathlib import Path
 
-from idf.dataset import DatasetConfig, load_dataset, plot_dataset, summarize_dataset, write_dataset
+from idf import validate
+from idf.dataset import (
+    DatasetConfig,
+    check_parts_folder,
+    load_dataset,
+    parts_folder,
+    plot_dataset,
+    summarize_dataset,
+    write_dataset,
+)
 from idf.distances import default_workers
 from idf.errors import IdfError
 
@@ -63,10 +73,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _check_outputs(out: Path | None, plot: Path | None) -> None:
+    """Every path a run writes, checked before its work: the dataset, its parts folder, the plot."""
+    if out is not None:
+        validate.output_path(out, "--out", suffixes=(".npz",), make_folder=True)
+        check_parts_folder(parts_folder(out), "--out")
+    if plot is not None:
+        validate.output_path(plot, "--plot", suffixes=(".png",), make_folder=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.summary is not None:
+            _check_outputs(None, None if args.no_plot else args.plot)
             ds = load_dataset(args.summary)
             if args.plot is not None and not args.no_plot:
                 plot_dataset(ds, args.plot)
@@ -86,10 +106,12 @@ def main(argv: list[str] | None = None) -> int:
             chunk_size=args.chunk_size,
         )
         out = args.out or Path("data") / f"{Path(config.robot).stem}-{_human(config.samples)}.npz"
+        plot = None if args.no_plot else args.plot or out.with_suffix(".png")
+        _check_outputs(out, plot)
         write_dataset(config, out, workers=args.workers, progress=not args.quiet, resume=not args.fresh)
         ds = load_dataset(out)
-        if not args.no_plot:
-            plot = plot_dataset(ds, args.plot or out.with_suffix(".png"))
+        if plot is not None:
+            plot = plot_dataset(ds, plot)
             print(f"idf-data: wrote {out} and {plot}", file=sys.stderr)
         else:
             print(f"idf-data: wrote {out}", file=sys.stderr)

@@ -92,8 +92,7 @@ class QpIkConfig:
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v):
                 raise ConfigError(f"{f.name}: expected a finite number, got {v!r}")
         positive = ("dt", "position_weight", "damping", "position_gain", "orientation_gain",
-                    "max_linear_speed", "max_angular_speed", "collision_gain", "slack_linear_weight",
-                    "tolerance", "max_iterations")
+                    "max_linear_speed", "max_angular_speed", "collision_gain", "slack_linear_weight")
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name}: expected > 0, got {getattr(self, name)!r}")
@@ -101,6 +100,10 @@ class QpIkConfig:
                      "collision_margin", "slack_quadratic_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: expected ≥ 0, got {getattr(self, name)!r}")
+        if not (self.max_iterations >= 1 and float(self.max_iterations).is_integer()):  # Clarabel's max_iter
+            raise ConfigError(f"max_iterations: expected a whole number ≥ 1, got {self.max_iterations!r}")
+        if not 0.0 < self.tolerance < 1.0:  # gap and feasibility: 1 would accept any point
+            raise ConfigError(f"tolerance: expected a tolerance in (0, 1), got {self.tolerance!r}")
         for name in ("velocity_fraction", "acceleration_fraction"):
             v = getattr(self, name)
             if v is not None and not 0.0 < v <= 1.0:
@@ -109,6 +112,19 @@ class QpIkConfig:
             raise ConfigError(
                 f"influence_distance: {self.influence_distance!r} m must exceed collision_margin "
                 f"{self.collision_margin!r} m, or constraints would switch on only inside the margin"
+            )
+
+    def check_robot(self, robot: Robot) -> None:
+        """Raise ConfigError unless ``joint_margin`` leaves every joint of ``robot`` a non-empty
+        range: 2·margin < upper − lower (else the position box lower + m ≤ q ≤ upper − m is
+        inverted). Checked where a config meets its robot (:func:`build_qp`, the controllers)."""
+        width = robot.upper - robot.lower
+        j = int(np.argmin(width))
+        if not 2.0 * self.joint_margin < width[j]:
+            raise ConfigError(
+                f"joint_margin: {self.joint_margin:g} rad leaves joint {j} of robot {robot.name!r} no range "
+                f"(limits [{robot.lower[j]:.6g}, {robot.upper[j]:.6g}] rad); expected a margin "
+                f"< {width[j] / 2:g} rad, half its narrowest joint range"
             )
 
 
@@ -362,6 +378,7 @@ def build_qp(
     acceleration box. q_posture: target of the posture term (default: the middle of the limits).
     """
     cfg = config
+    cfg.check_robot(robot)
     q = robot.check_q(q, limits=False)
     n = robot.dof
     dq = None if dq is None else validate.array(dq, "dq", (n,))

@@ -8,6 +8,10 @@ A dataset file is an ``.npz`` with (N samples, dof joints, K links)::
     links   (K,)     str       link names, in the order of d's columns
     params  ()       str       JSON: how the file was generated (seed, sampler, robot, ...)
 
+Every part is checked on load: those shapes, finite numbers, string link names, params a JSON
+object, and q within the joint limits of ``params["robot"]`` (a name or .toml path; the Panda
+when absent), give or take float32 rounding (:data:`Q_LIMIT_TOL`).
+
 Several files are concatenated in the order given (a large dataset may arrive in parts); they must
 agree on ``links`` and ``dof``. Each part is identified by the sha256 of its arrays (not of the
 file, whose zip headers carry timestamps).
@@ -21,14 +25,17 @@ import os
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
 from idf import validate
-from idf.errors import ValidationError
+from idf.errors import ConfigError, IdfError, ValidationError
 
 KEYS = ("q", "y", "d", "links", "params")
+Q_LIMIT_TOL = 1e-5  # rad: how far a stored q may pass a joint limit (float32 rounding is ~2e-7)
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")  # a zip with members, an empty zip
+_NPY_MAGIC = b"\x93NUMPY"
 
 
 @dataclass(frozen=True)
@@ -93,34 +100,98 @@ def arrays_sha256(q: np.ndarray, y: np.ndarray, d: np.ndarray, links: Sequence[s
     return h.hexdigest()
 
 
-def _load_part(path: Path, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[str, ...], dict]:
+def read_npz(
+    path: str | os.PathLike, error: Callable[[str], IdfError], keys: Sequence[str] | None = None
+) -> dict[str, np.ndarray]:
+    """The arrays ``keys`` (default: all; absent ones are left out) of the ``.npz`` at ``path``,
+    never unpickled. Anything else raises ``error(reason)``, the reason naming what the file is
+    instead: missing, a directory, empty, no zip (text, pickle, ...), a single .npy, truncated."""
+    path = Path(path)
+    if not path.exists():
+        raise error("no such file")
+    if path.is_dir():
+        raise error("it is a directory")
     try:
-        z = np.load(path, allow_pickle=False)
-        if not isinstance(z, np.lib.npyio.NpzFile):
-            raise ValueError(f"holds a single {type(z).__name__}, not named arrays")
-        with z:
-            raw = {k: z[k] for k in KEYS if k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise ValidationError(f"{name}: {path} is not a readable dataset .npz ({exc})") from exc
-    missing = [k for k in KEYS if k not in raw]
-    if missing:
-        raise ValidationError(f"{name}: {path} lacks arrays {missing}; a dataset file has {list(KEYS)}")
+        with open(path, "rb") as f:
+            head = f.read(16)
+    except OSError as exc:
+        raise error(f"cannot open it: {exc.strerror or exc}") from exc
+    if not head:
+        raise error("the file is empty")
+    if head.startswith(_NPY_MAGIC):
+        raise error("it holds a single .npy array, not named arrays")
+    if head[:4] not in _ZIP_MAGIC:
+        raise error(f"no .npz (zip) signature; the file starts with {head!r}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in (z.files if keys is None else [k for k in keys if k in z.files])}
+    except (zipfile.BadZipFile, EOFError) as exc:
+        raise error(f"truncated or corrupt .npz: {exc}") from exc
+    except (OSError, ValueError) as exc:
+        raise error(str(exc)) from exc
+
+
+def check_fields(
+    raw: dict[str, np.ndarray], where: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[str, ...], dict]:
+    """q (N, dof), y (N, 3), d (N, K) float32 finite, links (K,) names and params (a JSON object)
+    of a dataset file's arrays ``raw`` (all of :data:`KEYS`); errors start with ``where``."""
     links = raw["links"]
-    if links.dtype.kind not in "US" or links.ndim != 1:
-        raise ValidationError(f"{name}: {path} 'links' must be a 1-D string array, got {links.dtype} {links.shape}")
+    if links.dtype.kind not in "US" or links.ndim != 1 or links.size == 0:
+        raise ValidationError(
+            f"{where} links: expected a 1-D array of link names (strings), got {links.dtype} shape {links.shape}"
+        )
     links = tuple(str(s) for s in links)
-    q = validate.array(raw["q"], f"{name} ({path}) q", (None, None), np.float32)
+    q = validate.array(raw["q"], f"{where} q", (None, None), np.float32)
     n = q.shape[0]
-    y = validate.array(raw["y"], f"{name} ({path}) y", (n, 3), np.float32)
-    d = validate.array(raw["d"], f"{name} ({path}) d", (n, len(links)), np.float32)
-    if n == 0:
-        raise ValidationError(f"{name}: {path} holds no samples")
+    y = validate.array(raw["y"], f"{where} y", (n, 3), np.float32)
+    d = validate.array(raw["d"], f"{where} d", (n, len(links)), np.float32)
     try:
         params = json.loads(str(raw["params"]))
     except json.JSONDecodeError as exc:
-        raise ValidationError(f"{name}: {path} 'params' is not a JSON string ({exc})") from exc
+        raise ValidationError(f"{where} params: not JSON ({exc}); expected a JSON object string") from None
     if not isinstance(params, dict):
-        raise ValidationError(f"{name}: {path} 'params' must be a JSON object, got {type(params).__name__}")
+        raise ValidationError(f"{where} params: expected a JSON object, got a JSON {type(params).__name__}")
+    return q, y, d, links, params
+
+
+def check_limits(
+    q: np.ndarray, params: dict, where: str, limits: tuple[Sequence[float], Sequence[float]] | None = None
+) -> None:
+    """Raise unless every configuration of ``q`` (N, dof) lies within the joint limits (rad,
+    ± :data:`Q_LIMIT_TOL`): ``limits`` (lower, upper) if given, else those of the robot named by
+    ``params['robot']`` (a name or .toml path; the Panda when absent)."""
+    if limits is None:
+        from idf.robot import load_robot
+
+        spec = params.get("robot", "panda")
+        if not isinstance(spec, str):
+            raise ValidationError(f"{where} params.robot: expected a robot name or .toml path, got {spec!r}")
+        try:
+            robot = load_robot(spec, shared=True)
+        except ConfigError as exc:
+            raise ConfigError(f"{where} params.robot: {exc}") from None
+        lower, upper, who = robot.lower, robot.upper, f"robot {robot.name!r}"
+    else:
+        lower, upper = (np.asarray(v, np.float64) for v in limits)
+        who = "limits"
+    if q.shape[1] != len(lower):
+        raise ValidationError(f"{where} q: expected {len(lower)} joints ({who}), got {q.shape[1]}")
+    validate.within_limits(q, lower, upper, f"{where} q ({who})", tol=Q_LIMIT_TOL)
+
+
+def _load_part(
+    path: Path, name: str, limits: tuple[Sequence[float], Sequence[float]] | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[str, ...], dict]:
+    raw = read_npz(path, lambda why: ValidationError(f"{name}: {path} is not a readable dataset .npz ({why})"), KEYS)
+    missing = [k for k in KEYS if k not in raw]
+    if missing:
+        raise ValidationError(f"{name}: {path} lacks arrays {missing}; a dataset file has {list(KEYS)}")
+    where = f"{name} ({path})"
+    q, y, d, links, params = check_fields(raw, where)
+    if len(q) == 0:
+        raise ValidationError(f"{name}: {path} holds no samples")
+    check_limits(q, params, where, limits)
     return q, y, d, links, params
 
 
@@ -129,8 +200,12 @@ def load_dataset(
     expect_links: Sequence[str] | None = None,
     expect_dof: int | None = None,
     name: str = "data",
+    limits: tuple[Sequence[float], Sequence[float]] | None = None,
 ) -> Dataset:
-    """Load and concatenate dataset files; check they agree (and match ``expect_*`` if given)."""
+    """Load and concatenate dataset files; check they agree (and match ``expect_*`` if given).
+
+    Every part is checked field by field (:func:`check_fields`) and its q against the joint
+    limits (:func:`check_limits`: ``limits`` if given, else the robot of the part's params)."""
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
     paths = [Path(p) for p in paths]
@@ -141,7 +216,7 @@ def load_dataset(
     for i, path in enumerate(paths):
         if not path.is_file():
             raise ValidationError(f"{name}[{i}]: {path} does not exist or is not a file")
-        q, y, d, links, params = _load_part(path, f"{name}[{i}]")
+        q, y, d, links, params = _load_part(path, f"{name}[{i}]", limits)
         if links0 is None:
             links0 = links
         elif links != links0:

@@ -20,13 +20,13 @@ import hashlib
 
 import json
 import os
-import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from idf.errors import ModelFormatError
+from idf.model.data import read_npz
 
 FORMAT = "idf-mlp"
 FORMAT_VERSION = 1
@@ -176,11 +176,7 @@ def load_weights(
 ) -> IdfWeights:
     """Read and validate a weights file; optionally check it was trained for these links/joints."""
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise ModelFormatError(f"{path}: not a readable .npz weights file ({exc})") from exc
+    data = read_npz(path, lambda why: ModelFormatError(f"{path}: not a readable .npz weights file ({why})"))
     if "meta" not in data:
         raise ModelFormatError(f"{path}: no 'meta' entry; not an {FORMAT} file")
     try:
