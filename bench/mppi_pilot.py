@@ -33,10 +33,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -45,24 +47,37 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from idf.errors import ConfigError, IdfError  # noqa: E402 - after the path set-up
+
 MODEL = ROOT / "services/idf_server/models/panda.npz"
 
 
 def parse_variant(spec: str) -> tuple[str, dict]:
     """'off' | 'on' | 'on:k=v,...' → (label, HeuristicConfig kwargs); a '|k=v,...' tail (MppiConfig
-    overrides of this variant, read by main) is kept in the label and left out here."""
+    overrides of this variant, read by main) is kept in the label and left out here. Unknown fields
+    and values that are not numbers raise ConfigError (the values' ranges: HeuristicConfig's own)."""
+    from dataclasses import fields
+
+    from idf.control.reprojection import HeuristicConfig
+
     head, _, rest = spec.partition("|")[0].partition(":")
     if head not in ("on", "off"):
-        raise SystemExit(f"variant {spec!r}: expected on|off[:field=value,...]")
+        raise ConfigError(f"--variants: {spec!r}, expected on|off[:field=value,...][|mppi_field=value,...]")
+    names = sorted(f.name for f in fields(HeuristicConfig) if f.name != "enabled")
     kw: dict = {"enabled": head == "on"}
     for item in filter(None, rest.split(",")):
         k, _, v = item.partition("=")
+        if k not in names:
+            raise ConfigError(f"--variants {spec!r}: {item!r}, expected field=value with field one of {names}")
         try:
-            val: object = float(v) if k not in ("mode", "evaluation") else v
-        except ValueError:
-            val = v
-        if k == "steps":
-            val = None if v in ("none", "None", "") else int(float(v))
+            if k in ("mode", "evaluation"):
+                val: object = v
+            elif k == "steps":
+                val = None if v in ("none", "None", "") else int(float(v))
+            else:
+                val = float(v)
+        except (ValueError, OverflowError):
+            raise ConfigError(f"--variants {spec!r}: {item!r}, expected a number") from None
         kw[k] = val
     return spec, kw
 
@@ -121,6 +136,107 @@ def mppi_config(kw: dict):
     kw = dict(kw)
     kw["cost"] = CostConfig(**kw.get("cost", {}))
     return MppiConfig(**kw)
+
+
+@dataclass(frozen=True)
+class PilotConfig:
+    """One pilot run (or, with ``merge``, a merge of earlier runs), checked whole in the parent
+    before any trial starts or anything is written (the workers only ever see a checked config);
+    messages name the flag, its value and what was expected. Times: sim s."""
+
+    trials: int = 8
+    first_seed: int = 0
+    particles: int = 100
+    horizon: int = 20
+    control_period: float = 0.01
+    max_sim: float = 8.0
+    hold: float = 0.0
+    variants: tuple[str, ...] = ("off", "on")
+    scenario: str = "fig2"
+    jobs: int = 2
+    mppi: str = ""  # MppiConfig overrides for every variant
+    out: str | None = None  # default bench/results/mppi-pilot-cpu[-<scenario>].json
+    png: str | None = None  # default: out with .png
+    merge: tuple[str, ...] = ()  # run nothing: merge these results into out
+    # derived by __post_init__: label → HeuristicConfig kwargs, --mppi's and each variant's
+    # MppiConfig overrides, and the output paths
+    heuristics: dict = field(init=False, repr=False)
+    mppi_kw: dict = field(init=False, repr=False)
+    per_variant: dict = field(init=False, repr=False)
+    out_path: Path = field(init=False, repr=False)
+    png_path: Path = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        from idf.control.reprojection import HeuristicConfig
+        from idf.sim.scenario import load_scenario
+        from idf.validate import output_path
+
+        for flag, v, lo, what in (("--trials", self.trials, 1, "a positive integer"),
+                                  ("--first-seed", self.first_seed, 0, "an integer ≥ 0"),
+                                  ("--particles", self.particles, 2, "an integer ≥ 2"),
+                                  ("--horizon", self.horizon, 1, "a positive integer"),
+                                  ("--jobs", self.jobs, 1, "a positive integer (worker processes)")):
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ConfigError(f"{flag}: expected {what}, got {v!r}")
+        for flag, v in (("--control-period", self.control_period), ("--max-sim", self.max_sim), ("--hold", self.hold)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ConfigError(f"{flag}: expected a time in s, got {v!r}")
+        for flag, v in (("--control-period", self.control_period), ("--max-sim", self.max_sim)):
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{flag}: expected a positive, finite time in s, got {v!r}")
+        if self.max_sim < self.control_period:
+            raise ConfigError(f"--max-sim: {self.max_sim:g} s is shorter than one --control-period "
+                              f"({self.control_period:g} s); expected at least one period")
+        if not (math.isfinite(self.hold) and self.hold >= 0):
+            raise ConfigError(f"--hold: expected a time ≥ 0 s, got {self.hold!r}")
+        if self.hold >= self.max_sim:
+            raise ConfigError(f"--hold: {self.hold:g} s, expected less than --max-sim {self.max_sim:g} s "
+                              f"(no trial could hold the goal that long)")
+        if not self.variants:
+            raise ConfigError("--variants: none given, expected at least one (the first is the paired baseline)")
+        heuristics: dict = {}
+        for spec in self.variants:
+            if spec in heuristics:
+                raise ConfigError(f"--variants: {spec!r} is given twice, expected distinct variants")
+            label, kw = parse_variant(spec)
+            try:
+                HeuristicConfig(**kw)
+            except ConfigError as exc:
+                raise ConfigError(f"--variants {spec!r}: {exc}") from None
+            heuristics[label] = kw
+        # --mppi for all, then each variant's overrides after a "|" (off|obstacle_prediction=0.3),
+        # each whole MppiConfig built once here: its own checks, before any trial runs
+        mppi_kw = parse_mppi(self.mppi, "--mppi")
+        per_variant = {}
+        for label, heur in heuristics.items():
+            own = parse_mppi(label.partition("|")[2], f"--variants {label!r}")
+            kw = {**mppi_kw, **own, "cost": {**mppi_kw.get("cost", {}), **own.get("cost", {})}}
+            try:
+                mppi_config(dict(kw, particles=self.particles, horizon=self.horizon, control_dt=self.control_period,
+                                 overlap_query=False, seed=self.first_seed + self.trials - 1,
+                                 heuristic=HeuristicConfig(**heur)))
+            except ConfigError as exc:
+                where = f"--variants {label!r}" + (f" with --mppi {self.mppi!r}" if self.mppi else "")
+                raise ConfigError(f"{where}: {exc}") from None
+            per_variant[label] = kw
+        try:
+            load_scenario(self.scenario)
+        except IdfError as exc:
+            raise ConfigError(f"--scenario: {exc}") from None
+        if self.merge and not self.out:
+            raise ConfigError("--merge: needs --out (the merged result's path)")
+        stem = "mppi-pilot-cpu" if self.scenario == "fig2" else f"mppi-pilot-cpu-{Path(self.scenario).stem}"
+        out = Path(self.out) if self.out else ROOT / f"bench/results/{stem}.json"
+        png = Path(self.png) if self.png else out.with_suffix(".png")
+        output_path(out, "--out", (".json",), make_folder=True)  # before the run, not after it
+        output_path(png, "--png", (".png",), make_folder=True)
+        for name, value in (("heuristics", heuristics), ("mppi_kw", mppi_kw), ("per_variant", per_variant),
+                            ("out_path", out), ("png_path", png)):
+            object.__setattr__(self, name, value)
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(range(self.first_seed, self.first_seed + self.trials))
 
 
 def run_trial(args: dict) -> dict:
@@ -306,10 +422,93 @@ def assemble(config: dict, results: list[dict], wall_s: float) -> dict:
     }
 
 
+# what a merged result must hold: its config's keys and each trial's (what summarize, paired,
+# plot and report read), by JSON type
+_NUMBER, _OPTIONAL = "a number", "a number or null"
+RESULT_CONFIG_KEYS = {"scenario": "a string", "particles": "an integer", "horizon": "an integer",
+                      "control_period_s": _NUMBER, "max_sim_s": _NUMBER}
+RESULT_TRIAL_KEYS = {"variant": "a string", "seed": "an integer", "reached": "a boolean", "collisions": "an integer",
+                     "iterations": _OPTIONAL, "min_clearance_m": _NUMBER, "mean_step_ms": _NUMBER,
+                     "heuristic_active_fraction": _NUMBER, "hesitation_s": _NUMBER, "near_obstacle_s": _NUMBER,
+                     "settle_s": _OPTIONAL}
+
+
+def _json_is(value: object, kind: str) -> bool:
+    if kind == "a string":
+        return isinstance(value, str)
+    if kind == "a boolean":
+        return isinstance(value, bool)
+    if value is None:
+        return kind == _OPTIONAL
+    if isinstance(value, bool):
+        return False
+    return isinstance(value, int) if kind == "an integer" else isinstance(value, (int, float))
+
+
+def read_result(path: Path | str) -> dict:
+    """A pilot result file, checked for what :func:`merge` reads (ConfigError naming ``--merge``,
+    the file and what was expected): an object with config, trials and wall_s; the config's
+    variants and seeds; one trial of the expected fields for each (variant, seed)."""
+    p = Path(path)
+    where = f"--merge: {p}"
+    if not p.exists():
+        raise ConfigError(f"{where}: does not exist")
+    if not p.is_file():
+        raise ConfigError(f"{where}: is not a file, expected a pilot result JSON")
+    try:
+        doc = json.loads(p.read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{where}: cannot be read ({exc})") from None
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{where}: is not JSON ({exc}), expected a pilot result") from None
+    shape = "expected a pilot result (an object with config, trials, wall_s)"
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{where}: {shape}, got a {type(doc).__name__}")
+    for key, kind in (("config", dict), ("trials", list), ("wall_s", (int, float))):
+        if not isinstance(doc.get(key), kind) or isinstance(doc.get(key), bool):
+            raise ConfigError(f"{where}: {key!r} missing or of another type ({type(doc.get(key)).__name__}); {shape}")
+    config = doc["config"]
+    for key, kind in RESULT_CONFIG_KEYS.items():
+        if not _json_is(config.get(key), kind):
+            raise ConfigError(f"{where}: config.{key}: {config.get(key)!r}, expected {kind}")
+    for key in ("control_period_s", "max_sim_s"):
+        if not (math.isfinite(config[key]) and config[key] > 0):
+            raise ConfigError(f"{where}: config.{key}: {config[key]!r}, expected a positive time in s")
+    variants, seeds = config.get("variants"), config.get("seeds")
+    if not isinstance(variants, dict) or not variants:
+        raise ConfigError(f"{where}: config.variants: {variants!r}, expected a non-empty object")
+    if (not isinstance(seeds, list) or not seeds or not all(_json_is(s, "an integer") for s in seeds)
+            or len(set(seeds)) != len(seeds)):
+        raise ConfigError(f"{where}: config.seeds: expected a non-empty list of distinct integers, got {seeds!r}")
+    if not isinstance(config.get("mppi", {}), dict):
+        raise ConfigError(f"{where}: config.mppi: {config['mppi']!r}, expected an object of MppiConfig overrides")
+    seen: set = set()
+    for i, t in enumerate(doc["trials"]):
+        if not isinstance(t, dict):
+            raise ConfigError(f"{where}: trial {i}: expected an object, got a {type(t).__name__}")
+        for key, kind in RESULT_TRIAL_KEYS.items():
+            if key not in t:
+                raise ConfigError(f"{where}: trial {i}: {key!r} missing, expected {kind}")
+            if not _json_is(t[key], kind):
+                raise ConfigError(f"{where}: trial {i}: {key} {t[key]!r}, expected {kind}")
+        if t["variant"] not in variants:
+            raise ConfigError(f"{where}: trial {i}: variant {t['variant']!r} is not one of its config's {list(variants)}")
+        if t["seed"] not in seeds:
+            raise ConfigError(f"{where}: trial {i}: seed {t['seed']} is not one of its config's seeds")
+        if (t["variant"], t["seed"]) in seen:
+            raise ConfigError(f"{where}: trial {i}: ({t['variant']!r}, {t['seed']}) appears twice, expected once")
+        seen.add((t["variant"], t["seed"]))
+    missing = [(v, s) for v in variants for s in seeds if (v, s) not in seen]
+    if missing:
+        raise ConfigError(f"{where}: expected a trial for every variant and seed of its config, missing {missing}")
+    return doc
+
+
 def merge(paths: list[Path]) -> dict:
     """One document from pilot runs that differ only in their seeds (shards run apart); refuses
-    runs whose configurations differ otherwise, or that share a seed."""
-    docs = [json.loads(Path(p).read_text()) for p in paths]
+    (ConfigError) files that are not pilot results (:func:`read_result`), runs whose
+    configurations differ otherwise, or that share a seed."""
+    docs = [read_result(p) for p in paths]
     def strip(c: dict) -> dict:  # what may differ between shards (an earlier merge's sources too)
         return {k: v for k, v in c.items() if k not in ("seeds", "jobs", "merged_from")}
 
@@ -319,10 +518,11 @@ def merge(paths: list[Path]) -> dict:
         own = strip(d["config"])
         if own != ref:
             diff = sorted(k for k in set(ref) | set(own) if ref.get(k) != own.get(k))
-            raise SystemExit(f"{p}: its configuration differs from {paths[0]}'s in {diff}")
+            raise ConfigError(f"--merge: {p}: its configuration differs from {paths[0]}'s in {diff}, "
+                              f"expected runs that differ only in their seeds")
         dup = set(seeds) & set(d["config"]["seeds"])
         if dup:
-            raise SystemExit(f"{p}: seeds {sorted(dup)} are in an earlier file too")
+            raise ConfigError(f"--merge: {p}: seeds {sorted(dup)} are in an earlier file too, expected disjoint seeds")
         seeds += d["config"]["seeds"]
     config = {**docs[0]["config"], "seeds": sorted(seeds), "merged_from": [Path(p).name for p in paths]}
     return assemble(config, [t for d in docs for t in d["trials"]], sum(d["wall_s"] for d in docs))
@@ -418,59 +618,57 @@ def main() -> int:
                    help="run nothing: merge these pilot results (the same configuration, disjoint seeds) "
                         "into --out and its PNG, and print the report")
     a = p.parse_args()
-    if a.merge:
-        if not a.out:
-            raise SystemExit("--merge needs --out")
-        doc = merge(a.merge)
-        write(doc, Path(a.out), Path(a.png) if a.png else None)
+    try:  # every flag (and, merging, every input) before any work
+        cfg = PilotConfig(trials=a.trials, first_seed=a.first_seed, particles=a.particles, horizon=a.horizon,
+                          control_period=a.control_period, max_sim=a.max_sim, hold=a.hold,
+                          variants=tuple(a.variants), scenario=a.scenario, jobs=a.jobs, mppi=a.mppi, out=a.out,
+                          png=a.png, merge=tuple(str(m) for m in a.merge or ()))
+        if cfg.merge:
+            doc = merge(list(cfg.merge))
+    except IdfError as exc:
+        print(f"mppi_pilot.py: error: {exc}", file=sys.stderr)
+        return 2
+    if cfg.merge:
+        write(doc, cfg.out_path, cfg.png_path)
         report(doc)
         return 0
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    os.environ["IDF_PILOT_SCENARIO"] = a.scenario  # read by the worker processes
+    os.environ["IDF_PILOT_SCENARIO"] = cfg.scenario  # read by the worker processes
     from tqdm import tqdm
 
-    variants = [parse_variant(v) for v in a.variants]
-    from idf.errors import ConfigError
-
-    try:  # --mppi for all, then each variant's overrides after a "|" (off|obstacle_prediction=0.3)
-        mppi_kw = parse_mppi(a.mppi, "--mppi")
-        per_variant = {}
-        for label, _ in variants:
-            own = parse_mppi(label.partition("|")[2], label)
-            per_variant[label] = {**mppi_kw, **own, "cost": {**mppi_kw.get("cost", {}), **own.get("cost", {})}}
-        for kw in per_variant.values():
-            mppi_config(kw)  # its own checks, before any trial runs
-    except ConfigError as exc:
-        raise SystemExit(str(exc)) from None
-    jobs = [{"variant": label, "heuristic": kw, "seed": s, "particles": a.particles, "horizon": a.horizon,
-             "period": a.control_period, "max_sim_s": a.max_sim, "mppi": per_variant[label], "hold_s": a.hold}
-            for s in range(a.first_seed, a.first_seed + a.trials) for label, kw in variants]
+    jobs = [{"variant": label, "heuristic": kw, "seed": s, "particles": cfg.particles, "horizon": cfg.horizon,
+             "period": cfg.control_period, "max_sim_s": cfg.max_sim, "mppi": cfg.per_variant[label],
+             "hold_s": cfg.hold}
+            for s in cfg.seeds for label, kw in cfg.heuristics.items()]
     t0 = time.perf_counter()
     results = []
     bar = tqdm(total=len(jobs), desc="trials", unit="trial")
-    if a.jobs <= 1:
-        for j in jobs:
-            results.append(run_trial(j))
-            bar.update()
-            bar.set_postfix_str(f"{j['variant']} s{j['seed']}")
-    else:
-        with ProcessPoolExecutor(a.jobs) as ex:
-            futs = [ex.submit(run_trial, j) for j in jobs]
-            for f in as_completed(futs):
-                r = f.result()
-                results.append(r)
+    try:
+        if cfg.jobs <= 1:
+            for j in jobs:
+                results.append(run_trial(j))
                 bar.update()
-                bar.set_postfix_str(f"{r['variant']} s{r['seed']} it={iterations_text(r)}")
+                bar.set_postfix_str(f"{j['variant']} s{j['seed']}")
+        else:
+            with ProcessPoolExecutor(cfg.jobs) as ex:
+                futs = [ex.submit(run_trial, j) for j in jobs]
+                for f in as_completed(futs):
+                    r = f.result()
+                    results.append(r)
+                    bar.update()
+                    bar.set_postfix_str(f"{r['variant']} s{r['seed']} it={iterations_text(r)}")
+    except IdfError as exc:
+        bar.close()
+        print(f"mppi_pilot.py: error: a trial failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 2
     bar.close()
     wall = time.perf_counter() - t0
-    config = {"scenario": a.scenario, "particles": a.particles, "horizon": a.horizon,
-              "control_period_s": a.control_period, "max_sim_s": a.max_sim, "hold_s": a.hold,
-              "seeds": list(range(a.first_seed, a.first_seed + a.trials)),
-              "variants": {label: kw for label, kw in variants}, "device": "cpu", "torch_threads": 1,
-              "mppi": mppi_kw, "jobs": a.jobs, "model": str(MODEL.relative_to(ROOT)), "overlap_query": False}
+    config = {"scenario": cfg.scenario, "particles": cfg.particles, "horizon": cfg.horizon,
+              "control_period_s": cfg.control_period, "max_sim_s": cfg.max_sim, "hold_s": cfg.hold,
+              "seeds": cfg.seeds, "variants": cfg.heuristics, "device": "cpu", "torch_threads": 1,
+              "mppi": cfg.mppi_kw, "jobs": cfg.jobs, "model": str(MODEL.relative_to(ROOT)), "overlap_query": False}
     doc = assemble(config, results, wall)
-    stem = "mppi-pilot-cpu" if a.scenario == "fig2" else f"mppi-pilot-cpu-{Path(a.scenario).stem}"
-    write(doc, Path(a.out or ROOT / f"bench/results/{stem}.json"), Path(a.png) if a.png else None)
+    write(doc, cfg.out_path, cfg.png_path)
     report(doc)
     return 0
 
@@ -480,6 +678,7 @@ def write(doc: dict, out: Path, png: Path | None = None) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, indent=2, default=float) + "\n")
     png = png or out.with_suffix(".png")
+    png.parent.mkdir(parents=True, exist_ok=True)
     plot(doc, png)
     print(f"wall {doc['wall_s']:.1f} s → {out}, {png}")
 

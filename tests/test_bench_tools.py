@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -105,8 +106,12 @@ def test_mppi_pilot_variant_and_override_parsing():
     assert label == "on:activation_distance=0.3,steps=4|obstacle_prediction=0.3"
     assert kw == {"enabled": True, "activation_distance": 0.3, "steps": 4}
     assert parse_variant("off") == ("off", {"enabled": False})
-    with pytest.raises(SystemExit, match="expected on|off"):
+    with pytest.raises(ConfigError, match=r"--variants: 'maybe', expected on\|off"):
         parse_variant("maybe")
+    with pytest.raises(ConfigError, match="no_such_field"):
+        parse_variant("on:no_such_field=1")
+    with pytest.raises(ConfigError, match="activation_distance=far.*expected a number"):
+        parse_variant("on:activation_distance=far")
     over = parse_mppi("obstacle_prediction=0.3,cost.collision_margin=0.04", "--mppi")
     cfg = mppi_config(over)
     assert cfg.obstacle_prediction == 0.3 and cfg.cost.collision_margin == 0.04
@@ -160,6 +165,7 @@ def test_mppi_pilot_shards_merge_into_the_whole_run(tmp_path):
     into the same summary and paired statistics; shards of different configurations, or sharing a
     seed, are refused with a message."""
     from bench.mppi_pilot import merge
+    from idf.errors import ConfigError
 
     whole = tmp_path / "whole.json"
     out = subprocess.run(
@@ -185,7 +191,138 @@ def test_mppi_pilot_shards_merge_into_the_whole_run(tmp_path):
     other = json.loads(shards[0].read_text())
     other["config"]["particles"] = 31
     shards[0].write_text(json.dumps(other))
-    with pytest.raises(SystemExit, match="particles"):
+    with pytest.raises(ConfigError, match="particles"):
         merge(shards)
-    with pytest.raises(SystemExit, match="earlier file"):
+    with pytest.raises(ConfigError, match="earlier file"):
         merge([shards[1], shards[1]])
+
+
+def _pilot_main(monkeypatch, capsys, *argv) -> tuple[object, str]:
+    """bench/mppi_pilot.py's main in-process on ``argv``: (exit code, stderr)."""
+    from bench import mppi_pilot
+
+    monkeypatch.setattr(sys, "argv", ["mppi_pilot.py", *argv])
+    monkeypatch.setenv("IDF_PILOT_SCENARIO", "fig2")  # main sets it for its workers: restored after
+    monkeypatch.setenv("OMP_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "1"))
+    try:
+        rc = mppi_pilot.main()
+    except SystemExit as exc:
+        rc = exc.code
+    return rc, capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (["--jobs", "0"], "--jobs: expected a positive integer (worker processes), got 0"),
+        (["--trials", "0"], "--trials: expected a positive integer, got 0"),
+        (["--first-seed", "-1"], "--first-seed: expected an integer ≥ 0, got -1"),
+        (["--particles", "1"], "--particles: expected an integer ≥ 2, got 1"),
+        (["--horizon", "0"], "--horizon: expected a positive integer, got 0"),
+        (["--control-period", "0"], "--control-period: expected a positive, finite time in s, got 0.0"),
+        (["--max-sim", "nan"], "--max-sim: expected a positive, finite time in s, got nan"),
+        (["--max-sim", "0.001"], "--max-sim: 0.001 s is shorter than one --control-period"),
+        (["--hold", "-1"], "--hold: expected a time ≥ 0 s, got -1.0"),
+        (["--hold", "5"], "--hold: 5 s, expected less than --max-sim"),
+        (["--variants", "off", "off"], "--variants: 'off' is given twice"),
+        (["--variants", "on:max_correction=2"],
+         "--variants 'on:max_correction=2': heuristic.max_correction: 2.0, expected in [0, 1]"),
+        (["--variants", "off|nope=1"], "--variants 'off|nope=1' 'nope=1': expected name=value"),
+        (["--mppi", "init_std=-1"], "--variants 'off' with --mppi 'init_std=-1': min_std/init_std/max_std"),
+        (["--scenario", "nope"], "--scenario: scenario 'nope': unknown"),
+        (["--out", "{tmp}/d.json"], "--out: '{tmp}/d.json' is a directory, expected a file path"),
+        (["--out", "{tmp}/r.txt"], "--out: '{tmp}/r.txt' should end in one of ['.json']"),
+        (["--png", "{tmp}/r.jpg"], "--png: '{tmp}/r.jpg' should end in one of ['.png']"),
+        (["--out", "/proc/pilot/r.json"], "--out: "),
+    ],
+)
+def test_mppi_pilot_refuses_bad_flags_before_any_work(tmp_path, monkeypatch, capsys, bad, match):
+    """Every flag is checked in the parent before a trial runs (they were checked, if at all, in
+    the workers: --jobs 0 ran, --trials 0 crashed in the plot, a bad --out lost the run): exit 2,
+    `error: ` and the flag, its value and what was expected; nothing written."""
+    small = ["--trials", "1", "--particles", "10", "--horizon", "2", "--max-sim", "0.02", "--jobs", "1",
+             "--variants", "off", "--out", str(tmp_path / "r.json")]
+    bad = [b.replace("{tmp}", str(tmp_path)) for b in bad]
+    if bad[-1].endswith("d.json"):
+        (tmp_path / "d.json").mkdir()
+    before = sorted(tmp_path.iterdir())
+    if bad[0] == "--hold":  # a sim-time cap the hold fits in when it is valid
+        small[small.index("--max-sim") + 1] = "1.0"
+    rc, err = _pilot_main(monkeypatch, capsys, *small, *bad)
+    assert rc == 2 and f"error: {match.replace('{tmp}', str(tmp_path))}" in err, (rc, err)
+    assert sorted(tmp_path.iterdir()) == before
+
+
+def _fake_doc(seeds=(0, 1), variants=("off", "on")) -> dict:
+    """A pilot result as bench/mppi_pilot.py writes it, from made-up trials (no run)."""
+    from bench.mppi_pilot import assemble
+
+    trials = [{"variant": v, "seed": s, "reached": True, "held": None, "hold_complete": None, "iterations": 100.0 + s,
+               "collisions": 0, "min_clearance_m": 0.1, "mean_step_ms": 5.0, "heuristic_active_fraction": 0.0,
+               "hesitation_s": 0.0, "near_obstacle_s": 0.0, "settle_s": 0.1, "goal_departures": 0,
+               "goal_departures_dodging": 0, "ee_path": [[0.3, 0.0, 0.5], [0.3, 0.1, 0.4]]}
+              for v in variants for s in seeds]
+    config = {"scenario": "fig2", "particles": 10, "horizon": 2, "control_period_s": 0.01, "max_sim_s": 1.0,
+              "hold_s": 0.0, "seeds": list(seeds), "variants": {v: {"enabled": v == "on"} for v in variants},
+              "device": "cpu", "torch_threads": 1, "mppi": {}, "jobs": 1, "model": "m.npz", "overlap_query": False}
+    return assemble(config, trials, 1.0)
+
+
+def test_mppi_pilot_merge_refuses_bad_inputs(tmp_path, monkeypatch, capsys):
+    """--merge: a missing file, one that is not JSON, JSON of another shape, trials that do not
+    match their configuration, and results of different configurations are refused naming the
+    file and what was expected (they were tracebacks); the CLI exits 2 with `error: ` and writes
+    nothing. Good shards still merge."""
+    from bench.mppi_pilot import merge
+    from idf.errors import ConfigError
+
+    def put(name, doc):
+        path = tmp_path / name
+        path.write_text(doc if isinstance(doc, str) else json.dumps(doc))
+        return path
+
+    good = put("good.json", _fake_doc())
+    assert merge([good, put("more.json", _fake_doc(seeds=(2,)))])["config"]["seeds"] == [0, 1, 2]
+    missing_trial = _fake_doc()
+    missing_trial["trials"].pop()
+    no_key = _fake_doc()
+    del no_key["trials"][0]["reached"]
+    bad_type = _fake_doc()
+    bad_type["trials"][1]["collisions"] = "none"
+    stray = _fake_doc()
+    stray["trials"][0]["variant"] = "maybe"
+    no_seeds = _fake_doc()
+    no_seeds["config"]["seeds"] = []
+    other = _fake_doc(seeds=(5,))
+    other["config"]["horizon"] = 3
+    cases = [
+        (tmp_path / "nope.json", "does not exist"),
+        (tmp_path, "is not a file"),
+        (put("text.json", "not json"), "is not JSON"),
+        (put("list.json", [1, 2]), "expected a pilot result (an object with config, trials, wall_s), got a list"),
+        (put("notrials.json", {"config": {}, "wall_s": 1.0}), "'trials'"),
+        (put("noseeds.json", no_seeds), "config.seeds: expected a non-empty list of distinct integers"),
+        (put("missing.json", missing_trial), "missing [('on', 1)]"),
+        (put("nokey.json", no_key), "trial 0: 'reached' missing"),
+        (put("badtype.json", bad_type), "trial 1: collisions 'none'"),
+        (put("stray.json", stray), "trial 0: variant 'maybe' is not one of its config's"),
+    ]
+    for path, match in cases:
+        with pytest.raises(ConfigError, match=re.escape(f"--merge: {path}")) as info:
+            merge([good, path])
+        assert match in str(info.value), (path, str(info.value))
+    with pytest.raises(ConfigError, match=re.escape("its configuration differs from") + ".*horizon"):
+        merge([good, put("other.json", other)])
+
+    out = tmp_path / "out" / "m.json"
+    for argv, match in [
+        (["--merge", str(tmp_path / "nope.json"), "--out", str(out)], "does not exist"),
+        (["--merge", str(tmp_path / "text.json"), "--out", str(out)], "is not JSON"),
+        (["--merge", str(good)], "--merge: needs --out"),
+        (["--merge", str(good), "--out", str(tmp_path / "m.txt")], "--out: "),
+    ]:
+        rc, err = _pilot_main(monkeypatch, capsys, *argv)
+        assert rc == 2 and "error: " in err and match in err, (argv, rc, err)
+        assert not out.exists() and not (tmp_path / "m.txt").exists()
+    rc, _ = _pilot_main(monkeypatch, capsys, "--merge", str(good), "--out", str(out))  # a folder it makes
+    assert rc == 0 and json.loads(out.read_text())["config"]["seeds"] == [0, 1] and out.with_suffix(".png").exists()

@@ -413,11 +413,56 @@ def test_bad_collision_pairs(robot):
         ({"influence_distance": 0.01}, "influence_distance"),
         ({"damping": float("nan")}, "damping: expected a finite number"),
         ({"joint_margin": -0.1}, "joint_margin: expected ≥ 0"),
+        # finite and positive, yet meaningless: Clarabel would run int(0.5) = 0 iterations, or
+        # accept any point as optimal and feasible at a tolerance of 1 (relative gap 100 %)
+        ({"max_iterations": 0.5}, r"max_iterations: expected a whole number ≥ 1, got 0.5"),
+        ({"tolerance": 1.0}, r"tolerance: expected a tolerance in \(0, 1\), got 1.0"),
+        ({"acceleration_fraction": 1.01}, "acceleration_fraction: expected a fraction"),
     ],
 )
 def test_bad_config(kwargs, match):
     with pytest.raises(ConfigError, match=match):
         QpIkConfig(**kwargs)
+
+
+def test_joint_margin_must_leave_every_joint_a_range(robot):
+    """A joint margin of half the narrowest joint range or more inverts that joint's box
+    (lower + m > upper − m): refused where the robot meets the config (build_qp / solve_qp_ik and
+    the controller's constructor), naming the value, the joint and the bound; just below the
+    bound the QP solves."""
+    from services.controller.qp_ik import QpIkController, QpIkServiceConfig
+
+    width = robot.upper - robot.lower
+    half = float(width.min()) / 2  # 1.501 rad: joint 3 of the Panda
+    goal = robot.ee_pose(READY)
+    for margin in (10.0, half):
+        cfg = QpIkConfig(joint_margin=margin)  # no robot yet: accepted
+        with pytest.raises(ConfigError, match=rf"joint_margin: {margin:g} rad leaves joint 3 of robot 'panda' "
+                                              rf"no range .* expected a margin < {half:g} rad"):
+            solve_qp_ik(robot, READY, goal, cfg)
+        with pytest.raises(ConfigError, match="joint_margin"):
+            build_qp(robot, READY, goal, cfg)
+        with pytest.raises(ConfigError, match="joint_margin"):
+            QpIkController(robot, QpIkServiceConfig(qp=cfg), SphereField(robot))
+    res = solve_qp_ik(robot, READY, goal, QpIkConfig(joint_margin=half - 0.01))
+    assert res.ok and np.all(res.problem.lower <= res.problem.upper)
+
+
+def test_cli_refuses_a_joint_margin_that_inverts_a_joint_range(tmp_path):
+    """``idf-controller qp-ik --joint-margin 10`` exits 2 at start with the named error, before
+    the session opens or the report file is created (it ran with inverted joint boxes)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    report = tmp_path / "r.json"
+    out = subprocess.run([sys.executable, "-m", "services.controller", "qp-ik", "--joint-margin", "10",
+                          "--namespace", f"jm{os.getpid()}", "--duration", "0.2", "--report-file", str(report)],
+                         cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "ConfigError: joint_margin: 10 rad leaves joint 3 of robot 'panda' no range" in out.stderr
+    assert "Traceback" not in out.stderr and not report.exists()
 
 
 @pytest.mark.parametrize("side", ["upper", "lower"])

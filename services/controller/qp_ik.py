@@ -117,6 +117,7 @@ class QpIkController:
 
     def __init__(self, robot: Robot, config: QpIkServiceConfig, provider: DistanceProvider,
                  log=None) -> None:
+        config.qp.check_robot(robot)  # a joint margin that inverts a joint's range
         self.robot, self.cfg, self.provider = robot, config, provider
         self.log = log or (lambda msg: None)
         self.timer = StageTimer()
@@ -343,6 +344,7 @@ def config_from_args(args: argparse.Namespace) -> QpIkServiceConfig:
 def run(args: argparse.Namespace) -> int:
     """Entry of ``idf-controller qp-ik`` (parsed arguments → exit code)."""
     cfg = config_from_args(args)
+    cfg.qp.check_robot(load_robot(cfg.robot))  # at start, before the session and the report file
     report = open_output(args.report_file, "--report-file")
     stop = install_stop_signals()
     try:
