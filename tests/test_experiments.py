@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from idf.errors import ConfigError
+from services.controller import checkpoint as ckpt_mod
 from services.controller.experiment_report import (
     PAPER_TABLE_I,
     iteration_time_ms,
@@ -40,6 +41,7 @@ from services.controller.experiments import (
     TrialQueue,
     arms_for,
     merge_reports,
+    open_checkpoint,
 )
 from services.orchestrate import EpisodeResult, EpisodeRunner
 
@@ -327,15 +329,15 @@ def test_arms_and_config_validation():
 
 def test_checkpoint_resume_and_report_merge(tmp_path):
     cfg = ExperimentConfig("qp-ik", out=str(tmp_path / "r.json"))
-    ck = Checkpoint(cfg)
+    ck = open_checkpoint(cfg)
     ck.add_trial("with_idf", TRIALS[0])
     ck.add_report("with_idf", {"counts": {"ticks": 10}, "uptime_s": 1.0,
                                "stages": {"tick": {"count": 10, "mean_ms": 2.0, "p50_ms": 2.0}}})
-    again = Checkpoint(dataclasses.replace(cfg, resume=True))
+    again = open_checkpoint(dataclasses.replace(cfg, resume=True))
     assert again.trials == {"with_idf": [TRIALS[0]]} and len(again.reports["with_idf"]) == 1
     with pytest.raises(ConfigError, match="resume: .* was made with"):
-        Checkpoint(dataclasses.replace(cfg, resume=True, seed=1))
-    fresh = Checkpoint(cfg)  # without --resume: starts over
+        open_checkpoint(dataclasses.replace(cfg, resume=True, seed=1))
+    fresh = open_checkpoint(cfg)  # without --resume: starts over
     assert fresh.trials == {} and len(cfg.checkpoint_path.read_text().splitlines()) == 1
     merged = merge_reports([
         {"counts": {"ticks": 10}, "uptime_s": 1.0, "stages": {"tick": {"count": 10, "mean_ms": 2.0, "p50_ms": 2.0}}},
@@ -471,7 +473,7 @@ def test_checkpoint_is_removed_only_after_the_outputs_are_written(tmp_path, caps
     cfg = ExperimentConfig("qp-ik", out=str(out))
 
     def fake_run(cfg, progress):
-        Checkpoint(cfg).add_trial("with_idf", TRIALS[0])
+        open_checkpoint(cfg).add_trial("with_idf", TRIALS[0])
         return {"complete": True, "trials": 1}
 
     def failing_write(doc, cfg):
@@ -489,17 +491,17 @@ def test_checkpoint_is_removed_only_after_the_outputs_are_written(tmp_path, caps
 
 def test_resume_drops_a_truncated_last_line_and_rejects_other_damage(tmp_path, capsys, monkeypatch):
     cfg = ExperimentConfig("qp-ik", out=str(tmp_path / "r.json"))
-    ck = Checkpoint(cfg)
+    ck = open_checkpoint(cfg)
     ck.add_trial("with_idf", TRIALS[0])
     ck.add_trial("with_idf", TRIALS[1])
     path = cfg.checkpoint_path
     good = path.read_text()
     path.write_text(good[:-25])  # killed mid-write: the last record cut short
-    again = Checkpoint(dataclasses.replace(cfg, resume=True))
+    again = open_checkpoint(dataclasses.replace(cfg, resume=True))
     assert again.trials == {"with_idf": [TRIALS[0]]}
     assert "truncated last line" in capsys.readouterr().err
     again.add_trial("with_idf", TRIALS[1])  # the dropped trial ran again: the file is whole
-    assert Checkpoint(dataclasses.replace(cfg, resume=True)).trials == {"with_idf": TRIALS[:2]}
+    assert open_checkpoint(dataclasses.replace(cfg, resume=True)).trials == {"with_idf": TRIALS[:2]}
 
     lines = good.splitlines()
     header_only = json.dumps({"type": "header"})
@@ -515,7 +517,7 @@ def test_resume_drops_a_truncated_last_line_and_rejects_other_damage(tmp_path, c
     ):
         path.write_text(text)
         with pytest.raises(ConfigError, match=match):
-            Checkpoint(dataclasses.replace(cfg, resume=True))
+            open_checkpoint(dataclasses.replace(cfg, resume=True))
         assert path.read_text() == text  # left as it was
 
     # through the CLI: exit 2, no traceback, before any service starts
@@ -526,3 +528,119 @@ def test_resume_drops_a_truncated_last_line_and_rejects_other_damage(tmp_path, c
     assert exp.main(["qp-ik", "--resume", "--out", cfg.out]) == 2
     err = capsys.readouterr().err
     assert "header has no identity" in err and "Traceback" not in err
+
+
+# ------------------------------------------------- the checkpoint module on its own (no config, no services)
+IDENTITY = {"kind": "qp-ik", "seed": 5, "arms": {"with_idf": ["--dt", "0.005"]}}
+
+
+def _ckpt(path: Path, identity: dict = IDENTITY, **kw) -> ckpt_mod.Checkpoint:
+    return ckpt_mod.Checkpoint(path, identity, **kw)
+
+
+def _written(path: Path) -> Path:
+    """A checkpoint with two trials and a report of ``with_idf``, as a run leaves it."""
+    ck = _ckpt(path)
+    ck.add_trial("with_idf", TRIALS[0])
+    ck.add_report("with_idf", {"counts": {"ticks": 10}})
+    ck.add_trial("with_idf", TRIALS[1])
+    return path
+
+
+def test_checkpoint_module_writes_header_then_one_record_per_line_and_resumes(tmp_path):
+    assert Checkpoint is ckpt_mod.Checkpoint  # still importable from the harness
+    path = _written(tmp_path / "deep" / "r.trials.jsonl")  # its folder made
+    recs = [json.loads(ln) for ln in path.read_text().splitlines()]
+    assert recs[0] == {"type": "header", "identity": IDENTITY}
+    assert [(r["type"], r["arm"]) for r in recs[1:]] == [("trial", "with_idf"), ("report", "with_idf"),
+                                                         ("trial", "with_idf")]
+    assert recs[1]["trial"] == TRIALS[0].to_dict() and recs[1]["trial"]["success"] is True
+    again = _ckpt(path, resume=True)
+    assert again.trials == {"with_idf": TRIALS[:2]} and again.reports == {"with_idf": [{"counts": {"ticks": 10}}]}
+    again.add_trial("with_idf", TRIALS[2])  # resumed: appended to, not started over
+    assert _ckpt(path, resume=True).trials == {"with_idf": TRIALS[:3]}
+    fresh = _ckpt(path)  # without resume: the file starts over
+    assert fresh.trials == {} and path.read_text() == json.dumps({"type": "header", "identity": IDENTITY}) + "\n"
+
+
+def test_checkpoint_module_resume_without_a_file_starts_fresh(tmp_path):
+    path = tmp_path / "none.trials.jsonl"
+    ck = _ckpt(path, resume=True)
+    assert ck.trials == {} and ck.reports == {}
+    assert [json.loads(ln) for ln in path.read_text().splitlines()] == [{"type": "header", "identity": IDENTITY}]
+
+
+def test_checkpoint_module_drops_a_truncated_last_line_and_rewrites_the_file(tmp_path):
+    path = _written(tmp_path / "c.jsonl")
+    good = path.read_text()
+    path.write_text(good[:-25])  # killed mid-write of the second trial
+    warnings: list[str] = []
+    ck = _ckpt(path, resume=True, warn=warnings.append)
+    assert ck.trials == {"with_idf": TRIALS[:1]} and len(ck.reports["with_idf"]) == 1
+    assert len(warnings) == 1 and "truncated last line" in warnings[0] and str(path) in warnings[0]
+    assert path.read_text() == "".join(ln + "\n" for ln in good.splitlines()[:-1])  # rewritten without it
+    ck.add_trial("with_idf", TRIALS[1])  # the trial ran again: on a line of its own
+    assert path.read_text() == good
+
+
+def test_checkpoint_module_refuses_another_runs_identity(tmp_path):
+    path = _written(tmp_path / "c.jsonl")
+    good = path.read_text()
+    for other in ({**IDENTITY, "seed": 6}, {k: v for k, v in IDENTITY.items() if k != "arms"},
+                  {**IDENTITY, "arms": {"with_idf": ["--dt", "0.01"]}}):
+        with pytest.raises(ConfigError, match="resume: .* was made with .* this run has"):
+            _ckpt(path, other, resume=True)
+        assert path.read_text() == good  # left as it was
+
+
+@pytest.mark.parametrize("bad, match", [
+    ({"type": "trial", "arm": "with_idf", "trial": {"seed": 0}}, "line 3 is not a checkpoint record"),  # fields missing
+    ({"type": "trial", "arm": "with_idf"}, "line 3 is not a checkpoint record"),
+    ({"type": "trial", "arm": "with_idf", "trial": [1]}, "line 3 is not a checkpoint record"),
+    ({"type": "report", "arm": "with_idf", "report": [1]}, "line 3 is not a checkpoint record"),
+    ({"type": "report", "report": {}}, "line 3 is not a checkpoint record"),  # no arm
+    ({"type": "metrics", "arm": "with_idf"}, r"line 3 is not a checkpoint record \(ValueError: unknown record type"),
+    ({"arm": "with_idf"}, "line 3 is not a checkpoint record"),
+    ([1, 2], "line 3 is not a checkpoint record"),
+    ("trial", "line 3 is not a checkpoint record"),
+    ({"type": "header", "identity": IDENTITY}, "line 3 is not a checkpoint record"),  # a second header
+])
+def test_checkpoint_module_refuses_lines_that_are_not_records(tmp_path, bad, match):
+    path = _written(tmp_path / "c.jsonl")
+    lines = path.read_text().splitlines()
+    text = "\n".join([*lines[:2], json.dumps(bad), *lines[2:]]) + "\n"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=match):
+        _ckpt(path, resume=True)
+    assert path.read_text() == text
+
+
+def test_checkpoint_module_refuses_other_damage(tmp_path):
+    path = _written(tmp_path / "c.jsonl")
+    good = path.read_text()
+    lines = good.splitlines()
+    warnings: list[str] = []
+    for text, match in (
+        ("\n".join([lines[0], lines[1][:-20], *lines[2:]]) + "\n", "line 2 is not JSON"),  # not the last line
+        (good[:-1] + "garbage\n", "line 4 is not JSON"),  # a bad last line ended by a newline: no cut-short write
+        (lines[0][:-10], "line 1 is not JSON"),  # the header itself cut short: nothing to resume from
+        ("", "no header line"),
+        ("\n\n", "no header line"),
+        ("\n".join(lines[1:]) + "\n", "no header line"),
+        (json.dumps({"type": "header"}) + "\n", "header has no identity"),
+        (json.dumps({"type": "header", "identity": [1]}) + "\n", "header has no identity"),
+    ):
+        path.write_text(text)
+        with pytest.raises(ConfigError, match=match):
+            _ckpt(path, resume=True, warn=warnings.append)
+        assert path.read_text() == text, match  # left as it was
+    assert warnings == []
+    path.write_bytes(b"\xff\xfe\n")
+    with pytest.raises(ConfigError, match="cannot read checkpoint"):
+        _ckpt(path, resume=True)
+
+
+def test_checkpoint_module_does_not_import_the_harness():
+    code = ("import sys, services.controller.checkpoint; "
+            "assert 'services.controller.experiments' not in sys.modules, 'imports the harness'")
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, timeout=60)

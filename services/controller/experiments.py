@@ -39,7 +39,8 @@ trial is appended to ``<out>.trials.jsonl``; ``--time-budget S`` stops starting 
 S wall seconds (the JSON is then written with ``"complete": false`` and the exit code is 3), and
 ``--resume`` continues from that file, skipping the trials already done (the settings must
 match; a last line cut short by a killed run is dropped, that trial runs again). The file is removed
-once a complete run has written its outputs.
+once a complete run has written its outputs. Its format and what ``--resume`` accepts:
+:mod:`services.controller.checkpoint`.
 
 Parallel runs (``--jobs K``): K independent stacks at once, each with its own loopback Zenoh
 rendezvous (a free port), ``idf-server``, ``idf-sim --clock lockstep`` and controller, driven by
@@ -58,7 +59,6 @@ Markdown says so. ``wall_s`` of an arm is then its controllers' time summed over
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import os
@@ -73,6 +73,7 @@ from typing import Callable, Sequence
 from idf import validate
 from idf.cpus import format_cpus, online_cpus
 from idf.errors import ConfigError, IdfError
+from services.controller.checkpoint import Checkpoint
 from services.controller.experiment_report import (
     PAPER_TABLE_I,
     add_paired_iterations,
@@ -278,83 +279,10 @@ def merge_reports(reports: Sequence[dict]) -> dict:
     return out
 
 
-class Checkpoint:
-    """Finished trials and controller reports, one JSON line each, next to the results."""
-
-    def __init__(self, cfg: ExperimentConfig):
-        self.path, self.identity = cfg.checkpoint_path, cfg.identity()
-        self._lock = threading.Lock()  # the stacks of a --jobs run add trials from their threads
-        self.trials: dict[str, list[EpisodeResult]] = {}
-        self.reports: dict[str, list[dict]] = {}
-        if cfg.resume and self.path.exists():
-            self._load()
-        else:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._write({"type": "header", "identity": self.identity}, mode="w")
-
-    def _load(self) -> None:
-        """Read a checkpoint for ``--resume``. A truncated last line (a run killed mid-write) is
-        dropped with a warning, and the file rewritten without it (its trial runs again); any
-        other damage is a :class:`ConfigError`."""
-        try:
-            text = self.path.read_text()
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"resume: cannot read checkpoint {self.path}: {exc}") from exc
-        raw = [ln for ln in text.splitlines() if ln.strip()]
-        unterminated = bool(text) and not text.endswith("\n")  # a write cut short: no newline yet
-        rewrite = unterminated  # so that the next append starts a line of its own
-        lines: list = []
-        for i, ln in enumerate(raw):
-            try:
-                lines.append(json.loads(ln))
-            except ValueError as exc:
-                if i == len(raw) - 1 and i > 0 and unterminated:
-                    log(f"warning: resume: {self.path}: ignoring its truncated last line ({exc}); "
-                        "that trial runs again")
-                    raw = raw[:-1]
-                    break
-                raise ConfigError(f"resume: {self.path} line {i + 1} is not JSON ({exc}); "
-                                  "delete the file or drop --resume") from exc
-        head = lines[0] if lines else None
-        if not isinstance(head, dict) or head.get("type") != "header":
-            raise ConfigError(f"resume: {self.path} is not a harness checkpoint (no header line)")
-        if not isinstance(head.get("identity"), dict):
-            raise ConfigError(f"resume: {self.path} is not a harness checkpoint (its header has no identity)")
-        if head["identity"] != self.identity:
-            raise ConfigError(f"resume: {self.path} was made with {head['identity']}, "
-                              f"this run has {self.identity}; use the same settings or drop --resume")
-        names = {f.name for f in dataclasses.fields(EpisodeResult)}
-        for i, rec in enumerate(lines[1:], start=2):
-            try:
-                if rec["type"] == "trial":
-                    trial = EpisodeResult(**{k: v for k, v in rec["trial"].items() if k in names})
-                    self.trials.setdefault(str(rec["arm"]), []).append(trial)
-                elif rec["type"] == "report":
-                    if not isinstance(rec["report"], dict):
-                        raise TypeError("report is not an object")
-                    self.reports.setdefault(str(rec["arm"]), []).append(rec["report"])
-                else:
-                    raise ValueError(f"unknown record type {rec['type']!r}")
-            except (KeyError, TypeError, ValueError, AttributeError) as exc:
-                raise ConfigError(f"resume: {self.path} line {i} is not a checkpoint record "
-                                  f"({type(exc).__name__}: {exc}); delete the file or drop --resume") from exc
-        if rewrite:
-            self.path.write_text("".join(r + "\n" for r in raw))
-
-    def _write(self, record: dict, mode: str = "a") -> None:
-        with open(self.path, mode) as f:
-            f.write(json.dumps(record, default=float) + "\n")
-
-    def add_trial(self, arm: str, trial: EpisodeResult) -> None:
-        with self._lock:
-            self.trials.setdefault(arm, []).append(trial)
-            self._write({"type": "trial", "arm": arm, "trial": trial.to_dict()})
-
-    def add_report(self, arm: str, report: dict) -> None:
-        with self._lock:
-            self.reports.setdefault(arm, []).append(report)
-            self._write({"type": "report", "arm": arm, "report": report})
-
+def open_checkpoint(cfg: ExperimentConfig) -> Checkpoint:
+    """The trial checkpoint of ``cfg`` (:mod:`services.controller.checkpoint`): resumed from
+    ``cfg.checkpoint_path`` with ``cfg.resume``, else started afresh there."""
+    return Checkpoint(cfg.checkpoint_path, cfg.identity(), resume=cfg.resume, warn=log)
 
 
 # ------------------------------------------------------------------------------- running
@@ -557,7 +485,7 @@ def run_experiment(cfg: ExperimentConfig, progress: Callable[[str], None]) -> di
 
     arms = [a for a in arms_for(cfg) if not cfg.arms or a.name in cfg.arms]
     seeds = [cfg.seed + i for i in range(cfg.trials)]
-    checkpoint = Checkpoint(cfg)
+    checkpoint = open_checkpoint(cfg)
     t0 = time.monotonic()
     deadline = t0 + cfg.time_budget_s if cfg.time_budget_s > 0 else float("inf")
     queue = TrialQueue(arms, seeds, checkpoint.trials)
