@@ -248,15 +248,15 @@ class DistanceHandler:
                 pairs += n
             chunks.append((dense, chunk))
         for dense, members in chunks:
-            live = []
+            pending = []
             for i in members:  # (a long launch before this one may have used up their time)
                 if (exc := self._expired(queries[i], deadlines[i], " before its launch")) is not None:
                     out[i] = exc
                 else:
-                    live.append(i)
-            if not live:
+                    pending.append(i)
+            if not pending:
                 continue
-            members = live
+            members = pending
             try:
                 answers = self._fused([queries[i] for i in members], dense)
             except Exception as exc:  # noqa: BLE001 - the fused launch failed: retry one by one
