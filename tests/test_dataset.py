@@ -105,18 +105,25 @@ def test_file_format(tmp_path: Path, ds: Dataset) -> None:
     assert loaded.links == ds.links and loaded.params == params and len(loaded) == 300
 
 
-def test_interrupted_run_resumes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    config = DatasetConfig(samples=400, seed=3, chunk_size=100)
-    out = tmp_path / "set.npz"
+def _interrupt_after(monkeypatch: pytest.MonkeyPatch, chunks: int):
+    """Make dataset generation stop (KeyboardInterrupt) after ``chunks`` chunks were written;
+    returns the real chunk runner."""
     real = dataset_module._run_chunks
 
     def interrupted(config, todo, labels, workers, robot):
         for n, item in enumerate(real(config, todo, labels, workers, robot)):
-            if n == 2:
+            if n == chunks:
                 raise KeyboardInterrupt
             yield item
 
     monkeypatch.setattr(dataset_module, "_run_chunks", interrupted)
+    return real
+
+
+def test_interrupted_run_resumes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    config = DatasetConfig(samples=400, seed=3, chunk_size=100)
+    out = tmp_path / "set.npz"
+    real = _interrupt_after(monkeypatch, 2)
     with pytest.raises(KeyboardInterrupt):
         write_dataset(config, out, workers=1, progress=False)
     assert not out.exists()
@@ -319,15 +326,7 @@ def test_resume_regenerates_corrupt_chunks(
 ) -> None:
     config = DatasetConfig(samples=500, seed=5, chunk_size=100)
     out = tmp_path / "set.npz"
-    real = dataset_module._run_chunks
-
-    def interrupted(config, todo, labels, workers, robot):
-        for n, item in enumerate(real(config, todo, labels, workers, robot)):
-            if n == 4:
-                raise KeyboardInterrupt
-            yield item
-
-    monkeypatch.setattr(dataset_module, "_run_chunks", interrupted)
+    real = _interrupt_after(monkeypatch, 4)
     with pytest.raises(KeyboardInterrupt):
         write_dataset(config, out, workers=1, progress=False)
     parts = tmp_path / "set.parts"
