@@ -57,7 +57,7 @@ from protocol.messages import (
     Spheres,
     Step,
 )
-from protocol.server import DistanceAnswer, DistanceService, ServerInfo, serve_distance
+from protocol.server import Continued, DistanceAnswer, DistanceService, ServerInfo, serve_distance
 from protocol.sim import SimClient, SimControlService, serve_sim_control
 from protocol.topics import Publisher, Subscriber, Topics
 from protocol.zenoh_config import ZenohOptions, add_zenoh_args, open_session, zenoh_config
@@ -66,6 +66,7 @@ __all__ = [
     "PROTOCOL_VERSION",
     "CommandMode",
     "DEFAULT_LIMITS",
+    "Continued",
     "DistanceAnswer",
     "DistanceQuery",
     "DistanceReply",

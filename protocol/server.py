@@ -23,6 +23,11 @@ would only delay the others). With ``pass_deadlines=True`` the handlers also get
 deadline — ``handler(query, deadline)``, ``batch_handler(queries, deadlines)``, in
 ``time.monotonic()`` seconds, ``math.inf`` for a query without ``timeout_s`` — so they can stop
 a long computation once it has passed (raising :class:`~protocol.errors.RequestTimeoutError`).
+
+Long queries (SPEC.md §7.1 "Long queries"): a handler may answer :class:`Continued` — the answer
+computed in steps (a generator: each ``next`` one slice, its return value the answer). The
+service then runs one step between batches, and steps on while no query waits, oldest such
+query first, so a small query that arrives behind a long one waits one step, not the whole.
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence, Union
+from typing import Callable, Iterator, Sequence, Union
 
 import numpy as np
 import zenoh
@@ -66,9 +71,18 @@ class DistanceAnswer:
     argmin: np.ndarray | None = None
 
 
+@dataclass(frozen=True)
+class Continued:
+    """An answer computed in steps: each ``next(steps)`` does one (a slice of the query); the
+    iterator's return value (``StopIteration.value``) is the :class:`DistanceAnswer` or tuple, and
+    an exception it raises is the query's error (see the module doc)."""
+
+    steps: Iterator
+
+
 Answer = Union[DistanceAnswer, tuple]
-Handler = Callable[[DistanceQuery], Answer]
-BatchHandler = Callable[[list[DistanceQuery]], Sequence[Union[Answer, BaseException]]]
+Handler = Callable[[DistanceQuery], Union[Answer, Continued]]
+BatchHandler = Callable[[list[DistanceQuery]], Sequence[Union[Answer, Continued, BaseException]]]
 
 
 @dataclass(frozen=True)
@@ -136,10 +150,13 @@ class DistanceService:
         self._lock = threading.Lock()
         self._counts = {"ok": 0, "invalid": 0, "failed": 0, "expired": 0}
         self.latency = LatencyWindow()
+        # queries answered in steps (Continued), oldest first: (query, decoded, t0, steps); the
+        # worker thread alone touches it (handle and background both run there), close() after it
+        self._jobs: collections.deque[tuple[zenoh.Query, DistanceQuery, float, Iterator]] = collections.deque()
         self._worker = QueryWorker(session, keys.distance, self._handle, self._reject,
                                    max_batch=max_batch if batch_handler else 1, max_wait_s=max_wait_s,
                                    queue_size=queue_size, extra_keys=(keys.distance_of(info.server_id),),
-                                   name=f"idf-distance-{info.server_id}", spin_s=spin_s)
+                                   name=f"idf-distance-{info.server_id}", spin_s=spin_s, background=self._step)
         self._shared_key = zenoh.KeyExpr(keys.distance)
         self._status = session.declare_queryable(keys.status(info.server_id), self._on_status, complete=True)
         self._token = declare_alive(session, keys, "server", info.server_id)
@@ -188,7 +205,7 @@ class DistanceService:
         log.warning("%s: rejected a query: %s", self.keys.distance, reason)
         self._reply_error(query, ErrorCode.UNAVAILABLE, reason, 0)
 
-    def _handle(self, queries: list[zenoh.Query], received: list[float]) -> None:
+    def _handle(self, queries: list[zenoh.Query], received: list[float]) -> list[zenoh.Query]:
         decoded: list[tuple[zenoh.Query, DistanceQuery, float]] = []
         deadlines: list[float] = []
         for zq, t_in in zip(queries, received):
@@ -208,13 +225,44 @@ class DistanceService:
             decoded.append((zq, dq, t0))
             deadlines.append(deadline)
         if not decoded:
-            return
+            return []
         answers = self._answers([dq for _, dq, _ in decoded], deadlines)
+        kept = []
         for (zq, dq, t0), answer in zip(decoded, answers):
+            if isinstance(answer, Continued):  # computed in steps from _step; the worker keeps zq open
+                self._jobs.append((zq, dq, t0, answer.steps))
+                kept.append(zq)
+                continue
             try:
                 self._send(zq, dq, t0, answer)
             except Exception:  # noqa: BLE001 - one failed reply (a querier gone) must not cost the others theirs
                 log.exception("request %d: reply not sent", dq.request_id)
+        return kept
+
+    def _step(self) -> bool:
+        """One step of the oldest query answered in steps (they finish in arrival order: for equal
+        ones the least mean wait); whether any such query remains. Its end (answer or error) is
+        replied and the query dropped."""
+        if not self._jobs:
+            return False
+        zq, dq, t0, steps = self._jobs.popleft()
+        try:
+            next(steps)
+        except StopIteration as done:
+            self._finish_job(zq, dq, t0, done.value)
+        except Exception as exc:  # noqa: BLE001 - becomes its error reply
+            self._finish_job(zq, dq, t0, exc)
+        else:
+            self._jobs.appendleft((zq, dq, t0, steps))
+        return bool(self._jobs)
+
+    def _finish_job(self, zq: zenoh.Query, dq: DistanceQuery, t0: float, answer: Answer | BaseException) -> None:
+        try:
+            self._send(zq, dq, t0, answer)
+        except Exception:  # noqa: BLE001
+            log.exception("request %d: reply not sent", dq.request_id)
+        finally:
+            zq.drop()
 
     def _expired(self, zq: zenoh.Query, dq: DistanceQuery, waited_s: float) -> None:
         self._reply_error(zq, ErrorCode.TIMEOUT, f"request {dq.request_id} waited {waited_s:.3g} s in the queue of server "
@@ -275,6 +323,16 @@ class DistanceService:
         self._token.undeclare()
         self._status.undeclare()
         self._worker.close()
+        while self._jobs:  # queries still answered in steps: the worker has stopped
+            zq, dq, _, steps = self._jobs.popleft()
+            if hasattr(steps, "close"):  # a generator: run its cleanup
+                steps.close()
+            try:
+                self._reply_error(zq, ErrorCode.UNAVAILABLE, f"server {self.info.server_id} is shutting down", dq.request_id)
+            except Exception:  # noqa: BLE001 - the querier will time out instead
+                log.exception("request %d: cannot reject it", dq.request_id)
+            finally:
+                zq.drop()
 
     def __enter__(self) -> "DistanceService":
         return self

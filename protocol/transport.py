@@ -11,7 +11,7 @@ import queue
 import threading
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Collection
 
 import zenoh
 
@@ -102,7 +102,13 @@ class QueryWorker:
     Zenoh's callback only enqueues, stamping each query with ``time.monotonic()``; the worker takes
     up to ``max_batch`` queued queries at a time and calls ``handle(queries, received)`` (the
     stamps, s, for deadlines), which must reply to each one. Every query is dropped
-    (finalized) after ``handle`` returns, even if it raised. When ``queue_size`` queries wait,
+    (finalized) after ``handle`` returns, even if it raised — except those ``handle`` returns:
+    it keeps them, to reply and drop later from ``background``.
+
+    ``background()``, if given, runs one step of the handler's deferred work (a slice of a long
+    query) on the worker thread and returns whether more remains. The worker runs one step between
+    batches, so long work progresses under any load, and steps on while no query waits: a query
+    arriving behind a long one waits at most one step. When ``queue_size`` queries wait,
     ``reject`` replies to a new one immediately (e.g. UNAVAILABLE) so the client is not left
     waiting. ``extra_keys`` declare more queryables feeding the same queue (a server's own
     distance key).
@@ -121,7 +127,7 @@ class QueryWorker:
         self,
         session: zenoh.Session,
         key: str,
-        handle: Callable[[list[zenoh.Query], list[float]], None],
+        handle: Callable[[list[zenoh.Query], list[float]], Collection[zenoh.Query] | None],
         reject: Callable[[zenoh.Query, str], None],
         *,
         max_batch: int = 1,
@@ -130,8 +136,10 @@ class QueryWorker:
         name: str = "idf-query-worker",
         extra_keys: tuple[str, ...] = (),
         spin_s: float = 0.0,
+        background: Callable[[], bool] | None = None,
     ):
         self.key = key
+        self._background = background
         self._spin_s = max(0.0, float(spin_s))
         self._max_wait_s = max(0.0, float(max_wait_s))
         self._handle = handle
@@ -167,7 +175,11 @@ class QueryWorker:
 
     def _next_batch(self) -> list[tuple[zenoh.Query, float]] | None:
         """The next batch: the first query (blocking), what else is queued, and with ``max_wait_s``
-        what comes within that time after the first; None once :meth:`close` was called."""
+        what comes within that time after the first; None once :meth:`close` was called.
+        Before it: one step of background work, and more while the queue is empty."""
+        if self._background is not None:
+            while self._background_step() and self._queue.empty() and not self._closing:
+                pass
         if self._spin_s > 0:
             spin_until(self._queue, self._spin_s)
         first = self._queue.get()
@@ -193,16 +205,26 @@ class QueryWorker:
             batch.append(query)
         return batch
 
+    def _background_step(self) -> bool:
+        try:
+            return bool(self._background())  # type: ignore[misc]
+        except Exception:  # noqa: BLE001 - keep serving; background() should have replied
+            log.exception("%s: background work failed", self.key)
+            return False
+
     def _run(self) -> None:
         while (batch := self._next_batch()) is not None:
             queries = [q for q, _ in batch]
+            kept: Collection[zenoh.Query] = ()
             try:
-                self._handle(queries, [t for _, t in batch])
+                kept = self._handle(queries, [t for _, t in batch]) or ()
             except Exception:  # noqa: BLE001 - keep serving; handle() should have replied
                 log.exception("%s: handler failed on a batch of %d", self.key, len(batch))
             finally:
+                keep = {id(q) for q in kept}
                 for q in queries:
-                    q.drop()
+                    if id(q) not in keep:
+                        q.drop()
 
     def close(self) -> None:
         """Undeclare the queryable, stop the worker, reject what is still queued."""

@@ -22,6 +22,7 @@ import zenoh
 
 from idf.errors import ValidationError
 from protocol import (
+    Continued,
     DistanceAnswer,
     DistanceQuery,
     EpisodeMetrics,
@@ -308,6 +309,69 @@ def test_a_query_that_expired_in_the_queue_is_not_computed(server_session, clien
         replies = list(client_session.get(keys.distance, payload=encode(dq), timeout=5))
         assert replies and replies[0].ok is not None
         assert seen[-1][0] == 5 and seen[-1][2] == float("inf")
+
+
+def test_a_long_query_answered_in_steps_lets_the_others_through(server_session, client_session):
+    """A handler that answers a long query in steps (Continued): a query arriving meanwhile is
+    served between its steps, and the long one's answer follows, whole; an exception in a step is
+    its error reply; closing the service answers a query still in steps UNAVAILABLE."""
+    keys = Keys("stepbot", NS)
+    order: list[str] = []
+    started = threading.Event()
+
+    def handler(query):
+        if query.batch == 1:
+            order.append("short")
+            return analytic_handler(query)
+
+        def steps():
+            for _ in range(6):
+                started.set()
+                time.sleep(0.1)
+                yield
+            if query.batch == 3:
+                raise ValidationError("q: simulated bad input found in the last slice")
+            if query.batch == 2:
+                while True:  # never ends: only close() stops it
+                    time.sleep(0.02)
+                    yield
+            order.append("long")
+            return analytic_handler(query)
+
+        return Continued(steps())
+
+    svc = serve_distance(server_session, keys, handler, ServerInfo("step0", "m", link_names=LINKS))
+    try:
+        c = IdfClient(client_session, keys=keys)
+        c.wait_for_server(timeout=10)
+        long: list = []
+        t = threading.Thread(target=lambda: long.append(c.query(Q, Y, timeout=10)))
+        t.start()
+        assert started.wait(5)
+        short = c.query(Q[:1], Y, timeout=10)
+        t.join(10)
+        assert order == ["short", "long"]
+        d, _ = euclid(Q, Y)
+        np.testing.assert_allclose(long[0].distances, d.min(axis=1), atol=1e-6)
+        np.testing.assert_allclose(short.distances, d[:1].min(axis=1), atol=1e-6)
+        with pytest.raises(InvalidArgumentError, match="last slice"):
+            c.query(Q[:3], Y, timeout=10)
+        started.clear()
+        stuck: list = []
+
+        def never_answered():
+            try:
+                c.query(Q[:2], Y, timeout=10)
+            except UnavailableError as exc:
+                stuck.append(exc)
+
+        t = threading.Thread(target=never_answered)
+        t.start()
+        assert started.wait(5)
+    finally:
+        svc.close()
+    t.join(10)
+    assert len(stuck) == 1 and "shutting down" in str(stuck[0])
 
 
 def _wait_status(client: IdfClient, predicate, timeout: float = 5.0):

@@ -424,9 +424,9 @@ def _deadline_queries(rng) -> list[DistanceQuery]:
     ]
 
 
-def test_a_query_with_a_deadline_runs_in_slices_with_the_whole_answer():
-    """Above slice_evaluations a query with a deadline runs in slices of its rows; the answer is the
-    unsliced one (argmin indices over all the points) in every mode, with gradients, radii, links."""
+def test_a_long_query_runs_in_slices_with_the_whole_answer():
+    """Above slice_evaluations a query runs in slices of its rows; the answer is the unsliced one
+    (argmin indices over all the points) in every mode, with gradients, radii, links."""
     engine = IdfEngine(WEIGHTS, device="cpu")
     sliced = DistanceHandler(engine, ROBOT.lower, ROBOT.upper, slice_evaluations=10)
     whole = DistanceHandler(engine, ROBOT.lower, ROBOT.upper, slice_evaluations=0)
@@ -436,8 +436,8 @@ def test_a_query_with_a_deadline_runs_in_slices_with_the_whole_answer():
         a = sliced(dq, time.monotonic() + 600)
         assert sliced.launches - n0 == -(-dq.batch // max(1, 10 // per_row)) > 1, dq.mode
         n0 = sliced.launches
-        sliced(dq)  # no deadline: one launch
-        assert sliced.launches - n0 == 1
+        np.testing.assert_array_equal(sliced(dq).distances, a.distances)  # no deadline: sliced the same
+        assert sliced.launches - n0 > 1
         b = whole(dq, time.monotonic() + 600)
         np.testing.assert_allclose(a.distances, b.distances, atol=1e-6)
         assert (a.gradients is None) == (b.gradients is None) and (a.argmin is None) == (b.argmin is None)
@@ -509,6 +509,34 @@ def test_the_server_stops_a_query_its_client_gave_up_on(stack):
     after = client.status()
     assert after.requests_expired - before.requests_expired == 1
     assert after.requests_failed - before.requests_failed == 1
+
+
+def test_the_server_answers_small_queries_between_the_slices_of_a_long_one(stack):
+    """A long query (2^18 evaluations with gradients: 32 slices, seconds on a CPU) does not hold up
+    a small one sent while it runs: the small one's answer comes first, both right."""
+    _, _, client, _ = stack
+    rng = np.random.default_rng(15)
+    q, y = sample(rng, 1024, 256)
+    done: list[str] = []
+    results: dict = {}
+
+    def long_query():
+        results["long"] = client.query(q, y, mode="min", gradients=True, timeout=120)
+        done.append("long")
+
+    t = threading.Thread(target=long_query)
+    t.start()
+    time.sleep(0.5)  # the long query is in its slices by now (if not, the test checks nothing new)
+    q2, y2 = sample(rng, 1, 4)
+    results["short"] = client.query(q2, y2, mode="min", timeout=120)
+    done.append("short")
+    t.join(180)
+    assert done == ["short", "long"]
+    d, _ = reference(WEIGHTS, np.repeat(q2, 4, 0), np.tile(y2, (1, 1)))
+    assert np.max(np.abs(results["short"].distances - d.reshape(1, 4, 9).min(1))) <= D_TOL
+    rows = rng.choice(1024, 8, replace=False)  # spot-check the long answer, rows from every slice
+    d, _ = reference(WEIGHTS, np.repeat(q[rows], 256, 0), np.tile(y, (8, 1)))
+    assert np.max(np.abs(results["long"].distances[rows] - d.reshape(8, 256, 9).min(1))) <= D_TOL
 
 
 def test_a_second_server_with_a_live_id_is_refused(stack):

@@ -38,8 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "latency for frequent queries, a busy core while they come")
     p.add_argument("--q-tolerance", type=float, default=d.q_tolerance, help="rad accepted beyond the joint limits")
     p.add_argument("--slice-evaluations", type=int, default=None,
-                   help="a query stating its timeout and costing more evaluations than this runs in slices, "
-                        "stopping once its client's timeout passed (default: 32768 on the CPU, 4194304 on CUDA; 0: never)")
+                   help="a query costing more evaluations than this runs in slices, other queries answered between "
+                        "them, stopping once its client's timeout passed (default: 8192 on the CPU, 1048576 on "
+                        "CUDA; 0: never)")
     p.add_argument("--no-warmup", action="store_true", help="report ready before compiling the kernels")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"), type=str.upper)
     add_cpu_args(p)

@@ -13,11 +13,13 @@ from :mod:`protocol.server`; the numbers come from the engine. What this module 
   engine runs them dense, and small distances-only ``min`` queries over different point sets are
   expanded to pairs and run as one ``pairs`` launch (reduced on the host); the rest run one after
   another;
-* deadlines: a query that states ``timeout_s`` (its client's wait) and costs more than
-  ``slice_evaluations`` runs in slices along its configurations (rows), its deadline checked
-  between them; once it has passed the query stops with TIMEOUT (its client gave up) instead of
-  holding the server up for the others. A batch checks each query's deadline before its launch;
-  :mod:`protocol.server` already answers a query that expired in the queue;
+* long queries and deadlines: a query costing more than ``slice_evaluations`` runs in slices
+  along its configurations (rows). The server answers it in steps (:class:`protocol.server.Continued`):
+  queries that arrive meanwhile are served between its slices, so a controller's small query waits
+  one slice, not the whole point-cloud query. A query that states ``timeout_s`` (its client's wait)
+  stops with TIMEOUT once that passed (its client gave up) rather than hold the server; a batch
+  checks each query's deadline before its launch, and :mod:`protocol.server` answers a query that
+  expired in the queue;
 * engine warm-up (kernel compilation) before the server reports ready.
 """
 
@@ -31,7 +33,7 @@ import socket
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -43,7 +45,7 @@ from protocol.errors import RequestTimeoutError
 from protocol.limits import DEFAULT_LIMITS
 from protocol.liveliness import live
 from protocol.messages import DistanceQuery, QueryMode
-from protocol.server import DistanceAnswer, DistanceService, ServerInfo, serve_distance
+from protocol.server import Continued, DistanceAnswer, DistanceService, ServerInfo, serve_distance
 from services.idf_server.engine import IdfEngine
 
 log = logging.getLogger("idf.server")
@@ -71,8 +73,8 @@ class ServerConfig:
     # After each query, poll for the next one this long (s) before blocking: keeps the core awake
     # for latency-critical clients at the cost of a busy core while they query (0: off).
     spin_s: float = 0.0
-    # A query with a timeout_s and more evaluations than this runs in slices of about this many,
-    # its deadline checked between them (None: by device, SLICE_EVALUATIONS; 0: never sliced)
+    # A query of more evaluations than this runs in slices of about this many, other queries
+    # served between them and its deadline checked (None: by device, SLICE_EVALUATIONS; 0: never)
     slice_evaluations: int | None = None
 
     def __post_init__(self) -> None:
@@ -97,9 +99,10 @@ class ServerConfig:
         return self.server_id or f"{socket.gethostname()}-{os.getpid()}"
 
 
-# Evaluations per slice of a query with a deadline, by device kind: ~0.4 s on a 2-core CPU (grid
-# with gradients), tens of ms on an H100
-SLICE_EVALUATIONS = {"cpu": 1 << 15, "cuda": 1 << 22}
+# Evaluations per slice of a long query, by device kind — how long a small query may wait behind
+# it: ~0.15 s of min + gradients on a 2-core CPU (18 µs each), ~35 ms of fp16x3 pairs + gradients
+# on an H200 (a million of them is already a full GPU)
+SLICE_EVALUATIONS = {"cpu": 1 << 13, "cuda": 1 << 20}
 
 
 class DistanceHandler:
@@ -144,15 +147,21 @@ class DistanceHandler:
             raise ValidationError(f"links: index {max(dq.links)} out of range; the model has {self.engine.n_links} links")
 
     def __call__(self, dq: DistanceQuery, deadline: float = math.inf) -> DistanceAnswer:
+        """The answer to one query (in slices, checking ``deadline`` between them, if it is long)."""
+        answer = self.serve(dq, deadline)
+        return _drive(answer.steps) if isinstance(answer, Continued) else answer
+
+    def serve(self, dq: DistanceQuery, deadline: float = math.inf) -> DistanceAnswer | Continued:
+        """:meth:`__call__` for :mod:`protocol.server`: a long query is answered in steps."""
         self._check(dq)
-        if self._sliced(dq, deadline):
-            return self._answer_sliced(dq, deadline)
+        if self._sliced(dq):
+            return Continued(self._slices(dq, deadline))
         return self._answer(dq)
 
-    # ---------------------------------------------------------------- deadlines
-    def _sliced(self, dq: DistanceQuery, deadline: float) -> bool:
-        """Whether ``dq`` runs in slices: it has a deadline, costs more than a slice, has rows to cut."""
-        return deadline < math.inf and 0 < self.slice_evaluations < dq.evaluations and dq.batch > 1
+    # ---------------------------------------------------------------- long queries, deadlines
+    def _sliced(self, dq: DistanceQuery) -> bool:
+        """Whether ``dq`` runs in slices: it costs more than a slice and has rows to cut."""
+        return 0 < self.slice_evaluations < dq.evaluations and dq.batch > 1
 
     @staticmethod
     def _expired(dq: DistanceQuery, deadline: float, done: str = "") -> RequestTimeoutError | None:
@@ -161,11 +170,12 @@ class DistanceHandler:
         return RequestTimeoutError(f"request {dq.request_id}: its timeout_s {dq.timeout_s:g} s passed{done}; "
                                    "not computed further (its client no longer waits)", dq.request_id)
 
-    def _answer_sliced(self, dq: DistanceQuery, deadline: float) -> DistanceAnswer:
+    def _slices(self, dq: DistanceQuery, deadline: float) -> Iterator[None]:
         """``dq`` in slices of its rows (configurations; and points for pairs), each of at most
-        ``slice_evaluations`` evaluations (at least one row), the deadline checked before each.
-        Rows are independent, so the concatenation is the whole query's answer; min's argmin
-        indices refer to all of the query's points (they are never cut)."""
+        ``slice_evaluations`` evaluations (at least one row), one per ``next``, the deadline
+        checked before each; returns the answer. Rows are independent, so the concatenation is
+        the whole query's answer; min's argmin indices refer to all of the query's points (they
+        are never cut)."""
         pairs = dq.mode is QueryMode.PAIRS
         rows = max(1, self.slice_evaluations // (1 if pairs else dq.n_points))
         parts: list[DistanceAnswer] = []
@@ -178,6 +188,7 @@ class DistanceHandler:
                 points = points[start:stop]
                 radii = None if radii is None else radii[start:stop]
             parts.append(self._run(dq.mode, dq.q[start:stop], points, radii, dq.gradients, dq.links, dq.omit_argmin))
+            yield
         join = lambda name: None if getattr(parts[0], name) is None else np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
         return DistanceAnswer(join("distances"), join("gradients"), join("argmin"))
 
@@ -218,6 +229,11 @@ class DistanceHandler:
         """One answer (or the exception) per query, in order, with compatible queries fused.
         A query whose deadline passes before its launch gets a RequestTimeoutError; one that runs
         in slices (see :meth:`__call__`) runs alone."""
+        return [_drive_or_error(a.steps) if isinstance(a, Continued) else a for a in self.serve_batch(queries, deadlines)]
+
+    def serve_batch(self, queries: Sequence[DistanceQuery],
+                    deadlines: Sequence[float] | None = None) -> list[DistanceAnswer | Continued | BaseException]:
+        """:meth:`batch` for :mod:`protocol.server`: long queries are answered in steps."""
         deadlines = [math.inf] * len(queries) if deadlines is None else list(deadlines)
         if len(deadlines) != len(queries):
             raise ValueError(f"batch: {len(deadlines)} deadlines for {len(queries)} queries")
@@ -230,7 +246,7 @@ class DistanceHandler:
             except Exception as exc:  # noqa: BLE001 - this query alone fails
                 out[i] = exc
                 continue
-            if self._sliced(dq, deadlines[i]):
+            if self._sliced(dq):
                 solo.append(i)
             else:
                 groups.setdefault(self._group_key(dq), []).append(i)
@@ -264,16 +280,13 @@ class DistanceHandler:
                 answers = []
                 for i in members:
                     try:
-                        answers.append(self(queries[i], deadlines[i]))
+                        answers.append(self.serve(queries[i], deadlines[i]))
                     except Exception as e:  # noqa: BLE001
                         answers.append(e)
             for i, a in zip(members, answers):
                 out[i] = a
         for i in solo:
-            try:
-                out[i] = self._answer_sliced(queries[i], deadlines[i])
-            except Exception as exc:  # noqa: BLE001 - this query alone fails
-                out[i] = exc
+            out[i] = Continued(self._slices(queries[i], deadlines[i]))
         return out  # type: ignore[return-value]
 
     @staticmethod
@@ -340,6 +353,23 @@ class DistanceHandler:
 DENSE_FUSION_MAX_PAIRS = 1 << 16  # larger grid/min queries are not expanded to pairs for fusing
 
 
+def _drive(steps: Iterator):
+    """Run an answer computed in steps to its end; its return value."""
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            return done.value
+
+
+def _drive_or_error(steps: Iterator):
+    """:func:`_drive`, or the exception that ended it (a batch's answer for that query)."""
+    try:
+        return _drive(steps)
+    except Exception as exc:  # noqa: BLE001 - this query alone fails
+        return exc
+
+
 def _reduce_min(d: np.ndarray, g: np.ndarray | None, omit_argmin: bool = False) -> DistanceAnswer:
     """min over the points of a grid answer d (B, P, K), g (B, P, K, dof): the min-mode answer
     (without the arg-min when the query omits it and has no gradients to pick)."""
@@ -397,8 +427,8 @@ class IdfServer:
         limits = dataclasses.replace(
             DEFAULT_LIMITS, max_evaluations=min(DEFAULT_LIMITS.max_evaluations, self.engine.config.max_pairs))
         self.service: DistanceService = serve_distance(
-            session, self.keys, self.handler, info, limits=limits,
-            batch_handler=self.handler.batch, max_batch=config.max_batch, max_wait_s=config.batch_wait_s,
+            session, self.keys, self.handler.serve, info, limits=limits,
+            batch_handler=self.handler.serve_batch, max_batch=config.max_batch, max_wait_s=config.batch_wait_s,
             queue_size=config.queue_size, ready=False, spin_s=config.spin_s, pass_deadlines=True,
         )
         if config.warmup:
