@@ -284,6 +284,26 @@ def test_limits_force_more_shares_and_too_large_halves(session, keys):
             assert sum(rows) == 30 and max(rows) <= (8 if sid == "small" else 4), rows
 
 
+def test_every_share_states_the_time_left_as_its_timeout(session):
+    """Protocol 1.3: each share a fleet sends carries timeout_s = the caller's deadline left at
+    sending (> 0, less than the caller's timeout), so a server drops it once it passed."""
+    k = Keys("panda", f"{NS}-timeouts")
+    seen: list[float] = []
+
+    def recording(dq: DistanceQuery):
+        seen.append(dq.timeout_s)
+        time.sleep(0.05)
+        return echo_answer(dq)
+
+    q = np.arange(30, dtype=np.float32)[:, None] * np.ones((1, 7), np.float32) / 10
+    y = np.zeros((2, 3), np.float32)
+    with serve_distance(session, k, recording, ServerInfo("rec", "m", link_names=("a", "b", "c")),
+                        limits=Limits(max_configs=8)), FleetClient(session, keys=k) as f:
+        f.wait_for_servers(1, timeout=10)
+        f.query(q, y, timeout=5)
+    assert len(seen) == 4 and all(0 < t < 5 for t in seen), seen
+
+
 def test_unavailable_is_retried_elsewhere_and_a_hung_server_is_hedged(session):
     k = Keys("panda", f"{NS}-retry")
     info = lambda sid: ServerInfo(sid, "echo-v1", link_names=("a", "b", "c"))  # noqa: E731
