@@ -701,6 +701,7 @@ def _busy(prev: ServerStatus | None, cur: ServerStatus) -> float:
     if prev is None or cur.uptime_s <= prev.uptime_s:
         return 0.0
     n = (cur.requests_ok - prev.requests_ok) + (cur.requests_failed - prev.requests_failed)
+    n -= cur.requests_expired - prev.requests_expired  # expired ones (TIMEOUT unanswered) cost no compute
     mean = cur.compute_latency.mean_s
     return float(min(1.0, max(0.0, n * mean / (cur.uptime_s - prev.uptime_s))))
 

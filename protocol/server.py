@@ -80,6 +80,23 @@ class Continued:
     steps: Iterator
 
 
+@dataclass(eq=False)
+class _Job:
+    """A query answered in steps: its Zenoh query (kept open), decoded form, steps, and the
+    seconds spent computing it so far (its compute_time_s)."""
+
+    query: zenoh.Query
+    decoded: DistanceQuery
+    steps: Iterator
+    spent: float
+
+
+def _close_steps(steps: Iterator) -> None:
+    """Run a generator's cleanup (steps abandoned before their end)."""
+    if hasattr(steps, "close"):
+        steps.close()
+
+
 Answer = Union[DistanceAnswer, tuple]
 Handler = Callable[[DistanceQuery], Union[Answer, Continued]]
 BatchHandler = Callable[[list[DistanceQuery]], Sequence[Union[Answer, Continued, BaseException]]]
@@ -150,13 +167,16 @@ class DistanceService:
         self._lock = threading.Lock()
         self._counts = {"ok": 0, "invalid": 0, "failed": 0, "expired": 0}
         self.latency = LatencyWindow()
-        # queries answered in steps (Continued), oldest first: (query, decoded, t0, steps); the
-        # worker thread alone touches it (handle and background both run there), close() after it
-        self._jobs: collections.deque[tuple[zenoh.Query, DistanceQuery, float, Iterator]] = collections.deque()
+        # queries answered in steps (Continued), oldest first; only the worker thread touches them
+        # (handle, background and on_exit all run there). At most queue_size of them: beyond, a
+        # long query is answered UNAVAILABLE like a full queue
+        self._jobs: collections.deque[_Job] = collections.deque()
+        self._max_jobs = max(1, int(queue_size))
         self._worker = QueryWorker(session, keys.distance, self._handle, self._reject,
                                    max_batch=max_batch if batch_handler else 1, max_wait_s=max_wait_s,
                                    queue_size=queue_size, extra_keys=(keys.distance_of(info.server_id),),
-                                   name=f"idf-distance-{info.server_id}", spin_s=spin_s, background=self._step)
+                                   name=f"idf-distance-{info.server_id}", spin_s=spin_s, background=self._step,
+                                   on_exit=self._abandon_jobs)
         self._shared_key = zenoh.KeyExpr(keys.distance)
         self._status = session.declare_queryable(keys.status(info.server_id), self._on_status, complete=True)
         self._token = declare_alive(session, keys, "server", info.server_id)
@@ -230,7 +250,15 @@ class DistanceService:
         kept = []
         for (zq, dq, t0), answer in zip(decoded, answers):
             if isinstance(answer, Continued):  # computed in steps from _step; the worker keeps zq open
-                self._jobs.append((zq, dq, t0, answer.steps))
+                if len(self._jobs) >= self._max_jobs:
+                    try:
+                        _close_steps(answer.steps)
+                        self._reply_error(zq, ErrorCode.UNAVAILABLE, f"server {self.info.server_id} is busy with "
+                                          f"{len(self._jobs)} long queries; retry later", dq.request_id)
+                    except Exception:  # noqa: BLE001 - as for any reply below
+                        log.exception("request %d: reply not sent", dq.request_id)
+                    continue
+                self._jobs.append(_Job(zq, dq, answer.steps, time.perf_counter() - t0))
                 kept.append(zq)
                 continue
             try:
@@ -245,24 +273,40 @@ class DistanceService:
         replied and the query dropped."""
         if not self._jobs:
             return False
-        zq, dq, t0, steps = self._jobs.popleft()
+        job = self._jobs.popleft()
+        t0 = time.perf_counter()
         try:
-            next(steps)
+            next(job.steps)
         except StopIteration as done:
-            self._finish_job(zq, dq, t0, done.value)
+            job.spent += time.perf_counter() - t0
+            self._finish_job(job, done.value)
         except Exception as exc:  # noqa: BLE001 - becomes its error reply
-            self._finish_job(zq, dq, t0, exc)
+            self._finish_job(job, exc)
         else:
-            self._jobs.appendleft((zq, dq, t0, steps))
+            job.spent += time.perf_counter() - t0
+            self._jobs.appendleft(job)
         return bool(self._jobs)
 
-    def _finish_job(self, zq: zenoh.Query, dq: DistanceQuery, t0: float, answer: Answer | BaseException) -> None:
-        try:
-            self._send(zq, dq, t0, answer)
+    def _finish_job(self, job: "_Job", answer: Answer | BaseException) -> None:
+        try:  # compute_time_s: the time in its steps, not the batches served between them
+            self._send(job.query, job.decoded, time.perf_counter() - job.spent, answer)
         except Exception:  # noqa: BLE001
-            log.exception("request %d: reply not sent", dq.request_id)
+            log.exception("request %d: reply not sent", job.decoded.request_id)
         finally:
-            zq.drop()
+            job.query.drop()
+
+    def _abandon_jobs(self) -> None:
+        """On the worker thread as it stops: queries still in steps are answered UNAVAILABLE."""
+        while self._jobs:
+            job = self._jobs.popleft()
+            try:
+                _close_steps(job.steps)
+                self._reply_error(job.query, ErrorCode.UNAVAILABLE, f"server {self.info.server_id} is shutting down",
+                                  job.decoded.request_id)
+            except Exception:  # noqa: BLE001 - the querier will time out instead
+                log.exception("request %d: cannot reject it", job.decoded.request_id)
+            finally:
+                job.query.drop()
 
     def _expired(self, zq: zenoh.Query, dq: DistanceQuery, waited_s: float) -> None:
         self._reply_error(zq, ErrorCode.TIMEOUT, f"request {dq.request_id} waited {waited_s:.3g} s in the queue of server "
@@ -322,17 +366,7 @@ class DistanceService:
         """Withdraw the liveliness token and the queryables (pending queries get UNAVAILABLE)."""
         self._token.undeclare()
         self._status.undeclare()
-        self._worker.close()
-        while self._jobs:  # queries still answered in steps: the worker has stopped
-            zq, dq, _, steps = self._jobs.popleft()
-            if hasattr(steps, "close"):  # a generator: run its cleanup
-                steps.close()
-            try:
-                self._reply_error(zq, ErrorCode.UNAVAILABLE, f"server {self.info.server_id} is shutting down", dq.request_id)
-            except Exception:  # noqa: BLE001 - the querier will time out instead
-                log.exception("request %d: cannot reject it", dq.request_id)
-            finally:
-                zq.drop()
+        self._worker.close()  # its thread answers the queries still in steps as it stops
 
     def __enter__(self) -> "DistanceService":
         return self

@@ -108,7 +108,8 @@ class QueryWorker:
     ``background()``, if given, runs one step of the handler's deferred work (a slice of a long
     query) on the worker thread and returns whether more remains. The worker runs one step between
     batches, so long work progresses under any load, and steps on while no query waits: a query
-    arriving behind a long one waits at most one step. When ``queue_size`` queries wait,
+    arriving behind a long one waits at most one step. ``on_exit()``, if given, runs on the worker
+    thread when it stops (after :meth:`close`): the place to answer the work still deferred. When ``queue_size`` queries wait,
     ``reject`` replies to a new one immediately (e.g. UNAVAILABLE) so the client is not left
     waiting. ``extra_keys`` declare more queryables feeding the same queue (a server's own
     distance key).
@@ -137,9 +138,10 @@ class QueryWorker:
         extra_keys: tuple[str, ...] = (),
         spin_s: float = 0.0,
         background: Callable[[], bool] | None = None,
+        on_exit: Callable[[], None] | None = None,
     ):
         self.key = key
-        self._background = background
+        self._background, self._on_exit = background, on_exit
         self._spin_s = max(0.0, float(spin_s))
         self._max_wait_s = max(0.0, float(max_wait_s))
         self._handle = handle
@@ -178,7 +180,7 @@ class QueryWorker:
         what comes within that time after the first; None once :meth:`close` was called.
         Before it: one step of background work, and more while the queue is empty."""
         if self._background is not None:
-            while self._background_step() and self._queue.empty() and not self._closing:
+            while not self._closing and self._background_step() and self._queue.empty():
                 pass
         if self._spin_s > 0:
             spin_until(self._queue, self._spin_s)
@@ -213,6 +215,16 @@ class QueryWorker:
             return False
 
     def _run(self) -> None:
+        try:
+            self._serve()
+        finally:
+            if self._on_exit is not None:
+                try:
+                    self._on_exit()
+                except Exception:  # noqa: BLE001
+                    log.exception("%s: on_exit failed", self.key)
+
+    def _serve(self) -> None:
         while (batch := self._next_batch()) is not None:
             queries = [q for q, _ in batch]
             kept: Collection[zenoh.Query] = ()

@@ -37,6 +37,7 @@ from protocol import (
     Limits,
     LoadScenario,
     ObstacleSet,
+    ProtocolError,
     QueryMode,
     RequestTimeoutError,
     Reset,
@@ -372,6 +373,73 @@ def test_a_long_query_answered_in_steps_lets_the_others_through(server_session, 
         svc.close()
     t.join(10)
     assert len(stuck) == 1 and "shutting down" in str(stuck[0])
+
+
+def test_long_queries_in_steps_count_against_the_queue(server_session, client_session):
+    """Queries in steps hold their decoded payloads: beyond queue_size of them a new long query is
+    answered UNAVAILABLE at once, like a full queue, while short ones are still served."""
+    keys = Keys("busybot", NS)
+    release, started = threading.Event(), threading.Event()
+
+    def handler(query):
+        if query.batch == 1:
+            return analytic_handler(query)
+
+        def steps():
+            started.set()
+            while not release.wait(0.01):
+                yield
+            return analytic_handler(query)
+
+        return Continued(steps())
+
+    with serve_distance(server_session, keys, handler, ServerInfo("busy0", "m", link_names=LINKS), queue_size=1):
+        c = IdfClient(client_session, keys=keys)
+        c.wait_for_server(timeout=10)
+        first: list = []
+        t = threading.Thread(target=lambda: first.append(c.query(Q, Y, timeout=10)))
+        t.start()
+        assert started.wait(5)
+        with pytest.raises(UnavailableError, match="busy with 1 long"):
+            c.query(Q[:2], Y, timeout=10)
+        assert c.query(Q[:1], Y, timeout=10).distances.shape == (1, K)
+        release.set()
+        t.join(10)
+        assert len(first) == 1 and first[0].distances.shape == (4, K)
+
+
+def test_a_query_in_a_step_longer_than_the_close_wait_is_still_answered(server_session, client_session):
+    """close() waits 5 s for the worker; a step still running then must not leave its query
+    unanswered: the worker answers it (UNAVAILABLE) as it stops."""
+    keys = Keys("slowstepbot", NS)
+    started = threading.Event()
+
+    def handler(query):
+        def steps():
+            started.set()
+            time.sleep(5.5)  # longer than close()'s wait for the worker
+            yield
+            return analytic_handler(query)
+
+        return Continued(steps())
+
+    svc = serve_distance(server_session, keys, handler, ServerInfo("slowstep0", "m", link_names=LINKS))
+    c = IdfClient(client_session, keys=keys)
+    c.wait_for_server(timeout=10)
+    errors: list = []
+
+    def query():
+        try:
+            c.query(Q, Y, timeout=20)
+        except ProtocolError as exc:
+            errors.append(exc)
+
+    t = threading.Thread(target=query)
+    t.start()
+    assert started.wait(5)
+    svc.close()
+    t.join(20)
+    assert len(errors) == 1 and isinstance(errors[0], UnavailableError) and "shutting down" in str(errors[0])
 
 
 def _wait_status(client: IdfClient, predicate, timeout: float = 5.0):

@@ -58,7 +58,7 @@ def server():
 def test_cargo_tests_pass(binary):
     out = cargo("test")
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-4000:]
-    assert re.search(r"\b7 passed", out.stdout), out.stdout[-2000:]
+    assert re.search(r"\b8 passed", out.stdout), out.stdout[-2000:]  # tests/vectors.rs: all of them ran
 
 
 def query(binary: Path, rdv: str, spec: dict, tmp_path: Path, *flags: str) -> subprocess.CompletedProcess:

@@ -416,25 +416,32 @@ def _deadline_queries(rng) -> list[DistanceQuery]:
     q, y = sample(rng, 13, 13)
     _, pts = sample(rng, 1, 7)
     radii = rng.uniform(0, 0.05, 7)
+    _, cloud = sample(rng, 1, 37)  # more points than a slice of 10: the points are cut too
     return [
         DistanceQuery(q=q, points=y, mode=QueryMode.PAIRS, gradients=True, links=(8, 0, 3)),
         DistanceQuery(q=q, points=pts, radii=radii, mode=QueryMode.GRID, gradients=True),
         DistanceQuery(q=q, points=pts, radii=radii, mode=QueryMode.MIN, gradients=True),
         DistanceQuery(q=q, points=pts, mode=QueryMode.MIN, omit_argmin=True, links=(2,)),
+        DistanceQuery(q=q[:2], points=cloud, mode=QueryMode.MIN, gradients=True, links=(6, 1)),
+        DistanceQuery(q=q[:1], points=cloud, mode=QueryMode.MIN),
+        DistanceQuery(q=q[:1], points=cloud, mode=QueryMode.MIN, omit_argmin=True, gradients=True),
+        DistanceQuery(q=q[:2], points=cloud, radii=rng.uniform(0, 0.05, 37), mode=QueryMode.GRID, gradients=True),
     ]
 
 
 def test_a_long_query_runs_in_slices_with_the_whole_answer():
-    """Above slice_evaluations a query runs in slices of its rows; the answer is the unsliced one
-    (argmin indices over all the points) in every mode, with gradients, radii, links."""
+    """Above slice_evaluations a query runs in slices of its rows (and of its points where one row
+    costs more than a slice); the answer is the unsliced one (argmin indices over all the points)
+    in every mode, with gradients, radii, links, one configuration or several."""
     engine = IdfEngine(WEIGHTS, device="cpu")
     sliced = DistanceHandler(engine, ROBOT.lower, ROBOT.upper, slice_evaluations=10)
     whole = DistanceHandler(engine, ROBOT.lower, ROBOT.upper, slice_evaluations=0)
     for dq in _deadline_queries(np.random.default_rng(11)):
         per_row = 1 if dq.mode is QueryMode.PAIRS else dq.n_points
+        slices = -(-dq.batch // (10 // per_row)) if per_row <= 10 else dq.batch * -(-dq.n_points // 10)
         n0 = sliced.launches
         a = sliced(dq, time.monotonic() + 600)
-        assert sliced.launches - n0 == -(-dq.batch // max(1, 10 // per_row)) > 1, dq.mode
+        assert sliced.launches - n0 == slices > 1, dq.mode
         n0 = sliced.launches
         np.testing.assert_array_equal(sliced(dq).distances, a.distances)  # no deadline: sliced the same
         assert sliced.launches - n0 > 1
@@ -454,7 +461,7 @@ def test_a_query_stops_once_its_deadline_passed():
     handler = DistanceHandler(engine, ROBOT.lower, ROBOT.upper, slice_evaluations=20)
     dq = _deadline_queries(np.random.default_rng(12))[1]  # grid, 13 x 7: 7 slices of 2 rows
     n0 = handler.launches
-    with pytest.raises(RequestTimeoutError, match="after 0 of its 13"):
+    with pytest.raises(RequestTimeoutError, match="after 0 of its 91 evaluations"):
         handler(dq, time.monotonic() - 1.0)
     assert handler.launches == n0
     run = handler._run
@@ -467,7 +474,7 @@ def test_a_query_stops_once_its_deadline_passed():
     handler._run = slow_run
     with pytest.raises(RequestTimeoutError) as err:
         handler(dq, time.monotonic() + 0.2)
-    assert err.value.code is ErrorCode.TIMEOUT and "after 2 of its 13" in str(err.value)
+    assert err.value.code is ErrorCode.TIMEOUT and "after 14 of its 91" in str(err.value)
     assert handler.launches == n0 + 1
 
 

@@ -160,8 +160,8 @@ class DistanceHandler:
 
     # ---------------------------------------------------------------- long queries, deadlines
     def _sliced(self, dq: DistanceQuery) -> bool:
-        """Whether ``dq`` runs in slices: it costs more than a slice and has rows to cut."""
-        return 0 < self.slice_evaluations < dq.evaluations and dq.batch > 1
+        """Whether ``dq`` runs in slices: it costs more than one."""
+        return 0 < self.slice_evaluations < dq.evaluations
 
     @staticmethod
     def _expired(dq: DistanceQuery, deadline: float, done: str = "") -> RequestTimeoutError | None:
@@ -171,24 +171,34 @@ class DistanceHandler:
                                    "not computed further (its client no longer waits)", dq.request_id)
 
     def _slices(self, dq: DistanceQuery, deadline: float) -> Iterator[None]:
-        """``dq`` in slices of its rows (configurations; and points for pairs), each of at most
-        ``slice_evaluations`` evaluations (at least one row), one per ``next``, the deadline
-        checked before each; returns the answer. Rows are independent, so the concatenation is
-        the whole query's answer; min's argmin indices refer to all of the query's points (they
-        are never cut)."""
+        """``dq`` in slices of at most ``slice_evaluations`` evaluations, one per ``next``, the
+        deadline checked before each; returns the answer. Slices cut the rows (configurations; and
+        points for pairs) and, when one row costs more than a slice (P > slice_evaluations), the
+        points of grid and min queries too: grid slices are concatenated along P, min slices
+        merged (the lower distance wins, the earlier slice on ties as in one launch; argmin
+        offset by the slice's first point), so the answer is the whole query's."""
         pairs = dq.mode is QueryMode.PAIRS
-        rows = max(1, self.slice_evaluations // (1 if pairs else dq.n_points))
+        per_row = 1 if pairs else dq.n_points
+        rows = max(1, self.slice_evaluations // per_row)
+        cols = per_row if pairs or per_row <= self.slice_evaluations else self.slice_evaluations
         parts: list[DistanceAnswer] = []
-        for start in range(0, dq.batch, rows):
-            if (exc := self._expired(dq, deadline, f" after {start} of its {dq.batch} configurations")) is not None:
-                raise exc
-            stop = min(dq.batch, start + rows)
-            points, radii = dq.points, dq.radii
+        done = 0
+        for r0 in range(0, dq.batch, rows):
+            r1 = min(dq.batch, r0 + rows)
+            q = dq.q[r0:r1]
             if pairs:
-                points = points[start:stop]
-                radii = None if radii is None else radii[start:stop]
-            parts.append(self._run(dq.mode, dq.q[start:stop], points, radii, dq.gradients, dq.links, dq.omit_argmin))
-            yield
+                pieces = [(dq.points[r0:r1], None if dq.radii is None else dq.radii[r0:r1], 0)]
+            else:
+                pieces = [(dq.points[c0:c0 + cols], None if dq.radii is None else dq.radii[c0:c0 + cols], c0)
+                          for c0 in range(0, dq.n_points, cols)]
+            row: list[tuple[DistanceAnswer, int]] = []
+            for points, radii, c0 in pieces:
+                if (exc := self._expired(dq, deadline, f" after {done} of its {dq.evaluations} evaluations")) is not None:
+                    raise exc
+                row.append((self._run(dq.mode, q, points, radii, dq.gradients, dq.links, dq.omit_argmin), c0))
+                done += len(q) * (1 if pairs else len(points))
+                yield
+            parts.append(row[0][0] if len(row) == 1 else _join_points(dq.mode, row))
         join = lambda name: None if getattr(parts[0], name) is None else np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
         return DistanceAnswer(join("distances"), join("gradients"), join("argmin"))
 
@@ -279,6 +289,9 @@ class DistanceHandler:
                 log.warning("fused launch of %d queries failed (%s); running them separately", len(members), exc)
                 answers = []
                 for i in members:
+                    if (exc := self._expired(queries[i], deadlines[i], " before its launch")) is not None:
+                        answers.append(exc)
+                        continue
                     try:
                         answers.append(self.serve(queries[i], deadlines[i]))
                     except Exception as e:  # noqa: BLE001
@@ -353,6 +366,27 @@ class DistanceHandler:
 DENSE_FUSION_MAX_PAIRS = 1 << 16  # larger grid/min queries are not expanded to pairs for fusing
 
 
+def _join_points(mode: QueryMode, row: list[tuple[DistanceAnswer, int]]) -> DistanceAnswer:
+    """One row slice's answer from its point slices ``(answer, first point)``, in point order:
+    grid concatenated along P; min merged, the lower distance winning (the earlier on ties)."""
+    if mode is QueryMode.GRID:
+        cat = lambda name: None if getattr(row[0][0], name) is None else np.concatenate(  # noqa: E731
+            [getattr(a, name) for a, _ in row], axis=1)
+        return DistanceAnswer(cat("distances"), cat("gradients"))
+    first = row[0][0]
+    d = first.distances.copy()
+    g = None if first.gradients is None else first.gradients.copy()
+    a = None if first.argmin is None else first.argmin.copy()
+    for ans, c0 in row[1:]:
+        better = ans.distances < d  # (B, K)
+        d[better] = ans.distances[better]
+        if g is not None:
+            g[better] = ans.gradients[better]
+        if a is not None:
+            a[better] = ans.argmin[better] + c0
+    return DistanceAnswer(d, g, a)
+
+
 def _drive(steps: Iterator):
     """Run an answer computed in steps to its end; its return value."""
     while True:
@@ -402,18 +436,11 @@ class IdfServer:
                 f"{config.model}: the model has {weights.arch.dof} joints / {weights.arch.outputs} outputs, robot "
                 f"{robot_name!r} has {len(robot.joint_names)} joints / {len(robot.link_names)} links"
             )
-        keys = Keys(robot=robot_name, namespace=config.namespace)
-        server_id = config.resolved_server_id()
-        if server_id in live(session, keys, "server", timeout=ID_CHECK_TIMEOUT_S):
-            raise ConfigError(
-                f"server_id {server_id!r}: a server with this id already serves {keys.prefix} (its liveliness "
-                f"token {keys.alive('server', server_id)} is held); give each server its own id (a server that "
-                "just died loses its token when its connections close, at most a 10 s lease later)"
-            )
         self.engine = IdfEngine(weights, device=config.device, precision=config.precision)
         self.handler = DistanceHandler(self.engine, robot.lower, robot.upper, config.q_tolerance,
                                        config.slice_evaluations)
-        self.keys = keys
+        self.keys = keys = Keys(robot=robot_name, namespace=config.namespace)
+        server_id = config.resolved_server_id()
         info = ServerInfo(
             server_id=server_id,
             model_id=weights.model_id,
@@ -426,6 +453,13 @@ class IdfServer:
         # clients and the fleet split larger queries instead of getting an internal failure)
         limits = dataclasses.replace(
             DEFAULT_LIMITS, max_evaluations=min(DEFAULT_LIMITS.max_evaluations, self.engine.config.max_pairs))
+        # just before this server's token is declared (serve_distance): the narrowest gap
+        if server_id in live(session, keys, "server", timeout=ID_CHECK_TIMEOUT_S):
+            raise ConfigError(
+                f"server_id {server_id!r}: a server with this id already serves {keys.prefix} (its liveliness "
+                f"token {keys.alive('server', server_id)} is held); give each server its own id (a server that "
+                "just died loses its token when its connections close, at most a 10 s lease later)"
+            )
         self.service: DistanceService = serve_distance(
             session, self.keys, self.handler.serve, info, limits=limits,
             batch_handler=self.handler.serve_batch, max_batch=config.max_batch, max_wait_s=config.batch_wait_s,

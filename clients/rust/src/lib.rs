@@ -35,6 +35,8 @@ pub use pb::ErrorCode;
 /// The protocol version this client speaks (SPEC §5): major must match, minor is additive.
 pub const PROTOCOL_MAJOR: u32 = 1;
 pub const PROTOCOL_MINOR: u32 = 3;
+/// The longest `timeout_s` a server accepts (SPEC §6.1): a day.
+pub const MAX_TIMEOUT_S: f64 = 86_400.0;
 /// The loopback rendezvous of SPEC §2 and the environment variable that moves it.
 pub const DEFAULT_RENDEZVOUS: &str = "tcp/127.0.0.1:7447";
 pub const RENDEZVOUS_ENV: &str = "IDF_ZENOH_RENDEZVOUS";
@@ -368,10 +370,16 @@ impl DistanceRequest {
         Ok(())
     }
 
-    /// The wire message (SPEC §6.1) with `request_id`, stating `timeout` (how long the client
-    /// waits for the reply: protocol 1.3 `timeout_s`, so a server does not compute a query
-    /// nobody waits for any more; `Duration::ZERO`: not said).
-    pub fn to_message(&self, request_id: u64, timeout: Duration) -> pb::DistanceQuery {
+    /// The wire message (SPEC §6.1) with `request_id`, no `timeout_s` (see
+    /// [`DistanceRequest::to_message_with_timeout`]).
+    pub fn to_message(&self, request_id: u64) -> pb::DistanceQuery {
+        self.to_message_with_timeout(request_id, Duration::ZERO)
+    }
+
+    /// The wire message stating `timeout`, how long the client waits for the reply (protocol 1.3
+    /// `timeout_s`, so a server does not compute a query nobody waits for any more;
+    /// `Duration::ZERO`: not said; capped at a day, the most a server accepts).
+    pub fn to_message_with_timeout(&self, request_id: u64, timeout: Duration) -> pb::DistanceQuery {
         pb::DistanceQuery {
             request_id,
             mode: self.mode.wire() as i32,
@@ -381,7 +389,7 @@ impl DistanceRequest {
             gradients: self.gradients,
             links: self.links.clone(),
             omit_argmin: self.mode == Mode::Min && !self.argmin,
-            timeout_s: timeout.as_secs_f64(),
+            timeout_s: timeout.as_secs_f64().min(MAX_TIMEOUT_S),
             version: Some(pb::ProtocolVersion {
                 major: PROTOCOL_MAJOR,
                 minor: PROTOCOL_MINOR,
@@ -710,7 +718,7 @@ impl Client {
             return Err(invalid("timeout: expected a duration > 0"));
         }
         let id = self.next_id.fetch_add(1, Ordering::Relaxed);
-        let payload = req.to_message(id, timeout).encode_to_vec();
+        let payload = req.to_message_with_timeout(id, timeout).encode_to_vec();
         let t0 = std::time::Instant::now();
         let replies = self
             .session

@@ -114,7 +114,14 @@ fn the_client_encodes_the_query_vectors_byte_for_byte() {
         let req = request_of(c);
         let id = c["request_id"].as_u64().unwrap();
         let timeout = Duration::from_secs_f64(c["timeout_s"].as_f64().unwrap_or(0.0));
-        assert_eq!(req.to_message(id, timeout).encode_to_vec(), bytes, "{name}");
+        assert_eq!(
+            req.to_message_with_timeout(id, timeout).encode_to_vec(),
+            bytes,
+            "{name}"
+        );
+        if timeout.is_zero() {
+            assert_eq!(req.to_message(id).encode_to_vec(), bytes, "{name}");
+        }
     }
 }
 
@@ -320,4 +327,16 @@ fn the_zenoh_configuration_follows_the_spec() {
     }
     .config()
     .is_err());
+}
+
+#[test]
+fn the_query_states_its_timeout_capped_at_a_day() {
+    let (json, _) = vector("distance_query_min");
+    let req = request_of(&json["content"]);
+    assert_eq!(
+        req.to_message_with_timeout(1, Duration::from_millis(250)).timeout_s,
+        0.25
+    );
+    assert_eq!(req.to_message_with_timeout(1, Duration::MAX).timeout_s, 86_400.0);
+    assert_eq!(req.to_message(1).timeout_s, 0.0);
 }
