@@ -8,7 +8,7 @@ DATA ?= data/panda-6M.npz
 TEST_DATA ?= data/panda-test-300k.npz
 MODEL ?= services/idf_server/models/panda.npz
 
-.PHONY: install test rust-client data test-data train eval demo bench bench-kernels bench-scaleout proto exp-qpik exp-mppi clean
+.PHONY: install test rust-client data test-data train eval demo bench bench-kernels bench-scaleout bench-hol proto exp-qpik exp-mppi clean
 
 install: $(STAMP)
 
@@ -51,6 +51,9 @@ bench: install
 
 bench-scaleout: install
 	$(PY) -m bench.scaleout
+
+bench-hol: install
+	$(PY) -m bench.head_of_line --device $(or $(DEVICE),cpu)
 
 bench-kernels: install
 	$(PY) -m bench.kernels --device $(or $(DEVICE),cpu)

@@ -326,3 +326,24 @@ def test_mppi_pilot_merge_refuses_bad_inputs(tmp_path, monkeypatch, capsys):
         assert not out.exists() and not (tmp_path / "m.txt").exists()
     rc, _ = _pilot_main(monkeypatch, capsys, "--merge", str(good), "--out", str(out))  # a folder it makes
     assert rc == 0 and json.loads(out.read_text())["config"]["seeds"] == [0, 1] and out.with_suffix(".png").exists()
+
+
+def test_head_of_line_bench_runs_both_settings_and_writes_json_and_png(tmp_path):
+    """bench.head_of_line for real (two CPU servers, short): both settings measured in one run, the
+    probe answered and the loader's long queries completed in each, ratios and plot written."""
+    out = tmp_path / "hol.json"
+    proc = subprocess.run([sys.executable, "-m", "bench.head_of_line", "--seconds", "2", "--long", "64", "256",
+                           "--period-ms", "20", "--out", str(out)],
+                          cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True,
+                          timeout=280)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    doc = json.loads(out.read_text())
+    assert [r["slice_evaluations"] for r in doc["runs"]] == ["default", 0]
+    for run in doc["runs"]:
+        assert run["probe"]["count"] >= 1 and run["long_queries"] >= 1, run
+        assert 0 < run["probe"]["p50_ms"] <= run["probe"]["p99_ms"] <= run["probe"]["max_ms"]
+    assert set(doc["ratios_unsliced_over_sliced"]) == {"p50_ms", "p90_ms", "p99_ms", "max_ms"}
+    assert out.with_suffix(".png").stat().st_size > 0
+    bad = subprocess.run([sys.executable, "-m", "bench.head_of_line", "--seconds", "0", "--out", str(out)],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--seconds" in bad.stderr
