@@ -17,9 +17,8 @@ import datetime
 import json
 import os
 import platform
-import signal
-import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -30,23 +29,15 @@ ROOT = Path(__file__).resolve().parents[1]
 NS = "holbench"
 
 
-def _server(rdv: str, device: str, slice_evaluations: int | None) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "services.idf_server", "--device", device, "--namespace", NS,
-           "--log-level", "WARNING", "--server-id", f"hol-{os.getpid()}"]
+def _server(rdv: str, device: str, slice_evaluations: int | None, log_dir: Path):
+    """An ``idf-server`` process (services.orchestrate.ServiceProcess: logs in ``log_dir``)."""
+    from services.orchestrate import ServiceProcess, idf_server_argv
+
+    flags = ["--namespace", NS, "--log-level", "WARNING", "--server-id", f"hol-{os.getpid()}"]
     if slice_evaluations is not None:
-        cmd += ["--slice-evaluations", str(slice_evaluations)]
-    env = dict(os.environ, IDF_ZENOH_RENDEZVOUS=rdv, PYTHONUNBUFFERED="1")
-    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        flags += ["--slice-evaluations", str(slice_evaluations)]
+    return ServiceProcess("idf-server", idf_server_argv(*flags, device=device), log_dir,
+                          env={"IDF_ZENOH_RENDEZVOUS": rdv})
 
 
 def _percentiles(samples: list[float]) -> dict:
@@ -60,7 +51,8 @@ def measure(rdv: str, args: argparse.Namespace, slice_evaluations: int | None) -
     from protocol import IdfClient, Keys, ProtocolError, ZenohOptions, open_session
     from tqdm import tqdm
 
-    proc = _server(rdv, args.device, slice_evaluations)
+    log_dir = Path(tempfile.mkdtemp(prefix="idf-hol-"))
+    proc = _server(rdv, args.device, slice_evaluations, log_dir)
     try:
         with open_session(ZenohOptions(rendezvous=rdv)) as session:
             client = IdfClient(session, keys=Keys("panda", NS))
@@ -102,7 +94,7 @@ def measure(rdv: str, args: argparse.Namespace, slice_evaluations: int | None) -
             t.join(600)
             status = client.status()
     finally:
-        _stop(proc)
+        proc.stop()
     evaluations = b * p
     return {"slice_evaluations": slice_evaluations if slice_evaluations is not None else "default",
             "device": status.device, "probe": _percentiles(lat),
