@@ -652,11 +652,15 @@ def main() -> int:
         else:
             with ProcessPoolExecutor(cfg.jobs) as ex:
                 futs = [ex.submit(run_trial, j) for j in jobs]
-                for f in as_completed(futs):
-                    r = f.result()
-                    results.append(r)
-                    bar.update()
-                    bar.set_postfix_str(f"{r['variant']} s{r['seed']} it={iterations_text(r)}")
+                try:
+                    for f in as_completed(futs):
+                        r = f.result()
+                        results.append(r)
+                        bar.update()
+                        bar.set_postfix_str(f"{r['variant']} s{r['seed']} it={iterations_text(r)}")
+                except BaseException:  # a failed trial (or ^C): do not run the queued ones first
+                    ex.shutdown(wait=True, cancel_futures=True)
+                    raise
     except IdfError as exc:
         bar.close()
         print(f"mppi_pilot.py: error: a trial failed: {type(exc).__name__}: {exc}", file=sys.stderr)

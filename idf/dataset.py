@@ -458,6 +458,19 @@ def _generate(
     return Dataset(q=q, y=y, d=d, links=robot.link_names, params=params)
 
 
+def _read_parts_params(meta: Path) -> dict:
+    """The parameters an earlier run left in its parts folder (``params.json``, a JSON object)."""
+    try:
+        old = json.loads(meta.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{meta}: unreadable record of an earlier run's parameters ({exc}); delete its folder "
+                          f"{meta.parent} or rerun with --fresh") from None
+    if not isinstance(old, dict):
+        raise ConfigError(f"{meta}: expected the JSON object of an earlier run's parameters, got "
+                          f"{type(old).__name__}; delete its folder {meta.parent} or rerun with --fresh")
+    return old
+
+
 def _open_parts(
     folder: Path,
     params: dict[str, Any],
@@ -472,7 +485,7 @@ def _open_parts(
     warning, and regenerated: chunk ``i`` depends only on the seed, so the output is the same."""
     folder.mkdir(parents=True, exist_ok=True)
     meta = folder / "params.json"
-    old = json.loads(meta.read_text()) if meta.exists() else None
+    old = _read_parts_params(meta) if meta.exists() and resume else None  # (--fresh: whatever it holds)
     if old is not None and old != params:
         if resume:
             keys = sorted(k for k in params.keys() | old.keys() if old.get(k) != params.get(k))
@@ -484,7 +497,9 @@ def _open_parts(
     if not resume or old != params:
         for f in folder.glob("chunk-*.npz"):
             f.unlink()
-    meta.write_text(json.dumps(params, sort_keys=True))
+    tmp = meta.with_suffix(".json.tmp")  # atomically: a kill mid-write leaves the old one or the new
+    tmp.write_text(json.dumps(params, sort_keys=True))
+    os.replace(tmp, meta)
     done = set()
     for f in sorted(folder.glob("chunk-*.npz")):
         try:

@@ -290,8 +290,8 @@ def _corrupt_files(tmp_path: Path, ds: Dataset) -> dict[str, tuple[Path, str]]:
         "y-columns": (r("y2.npz", y=ds.y[:, :2].copy()), "y: expected shape (1800, 3), got (1800, 2)"),
         "d-float64": (r("d64.npz", d=ds.d.astype(np.float64)), "d: expected dtype float32, got float64"),
         "q-strings": (r("qs.npz", q=np.array("abc")), "q: expected dtype float32, got <U3"),
-        "q-outside-limits": (r("q50.npz", q=q50), "q (robot 'panda'): joint 2 value 50 rad at index [5, 2] "
-                                                   "is outside its limits [-2.8973, 2.8973] rad"),
+        "q-outside-limits": (r("q50.npz", q=q50), "q (the limits it was generated with, robot 'panda'): joint 2 "
+                                                   "value 50 rad at index [5, 2] is outside its limits [-2.8973, 2.8973] rad"),
         "params-not-json": (r("pj.npz", params=np.array("{oops")), "params: not JSON"),
     }
 
@@ -359,3 +359,18 @@ def test_resume_regenerates_corrupt_chunks(
     fresh = generate_dataset(config, workers=1)  # the regenerated chunks are those of the seed
     for key in ("q", "y", "d"):
         np.testing.assert_array_equal(getattr(load_dataset(out), key), getattr(fresh, key))
+
+
+@pytest.mark.parametrize("content", ["", '{"seed": 3, "sam', "[]"])
+def test_a_torn_parts_record_is_a_clear_error_and_fresh_discards_it(tmp_path: Path, content: str) -> None:
+    """The parts folder's params.json torn (a kill mid-write before it was atomic) or foreign:
+    resuming says so and how to go on; --fresh (resume=False) starts over regardless."""
+    config = DatasetConfig(samples=200, seed=3, chunk_size=100)
+    out = tmp_path / "set.npz"
+    parts = tmp_path / "set.parts"
+    parts.mkdir()
+    (parts / "params.json").write_text(content)
+    with pytest.raises(ConfigError, match="--fresh"):
+        write_dataset(config, out, workers=1, progress=False)
+    write_dataset(config, out, workers=1, progress=False, resume=False)
+    assert len(load_dataset(out)) == 200

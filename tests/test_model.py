@@ -468,6 +468,34 @@ def test_eval_refuses_configurations_outside_the_joint_limits(files, tmp_path, c
     capsys.readouterr()
 
 
+def test_limits_come_from_the_caller_then_the_file_then_its_robot(tmp_path, caplog):
+    """A dataset made for a robot .toml of another machine still loads: checked against the limits
+    it was generated with (params joint_lower/upper), or, without those, warned and unchecked; a
+    caller's limits (idf-train's robot) take precedence over what the file says."""
+    arrays = synthetic(40, 8)
+    mid, half = (ROBOT.lower + ROBOT.upper) / 2, (ROBOT.upper - ROBOT.lower) / 2
+    narrow = (mid - half / 2).tolist(), (mid + half / 2).tolist()
+    params = {"robot": "/elsewhere/robots/myarm.toml", "joint_lower": narrow[0], "joint_upper": narrow[1]}
+    arrays["params"] = np.array(json.dumps(params))
+    arrays["q"][:] = mid.astype(np.float32)
+    np.savez(tmp_path / "made-elsewhere.npz", **arrays)
+    assert len(load_dataset(tmp_path / "made-elsewhere.npz")) == 40
+    arrays["q"][3, 1] = np.float32(mid[1] + 0.75 * half[1])  # within the Panda's, beyond the file's own
+    np.savez(tmp_path / "beyond.npz", **arrays)
+    with pytest.raises(ValidationError, match="limits it was generated with"):
+        load_dataset(tmp_path / "beyond.npz")
+    assert len(load_dataset(tmp_path / "beyond.npz", limits=(ROBOT.lower, ROBOT.upper))) == 40
+    arrays["params"] = np.array(json.dumps({"robot": "/elsewhere/robots/myarm.toml"}))
+    np.savez(tmp_path / "no-limits.npz", **arrays)
+    with caplog.at_level("WARNING", logger="idf.data"):
+        assert len(load_dataset(tmp_path / "no-limits.npz")) == 40
+    assert "not checked against joint limits" in caplog.text
+    arrays["params"] = np.array(json.dumps({"joint_lower": [0.0] * 7, "joint_upper": [-1.0] * 7}))
+    np.savez(tmp_path / "inverted.npz", **arrays)
+    with pytest.raises(ValidationError, match="lower ≤ upper"):
+        load_dataset(tmp_path / "inverted.npz")
+
+
 @pytest.mark.parametrize("case", ["text", "truncated", "empty", "directory", "missing", "npy"])
 def test_a_file_that_is_not_an_npz_is_a_clear_weights_error(tmp_path, case):
     good = tmp_path / "good.npz"

@@ -155,15 +155,16 @@ def run(args: argparse.Namespace, argv: list[str], started: float) -> dict:
                        log_every=args.log_every, eval_batch=args.eval_batch)
 
     robot = load_robot(config.robot, shared=True)
-    data = load_dataset(args.data, expect_links=robot.link_names, expect_dof=robot.dof, name="--data")
-    validate.within_limits(data.q, robot.lower, robot.upper, name="--data q", tol=1e-5)
+    data = load_dataset(args.data, expect_links=robot.link_names, expect_dof=robot.dof, name="--data",
+                        limits=(robot.lower, robot.upper))  # the robot trained, whatever the files say
     for src in data.sources:
         made_for = src.params.get("robot")
         if made_for is not None and _robot_name(made_for) != robot.name:
             raise ConfigError(f"--data: {src.path} was made for robot {made_for!r}, training {robot.name!r}")
     test = None
     if args.test_data:
-        test = load_dataset(args.test_data, expect_links=robot.link_names, expect_dof=robot.dof, name="--test-data")
+        test = load_dataset(args.test_data, expect_links=robot.link_names, expect_dof=robot.dof, name="--test-data",
+                            limits=(robot.lower, robot.upper))
         train_parts = {s.sha256: s.path for s in data.sources}
         for s in test.sources:
             if s.sha256 in train_parts:

@@ -9,8 +9,9 @@ A dataset file is an ``.npz`` with (N samples, dof joints, K links)::
     params  ()       str       JSON: how the file was generated (seed, sampler, robot, ...)
 
 Every part is checked on load: those shapes, finite numbers, string link names, params a JSON
-object, and q within the joint limits of ``params["robot"]`` (a name or .toml path; the Panda
-when absent), give or take float32 rounding (:data:`Q_LIMIT_TOL`).
+object, and q within the joint limits (the caller's, else those the file was generated with,
+else those of ``params["robot"]``; :func:`check_limits`), give or take float32 rounding
+(:data:`Q_LIMIT_TOL`).
 
 Several files are concatenated in the order given (a large dataset may arrive in parts); they must
 agree on ``links`` and ``dof``. Each part is identified by the sha256 of its arrays (not of the
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import zipfile
 from dataclasses import dataclass
@@ -33,6 +35,7 @@ from idf import validate
 from idf.errors import ConfigError, IdfError, ValidationError
 
 KEYS = ("q", "y", "d", "links", "params")
+log = logging.getLogger("idf.data")
 Q_LIMIT_TOL = 1e-5  # rad: how far a stored q may pass a joint limit (float32 rounding is ~2e-7)
 _ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")  # a zip with members, an empty zip
 _NPY_MAGIC = b"\x93NUMPY"
@@ -159,9 +162,24 @@ def check_limits(
     q: np.ndarray, params: dict, where: str, limits: tuple[Sequence[float], Sequence[float]] | None = None
 ) -> None:
     """Raise unless every configuration of ``q`` (N, dof) lies within the joint limits (rad,
-    ± :data:`Q_LIMIT_TOL`): ``limits`` (lower, upper) if given, else those of the robot named by
-    ``params['robot']`` (a name or .toml path; the Panda when absent)."""
-    if limits is None:
+    ± :data:`Q_LIMIT_TOL`): ``limits`` (lower, upper) if given; else the limits the file was
+    generated with (``params['joint_lower']``/``['joint_upper']``, written by idf-data); else those
+    of the robot ``params['robot']`` names (the Panda when absent). A robot this machine cannot
+    load (a .toml path of another machine) is not a reason to refuse the data: warned, unchecked."""
+    if limits is not None:
+        lower, upper = (np.asarray(v, np.float64) for v in limits)
+        who = "limits"
+    elif "joint_lower" in params or "joint_upper" in params:
+        try:
+            lower, upper = (np.asarray(params[k], np.float64) for k in ("joint_lower", "joint_upper"))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValidationError(f"{where} params.joint_lower/joint_upper: expected two lists of numbers (rad), "
+                                  f"got {params.get('joint_lower')!r} / {params.get('joint_upper')!r} ({exc})") from None
+        if lower.ndim != 1 or lower.shape != upper.shape or not np.all(lower <= upper):
+            raise ValidationError(f"{where} params.joint_lower/joint_upper: expected equal-length lists with "
+                                  f"lower ≤ upper, got {lower.tolist()} / {upper.tolist()}")
+        who = f"the limits it was generated with, robot {params.get('robot', 'unnamed')!r}"
+    else:
         from idf.robot import load_robot
 
         spec = params.get("robot", "panda")
@@ -170,11 +188,9 @@ def check_limits(
         try:
             robot = load_robot(spec, shared=True)
         except ConfigError as exc:
-            raise ConfigError(f"{where} params.robot: {exc}") from None
+            log.warning("%s: q not checked against joint limits: params.robot %s", where, exc)
+            return
         lower, upper, who = robot.lower, robot.upper, f"robot {robot.name!r}"
-    else:
-        lower, upper = (np.asarray(v, np.float64) for v in limits)
-        who = "limits"
     if q.shape[1] != len(lower):
         raise ValidationError(f"{where} q: expected {len(lower)} joints ({who}), got {q.shape[1]}")
     validate.within_limits(q, lower, upper, f"{where} q ({who})", tol=Q_LIMIT_TOL)
