@@ -86,6 +86,8 @@ INVALID_BLAME = {
     "command_mode_unspecified": "mode:", "command_nan": "values:", "goal_quaternion_not_unit": "quaternion_xyzw:",
     "goal_unknown_frame": "frame:", "query_datatype_unknown": "q: datatype <unknown 99>",
     "query_duplicate_links": "links: expected unique", "query_empty": "DistanceQuery: no version",
+    "query_negative_timeout": "timeout_s: expected a value >= 0", "query_nan_timeout": "timeout_s: expected a finite",
+    "query_timeout_over_a_day": "timeout_s: expected at most 86400 s",
     "query_fp32_bytes_labelled_fp64": "q: raw_contents has 56 bytes", "query_garbage": "DistanceQuery: payload",
     "query_inf_radius": "radii: expected finite", "query_int_q": "q: datatype INT32",
     "query_link_out_of_range": "links: index 9", "query_mode_unknown": "mode: unknown",
