@@ -41,9 +41,12 @@ def _server(rdv: str, device: str, slice_evaluations: int | None, log_dir: Path)
 
 
 def _percentiles(samples: list[float]) -> dict:
-    s = np.asarray(samples) * 1e3
-    return {"count": int(s.size), "p50_ms": float(np.percentile(s, 50)), "p90_ms": float(np.percentile(s, 90)),
-            "p99_ms": float(np.percentile(s, 99)), "max_ms": float(s.max())}
+    """count, p50/p90/p99/max in ms (protocol.messages.LatencyStats, as servers report theirs)."""
+    from protocol.messages import LatencyStats
+
+    st = LatencyStats.of(samples)
+    return {"count": st.count, "p50_ms": st.p50_s * 1e3, "p90_ms": st.p90_s * 1e3, "p99_ms": st.p99_s * 1e3,
+            "max_ms": st.max_s * 1e3}
 
 
 def measure(rdv: str, args: argparse.Namespace, slice_evaluations: int | None) -> dict:

@@ -48,7 +48,7 @@ from tqdm.auto import tqdm
 from idf import __version__, validate
 from idf.distances import ExactDistance, default_workers, worker_pool
 from idf.errors import ConfigError, IdfError, ValidationError
-from idf.model.data import KEYS, Q_LIMIT_TOL, check_fields, check_limits, read_npz
+from idf.model.data import Q_LIMIT_TOL, read_dataset_file, read_npz, require_float32
 from idf.robot import Robot, RobotConfig
 
 log = logging.getLogger("idf.dataset")
@@ -166,18 +166,9 @@ class Dataset:
 def load_dataset(path: str | os.PathLike) -> Dataset:
     """Read and check a dataset file written by :func:`write_dataset`: every field (shapes,
     float32, finite, link names, params) and q within the joint limits of its robot."""
-    path = Path(path)
-    raw = read_npz(path, lambda why: ValidationError(f"{path}: cannot read dataset ({why})"), KEYS)
-    missing = sorted(set(KEYS) - raw.keys())
-    if missing:
-        raise ValidationError(f"{path}: not an idf dataset, missing arrays {missing}")
-    for key in ("q", "y", "d"):
-        if raw[key].dtype != np.float32:
-            raise ValidationError(f"{path} {key}: expected dtype float32, got {raw[key].dtype}")
-    q, y, d, links, params = check_fields(raw, str(path))
+    q, y, d, links, params = read_dataset_file(path, str(path), float32_only=True)
     if params.get("format") != FORMAT:
         raise ValidationError(f"{path}: params.format is {params.get('format')!r}, expected {FORMAT!r}")
-    check_limits(q, params, str(path))
     return Dataset(q=q, y=y, d=d, links=links, params=params)
 
 
@@ -530,11 +521,11 @@ def _read_chunk(
     """q, y, d of a chunk file: float32 arrays of ``shapes``, finite, q within ``limits``."""
     raw = read_npz(path, ValidationError, ("q", "y", "d"))
     out = []
+    missing = sorted({"q", "y", "d"} - raw.keys())
+    if missing:
+        raise ValidationError(f"no arrays {missing}; a chunk has q, y, d")
+    require_float32(raw, ("q", "y", "d"), "chunk")
     for key, shape in zip(("q", "y", "d"), shapes):
-        if key not in raw:
-            raise ValidationError(f"no array {key!r}; a chunk has q, y, d")
-        if raw[key].dtype != np.float32:
-            raise ValidationError(f"{key}: expected dtype float32, got {raw[key].dtype}")
         out.append(validate.array(raw[key], key, shape, np.float32))
     validate.within_limits(out[0], *limits, name="q", tol=Q_LIMIT_TOL)
     q, y, d = out

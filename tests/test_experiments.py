@@ -134,11 +134,9 @@ def test_qpik_harness_runs_both_arms_over_the_real_services_and_resumes(tmp_path
 def _as_checkpoint(doc: dict) -> list[dict]:
     """The checkpoint a run that stopped after ``doc``'s trials would have left."""
     cfg = ExperimentConfig("qp-ik", seed=5, device="cpu", max_sim_s=0.3, hold_s=0.0)
-    names = {f.name for f in dataclasses.fields(EpisodeResult)}
     recs = [{"type": "header", "identity": cfg.identity()}]
     for arm in ("with_idf", "without_idf"):
-        recs += [{"type": "trial", "arm": arm, "trial": {k: v for k, v in t.items() if k in names}}
-                 for t in doc[arm]["per_trial"]]
+        recs += [ckpt_mod.trial_record(arm, ckpt_mod.trial_from_record(t)) for t in doc[arm]["per_trial"]]
     return recs
 
 

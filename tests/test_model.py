@@ -141,7 +141,7 @@ def test_dataset_errors_name_the_problem(files):
     bad = synthetic(10, 0)
     del bad["d"]
     np.savez(tmp / "nod.npz", **bad)
-    with pytest.raises(ValidationError, match=r"lacks arrays \['d'\]"):
+    with pytest.raises(ValidationError, match=r"missing arrays \['d'\]"):
         load_dataset(tmp / "nod.npz")
     nan = synthetic(10, 0)
     nan["y"][3, 1] = np.nan

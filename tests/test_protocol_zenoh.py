@@ -275,6 +275,21 @@ def test_timeout_and_unavailable(server_session, client_session):
             IdfClient(client_session, keys=Keys("nobot", NS)).query(Q, Y, timeout=bad)
 
 
+def _in_background(query) -> tuple[threading.Thread, list]:
+    """Run ``query()`` on a started thread; the list gets its result or the ProtocolError it raised."""
+    box: list = []
+
+    def run() -> None:
+        try:
+            box.append(query())
+        except ProtocolError as exc:
+            box.append(exc)
+
+    t = threading.Thread(target=run)
+    t.start()
+    return t, box
+
+
 def test_a_query_that_expired_in_the_queue_is_not_computed(server_session, client_session):
     """A query whose timeout_s passed while it waited behind a slow one is answered TIMEOUT without
     reaching the handler (its client gave up), counted in requests_expired; handlers built with
@@ -291,15 +306,14 @@ def test_a_query_that_expired_in_the_queue_is_not_computed(server_session, clien
     with serve_distance(server_session, keys, slow, ServerInfo("queue0", "m", link_names=LINKS), pass_deadlines=True):
         c = IdfClient(client_session, keys=keys)
         c.wait_for_server(timeout=10)
-        first: list = []
-        t = threading.Thread(target=lambda: first.append(c.query(Q, Y, timeout=5.0)))
-        t.start()
+        t, first = _in_background(lambda: c.query(Q, Y, timeout=5.0))
         assert started.wait(5)
         with pytest.raises(RequestTimeoutError):  # queued behind the first for 0.6 s, beyond its 0.2 s
             c.query(Q, Y, timeout=0.2)
         t.join(10)
         assert len(first) == 1 and first[0].distances.shape == (4, K)
-        s = _wait_status(c, lambda s: s.requests_expired == 1)
+        _wait(lambda: c.status().requests_expired == 1)
+        s = c.status()
         assert s.requests_failed == 1 and s.requests_ok == 1
         assert [r[1] for r in seen] == [5.0]  # the expired one never reached the handler
         _, _, deadline, t_in = seen[0]
@@ -345,9 +359,7 @@ def test_a_long_query_answered_in_steps_lets_the_others_through(server_session, 
     try:
         c = IdfClient(client_session, keys=keys)
         c.wait_for_server(timeout=10)
-        long: list = []
-        t = threading.Thread(target=lambda: long.append(c.query(Q, Y, timeout=10)))
-        t.start()
+        t, long = _in_background(lambda: c.query(Q, Y, timeout=10))
         assert started.wait(5)
         short = c.query(Q[:1], Y, timeout=10)
         t.join(10)
@@ -358,21 +370,12 @@ def test_a_long_query_answered_in_steps_lets_the_others_through(server_session, 
         with pytest.raises(InvalidArgumentError, match="last slice"):
             c.query(Q[:3], Y, timeout=10)
         started.clear()
-        stuck: list = []
-
-        def never_answered():
-            try:
-                c.query(Q[:2], Y, timeout=10)
-            except UnavailableError as exc:
-                stuck.append(exc)
-
-        t = threading.Thread(target=never_answered)
-        t.start()
+        t, stuck = _in_background(lambda: c.query(Q[:2], Y, timeout=10))  # never answered
         assert started.wait(5)
     finally:
         svc.close()
     t.join(10)
-    assert len(stuck) == 1 and "shutting down" in str(stuck[0])
+    assert len(stuck) == 1 and isinstance(stuck[0], UnavailableError) and "shutting down" in str(stuck[0])
 
 
 def test_long_queries_in_steps_count_against_the_queue(server_session, client_session):
@@ -396,9 +399,7 @@ def test_long_queries_in_steps_count_against_the_queue(server_session, client_se
     with serve_distance(server_session, keys, handler, ServerInfo("busy0", "m", link_names=LINKS), queue_size=1):
         c = IdfClient(client_session, keys=keys)
         c.wait_for_server(timeout=10)
-        first: list = []
-        t = threading.Thread(target=lambda: first.append(c.query(Q, Y, timeout=10)))
-        t.start()
+        t, first = _in_background(lambda: c.query(Q, Y, timeout=10))
         assert started.wait(5)
         with pytest.raises(UnavailableError, match="busy with 1 long"):
             c.query(Q[:2], Y, timeout=10)
@@ -426,28 +427,11 @@ def test_a_query_in_a_step_longer_than_the_close_wait_is_still_answered(server_s
     svc = serve_distance(server_session, keys, handler, ServerInfo("slowstep0", "m", link_names=LINKS))
     c = IdfClient(client_session, keys=keys)
     c.wait_for_server(timeout=10)
-    errors: list = []
-
-    def query():
-        try:
-            c.query(Q, Y, timeout=20)
-        except ProtocolError as exc:
-            errors.append(exc)
-
-    t = threading.Thread(target=query)
-    t.start()
+    t, errors = _in_background(lambda: c.query(Q, Y, timeout=20))
     assert started.wait(5)
     svc.close()
     t.join(20)
     assert len(errors) == 1 and isinstance(errors[0], UnavailableError) and "shutting down" in str(errors[0])
-
-
-def _wait_status(client: IdfClient, predicate, timeout: float = 5.0):
-    deadline = time.monotonic() + timeout
-    while not predicate(s := client.status()) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert predicate(s), s
-    return s
 
 
 def test_status_and_liveliness(client, client_session, server_session, keys):

@@ -196,17 +196,32 @@ def check_limits(
     validate.within_limits(q, lower, upper, f"{where} q ({who})", tol=Q_LIMIT_TOL)
 
 
-def _load_part(
-    path: Path, name: str, limits: tuple[Sequence[float], Sequence[float]] | None
+def require_float32(raw: dict[str, np.ndarray], keys: Sequence[str], where: str) -> None:
+    """Raise unless the arrays ``keys`` of ``raw`` are float32 (no silent conversion)."""
+    for key in keys:
+        if raw[key].dtype != np.float32:
+            raise ValidationError(f"{where} {key}: expected dtype float32, got {raw[key].dtype}")
+
+
+def read_dataset_file(
+    path: str | os.PathLike,
+    where: str,
+    limits: tuple[Sequence[float], Sequence[float]] | None = None,
+    float32_only: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[str, ...], dict]:
-    raw = read_npz(path, lambda why: ValidationError(f"{name}: {path} is not a readable dataset .npz ({why})"), KEYS)
-    missing = [k for k in KEYS if k not in raw]
+    """q, y, d, links, params of one dataset file, every field checked (:func:`check_fields`,
+    :func:`check_limits`; ``float32_only``: q, y, d must already be float32); errors start
+    with ``where``."""
+    raw = read_npz(path, lambda why: ValidationError(f"{where}: cannot read dataset, not a readable .npz ({why})"),
+                   KEYS)
+    missing = sorted(set(KEYS) - raw.keys())
     if missing:
-        raise ValidationError(f"{name}: {path} lacks arrays {missing}; a dataset file has {list(KEYS)}")
-    where = f"{name} ({path})"
+        raise ValidationError(f"{where}: not an idf dataset, missing arrays {missing}; a dataset file has {list(KEYS)}")
+    if float32_only:
+        require_float32(raw, ("q", "y", "d"), where)
     q, y, d, links, params = check_fields(raw, where)
     if len(q) == 0:
-        raise ValidationError(f"{name}: {path} holds no samples")
+        raise ValidationError(f"{where}: holds no samples")
     check_limits(q, params, where, limits)
     return q, y, d, links, params
 
@@ -232,7 +247,7 @@ def load_dataset(
     for i, path in enumerate(paths):
         if not path.is_file():
             raise ValidationError(f"{name}[{i}]: {path} does not exist or is not a file")
-        q, y, d, links, params = _load_part(path, f"{name}[{i}]", limits)
+        q, y, d, links, params = read_dataset_file(path, f"{name}[{i}] ({path})", limits)
         if links0 is None:
             links0 = links
         elif links != links0:

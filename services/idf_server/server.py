@@ -78,11 +78,8 @@ class ServerConfig:
     slice_evaluations: int | None = None
 
     def __post_init__(self) -> None:
-        if self.slice_evaluations is not None and (
-                isinstance(self.slice_evaluations, bool) or not isinstance(self.slice_evaluations, int)
-                or self.slice_evaluations < 0):
-            raise ConfigError(f"slice_evaluations: expected an integer ≥ 0 (0: never slice) or None, "
-                              f"got {self.slice_evaluations!r}")
+        if self.slice_evaluations is not None:
+            _check_slice_evaluations(self.slice_evaluations)
         if self.max_batch < 1:
             raise ConfigError(f"max_batch: expected ≥ 1, got {self.max_batch}")
         if self.queue_size < 1:  # (0 used to become 1 silently)
@@ -105,6 +102,12 @@ class ServerConfig:
 SLICE_EVALUATIONS = {"cpu": 1 << 13, "cuda": 1 << 20}
 
 
+def _check_slice_evaluations(value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ConfigError(f"slice_evaluations: expected an integer ≥ 0 (0: never slice), got {value!r}")
+    return value
+
+
 class DistanceHandler:
     """Turns decoded :class:`DistanceQuery` objects into engine launches (transport-free, testable).
 
@@ -118,9 +121,7 @@ class DistanceHandler:
             raise ConfigError(f"q_tolerance: expected a value in [0, 1] rad, got {q_tolerance!r}")
         if slice_evaluations is None:
             slice_evaluations = SLICE_EVALUATIONS["cuda" if str(engine.device).startswith("cuda") else "cpu"]
-        if isinstance(slice_evaluations, bool) or not isinstance(slice_evaluations, int) or slice_evaluations < 0:
-            raise ConfigError(f"slice_evaluations: expected an integer ≥ 0, got {slice_evaluations!r}")
-        self.slice_evaluations = slice_evaluations
+        self.slice_evaluations = _check_slice_evaluations(slice_evaluations)
         self.lower = np.asarray(lower, np.float64) - q_tolerance
         self.upper = np.asarray(upper, np.float64) + q_tolerance
         # float32 states are compared with float32 limits rounded outwards (no float64 upcast of
@@ -199,8 +200,7 @@ class DistanceHandler:
                 done += len(q) * (1 if pairs else len(points))
                 yield
             parts.append(row[0][0] if len(row) == 1 else _join_points(dq.mode, row))
-        join = lambda name: None if getattr(parts[0], name) is None else np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
-        return DistanceAnswer(join("distances"), join("gradients"), join("argmin"))
+        return _concat(parts, axis=0)
 
     def _answer(self, dq: DistanceQuery) -> DistanceAnswer:
         """One checked query, one launch."""
@@ -366,13 +366,18 @@ class DistanceHandler:
 DENSE_FUSION_MAX_PAIRS = 1 << 16  # larger grid/min queries are not expanded to pairs for fusing
 
 
+def _concat(parts: list[DistanceAnswer], axis: int) -> DistanceAnswer:
+    """The answers of consecutive slices as one: each field concatenated along ``axis``."""
+    cat = lambda name: None if getattr(parts[0], name) is None else np.concatenate(  # noqa: E731
+        [getattr(a, name) for a in parts], axis=axis)
+    return DistanceAnswer(cat("distances"), cat("gradients"), cat("argmin"))
+
+
 def _join_points(mode: QueryMode, row: list[tuple[DistanceAnswer, int]]) -> DistanceAnswer:
     """One row slice's answer from its point slices ``(answer, first point)``, in point order:
     grid concatenated along P; min merged, the lower distance winning (the earlier on ties)."""
     if mode is QueryMode.GRID:
-        cat = lambda name: None if getattr(row[0][0], name) is None else np.concatenate(  # noqa: E731
-            [getattr(a, name) for a, _ in row], axis=1)
-        return DistanceAnswer(cat("distances"), cat("gradients"))
+        return _concat([a for a, _ in row], axis=1)
     first = row[0][0]
     d = first.distances.copy()
     g = None if first.gradients is None else first.gradients.copy()
