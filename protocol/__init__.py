@@ -18,6 +18,7 @@ from protocol.codec import (
     encode_reply,
 )
 from protocol.errors import (
+    CancelledError,
     ErrorCode,
     InternalError,
     InvalidArgumentError,
@@ -35,6 +36,7 @@ from protocol.keys import Keys
 from protocol.limits import DEFAULT_LIMITS, Limits
 from protocol.liveliness import declare_alive, live, watch_alive
 from protocol.messages import (
+    CancelQuery,
     CommandMode,
     DistanceQuery,
     DistanceReply,
@@ -64,6 +66,8 @@ from protocol.zenoh_config import ZenohOptions, add_zenoh_args, open_session, ze
 
 __all__ = [
     "PROTOCOL_VERSION",
+    "CancelQuery",
+    "CancelledError",
     "CommandMode",
     "DEFAULT_LIMITS",
     "Continued",

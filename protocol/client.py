@@ -26,6 +26,7 @@ import numpy as np
 import zenoh
 
 from idf.alloc import tune_allocator
+from protocol.cancel import send_cancel
 from protocol.codec import decode, decode_reply, encode
 from protocol.errors import InternalError, InvalidArgumentError, MalformedError, ProtocolError, UnavailableError, error_for
 from protocol.keys import DEFAULT_NAMESPACE, DEFAULT_ROBOT, Keys
@@ -75,6 +76,8 @@ class IdfClient:
         self.session = session
         self.keys = keys or Keys(robot, namespace)
         self._ids = itertools.count(random.getrandbits(32) << 16)  # distinct across clients, +1 per query
+        # (1.4) names this client's queries in a CancelQuery, with their request ids; nonzero
+        self.client_id = random.getrandbits(64) or 1
         self._link_names: tuple[str, ...] | None = None
 
     # ------------------------------------------------------------ distance queries
@@ -106,21 +109,29 @@ class IdfClient:
         dq = self._build(q, points, mode, gradients, radii, links, timeout, argmin)
         key = self._key(server_id)
         t0 = time.perf_counter()
+        try:
+            first = self._wait(dq, key, timeout)
+        except BaseException:  # interrupted while waiting (KeyboardInterrupt): the server need not go on
+            self.cancel([dq.request_id])
+            raise
+        return self._finish(dq, first, t0, timeout, key)
+
+    def _wait(self, dq: DistanceQuery, key: str, timeout: float) -> ReplyData | None:
+        """Send ``dq`` on ``key`` and wait for its first reply (None: the get ended without one)."""
         first = None
         if self.spin_s > 0:
             box: queue.SimpleQueue = queue.SimpleQueue()
             self._send(dq, key, timeout, box.put)
             spin_until(box, min(self.spin_s, timeout))
             try:
-                first = box.get(timeout=timeout + 1.0)  # the get ends (None) by its own timeout
+                return box.get(timeout=timeout + 1.0)  # the get ends (None) by its own timeout
             except queue.Empty:
-                first = None
-            return self._finish(dq, first, t0, timeout, key)
+                return None
         for reply in self.session.get(key, payload=encode(dq), encoding=_QUERY_ENCODING, timeout=timeout,
                                       target=_TARGET, consolidation=_CONSOLIDATION):
             first = ReplyData.of(reply)
             break
-        return self._finish(dq, first, t0, timeout, key)
+        return first
 
     async def query_async(
         self,
@@ -160,7 +171,16 @@ class IdfClient:
             first = await asyncio.wait_for(fut, timeout + 1.0)
         except asyncio.TimeoutError:
             first = None
+        except asyncio.CancelledError:  # the caller's task was cancelled: so is the query
+            self.cancel([dq.request_id])
+            raise
         return self._finish(dq, first, t0, timeout, key)
+
+    def cancel(self, request_ids: Sequence[int]) -> None:
+        """Tell every server that this client no longer wants the answers to ``request_ids``
+        (protocol 1.4 CancelQuery): one still holding such a query answers it CANCELLED rather than
+        compute it. Best effort and cheap; a query already answered is not affected."""
+        send_cancel(self.session, self.keys, self.client_id, request_ids)
 
     def _key(self, server_id: str | None) -> str:
         return self.keys.distance if server_id is None else self.keys.distance_of(server_id)
@@ -189,7 +209,8 @@ class IdfClient:
         check_timeout(timeout)
         return DistanceQuery(q=q, points=points, mode=mode, radii=radii, gradients=gradients,
                              links=() if links is None else self._resolve_links(links, timeout),
-                             request_id=next(self._ids) & _UINT64, omit_argmin=not argmin, timeout_s=timeout)
+                             request_id=next(self._ids) & _UINT64, omit_argmin=not argmin, timeout_s=timeout,
+                             client_id=self.client_id)
 
     def _finish(self, dq: DistanceQuery, first: ReplyData | None, t0: float, timeout: float,
                 key: str | None = None) -> DistanceResult:

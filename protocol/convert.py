@@ -18,6 +18,8 @@ from protocol import idf_pb2 as pb
 from protocol.errors import ErrorCode, InvalidArgumentError, TooLargeError, UnimplementedError
 from protocol.limits import DEFAULT_LIMITS, Limits
 from protocol.messages import (
+    MAX_CANCEL_IDS,
+    CancelQuery,
     CommandMode,
     DistanceQuery,
     DistanceReply,
@@ -42,8 +44,8 @@ from protocol.messages import (
 )
 from protocol.tensors import FLOAT, INT, from_tensor, to_tensor
 
-PROTOCOL_VERSION = (1, 3)  # (major, minor); SPEC.md "Versioning" (1.1: DistanceQuery.omit_argmin,
-# 1.2: EpisodeMetrics.at_goal_since_s, 1.3: DistanceQuery.timeout_s)
+PROTOCOL_VERSION = (1, 4)  # (major, minor); SPEC.md "Versioning" (1.1: DistanceQuery.omit_argmin,
+# 1.2: EpisodeMetrics.at_goal_since_s, 1.3: DistanceQuery.timeout_s, 1.4: CancelQuery, client_id)
 DEFAULT_DOF = 7            # the Panda arm
 DEFAULT_LINKS = 9          # link0..link7, hand
 REPLY_ENVELOPE_BYTES = 4096  # a reply's bytes besides its arrays: ids (<= 256 B each), tensor headers, version
@@ -127,6 +129,7 @@ def _query_to_pb(m: DistanceQuery, out: pb.DistanceQuery) -> None:
     out.links[:] = list(m.links)
     out.omit_argmin = m.omit_argmin
     out.timeout_s = m.timeout_s
+    out.client_id = m.client_id
 
 
 def _reply_to_pb(m: DistanceReply, out: pb.DistanceReply) -> None:
@@ -179,7 +182,7 @@ def _goal_to_pb(m: Goal, out: pb.Goal) -> None:
 def _status_to_pb(m: ServerStatus, out: pb.ServerStatus) -> None:
     out.stamp_ns = m.stamp_ns
     for name in ("server_id", "robot", "model_id", "device", "software_version", "ready", "uptime_s",
-                 "requests_ok", "requests_invalid", "requests_failed", "requests_expired", "dof"):
+                 "requests_ok", "requests_invalid", "requests_failed", "requests_expired", "requests_cancelled", "dof"):
         setattr(out, name, getattr(m, name))
     lat = m.compute_latency
     for name in ("count", "mean_s", "p50_s", "p90_s", "p99_s", "max_s"):
@@ -270,6 +273,7 @@ def _query_from_pb(p: pb.DistanceQuery, ctx: Context) -> DistanceQuery:
         request_id=p.request_id,
         omit_argmin=p.omit_argmin,
         timeout_s=p.timeout_s,
+        client_id=p.client_id,
     )
     check_query(query, ctx)
     return query
@@ -417,6 +421,7 @@ def _status_from_pb(p: pb.ServerStatus, ctx: Context) -> ServerStatus:
         requests_invalid=p.requests_invalid,
         requests_failed=p.requests_failed,
         requests_expired=p.requests_expired,
+        requests_cancelled=p.requests_cancelled,
         compute_latency=LatencyStats(lat.count, lat.mean_s, lat.p50_s, lat.p90_s, lat.p99_s, lat.max_s),
         dof=p.dof,
         joint_names=tuple(_string(n, "joint_names[]", ms) for n in p.joint_names),
@@ -478,6 +483,17 @@ def _sim_reply_from_pb(p: pb.SimControlReply, ctx: Context) -> SimControlReply:
     return SimControlReply(request_id=p.request_id, error=error, state=state, metrics=metrics)
 
 
+def _cancel_to_pb(m: CancelQuery, out: pb.CancelQuery) -> None:
+    out.client_id = m.client_id
+    out.request_ids[:] = list(m.request_ids)
+
+
+def _cancel_from_pb(p: pb.CancelQuery, ctx: Context) -> CancelQuery:
+    if len(p.request_ids) > MAX_CANCEL_IDS:  # before the per-id checks
+        raise TooLargeError(f"request_ids: {len(p.request_ids)} ids, limit {MAX_CANCEL_IDS}")
+    return CancelQuery(client_id=p.client_id, request_ids=tuple(p.request_ids))
+
+
 @dataclass(frozen=True)
 class _Codec:
     pb_class: type
@@ -497,5 +513,6 @@ CODECS: dict[type, _Codec] = {
     SimControlRequest: _Codec(pb.SimControlRequest, _sim_request_to_pb, _sim_request_from_pb),
     SimControlReply: _Codec(pb.SimControlReply, _sim_reply_to_pb, _sim_reply_from_pb, reply=True),
     EpisodeMetrics: _Codec(pb.EpisodeMetrics, _metrics_to_pb, _metrics_from_pb),
+    CancelQuery: _Codec(pb.CancelQuery, _cancel_to_pb, _cancel_from_pb),
 }
 """Every top-level message type: its protobuf class and converters."""

@@ -26,6 +26,7 @@ class ErrorCode(IntEnum):
     TIMEOUT = 7
     INTERNAL = 8
     UNIMPLEMENTED = 9
+    CANCELLED = 10  # (1.4)
 
     @property
     def wire_name(self) -> str:
@@ -101,6 +102,13 @@ class UnimplementedError(ProtocolError):
     code = ErrorCode.UNIMPLEMENTED
 
 
+class CancelledError(ProtocolError):
+    """The query was cancelled by its own client (a :class:`~protocol.messages.CancelQuery`): the
+    reply to a query that client no longer waits for (protocol 1.4)."""
+
+    code = ErrorCode.CANCELLED
+
+
 _BY_CODE: dict[ErrorCode, type[ProtocolError]] = {
     cls.code: cls
     for cls in (
@@ -113,6 +121,7 @@ _BY_CODE: dict[ErrorCode, type[ProtocolError]] = {
         RequestTimeoutError,
         InternalError,
         UnimplementedError,
+        CancelledError,
     )
 }
 

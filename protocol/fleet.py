@@ -89,7 +89,8 @@ class FleetConfig:
     retry_backoff_s: s before a share is retried on a server that already failed it (doubling per
         failure, at most 0.2 s).
     hedge_after_s: s after which a share still unanswered is also sent to another server (the
-        first answer wins; None = never). Covers a server that hangs without losing its link.
+        first answer wins and the other server is told to stop, a CancelQuery; None = never).
+        Covers a server that hangs without losing its link.
     model_id: use only servers of this model (None: the model that most ready servers run).
     servers: use only the servers with these ids (None: every server).
     """
@@ -345,18 +346,22 @@ class FleetClient:
         shares = self._plan(dq, group)
         load: Counter[str] = Counter()       # this query's outstanding shares per server
         attempts = 0
-        while True:
-            now = time.monotonic()
-            if all(s.result is not None for s in shares):
-                break
-            if now >= deadline:
-                raise self._deadline_error(dq, shares, timeout)
-            attempts += self._dispatch(shares, events, load, model, deadline)
-            try:
-                event = events.get(timeout=self._next_wake(shares, deadline) - time.monotonic())
-            except queue.Empty:
-                continue
-            shares = self._on_event(event, dq, shares, load)
+        try:
+            while True:
+                now = time.monotonic()
+                if all(s.result is not None for s in shares):
+                    break
+                if now >= deadline:
+                    raise self._deadline_error(dq, shares, timeout)
+                attempts += self._dispatch(shares, events, load, model, deadline)
+                try:
+                    event = events.get(timeout=self._next_wake(shares, deadline) - time.monotonic())
+                except queue.Empty:
+                    continue
+                shares = self._on_event(event, dq, shares, load)
+        except BaseException:  # the query failed (or was interrupted): its other shares need no computing
+            self._client.cancel([s.query.request_id for s in shares if s.attempts and s.result is None])
+            raise
         return self._assemble(dq, shares, t0, attempts)
 
     # ------------------------------------------------------------ planning
@@ -532,6 +537,8 @@ class FleetClient:
         except ProtocolError as exc:
             return self._on_failure(dq, shares, share, sid, exc)
         self._count(sid, ok=True)
+        if share.attempts:  # a hedge won (or lost to the first attempt): the other server can stop
+            self._client.cancel([share.query.request_id])
         return shares
 
     def _on_failure(self, dq: DistanceQuery, shares: list[_Share], share: _Share, sid: str,

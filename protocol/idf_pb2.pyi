@@ -27,6 +27,7 @@ class ErrorCode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     ERROR_CODE_TIMEOUT: _ClassVar[ErrorCode]
     ERROR_CODE_INTERNAL: _ClassVar[ErrorCode]
     ERROR_CODE_UNIMPLEMENTED: _ClassVar[ErrorCode]
+    ERROR_CODE_CANCELLED: _ClassVar[ErrorCode]
 
 class QueryMode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -55,6 +56,7 @@ ERROR_CODE_UNAVAILABLE: ErrorCode
 ERROR_CODE_TIMEOUT: ErrorCode
 ERROR_CODE_INTERNAL: ErrorCode
 ERROR_CODE_UNIMPLEMENTED: ErrorCode
+ERROR_CODE_CANCELLED: ErrorCode
 QUERY_MODE_UNSPECIFIED: QueryMode
 QUERY_MODE_PAIRS: QueryMode
 QUERY_MODE_GRID: QueryMode
@@ -90,7 +92,7 @@ class Error(_message.Message):
     def __init__(self, code: _Optional[_Union[ErrorCode, str]] = ..., message: _Optional[str] = ...) -> None: ...
 
 class DistanceQuery(_message.Message):
-    __slots__ = ("request_id", "mode", "q", "points", "radii", "gradients", "links", "omit_argmin", "timeout_s", "version")
+    __slots__ = ("request_id", "mode", "q", "points", "radii", "gradients", "links", "omit_argmin", "timeout_s", "client_id", "version")
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
     Q_FIELD_NUMBER: _ClassVar[int]
@@ -100,6 +102,7 @@ class DistanceQuery(_message.Message):
     LINKS_FIELD_NUMBER: _ClassVar[int]
     OMIT_ARGMIN_FIELD_NUMBER: _ClassVar[int]
     TIMEOUT_S_FIELD_NUMBER: _ClassVar[int]
+    CLIENT_ID_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     request_id: int
     mode: QueryMode
@@ -110,8 +113,9 @@ class DistanceQuery(_message.Message):
     links: _containers.RepeatedScalarFieldContainer[int]
     omit_argmin: bool
     timeout_s: float
+    client_id: int
     version: ProtocolVersion
-    def __init__(self, request_id: _Optional[int] = ..., mode: _Optional[_Union[QueryMode, str]] = ..., q: _Optional[_Union[Tensor, _Mapping]] = ..., points: _Optional[_Union[Tensor, _Mapping]] = ..., radii: _Optional[_Union[Tensor, _Mapping]] = ..., gradients: _Optional[bool] = ..., links: _Optional[_Iterable[int]] = ..., omit_argmin: _Optional[bool] = ..., timeout_s: _Optional[float] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
+    def __init__(self, request_id: _Optional[int] = ..., mode: _Optional[_Union[QueryMode, str]] = ..., q: _Optional[_Union[Tensor, _Mapping]] = ..., points: _Optional[_Union[Tensor, _Mapping]] = ..., radii: _Optional[_Union[Tensor, _Mapping]] = ..., gradients: _Optional[bool] = ..., links: _Optional[_Iterable[int]] = ..., omit_argmin: _Optional[bool] = ..., timeout_s: _Optional[float] = ..., client_id: _Optional[int] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
 
 class DistanceReply(_message.Message):
     __slots__ = ("request_id", "error", "distances", "gradients", "argmin", "compute_time_s", "model_id", "server_id", "version")
@@ -134,6 +138,16 @@ class DistanceReply(_message.Message):
     server_id: str
     version: ProtocolVersion
     def __init__(self, request_id: _Optional[int] = ..., error: _Optional[_Union[Error, _Mapping]] = ..., distances: _Optional[_Union[Tensor, _Mapping]] = ..., gradients: _Optional[_Union[Tensor, _Mapping]] = ..., argmin: _Optional[_Union[Tensor, _Mapping]] = ..., compute_time_s: _Optional[float] = ..., model_id: _Optional[str] = ..., server_id: _Optional[str] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
+
+class CancelQuery(_message.Message):
+    __slots__ = ("client_id", "request_ids", "version")
+    CLIENT_ID_FIELD_NUMBER: _ClassVar[int]
+    REQUEST_IDS_FIELD_NUMBER: _ClassVar[int]
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    client_id: int
+    request_ids: _containers.RepeatedScalarFieldContainer[int]
+    version: ProtocolVersion
+    def __init__(self, client_id: _Optional[int] = ..., request_ids: _Optional[_Iterable[int]] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
 
 class JointState(_message.Message):
     __slots__ = ("stamp_ns", "sequence", "positions", "velocities", "version")
@@ -252,7 +266,7 @@ class Limits(_message.Message):
     def __init__(self, max_payload_bytes: _Optional[int] = ..., max_reply_bytes: _Optional[int] = ..., max_configs: _Optional[int] = ..., max_points: _Optional[int] = ..., max_evaluations: _Optional[int] = ...) -> None: ...
 
 class ServerStatus(_message.Message):
-    __slots__ = ("stamp_ns", "server_id", "robot", "model_id", "device", "software_version", "ready", "uptime_s", "requests_ok", "requests_invalid", "requests_failed", "compute_latency", "dof", "joint_names", "link_names", "limits", "requests_expired", "version")
+    __slots__ = ("stamp_ns", "server_id", "robot", "model_id", "device", "software_version", "ready", "uptime_s", "requests_ok", "requests_invalid", "requests_failed", "compute_latency", "dof", "joint_names", "link_names", "limits", "requests_expired", "requests_cancelled", "version")
     STAMP_NS_FIELD_NUMBER: _ClassVar[int]
     SERVER_ID_FIELD_NUMBER: _ClassVar[int]
     ROBOT_FIELD_NUMBER: _ClassVar[int]
@@ -270,6 +284,7 @@ class ServerStatus(_message.Message):
     LINK_NAMES_FIELD_NUMBER: _ClassVar[int]
     LIMITS_FIELD_NUMBER: _ClassVar[int]
     REQUESTS_EXPIRED_FIELD_NUMBER: _ClassVar[int]
+    REQUESTS_CANCELLED_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     stamp_ns: int
     server_id: str
@@ -288,8 +303,9 @@ class ServerStatus(_message.Message):
     link_names: _containers.RepeatedScalarFieldContainer[str]
     limits: Limits
     requests_expired: int
+    requests_cancelled: int
     version: ProtocolVersion
-    def __init__(self, stamp_ns: _Optional[int] = ..., server_id: _Optional[str] = ..., robot: _Optional[str] = ..., model_id: _Optional[str] = ..., device: _Optional[str] = ..., software_version: _Optional[str] = ..., ready: _Optional[bool] = ..., uptime_s: _Optional[float] = ..., requests_ok: _Optional[int] = ..., requests_invalid: _Optional[int] = ..., requests_failed: _Optional[int] = ..., compute_latency: _Optional[_Union[LatencyStats, _Mapping]] = ..., dof: _Optional[int] = ..., joint_names: _Optional[_Iterable[str]] = ..., link_names: _Optional[_Iterable[str]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., requests_expired: _Optional[int] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
+    def __init__(self, stamp_ns: _Optional[int] = ..., server_id: _Optional[str] = ..., robot: _Optional[str] = ..., model_id: _Optional[str] = ..., device: _Optional[str] = ..., software_version: _Optional[str] = ..., ready: _Optional[bool] = ..., uptime_s: _Optional[float] = ..., requests_ok: _Optional[int] = ..., requests_invalid: _Optional[int] = ..., requests_failed: _Optional[int] = ..., compute_latency: _Optional[_Union[LatencyStats, _Mapping]] = ..., dof: _Optional[int] = ..., joint_names: _Optional[_Iterable[str]] = ..., link_names: _Optional[_Iterable[str]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., requests_expired: _Optional[int] = ..., requests_cancelled: _Optional[int] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
 
 class Reset(_message.Message):
     __slots__ = ("positions", "velocities")

@@ -6,6 +6,7 @@ Layout, with ``<ns>`` the namespace (default ``idf``, may have several chunks: `
     <ns>/<robot>/distance                  queryable  DistanceQuery -> DistanceReply (any server)
     <ns>/<robot>/distance/<server_id>      queryable  DistanceQuery -> DistanceReply (that server)
     <ns>/<robot>/status/<server_id>        queryable  (no payload)  -> ServerStatus
+    <ns>/<robot>/cancel                    pub/sub    CancelQuery (client -> every server, 1.4)
     <ns>/<robot>/alive/<role>/<id>         liveliness token, role in server | sim | controller
     <ns>/<robot>/state                     pub/sub    JointState
     <ns>/<robot>/command                   pub/sub    JointCommand
@@ -82,6 +83,11 @@ class Keys:
         return f"{self.prefix}/sim/control"
 
     # topics
+    @property
+    def cancel(self) -> str:
+        """Where clients put :class:`~protocol.messages.CancelQuery` (every server subscribes)."""
+        return f"{self.prefix}/cancel"
+
     @property
     def state(self) -> str:
         return f"{self.prefix}/state"

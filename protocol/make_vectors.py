@@ -24,6 +24,7 @@ from protocol.codec import CODECS, PROTOCOL_VERSION, encode, to_protobuf
 from protocol.errors import ErrorCode
 from protocol.jsonio import message_to_json
 from protocol.messages import (
+    CancelQuery,
     DistanceQuery,
     DistanceReply,
     EpisodeMetrics,
@@ -86,6 +87,12 @@ def valid_messages() -> dict[str, tuple[str, Message]]:
         "distance_query_min_omit_argmin": ("MIN mode, 2 configurations x 3 points, distances only (omit_argmin), request 12",
                                            DistanceQuery(q=_q(2), points=_points(3), mode="min", omit_argmin=True,
                                                          request_id=12)),
+        "distance_query_min_cancellable": ("MIN mode, 1 configuration x 2 points, request 13 of client 0x0123456789abcdef "
+                                           "(client_id, 1.4: the query can be cancelled), the client waits 0.5 s",
+                                           DistanceQuery(q=_q(1), points=_points(2), mode="min", request_id=13,
+                                                         timeout_s=0.5, client_id=0x0123456789ABCDEF)),
+        "cancel_query": ("client 0x0123456789abcdef cancels its requests 13 and 14 (1.4, put on <ns>/<robot>/cancel)",
+                         CancelQuery(client_id=0x0123456789ABCDEF, request_ids=(13, 14))),
         "distance_reply_min": ("answer to distance_query_min: distances (2, 9), gradients (2, 9, 7), argmin (2, 9)",
                                DistanceReply(distances=d_min, gradients=g_min, argmin=arg_min, compute_time_s=0.00025,
                                              model_id="idf-mlp-0123456789ab", server_id="gpu0", request_id=7)),
@@ -109,10 +116,12 @@ def valid_messages() -> dict[str, tuple[str, Message]]:
         "goal": ("end-effector pose goal: position m and quaternion (x, y, z, w)",
                  Goal(position=np.array([0.5, 0.0, 0.4]), quaternion_xyzw=np.array([1.0, 0.0, 0.0, 0.0]),
                       position_tolerance_m=0.01, orientation_tolerance_rad=0.05, stamp_ns=5, sequence=1)),
-        "server_status": ("status of one ready CUDA server (2 failed requests, 1 of them expired: TIMEOUT)",
+        "server_status": ("status of one ready CUDA server (3 failed requests: 1 expired, TIMEOUT; 1 cancelled by its "
+                          "client, CANCELLED)",
                           ServerStatus(server_id="gpu0", robot="panda", model_id="idf-mlp-0123456789ab", device="cuda:0",
                                        software_version="idf 0.1.0", ready=True, uptime_s=12.5, requests_ok=1000,
-                                       requests_invalid=3, requests_failed=2, requests_expired=1,
+                                       requests_invalid=3, requests_failed=3, requests_expired=1,
+                                       requests_cancelled=1,
                                        compute_latency=LatencyStats(1000, 0.0003, 0.00025, 0.0005, 0.001, 0.002),
                                        dof=7, joint_names=JOINTS, link_names=LINKS, stamp_ns=1_700_000_000_000_000_000)),
         "sim_control_reset": ("reset to a configuration with zero velocity",
@@ -163,6 +172,7 @@ def invalid_vectors() -> dict[str, tuple[str, str, bytes, ErrorCode]]:
     goal = lambda: to_protobuf(valid_messages()["goal"][1])  # noqa: E731
     cmd = lambda: to_protobuf(valid_messages()["joint_command_velocity"][1])  # noqa: E731
     sim = lambda: to_protobuf(valid_messages()["sim_control_step"][1])  # noqa: E731
+    cancel = lambda: to_protobuf(valid_messages()["cancel_query"][1])  # noqa: E731
 
     def big_grid(m: pb.DistanceQuery) -> None:
         m.CopyFrom(to_protobuf(grid_big))
@@ -199,6 +209,12 @@ def invalid_vectors() -> dict[str, tuple[str, str, bytes, ErrorCode]]:
         "query_timeout_over_a_day": ("timeout_s 86 401 s, over a day (1.3)", Q,
                                      _mutated(lambda m: setattr(m, "timeout_s", 86_401.0)), E.INVALID_ARGUMENT),
         "query_nan_timeout": ("timeout_s NaN (1.3)", Q, _mutated(lambda m: setattr(m, "timeout_s", float("nan"))), E.NON_FINITE),
+        "cancel_client_zero": ("CancelQuery with client_id 0 (1.4: queries of client 0 cannot be cancelled)", "CancelQuery",
+                               _mutated(lambda m: setattr(m, "client_id", 0), cancel), E.INVALID_ARGUMENT),
+        "cancel_no_ids": ("CancelQuery naming no request (1.4)", "CancelQuery",
+                          _mutated(lambda m: m.ClearField("request_ids"), cancel), E.INVALID_ARGUMENT),
+        "cancel_too_many_ids": ("CancelQuery naming 1025 requests, above the 1024 of one message (1.4)", "CancelQuery",
+                                _mutated(lambda m: m.request_ids.extend(range(100, 1123)), cancel), E.TOO_LARGE),
         "state_velocity_shape": ("6 velocities for 7 positions", "JointState",
                                  _mutated(lambda m: _set_tensor(m.velocities, np.zeros(6)), state), E.INVALID_ARGUMENT),
         "state_dof_6": ("6 joints for a 7-dof robot", "JointState",

@@ -101,6 +101,9 @@ class DistanceQuery(Message):
     # (1.3) s the client waits for the reply, from sending it (its get timeout); 0 = not said. A
     # server answers TIMEOUT rather than compute a query it has held longer (SPEC.md §7.1)
     timeout_s: float = 0.0
+    # (1.4) random per client, nonzero: (client_id, request_id) names the query for a CancelQuery;
+    # 0 = the query cannot be cancelled
+    client_id: int = 0
 
     def __post_init__(self) -> None:
         if (self.q.ndim if type(self.q) is np.ndarray else np.ndim(self.q)) != 2:
@@ -134,8 +137,9 @@ class DistanceQuery(Message):
         timeout_s = check_float(self.timeout_s, "timeout_s", nonnegative=True)
         if timeout_s > MAX_TIMEOUT_S:
             raise InvalidArgumentError(f"timeout_s: expected at most {MAX_TIMEOUT_S:g} s (0 = not said), got {timeout_s}")
+        client_id = check_int(self.client_id, "client_id", 0, UINT64_MAX)
         _store(self, q=q, points=points, mode=mode, radii=radii, gradients=gradients, links=links,
-               request_id=request_id, omit_argmin=omit_argmin, timeout_s=timeout_s)
+               request_id=request_id, omit_argmin=omit_argmin, timeout_s=timeout_s, client_id=client_id)
         if omit_argmin and mode is not QueryMode.MIN:
             raise InvalidArgumentError(f"omit_argmin: only in mode 'min', got mode {mode.value!r}")
 
@@ -258,6 +262,26 @@ class DistanceReply(Message):
         if a.size and np.maximum.reduce(a, None) >= p:
             raise InvalidArgumentError(f"argmin: index {int(a.max())} out of range for {p} points")
 
+
+
+MAX_CANCEL_IDS = 1024  # request ids in one CancelQuery
+
+
+@dataclass(frozen=True, eq=False)
+class CancelQuery(Message):
+    """(1.4) The client ``client_id`` no longer wants the answers to its queries ``request_ids``
+    (put on ``<ns>/<robot>/cancel``; every server drops those it still holds, SPEC.md §7.1)."""
+
+    client_id: int
+    request_ids: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        set_field(self, "client_id", check_int(self.client_id, "client_id", 1, UINT64_MAX))
+        ids = tuple(check_int(v, f"request_ids[{i}]", 0, UINT64_MAX)
+                    for i, v in enumerate(as_tuple(self.request_ids, "request_ids")))
+        if not 1 <= len(ids) <= MAX_CANCEL_IDS:
+            raise InvalidArgumentError(f"request_ids: expected 1 to {MAX_CANCEL_IDS} ids, got {len(ids)}")
+        set_field(self, "request_ids", ids)
 
 # ---------------------------------------------------------------- state, commands
 
@@ -451,13 +475,14 @@ class ServerStatus(Message):
     limits: Limits = DEFAULT_LIMITS
     stamp_ns: int = 0
     requests_expired: int = 0  # (1.3) of requests_failed: answered TIMEOUT, the query's timeout_s passed
+    requests_cancelled: int = 0  # (1.4) of requests_failed: answered CANCELLED, their client cancelled them
 
     def __post_init__(self) -> None:
         for name in ("server_id", "robot", "model_id", "device", "software_version"):
             set_field(self, name, check_str(getattr(self, name), name))
         set_field(self, "ready", check_bool(self.ready, "ready"))
         set_field(self, "uptime_s", check_float(self.uptime_s, "uptime_s", nonnegative=True))
-        for name in ("requests_ok", "requests_invalid", "requests_failed", "requests_expired"):
+        for name in ("requests_ok", "requests_invalid", "requests_failed", "requests_expired", "requests_cancelled"):
             set_field(self, name, check_int(getattr(self, name), name, 0, UINT64_MAX))
         if not isinstance(self.compute_latency, LatencyStats):
             raise InvalidArgumentError(f"compute_latency: expected LatencyStats, got {self.compute_latency!r}")

@@ -28,6 +28,11 @@ Long queries (SPEC.md §7.1 "Long queries"): a handler may answer :class:`Contin
 computed in steps (a generator: each ``next`` one slice, its return value the answer). The
 service then runs one step between batches, and steps on while no query waits, oldest such
 query first, so a small query that arrives behind a long one waits one step, not the whole.
+
+Cancelling (SPEC.md §7.1, protocol 1.4): the service subscribes to ``<ns>/<robot>/cancel``; a
+query its client cancelled (:class:`~protocol.messages.CancelQuery`, by ``client_id`` and
+``request_id``) is answered CANCELLED instead of being computed — when it leaves the queue, or
+before its next step. Counted in ``ServerStatus.requests_cancelled``.
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ import zenoh
 
 import idf
 from idf.alloc import tune_allocator
+from protocol.cancel import CancelBook
 from protocol.codec import DEFAULT_DOF, DEFAULT_LINKS, decode_query, encode, encode_error, encode_reply
 from protocol.errors import ErrorCode, ProtocolError, code_of
 from protocol.keys import Keys, check_chunk
@@ -165,7 +171,9 @@ class DistanceService:
         self._started = time.monotonic()
         self._ready = ready
         self._lock = threading.Lock()
-        self._counts = {"ok": 0, "invalid": 0, "failed": 0, "expired": 0}
+        self._counts = {"ok": 0, "invalid": 0, "failed": 0, "expired": 0, "cancelled": 0}
+        self.cancels = CancelBook()
+        self._cancel_sub = session.declare_subscriber(keys.cancel, self.cancels.on_sample)
         self.latency = LatencyWindow()
         # queries answered in steps (Continued), oldest first; only the worker thread touches them
         # (handle, background and on_exit all run there). At most queue_size of them: beyond, a
@@ -198,7 +206,7 @@ class DistanceService:
             server_id=i.server_id, robot=self.keys.robot, model_id=i.model_id, device=i.device,
             software_version=i.software_version, ready=self._ready, uptime_s=time.monotonic() - self._started,
             requests_ok=counts["ok"], requests_invalid=counts["invalid"], requests_failed=counts["failed"],
-            requests_expired=counts["expired"],
+            requests_expired=counts["expired"], requests_cancelled=counts["cancelled"],
             compute_latency=self.latency.stats(), dof=i.dof, joint_names=i.joint_names, link_names=i.link_names,
             limits=self.limits, stamp_ns=time.time_ns(),
         )
@@ -211,6 +219,8 @@ class DistanceService:
             self._counts[key] += 1
             if code is ErrorCode.TIMEOUT:  # the query's timeout_s passed (queued, or stopped by the handler)
                 self._counts["expired"] += 1
+            elif code is ErrorCode.CANCELLED:
+                self._counts["cancelled"] += 1
 
     def _reply_error(self, query: zenoh.Query, code: ErrorCode, message: str, request_id: int) -> None:
         self._count(code)
@@ -242,6 +252,9 @@ class DistanceService:
             if time.monotonic() >= deadline:  # its client gave up: computing it only delays the others
                 self._expired(zq, dq, time.monotonic() - t_in)
                 continue
+            if self.cancels.take(dq.client_id, dq.request_id):
+                self._cancelled(zq, dq, "in the queue")
+                continue
             decoded.append((zq, dq, t0))
             deadlines.append(deadline)
         if not decoded:
@@ -271,6 +284,8 @@ class DistanceService:
         """One step of the oldest query answered in steps (they finish in arrival order: for equal
         ones the least mean wait); whether any such query remains. Its end (answer or error) is
         replied and the query dropped."""
+        if self.cancels:
+            self._drop_cancelled_jobs()
         if not self._jobs:
             return False
         job = self._jobs.popleft()
@@ -294,6 +309,22 @@ class DistanceService:
             log.exception("request %d: reply not sent", job.decoded.request_id)
         finally:
             job.query.drop()
+
+    def _drop_cancelled_jobs(self) -> None:
+        """Answer CANCELLED the queries in steps whose client cancelled them (worker thread)."""
+        for job in [j for j in self._jobs if self.cancels.take(j.decoded.client_id, j.decoded.request_id)]:
+            self._jobs.remove(job)
+            try:
+                _close_steps(job.steps)
+                self._cancelled(job.query, job.decoded, f"after {job.spent:.3g} s of computing")
+            except Exception:  # noqa: BLE001 - the querier is gone anyway
+                log.exception("request %d: cannot answer its cancel", job.decoded.request_id)
+            finally:
+                job.query.drop()
+
+    def _cancelled(self, zq: zenoh.Query, dq: DistanceQuery, where: str) -> None:
+        self._reply_error(zq, ErrorCode.CANCELLED, f"request {dq.request_id} cancelled by its client {where} "
+                          f"(server {self.info.server_id}); not computed further", dq.request_id)
 
     def _abandon_jobs(self) -> None:
         """On the worker thread as it stops: queries still in steps are answered UNAVAILABLE."""
@@ -366,6 +397,7 @@ class DistanceService:
         """Withdraw the liveliness token and the queryables (pending queries get UNAVAILABLE)."""
         self._token.undeclare()
         self._status.undeclare()
+        self._cancel_sub.undeclare()
         self._worker.close()  # its thread answers the queries still in steps as it stops
 
     def __enter__(self) -> "DistanceService":

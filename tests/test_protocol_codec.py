@@ -81,8 +81,10 @@ def test_valid_vector_both_ways(name):
 
 # What each invalid vector's error message must start with (the field at fault, or the message
 # type for whole-message errors): a vector rejected for another reason than the one it was built
-# for, with the right code, fails here (the code alone is shared by 19 of the 31)
+# for, with the right code, fails here (the code alone is shared by many)
 INVALID_BLAME = {
+    "cancel_client_zero": "client_id: expected an integer in [1,", "cancel_no_ids": "request_ids: expected 1 to 1024",
+    "cancel_too_many_ids": "request_ids: 1025 ids",
     "command_mode_unspecified": "mode:", "command_nan": "values:", "goal_quaternion_not_unit": "quaternion_xyzw:",
     "goal_unknown_frame": "frame:", "query_datatype_unknown": "q: datatype <unknown 99>",
     "query_duplicate_links": "links: expected unique", "query_empty": "DistanceQuery: no version",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import os
 import signal
 import subprocess
@@ -544,6 +545,35 @@ def test_the_server_answers_small_queries_between_the_slices_of_a_long_one(stack
     rows = rng.choice(1024, 8, replace=False)  # spot-check the long answer, rows from every slice
     d, _ = reference(WEIGHTS, np.repeat(q[rows], 256, 0), np.tile(y, (8, 1)))
     assert np.max(np.abs(results["long"].distances[rows] - d.reshape(8, 256, 9).min(1))) <= D_TOL
+
+
+def test_a_cancelled_long_query_stops_on_the_server(stack):
+    """Protocol 1.4: a long query (tens of seconds of CPU) whose asyncio task is cancelled is
+    stopped by the real server at its next slice (CANCELLED, counted in requests_cancelled), and
+    the server answers the next query at once rather than after the abandoned one."""
+    _, _, client, _ = stack
+    rng = np.random.default_rng(16)
+    q, y = sample(rng, 2048, 1024)
+    before = client.status()
+
+    async def start_and_cancel():
+        task = asyncio.ensure_future(client.query_async(q, y, mode="min", gradients=True, timeout=120))
+        await asyncio.sleep(0.5)  # sent, and in its slices
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+
+    asyncio.run(start_and_cancel())
+    t0 = time.monotonic()
+    q2, y2 = sample(rng, 2, 4)
+    res = client.query(q2, y2, mode="min", timeout=60)
+    waited = time.monotonic() - t0
+    d, _ = reference(WEIGHTS, np.repeat(q2, 4, 0), np.tile(y2, (2, 1)))
+    assert np.max(np.abs(res.distances - d.reshape(2, 4, 9).min(1))) <= D_TOL
+    after = client.status()
+    assert after.requests_cancelled - before.requests_cancelled == 1
+    assert after.requests_failed - before.requests_failed == 1
+    assert waited < 10.0, f"the next query waited {waited:.1f} s: the cancelled one was computed on"
 
 
 def test_a_second_server_with_a_live_id_is_refused(stack):

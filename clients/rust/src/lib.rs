@@ -34,7 +34,7 @@ pub use pb::ErrorCode;
 
 /// The protocol version this client speaks (SPEC §5): major must match, minor is additive.
 pub const PROTOCOL_MAJOR: u32 = 1;
-pub const PROTOCOL_MINOR: u32 = 3;
+pub const PROTOCOL_MINOR: u32 = 4;
 /// The longest `timeout_s` a server accepts (SPEC §6.1): a day.
 pub const MAX_TIMEOUT_S: f64 = 86_400.0;
 /// The loopback rendezvous of SPEC §2 and the environment variable that moves it.
@@ -390,6 +390,7 @@ impl DistanceRequest {
             links: self.links.clone(),
             omit_argmin: self.mode == Mode::Min && !self.argmin,
             timeout_s: timeout.as_secs_f64().min(MAX_TIMEOUT_S),
+            client_id: 0, // (1.4) this client never cancels a query (CancelQuery): 0 = not cancellable
             version: Some(pb::ProtocolVersion {
                 major: PROTOCOL_MAJOR,
                 minor: PROTOCOL_MINOR,

@@ -48,6 +48,7 @@ fn every_vector_decodes_and_reencodes_to_the_same_bytes() {
             "idf.v1.SimControlRequest" => roundtrip::<pb::SimControlRequest>(&bytes, &name),
             "idf.v1.SimControlReply" => roundtrip::<pb::SimControlReply>(&bytes, &name),
             "idf.v1.EpisodeMetrics" => roundtrip::<pb::EpisodeMetrics>(&bytes, &name),
+            "idf.v1.CancelQuery" => roundtrip::<pb::CancelQuery>(&bytes, &name),
             other => panic!("{name}: message {other} unknown to this test"),
         }
         seen += 1;
