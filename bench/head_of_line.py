@@ -137,10 +137,10 @@ def main(argv: list[str] | None = None) -> int:
     if not (0 < args.seconds <= 3600 and 0 < args.period_ms <= 10_000 and min(args.long) >= 1):
         ap.error("--seconds in (0, 3600], --period-ms in (0, 10000], --long B P ≥ 1")
     out = args.out or ROOT / "bench" / "results" / f"head-of-line-{args.device.split(':')[0]}.json"
-    from idf.validate import output_path
+    from bench.results_io import checked_out, write_result
     from services.orchestrate import free_port
 
-    output_path(out, "--out", (".json",), make_folder=True)
+    checked_out(ap, out)
     rdv = f"tcp/127.0.0.1:{free_port()}"
     runs = [measure(rdv, args, None), measure(rdv, args, 0)]
     sliced, whole = runs[0]["probe"], runs[1]["probe"]
@@ -153,8 +153,7 @@ def main(argv: list[str] | None = None) -> int:
                                             if runs[0]["long_evaluations_per_s"] and runs[1]["long_evaluations_per_s"]
                                             else None),
     }
-    out.write_text(json.dumps(doc, indent=1) + "\n")
-    plot(doc, out.with_suffix(".png"))
+    write_result(out, doc, plot)
     print(json.dumps({k: doc[k] for k in ("device", "ratios_unsliced_over_sliced", "throughput_sliced_over_unsliced")}))
     print(f"wrote {out} and {out.with_suffix('.png')}")
     return 0

@@ -92,14 +92,16 @@ class CancelBook:
 
 def send_cancel(session: zenoh.Session, keys: Keys, client_id: int, request_ids: Iterable[int]) -> None:
     """Put CancelQuery messages for ``request_ids`` of client ``client_id`` (in messages of at most
-    MAX_CANCEL_IDS ids). Best effort: a failure is logged, never raised — cancelling only saves
+    MAX_CANCEL_IDS ids; none for no ids). Bad ids raise InvalidArgumentError; sending is best
+    effort — a transport failure (a closed session) is logged, not raised: cancelling only saves
     the servers work."""
     ids = list(dict.fromkeys(request_ids))
+    messages = [encode(CancelQuery(client_id=client_id, request_ids=tuple(ids[i:i + MAX_CANCEL_IDS])))
+                for i in range(0, len(ids), MAX_CANCEL_IDS)]
     try:
-        for i in range(0, len(ids), MAX_CANCEL_IDS):
-            msg = CancelQuery(client_id=client_id, request_ids=tuple(ids[i:i + MAX_CANCEL_IDS]))
-            session.put(keys.cancel, encode(msg), encoding=_ENCODING)
-    except Exception as exc:  # noqa: BLE001 - a closed session, a bad id: the servers just compute on
+        for payload in messages:
+            session.put(keys.cancel, payload, encoding=_ENCODING)
+    except Exception as exc:  # noqa: BLE001 - the servers just compute on
         log.warning("%s: cannot cancel requests %s: %s", keys.cancel, ids[:8], exc)
 
 

@@ -76,7 +76,8 @@ class IdfClient:
         self.session = session
         self.keys = keys or Keys(robot, namespace)
         self._ids = itertools.count(random.getrandbits(32) << 16)  # distinct across clients, +1 per query
-        # (1.4) names this client's queries in a CancelQuery, with their request ids; nonzero
+        # (1.4) names this client's queries in a CancelQuery, with their request ids: random,
+        # nonzero; set it to 0 for queries that cannot be cancelled (:meth:`cancel` then sends nothing)
         self.client_id = random.getrandbits(64) or 1
         self._link_names: tuple[str, ...] | None = None
 
@@ -179,8 +180,10 @@ class IdfClient:
     def cancel(self, request_ids: Sequence[int]) -> None:
         """Tell every server that this client no longer wants the answers to ``request_ids``
         (protocol 1.4 CancelQuery): one still holding such a query answers it CANCELLED rather than
-        compute it. Best effort and cheap; a query already answered is not affected."""
-        send_cancel(self.session, self.keys, self.client_id, request_ids)
+        compute it. Best effort and cheap; a query already answered is not affected. Nothing is
+        sent when ``client_id`` is 0 (queries that cannot be cancelled)."""
+        if self.client_id:
+            send_cancel(self.session, self.keys, self.client_id, request_ids)
 
     def _key(self, server_id: str | None) -> str:
         return self.keys.distance if server_id is None else self.keys.distance_of(server_id)

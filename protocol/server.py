@@ -314,30 +314,29 @@ class DistanceService:
         """Answer CANCELLED the queries in steps whose client cancelled them (worker thread)."""
         for job in [j for j in self._jobs if self.cancels.take(j.decoded.client_id, j.decoded.request_id)]:
             self._jobs.remove(job)
-            try:
-                _close_steps(job.steps)
-                self._cancelled(job.query, job.decoded, f"after {job.spent:.3g} s of computing")
-            except Exception:  # noqa: BLE001 - the querier is gone anyway
-                log.exception("request %d: cannot answer its cancel", job.decoded.request_id)
-            finally:
-                job.query.drop()
+            self._end_job(job, ErrorCode.CANCELLED, self._cancel_message(job.decoded, f"after {job.spent:.3g} s of computing"))
 
     def _cancelled(self, zq: zenoh.Query, dq: DistanceQuery, where: str) -> None:
-        self._reply_error(zq, ErrorCode.CANCELLED, f"request {dq.request_id} cancelled by its client {where} "
-                          f"(server {self.info.server_id}); not computed further", dq.request_id)
+        self._reply_error(zq, ErrorCode.CANCELLED, self._cancel_message(dq, where), dq.request_id)
+
+    def _cancel_message(self, dq: DistanceQuery, where: str) -> str:
+        return (f"request {dq.request_id} cancelled by its client {where} (server {self.info.server_id}); "
+                "not computed further")
+
+    def _end_job(self, job: "_Job", code: ErrorCode, message: str) -> None:
+        """Stop a query in steps before its end: close its steps, answer ``code``, drop it."""
+        try:
+            _close_steps(job.steps)
+            self._reply_error(job.query, code, message, job.decoded.request_id)
+        except Exception:  # noqa: BLE001 - the querier will time out (or is gone anyway)
+            log.exception("request %d: cannot answer it %s", job.decoded.request_id, code.name)
+        finally:
+            job.query.drop()
 
     def _abandon_jobs(self) -> None:
         """On the worker thread as it stops: queries still in steps are answered UNAVAILABLE."""
         while self._jobs:
-            job = self._jobs.popleft()
-            try:
-                _close_steps(job.steps)
-                self._reply_error(job.query, ErrorCode.UNAVAILABLE, f"server {self.info.server_id} is shutting down",
-                                  job.decoded.request_id)
-            except Exception:  # noqa: BLE001 - the querier will time out instead
-                log.exception("request %d: cannot reject it", job.decoded.request_id)
-            finally:
-                job.query.drop()
+            self._end_job(self._jobs.popleft(), ErrorCode.UNAVAILABLE, f"server {self.info.server_id} is shutting down")
 
     def _expired(self, zq: zenoh.Query, dq: DistanceQuery, waited_s: float) -> None:
         self._reply_error(zq, ErrorCode.TIMEOUT, f"request {dq.request_id} waited {waited_s:.3g} s in the queue of server "

@@ -347,3 +347,28 @@ def test_head_of_line_bench_runs_both_settings_and_writes_json_and_png(tmp_path)
     bad = subprocess.run([sys.executable, "-m", "bench.head_of_line", "--seconds", "0", "--out", str(out)],
                          cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--seconds" in bad.stderr
+
+
+def test_cancel_bench_runs_both_settings_and_accounts_for_every_query(tmp_path):
+    """bench.cancel for real (two CPU servers, short): with cancelling every abandoned query is
+    cancelled on the server (or had just been answered), without it none is, and the JSON's
+    counts add up; bad arguments are refused."""
+    out = tmp_path / "cancel.json"
+    proc = subprocess.run([sys.executable, "-m", "bench.cancel", "--seconds", "3", "--replan-ms", "200",
+                           "--out", str(out)],
+                          cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True,
+                          timeout=280)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    doc = json.loads(out.read_text())
+    yes, no = doc["runs"]
+    assert yes["cancel"] is True and no["cancel"] is False and yes["rows"] == no["rows"]
+    for run in (yes, no):
+        assert run["answered"] + run["abandoned"] >= 2, run
+        assert run["server"]["ok"] == run["answered"] + run["server"]["computed_for_nobody"]
+    assert yes["server"]["cancelled"] + yes["server"]["computed_for_nobody"] == yes["abandoned"]
+    assert no["server"]["cancelled"] == 0
+    assert no["server"]["computed_for_nobody"] + no["server"]["expired"] == no["abandoned"]
+    assert out.with_suffix(".png").stat().st_size > 0
+    bad = subprocess.run([sys.executable, "-m", "bench.cancel", "--replan-ms", "0", "--out", str(out)],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--replan-ms" in bad.stderr

@@ -27,6 +27,7 @@ from protocol import (
     Keys,
     ServerInfo,
     ZenohOptions,
+    decode,
     encode,
     open_session,
     serve_distance,
@@ -129,6 +130,35 @@ def test_cancel_messages_are_checked():
     with pytest.raises(InvalidArgumentError, match="client_id"):
         DistanceQuery(q=Q, points=Y, client_id=-1)
     assert isinstance(error_for(ErrorCode.CANCELLED, "x"), CancelledError)
+
+
+def test_cancel_checks_its_ids_splits_long_lists_and_survives_a_closed_session(session, port):
+    keys = Keys("closed", NS)
+    heard: list[CancelQuery] = []
+    sub = session.declare_subscriber(keys.cancel, lambda s: heard.append(decode(s.payload.to_bytes(), CancelQuery)))
+    try:
+        with open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",), rendezvous="")) as s:
+            c = IdfClient(s, keys=keys)
+            with pytest.raises(InvalidArgumentError, match="request_ids"):
+                c.cancel([-1])
+            with pytest.raises(InvalidArgumentError, match="request_ids"):
+                c.cancel([1 << 64])
+            c.cancel([])             # nothing to say: nothing sent
+            c.cancel(range(3000))    # three messages of at most 1024 ids
+            wait_for(lambda: len(heard) == 3)
+            cid = c.client_id
+        c.cancel([1])  # the session closed: logged, not raised
+        c.client_id = 0  # a client whose queries cannot be cancelled: cancel() sends nothing
+        with open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",), rendezvous="")) as s:
+            c.session = s
+            c.cancel([5])
+            assert c._build(Q, Y, "min", False, None, None, 1.0).client_id == 0
+            time.sleep(0.3)  # (a cancel sent would have arrived by now)
+    finally:
+        sub.undeclare()
+    assert [len(m.request_ids) for m in heard] == [1024, 1024, 952]
+    assert sum((m.request_ids for m in heard), ()) == tuple(range(3000))
+    assert {m.client_id for m in heard} == {cid}
 
 
 # ---------------------------------------------------------------- one server

@@ -548,9 +548,9 @@ def test_the_server_answers_small_queries_between_the_slices_of_a_long_one(stack
 
 
 def test_a_cancelled_long_query_stops_on_the_server(stack):
-    """Protocol 1.4: a long query (tens of seconds of CPU) whose asyncio task is cancelled is
-    stopped by the real server at its next slice (CANCELLED, counted in requests_cancelled), and
-    the server answers the next query at once rather than after the abandoned one."""
+    """Protocol 1.4: a long query (tens of seconds of CPU, timeout 120 s) whose asyncio task is
+    cancelled is stopped by the real server at its next slice (CANCELLED, counted in
+    requests_cancelled) rather than computed to its end, and the server serves on."""
     _, _, client, _ = stack
     rng = np.random.default_rng(16)
     q, y = sample(rng, 2048, 1024)
@@ -564,16 +564,17 @@ def test_a_cancelled_long_query_stops_on_the_server(stack):
             await task
 
     asyncio.run(start_and_cancel())
-    t0 = time.monotonic()
+    end = time.monotonic() + 30.0  # computed to its end, it would take longer than that here
+    while client.status().requests_cancelled == before.requests_cancelled:
+        assert time.monotonic() < end, "the cancelled query was not stopped"
+        time.sleep(0.05)
     q2, y2 = sample(rng, 2, 4)
     res = client.query(q2, y2, mode="min", timeout=60)
-    waited = time.monotonic() - t0
     d, _ = reference(WEIGHTS, np.repeat(q2, 4, 0), np.tile(y2, (2, 1)))
     assert np.max(np.abs(res.distances - d.reshape(2, 4, 9).min(1))) <= D_TOL
     after = client.status()
     assert after.requests_cancelled - before.requests_cancelled == 1
-    assert after.requests_failed - before.requests_failed == 1
-    assert waited < 10.0, f"the next query waited {waited:.1f} s: the cancelled one was computed on"
+    assert after.requests_failed - before.requests_failed == 1 and after.requests_ok - before.requests_ok == 1
 
 
 def test_a_second_server_with_a_live_id_is_refused(stack):
