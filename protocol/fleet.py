@@ -48,6 +48,7 @@ from protocol.client import DistanceResult, IdfClient
 from protocol.codec import decode
 from protocol.convert import REPLY_ENVELOPE_BYTES, Context, check_query
 from protocol.errors import (
+    CancelledError,
     ErrorCode,
     InternalError,
     InvalidArgumentError,
@@ -312,9 +313,13 @@ class FleetClient:
         if server_id is not None:
             return self._client.query(q, points, mode, gradients, radii, links, timeout, server_id=server_id,
                                       argmin=argmin)
-        dq = self._client._build(q, points, mode, gradients, radii, links, timeout, argmin)
+        return self._query(self._client._build(q, points, mode, gradients, radii, links, timeout, argmin), timeout,
+                           queue.SimpleQueue())
+
+    def _query(self, dq: DistanceQuery, timeout: float, events: queue.SimpleQueue) -> DistanceResult:
+        """Answer ``dq`` over the fleet; ``events`` receives its replies, server changes, and
+        ("cancelled",) from :meth:`query_async` when the caller's task is cancelled."""
         t0, deadline = time.perf_counter(), time.monotonic() + timeout
-        events: queue.SimpleQueue = queue.SimpleQueue()
         with self._lock:
             self._runs.add(events)
         try:
@@ -336,9 +341,18 @@ class FleetClient:
         *,
         argmin: bool = True,
     ) -> DistanceResult:
-        """:meth:`query` for asyncio (runs it on a worker thread)."""
-        return await asyncio.to_thread(self.query, q, points, mode, gradients, radii, links, timeout, server_id,
-                                       argmin=argmin)
+        """:meth:`query` for asyncio (runs it on a worker thread). Cancelling the task stops the
+        query there and cancels its shares on the servers (protocol 1.4 CancelQuery)."""
+        if server_id is not None:
+            return await self._client.query_async(q, points, mode, gradients, radii, links, timeout, server_id,
+                                                   argmin=argmin)
+        dq = self._client._build(q, points, mode, gradients, radii, links, timeout, argmin)
+        events: queue.SimpleQueue = queue.SimpleQueue()
+        try:
+            return await asyncio.to_thread(self._query, dq, timeout, events)
+        except asyncio.CancelledError:
+            events.put(("cancelled",))  # the worker thread stops and cancels what is still out
+            raise
 
     def _run(self, dq: DistanceQuery, events: queue.SimpleQueue, t0: float, deadline: float,
              timeout: float) -> DistanceResult:
@@ -379,9 +393,11 @@ class FleetClient:
                                        f"(live: {', '.join(self.live_servers()) or 'none'})", dq.request_id)
             self._wake.set()
             try:
-                events.get(timeout=left)
+                event = events.get(timeout=left)
             except queue.Empty:
-                pass
+                continue
+            if event[0] == "cancelled":
+                raise CancelledError(f"{self.keys.prefix}: query cancelled by its caller", dq.request_id)
 
     def _usable(self, s: _Server) -> bool:
         allowed = self.config.servers
@@ -511,6 +527,8 @@ class FleetClient:
 
     def _on_event(self, event: tuple, dq: DistanceQuery, shares: list[_Share], load: Counter) -> list[_Share]:
         """Apply one event to the shares of a query; the (possibly re-cut) shares."""
+        if event[0] == "cancelled":  # _run's caller cancels the shares still out
+            raise CancelledError(f"{self.keys.prefix}: query cancelled by its caller", dq.request_id)
         if event[0] == "gone":
             sid = event[1]
             for share in shares:

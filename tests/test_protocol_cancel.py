@@ -296,3 +296,35 @@ def test_a_failed_fleet_query_cancels_its_other_shares(session, client_session):
             f.query(np.full((8, 7), 0.25, np.float32), Y, timeout=5)
         wait_for(lambda: slow.started and sorted(slow.closed) == sorted(slow.started))
         wait_for(lambda: {s.server_id: s for s in f.statuses()}["a-slow"].requests_cancelled == len(slow.started))
+
+
+def test_a_fleet_query_cancelled_by_its_asyncio_task_is_stopped_on_its_servers(session, client_session):
+    """FleetClient.query_async runs the query on a worker thread: cancelling the task stops that
+    thread's query and cancels its shares on the servers, split over two of them here."""
+    keys = Keys("fleettask", NS)
+    a, b = Endless(), Endless()
+    with serve_distance(session, keys, a, ServerInfo("fa", "m", link_names=LINKS)), \
+            serve_distance(session, keys, b, ServerInfo("fb", "m", link_names=LINKS)), \
+            FleetClient(client_session, keys=keys, config=FleetConfig(split_evaluations=4)) as f:
+        f.wait_for_servers(2, timeout=10)
+
+        async def run():
+            task = asyncio.ensure_future(f.query_async(np.full((8, 7), 0.25, np.float32), Y, timeout=60))
+            end = time.monotonic() + 5
+            while not (a.running.is_set() and b.running.is_set()):
+                assert time.monotonic() < end, "the shares did not start on both servers"
+                await asyncio.sleep(0.01)
+            task.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await task
+
+        loop = asyncio.new_event_loop()  # (asyncio.run would wait for the worker thread's end)
+        try:
+            loop.run_until_complete(run())
+            wait_for(lambda: a.started and b.started and sorted(a.closed) == sorted(a.started)
+                     and sorted(b.closed) == sorted(b.started))  # within 5 s: long before the 60 s timeout
+        finally:
+            loop.close()
+        by_id = {s.server_id: s for s in f.statuses()}
+        assert by_id["fa"].requests_cancelled == len(a.started) and by_id["fb"].requests_cancelled == len(b.started)
+        assert f.query(Q[:1], Y, timeout=5).distances.shape == (1, 3)  # the fleet serves on
