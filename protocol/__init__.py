@@ -18,13 +18,13 @@ from protocol.codec import (
     encode_reply,
 )
 from protocol.errors import (
-    CancelledError,
     ErrorCode,
     InternalError,
     InvalidArgumentError,
     MalformedError,
     NonFiniteError,
     ProtocolError,
+    QueryCancelledError,
     RequestTimeoutError,
     TooLargeError,
     UnavailableError,
@@ -67,7 +67,6 @@ from protocol.zenoh_config import ZenohOptions, add_zenoh_args, open_session, ze
 __all__ = [
     "PROTOCOL_VERSION",
     "CancelQuery",
-    "CancelledError",
     "CommandMode",
     "DEFAULT_LIMITS",
     "Continued",
@@ -97,6 +96,7 @@ __all__ = [
     "PointCloud",
     "ProtocolError",
     "Publisher",
+    "QueryCancelledError",
     "QueryMode",
     "ReadMetrics",
     "RequestTimeoutError",

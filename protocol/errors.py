@@ -102,7 +102,7 @@ class UnimplementedError(ProtocolError):
     code = ErrorCode.UNIMPLEMENTED
 
 
-class CancelledError(ProtocolError):
+class QueryCancelledError(ProtocolError):
     """The query was cancelled by its own client (a :class:`~protocol.messages.CancelQuery`): the
     reply to a query that client no longer waits for (protocol 1.4)."""
 
@@ -121,7 +121,7 @@ _BY_CODE: dict[ErrorCode, type[ProtocolError]] = {
         RequestTimeoutError,
         InternalError,
         UnimplementedError,
-        CancelledError,
+        QueryCancelledError,
     )
 }
 

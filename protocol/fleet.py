@@ -48,11 +48,11 @@ from protocol.client import DistanceResult, IdfClient
 from protocol.codec import decode
 from protocol.convert import REPLY_ENVELOPE_BYTES, Context, check_query
 from protocol.errors import (
-    CancelledError,
     ErrorCode,
     InternalError,
     InvalidArgumentError,
     ProtocolError,
+    QueryCancelledError,
     RequestTimeoutError,
     TooLargeError,
     UnavailableError,
@@ -397,7 +397,7 @@ class FleetClient:
             except queue.Empty:
                 continue
             if event[0] == "cancelled":
-                raise CancelledError(f"{self.keys.prefix}: query cancelled by its caller", dq.request_id)
+                raise QueryCancelledError(f"{self.keys.prefix}: query cancelled by its caller", dq.request_id)
 
     def _usable(self, s: _Server) -> bool:
         allowed = self.config.servers
@@ -528,7 +528,7 @@ class FleetClient:
     def _on_event(self, event: tuple, dq: DistanceQuery, shares: list[_Share], load: Counter) -> list[_Share]:
         """Apply one event to the shares of a query; the (possibly re-cut) shares."""
         if event[0] == "cancelled":  # _run's caller cancels the shares still out
-            raise CancelledError(f"{self.keys.prefix}: query cancelled by its caller", dq.request_id)
+            raise QueryCancelledError(f"{self.keys.prefix}: query cancelled by its caller", dq.request_id)
         if event[0] == "gone":
             sid = event[1]
             for share in shares:

@@ -15,7 +15,6 @@ import pytest
 
 from idf.errors import ValidationError
 from protocol import (
-    CancelledError,
     CancelQuery,
     Continued,
     DistanceAnswer,
@@ -25,6 +24,7 @@ from protocol import (
     IdfClient,
     InvalidArgumentError,
     Keys,
+    QueryCancelledError,
     ServerInfo,
     ZenohOptions,
     decode,
@@ -129,7 +129,7 @@ def test_cancel_messages_are_checked():
         CancelQuery(client_id=1, request_ids=tuple(range(1025)))
     with pytest.raises(InvalidArgumentError, match="client_id"):
         DistanceQuery(q=Q, points=Y, client_id=-1)
-    assert isinstance(error_for(ErrorCode.CANCELLED, "x"), CancelledError)
+    assert isinstance(error_for(ErrorCode.CANCELLED, "x"), QueryCancelledError)
 
 
 def test_cancel_checks_its_ids_splits_long_lists_and_survives_a_closed_session(session, port):
@@ -231,7 +231,7 @@ def test_a_query_in_steps_stops_at_its_cancel(session, client_session):
         c.cancel([rid])
         t.join(5)
         assert not t.is_alive() and time.monotonic() - t0 < 2.0
-        assert isinstance(box[0], CancelledError) and "cancelled by its client" in str(box[0])
+        assert isinstance(box[0], QueryCancelledError) and "cancelled by its client" in str(box[0])
         assert h.closed == [rid]
         wait_for(lambda: c.status().requests_cancelled == 1)
         assert c.query(Q[:1], Y, timeout=5).distances.shape == (1, 3)  # and it serves on
