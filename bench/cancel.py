@@ -61,7 +61,8 @@ async def _plan_loop(client, args: argparse.Namespace, rows: tuple[int, int]) ->
     rng = np.random.default_rng(0)
     period = args.replan_ms / 1e3
     answered, abandoned, failed = [], 0, 0
-    end = time.monotonic() + args.seconds
+    start = time.monotonic()
+    end = start + args.seconds
     pending: set[asyncio.Task] = set()
     while time.monotonic() < end:
         q, y = _inputs(rng, int(rng.integers(rows[0], rows[1] + 1)))
@@ -76,8 +77,10 @@ async def _plan_loop(client, args: argparse.Namespace, rows: tuple[int, int]) ->
             abandoned += 1
             task.cancel()  # IdfClient puts a CancelQuery, unless its client_id is 0
             pending.add(task)
+    elapsed = time.monotonic() - start  # up to one period beyond --seconds
     await asyncio.gather(*pending, return_exceptions=True)
-    return {"answered": len(answered), "abandoned": abandoned, "failed": failed, "latency": answered}
+    return {"answered": len(answered), "abandoned": abandoned, "failed": failed, "latency": answered,
+            "elapsed_s": elapsed}
 
 
 def measure(rdv: str, args: argparse.Namespace, cancel: bool, rows: tuple[int, int] | None = None) -> dict:
@@ -98,7 +101,6 @@ def measure(rdv: str, args: argparse.Namespace, cancel: bool, rows: tuple[int, i
             before = client.status()
             print(f"cancel={cancel}: B in [{lo}, {hi}] × {POINTS} points, {per_row * 1e3:.3g} ms per row", flush=True)
             run = asyncio.run(_plan_loop(client, args, (lo, hi)))
-            time.sleep(0.5)
             # what the server still computes for nobody, after the planner stopped: wait until idle
             t_stop, drained = time.monotonic(), None
             while time.monotonic() - t_stop < TIMEOUT_S + 5:
@@ -114,7 +116,7 @@ def measure(rdv: str, args: argparse.Namespace, cancel: bool, rows: tuple[int, i
         proc.stop()
     return {"cancel": cancel, "device": after.device, "rows": [lo, hi], "s_per_row": per_row,
             "answered": run["answered"], "abandoned": run["abandoned"], "failed": run["failed"],
-            "goodput_per_s": run["answered"] / args.seconds, "latency": _percentiles(run["latency"]),
+            "goodput_per_s": run["answered"] / run["elapsed_s"], "planning_s": run["elapsed_s"], "latency": _percentiles(run["latency"]),
             "server": {"ok": after.requests_ok - before.requests_ok,
                        "cancelled": after.requests_cancelled - before.requests_cancelled,
                        "expired": after.requests_expired - before.requests_expired,

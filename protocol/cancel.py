@@ -32,7 +32,7 @@ log = logging.getLogger("protocol.cancel")
 
 _ENCODING = encoding_for(CancelQuery)
 
-CANCEL_MEMORY_S = 60.0    # how long a server remembers a cancel for a query it has not seen (yet)
+CANCEL_MEMORY_S = 600.0   # how long a server remembers a cancel for a query it has not reached (yet)
 CANCEL_MEMORY_SIZE = 65536  # at most this many remembered cancels (the oldest are forgotten first)
 
 
@@ -41,8 +41,11 @@ class CancelBook:
     it names is looked up (:meth:`take`) or ``memory_s`` have passed; at most ``max_size``.
 
     A cancel is remembered even for a query not (yet) seen, so one that overtakes its query — they
-    travel on different Zenoh paths — still counts. Thread safe; :meth:`take` is cheap when the
-    book is empty (no lock), the case of nearly every query."""
+    travel on different Zenoh paths — still counts, and one for a query still queued behind long
+    ones counts when the worker reaches it (within ``memory_s``). Every server hears every cancel
+    and at most one holds the query, so entries for queries served elsewhere stay until they
+    expire (or are pushed out by ``max_size``). Thread safe; :meth:`take` takes no lock when the
+    book is empty."""
 
     def __init__(self, memory_s: float = CANCEL_MEMORY_S, max_size: int = CANCEL_MEMORY_SIZE):
         self.memory_s, self.max_size = float(memory_s), int(max_size)

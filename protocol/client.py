@@ -16,7 +16,7 @@ import asyncio
 import dataclasses
 import itertools
 import queue
-import random
+import secrets
 import threading
 import time
 from dataclasses import dataclass
@@ -75,10 +75,11 @@ class IdfClient:
         tune_allocator()  # large payloads: no page faults per message (idf/alloc.py)
         self.session = session
         self.keys = keys or Keys(robot, namespace)
-        self._ids = itertools.count(random.getrandbits(32) << 16)  # distinct across clients, +1 per query
+        # from the OS's entropy, not `random` (a script that seeds it must not give two clients one id)
+        self._ids = itertools.count(secrets.randbits(32) << 16)  # distinct across clients, +1 per query
         # (1.4) names this client's queries in a CancelQuery, with their request ids: random,
         # nonzero; set it to 0 for queries that cannot be cancelled (:meth:`cancel` then sends nothing)
-        self.client_id = random.getrandbits(64) or 1
+        self.client_id = secrets.randbits(64) or 1
         self._link_names: tuple[str, ...] | None = None
 
     # ------------------------------------------------------------ distance queries

@@ -346,10 +346,14 @@ class FleetClient:
         if server_id is not None:
             return await self._client.query_async(q, points, mode, gradients, radii, links, timeout, server_id,
                                                    argmin=argmin)
-        dq = self._client._build(q, points, mode, gradients, radii, links, timeout, argmin)
         events: queue.SimpleQueue = queue.SimpleQueue()
+
+        def run() -> DistanceResult:  # on the worker thread: _build may ask a server for link names
+            return self._query(self._client._build(q, points, mode, gradients, radii, links, timeout, argmin),
+                               timeout, events)
+
         try:
-            return await asyncio.to_thread(self._query, dq, timeout, events)
+            return await asyncio.to_thread(run)
         except asyncio.CancelledError:
             events.put(("cancelled",))  # the worker thread stops and cancels what is still out
             raise

@@ -17,7 +17,7 @@ from enum import Enum
 
 import numpy as np
 
-from protocol.errors import ErrorCode, InvalidArgumentError
+from protocol.errors import ErrorCode, InvalidArgumentError, TooLargeError
 from protocol.fields import (
     QUAT_NORM_TOL,
     UINT32_MAX,
@@ -279,8 +279,10 @@ class CancelQuery(Message):
         set_field(self, "client_id", check_int(self.client_id, "client_id", 1, UINT64_MAX))
         ids = tuple(check_int(v, f"request_ids[{i}]", 0, UINT64_MAX)
                     for i, v in enumerate(as_tuple(self.request_ids, "request_ids")))
-        if not 1 <= len(ids) <= MAX_CANCEL_IDS:
-            raise InvalidArgumentError(f"request_ids: expected 1 to {MAX_CANCEL_IDS} ids, got {len(ids)}")
+        if not ids:
+            raise InvalidArgumentError(f"request_ids: expected 1 to {MAX_CANCEL_IDS} ids, got none")
+        if len(ids) > MAX_CANCEL_IDS:
+            raise TooLargeError(f"request_ids: {len(ids)} ids, limit {MAX_CANCEL_IDS}")
         set_field(self, "request_ids", ids)
 
 # ---------------------------------------------------------------- state, commands

@@ -250,6 +250,7 @@ class DistanceService:
                 continue
             deadline = t_in + dq.timeout_s if dq.timeout_s > 0 else math.inf
             if time.monotonic() >= deadline:  # its client gave up: computing it only delays the others
+                self.cancels.take(dq.client_id, dq.request_id)  # (a cancel for it is used up too)
                 self._expired(zq, dq, time.monotonic() - t_in)
                 continue
             if self.cancels.take(dq.client_id, dq.request_id):

@@ -26,6 +26,7 @@ from protocol import (
     Keys,
     QueryCancelledError,
     ServerInfo,
+    TooLargeError,
     ZenohOptions,
     decode,
     encode,
@@ -125,7 +126,7 @@ def test_cancel_messages_are_checked():
         CancelQuery(client_id=0, request_ids=(1,))
     with pytest.raises(InvalidArgumentError, match="request_ids"):
         CancelQuery(client_id=1, request_ids=())
-    with pytest.raises(InvalidArgumentError, match="request_ids"):
+    with pytest.raises(TooLargeError, match="request_ids"):
         CancelQuery(client_id=1, request_ids=tuple(range(1025)))
     with pytest.raises(InvalidArgumentError, match="client_id"):
         DistanceQuery(q=Q, points=Y, client_id=-1)
@@ -286,6 +287,7 @@ def test_a_failed_fleet_query_cancels_its_other_shares(session, client_session):
     slow = Endless()
 
     def bad(dq):
+        slow.running.wait(5)  # a-slow computes its share by then (its cancel stops steps, not a queued query)
         raise ValidationError("q: stand-in for bad input found by the core")
 
     with serve_distance(session, keys, slow, ServerInfo("a-slow", "m", link_names=LINKS)), \
@@ -295,7 +297,8 @@ def test_a_failed_fleet_query_cancels_its_other_shares(session, client_session):
         with pytest.raises(InvalidArgumentError, match="stand-in"):
             f.query(np.full((8, 7), 0.25, np.float32), Y, timeout=5)
         wait_for(lambda: slow.started and sorted(slow.closed) == sorted(slow.started))
-        wait_for(lambda: {s.server_id: s for s in f.statuses()}["a-slow"].requests_cancelled == len(slow.started))
+        # every share a-slow got is cancelled: those in steps (closed above) and any still queued
+        wait_for(lambda: {s.server_id: s for s in f.statuses()}["a-slow"].requests_cancelled >= len(slow.started))
 
 
 def test_a_fleet_query_cancelled_by_its_asyncio_task_is_stopped_on_its_servers(session, client_session):
