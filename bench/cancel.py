@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.head_of_line import NS, _percentiles, _server
+from bench.head_of_line import HOME, NS, _percentiles, _server
 
 ROOT = Path(__file__).resolve().parents[1]
 POINTS = 256
@@ -36,8 +36,7 @@ TIMEOUT_S = 10.0
 
 
 def _inputs(rng: np.random.Generator, b: int) -> tuple[np.ndarray, np.ndarray]:
-    home = np.float32([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
-    q = (home + rng.uniform(-0.3, 0.3, (b, 7))).astype(np.float32)
+    q = (HOME + rng.uniform(-0.3, 0.3, (b, 7))).astype(np.float32)
     return q, rng.uniform(-0.8, 0.8, (POINTS, 3)).astype(np.float32)
 
 
@@ -181,10 +180,9 @@ def main(argv: list[str] | None = None) -> int:
         "p50_no_cancel_over_cancel": (no["latency"]["p50_ms"] / yes["latency"]["p50_ms"]
                                       if yes["answered"] and no["answered"] else None),
     }
-    write_result(out, doc, plot)
     print(json.dumps({k: doc[k] for k in ("device", "answered", "computed_for_nobody", "goodput_cancel_over_no_cancel",
                                           "p50_no_cancel_over_cancel")}))
-    print(f"wrote {out} and {out.with_suffix('.png')}")
+    write_result(out, doc, plot)
     return 0
 
 

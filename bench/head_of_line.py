@@ -27,6 +27,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 NS = "holbench"
+HOME = np.float32([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])  # the Panda's ready pose (rad): queries around it
 
 
 def _server(rdv: str, device: str, slice_evaluations: int | None, log_dir: Path):
@@ -61,11 +62,10 @@ def measure(rdv: str, args: argparse.Namespace, slice_evaluations: int | None) -
             client = IdfClient(session, keys=Keys("panda", NS))
             client.wait_for_server(timeout=300)
             rng = np.random.default_rng(0)
-            home = np.float32([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
             b, p = args.long
-            q_long = (home + rng.uniform(-0.3, 0.3, (b, 7))).astype(np.float32)
+            q_long = (HOME + rng.uniform(-0.3, 0.3, (b, 7))).astype(np.float32)
             y_long = rng.uniform(-0.8, 0.8, (p, 3)).astype(np.float32)
-            q_small, y_small = home[None], rng.uniform(-0.8, 0.8, (16, 3)).astype(np.float32)
+            q_small, y_small = HOME[None], rng.uniform(-0.8, 0.8, (16, 3)).astype(np.float32)
             for _ in range(5):  # warm: plans for both shapes
                 client.query(q_small, y_small, gradients=True, timeout=60)
             stop, long_done = threading.Event(), []
@@ -153,9 +153,8 @@ def main(argv: list[str] | None = None) -> int:
                                             if runs[0]["long_evaluations_per_s"] and runs[1]["long_evaluations_per_s"]
                                             else None),
     }
-    write_result(out, doc, plot)
     print(json.dumps({k: doc[k] for k in ("device", "ratios_unsliced_over_sliced", "throughput_sliced_over_unsliced")}))
-    print(f"wrote {out} and {out.with_suffix('.png')}")
+    write_result(out, doc, plot)
     return 0
 
 

@@ -22,8 +22,12 @@ def checked_out(ap: argparse.ArgumentParser, out: Path) -> Path:
 
 
 def write_result(out: Path, doc: dict, plot: Callable[[dict, Path], None] | None = None) -> None:
-    """``doc`` as indented JSON at ``out`` and, with ``plot``, its figure beside it (``.png``)."""
+    """``doc`` as indented JSON at ``out`` and, with ``plot``, its figure beside it (``.png``);
+    says where."""
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, indent=1) + "\n")
-    if plot is not None:
-        plot(doc, out.with_suffix(".png"))
+    if plot is None:
+        print(f"wrote {out}")
+        return
+    plot(doc, out.with_suffix(".png"))
+    print(f"wrote {out} and {out.with_suffix('.png')}")

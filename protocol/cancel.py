@@ -38,7 +38,8 @@ CANCEL_MEMORY_SIZE = 65536  # at most this many remembered cancels (the oldest a
 
 class CancelBook:
     """The cancels a server heard: ``(client_id, request_id)`` pairs, each kept until the query
-    it names is looked up (:meth:`take`) or ``memory_s`` have passed; at most ``max_size``.
+    it names is looked up (:meth:`take`), or until a later cancel finds it older than ``memory_s``
+    or beyond the newest ``max_size`` (forgetting happens as cancels arrive, not per query).
 
     A cancel is remembered even for a query not (yet) seen, so one that overtakes its query — they
     travel on different Zenoh paths — still counts, and one for a query still queued behind long
@@ -72,11 +73,11 @@ class CancelBook:
             seen.popitem(last=False)
 
     def take(self, client_id: int, request_id: int) -> bool:
-        """Whether that query was cancelled (forgetting the cancel: it is answered once)."""
+        """Whether that query was cancelled (forgetting the cancel: it is answered once). On every
+        query's path: a lock-free check when the book is empty, else one locked lookup."""
         if not self._seen or not client_id:
             return False
         with self._lock:
-            self._forget(time.monotonic())
             return self._seen.pop((client_id, request_id), None) is not None
 
     def on_sample(self, sample: zenoh.Sample) -> None:

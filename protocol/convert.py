@@ -18,7 +18,6 @@ from protocol import idf_pb2 as pb
 from protocol.errors import ErrorCode, InvalidArgumentError, TooLargeError, UnimplementedError
 from protocol.limits import DEFAULT_LIMITS, Limits
 from protocol.messages import (
-    MAX_CANCEL_IDS,
     CancelQuery,
     CommandMode,
     DistanceQuery,
@@ -489,9 +488,7 @@ def _cancel_to_pb(m: CancelQuery, out: pb.CancelQuery) -> None:
 
 
 def _cancel_from_pb(p: pb.CancelQuery, ctx: Context) -> CancelQuery:
-    if len(p.request_ids) > MAX_CANCEL_IDS:  # before the per-id checks
-        raise TooLargeError(f"request_ids: {len(p.request_ids)} ids, limit {MAX_CANCEL_IDS}")
-    return CancelQuery(client_id=p.client_id, request_ids=tuple(p.request_ids))
+    return CancelQuery(client_id=p.client_id, request_ids=tuple(p.request_ids))  # (it checks the count first)
 
 
 @dataclass(frozen=True)

@@ -401,7 +401,7 @@ class FleetClient:
             except queue.Empty:
                 continue
             if event[0] == "cancelled":
-                raise QueryCancelledError(f"{self.keys.prefix}: query cancelled by its caller", dq.request_id)
+                raise self._cancelled_error(dq)
 
     def _usable(self, s: _Server) -> bool:
         allowed = self.config.servers
@@ -532,7 +532,7 @@ class FleetClient:
     def _on_event(self, event: tuple, dq: DistanceQuery, shares: list[_Share], load: Counter) -> list[_Share]:
         """Apply one event to the shares of a query; the (possibly re-cut) shares."""
         if event[0] == "cancelled":  # _run's caller cancels the shares still out
-            raise QueryCancelledError(f"{self.keys.prefix}: query cancelled by its caller", dq.request_id)
+            raise self._cancelled_error(dq)
         if event[0] == "gone":
             sid = event[1]
             for share in shares:
@@ -562,6 +562,9 @@ class FleetClient:
         if share.attempts:  # a hedge won (or lost to the first attempt): the other server can stop
             self._client.cancel([share.query.request_id])
         return shares
+
+    def _cancelled_error(self, dq: DistanceQuery) -> QueryCancelledError:
+        return QueryCancelledError(f"{self.keys.prefix}: query cancelled by its caller", dq.request_id)
 
     def _on_failure(self, dq: DistanceQuery, shares: list[_Share], share: _Share, sid: str,
                     exc: ProtocolError) -> list[_Share]:
@@ -730,7 +733,8 @@ def _busy(prev: ServerStatus | None, cur: ServerStatus) -> float:
     if prev is None or cur.uptime_s <= prev.uptime_s:
         return 0.0
     n = (cur.requests_ok - prev.requests_ok) + (cur.requests_failed - prev.requests_failed)
-    n -= cur.requests_expired - prev.requests_expired  # expired ones (TIMEOUT unanswered) cost no compute
+    # expired (TIMEOUT) and cancelled ones were mostly answered from the queue: no compute
+    n -= (cur.requests_expired - prev.requests_expired) + (cur.requests_cancelled - prev.requests_cancelled)
     mean = cur.compute_latency.mean_s
     return float(min(1.0, max(0.0, n * mean / (cur.uptime_s - prev.uptime_s))))
 

@@ -277,13 +277,13 @@ class CancelQuery(Message):
 
     def __post_init__(self) -> None:
         set_field(self, "client_id", check_int(self.client_id, "client_id", 1, UINT64_MAX))
-        ids = tuple(check_int(v, f"request_ids[{i}]", 0, UINT64_MAX)
-                    for i, v in enumerate(as_tuple(self.request_ids, "request_ids")))
-        if not ids:
+        ids = as_tuple(self.request_ids, "request_ids")
+        if not ids:  # the count before the per-id checks
             raise InvalidArgumentError(f"request_ids: expected 1 to {MAX_CANCEL_IDS} ids, got none")
         if len(ids) > MAX_CANCEL_IDS:
             raise TooLargeError(f"request_ids: {len(ids)} ids, limit {MAX_CANCEL_IDS}")
-        set_field(self, "request_ids", ids)
+        set_field(self, "request_ids",
+                  tuple(check_int(v, f"request_ids[{i}]", 0, UINT64_MAX) for i, v in enumerate(ids)))
 
 # ---------------------------------------------------------------- state, commands
 

@@ -338,6 +338,24 @@ def test_unavailable_is_retried_elsewhere_and_a_hung_server_is_hedged(session):
         release.set()
 
 
+def test_busy_counts_only_queries_that_were_computed():
+    """The fleet's load estimate: answered and failed queries × mean compute time over the status
+    period; those answered TIMEOUT or CANCELLED (mostly from the queue) are left out."""
+    from protocol.fleet import _busy
+    from protocol.messages import LatencyStats
+
+    def status(t, ok=0, failed=0, expired=0, cancelled=0):
+        return ServerStatus(server_id="x", uptime_s=t, requests_ok=ok, requests_failed=failed,
+                            requests_expired=expired, requests_cancelled=cancelled,
+                            compute_latency=LatencyStats(10, 0.01, 0.01, 0.01, 0.01, 0.01))
+
+    prev = status(10.0)
+    assert _busy(None, prev) == 0.0 and _busy(prev, prev) == 0.0
+    assert _busy(prev, status(11.0, ok=20, failed=10)) == pytest.approx(0.3)
+    assert _busy(prev, status(11.0, ok=20, failed=10, expired=4, cancelled=6)) == pytest.approx(0.2)
+    assert _busy(prev, status(11.0, ok=200)) == 1.0
+
+
 def test_max_rows_follows_each_limit():
     def status(**limits) -> ServerStatus:
         return ServerStatus(server_id="x", link_names=tuple("abcdefghi"), limits=Limits(**limits))

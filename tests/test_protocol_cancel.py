@@ -36,7 +36,7 @@ from protocol import (
 from protocol.cancel import CancelBook
 from protocol.errors import error_for
 from protocol.messages import DistanceQuery, QueryMode
-from services.orchestrate import free_port
+from tests.loopback import client_session, port, server_session  # noqa: F401 - fixtures
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -85,23 +85,6 @@ class Endless:
         return Continued(steps())
 
 
-@pytest.fixture(scope="module")
-def port():
-    return free_port()
-
-
-@pytest.fixture(scope="module")
-def session(port):
-    with open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), rendezvous="")) as s:
-        yield s
-
-
-@pytest.fixture(scope="module")
-def client_session(port):
-    with open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",), rendezvous="")) as s:
-        yield s
-
-
 # ---------------------------------------------------------------- the book
 
 
@@ -133,10 +116,10 @@ def test_cancel_messages_are_checked():
     assert isinstance(error_for(ErrorCode.CANCELLED, "x"), QueryCancelledError)
 
 
-def test_cancel_checks_its_ids_splits_long_lists_and_survives_a_closed_session(session, port):
+def test_cancel_checks_its_ids_splits_long_lists_and_survives_a_closed_session(server_session, port):
     keys = Keys("closed", NS)
     heard: list[CancelQuery] = []
-    sub = session.declare_subscriber(keys.cancel, lambda s: heard.append(decode(s.payload.to_bytes(), CancelQuery)))
+    sub = server_session.declare_subscriber(keys.cancel, lambda s: heard.append(decode(s.payload.to_bytes(), CancelQuery)))
     try:
         with open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",), rendezvous="")) as s:
             c = IdfClient(s, keys=keys)
@@ -165,7 +148,7 @@ def test_cancel_checks_its_ids_splits_long_lists_and_survives_a_closed_session(s
 # ---------------------------------------------------------------- one server
 
 
-def test_a_queued_query_cancelled_by_its_asyncio_task_is_not_computed(session, client_session):
+def test_a_queued_query_cancelled_by_its_asyncio_task_is_not_computed(server_session, client_session):
     """A query waiting behind a slow one whose asyncio task is cancelled: the client puts a
     CancelQuery, the server answers CANCELLED without computing it, counted in
     requests_cancelled (of requests_failed); the slow one and later ones are unaffected."""
@@ -178,7 +161,7 @@ def test_a_queued_query_cancelled_by_its_asyncio_task_is_not_computed(session, c
             gate.wait(5)
         return echo(dq)
 
-    with serve_distance(session, keys, handler, ServerInfo("q0", "m", link_names=LINKS)) as svc:
+    with serve_distance(server_session, keys, handler, ServerInfo("q0", "m", link_names=LINKS)) as svc:
         c = IdfClient(client_session, keys=keys)
         c.wait_for_server(timeout=10)
 
@@ -210,13 +193,13 @@ def test_a_queued_query_cancelled_by_its_asyncio_task_is_not_computed(session, c
         assert len(svc.cancels) == 0  # the cancel was used up
 
 
-def test_a_query_in_steps_stops_at_its_cancel(session, client_session):
+def test_a_query_in_steps_stops_at_its_cancel(server_session, client_session):
     """A query computed in steps (it would never end) is stopped by a CancelQuery naming it: its
     steps are closed and it is answered CANCELLED; a cancel naming another client's query with
     the same request id does not touch it."""
     keys = Keys("stepped", NS)
     h = Endless()
-    with serve_distance(session, keys, h, ServerInfo("st0", "m", link_names=LINKS)):
+    with serve_distance(server_session, keys, h, ServerInfo("st0", "m", link_names=LINKS)):
         c = IdfClient(client_session, keys=keys)
         other = IdfClient(client_session, keys=keys)
         c.wait_for_server(timeout=10)
@@ -238,9 +221,9 @@ def test_a_query_in_steps_stops_at_its_cancel(session, client_session):
         assert c.query(Q[:1], Y, timeout=5).distances.shape == (1, 3)  # and it serves on
 
 
-def test_bad_cancels_are_ignored_and_the_server_serves_on(session, client_session):
+def test_bad_cancels_are_ignored_and_the_server_serves_on(server_session, client_session):
     keys = Keys("badcancel", NS)
-    with serve_distance(session, keys, echo, ServerInfo("b0", "m", link_names=LINKS)) as svc:
+    with serve_distance(server_session, keys, echo, ServerInfo("b0", "m", link_names=LINKS)) as svc:
         c = IdfClient(client_session, keys=keys)
         c.wait_for_server(timeout=10)
         client_session.put(keys.cancel, b"\xff\xff garbage")
@@ -261,13 +244,13 @@ def _catch(fn):
 # ---------------------------------------------------------------- a fleet
 
 
-def test_the_losing_hedge_is_cancelled_on_its_server(session, client_session):
+def test_the_losing_hedge_is_cancelled_on_its_server(server_session, client_session):
     """A share hedged to a second server: when that one answers, the first (hung) is told to
     stop, and stops computing."""
     keys = Keys("hedge", NS)
     hung = Endless()
-    with serve_distance(session, keys, hung, ServerInfo("hung", "m", link_names=LINKS)), \
-            serve_distance(session, keys, echo, ServerInfo("ok", "m", link_names=LINKS)), \
+    with serve_distance(server_session, keys, hung, ServerInfo("hung", "m", link_names=LINKS)), \
+            serve_distance(server_session, keys, echo, ServerInfo("ok", "m", link_names=LINKS)), \
             FleetClient(client_session, keys=keys,
                         config=FleetConfig(policy="round_robin", hedge_after_s=0.2)) as f:
         f.wait_for_servers(2, timeout=10)
@@ -280,7 +263,7 @@ def test_the_losing_hedge_is_cancelled_on_its_server(session, client_session):
         assert {s.server_id: s for s in f.statuses()}["ok"].requests_cancelled == 0
 
 
-def test_a_failed_fleet_query_cancels_its_other_shares(session, client_session):
+def test_a_failed_fleet_query_cancels_its_other_shares(server_session, client_session):
     """A query split over two servers whose share fails on one with a client error: the share
     still being computed on the other is cancelled there."""
     keys = Keys("split", NS)
@@ -290,8 +273,8 @@ def test_a_failed_fleet_query_cancels_its_other_shares(session, client_session):
         slow.running.wait(5)  # a-slow computes its share by then (its cancel stops steps, not a queued query)
         raise ValidationError("q: stand-in for bad input found by the core")
 
-    with serve_distance(session, keys, slow, ServerInfo("a-slow", "m", link_names=LINKS)), \
-            serve_distance(session, keys, bad, ServerInfo("b-bad", "m", link_names=LINKS)), \
+    with serve_distance(server_session, keys, slow, ServerInfo("a-slow", "m", link_names=LINKS)), \
+            serve_distance(server_session, keys, bad, ServerInfo("b-bad", "m", link_names=LINKS)), \
             FleetClient(client_session, keys=keys, config=FleetConfig(split_evaluations=4)) as f:
         f.wait_for_servers(2, timeout=10)
         with pytest.raises(InvalidArgumentError, match="stand-in"):
@@ -301,13 +284,13 @@ def test_a_failed_fleet_query_cancels_its_other_shares(session, client_session):
         wait_for(lambda: {s.server_id: s for s in f.statuses()}["a-slow"].requests_cancelled >= len(slow.started))
 
 
-def test_a_fleet_query_cancelled_by_its_asyncio_task_is_stopped_on_its_servers(session, client_session):
+def test_a_fleet_query_cancelled_by_its_asyncio_task_is_stopped_on_its_servers(server_session, client_session):
     """FleetClient.query_async runs the query on a worker thread: cancelling the task stops that
     thread's query and cancels its shares on the servers, split over two of them here."""
     keys = Keys("fleettask", NS)
     a, b = Endless(), Endless()
-    with serve_distance(session, keys, a, ServerInfo("fa", "m", link_names=LINKS)), \
-            serve_distance(session, keys, b, ServerInfo("fb", "m", link_names=LINKS)), \
+    with serve_distance(server_session, keys, a, ServerInfo("fa", "m", link_names=LINKS)), \
+            serve_distance(server_session, keys, b, ServerInfo("fb", "m", link_names=LINKS)), \
             FleetClient(client_session, keys=keys, config=FleetConfig(split_evaluations=4)) as f:
         f.wait_for_servers(2, timeout=10)
 

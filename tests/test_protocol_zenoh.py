@@ -60,6 +60,7 @@ from protocol import (
 from protocol.messages import DistanceReply
 from protocol.zenoh_config import RENDEZVOUS_ENV
 from services.orchestrate import free_port
+from tests.loopback import client_session, port, server_session  # noqa: F401 - fixtures
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -102,23 +103,6 @@ def analytic_handler(query: DistanceQuery):
     arg = d.argmin(axis=1)                                   # (B, K)
     b, k = np.meshgrid(np.arange(query.batch), np.arange(d.shape[-1]), indexing="ij")
     return DistanceAnswer(d[b, arg, k], g[b, arg, k] if grads else None, arg)
-
-
-@pytest.fixture(scope="module")
-def port():
-    return free_port()
-
-
-@pytest.fixture(scope="module")
-def server_session(port):
-    with open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), rendezvous="")) as s:
-        yield s
-
-
-@pytest.fixture(scope="module")
-def client_session(port, server_session):
-    with open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{port}",), rendezvous="")) as s:
-        yield s
 
 
 @pytest.fixture(scope="module")

@@ -81,6 +81,15 @@ def sample(rng, b, p):
     return ROBOT.random_configurations(b, rng), rng.uniform([-0.8, -0.8, 0.0], [0.8, 0.8, 1.2], (p, 3))
 
 
+def check_small_min_query(client, rng, b=2, p=4):
+    """A b × p MIN query answered right (against torch): the server serves on."""
+    q, y = sample(rng, b, p)
+    res = client.query(q, y, mode="min", timeout=60)
+    d, _ = reference(WEIGHTS, np.repeat(q, p, 0), np.tile(y, (b, 1)))
+    assert np.max(np.abs(res.distances - d.reshape(b, p, 9).min(1))) <= D_TOL
+    return res
+
+
 def test_every_mode_matches_torch(stack):
     _, _, client, _ = stack
     rng = np.random.default_rng(1)
@@ -510,10 +519,7 @@ def test_the_server_stops_a_query_its_client_gave_up_on(stack):
     before = client.status()
     with pytest.raises(RequestTimeoutError):
         client.query(q, y, mode="min", gradients=True, timeout=0.3)
-    q2, y2 = sample(rng, 2, 4)
-    res = client.query(q2, y2, mode="min", timeout=60)
-    d, _ = reference(WEIGHTS, np.repeat(q2, 4, 0), np.tile(y2, (2, 1)))
-    assert np.max(np.abs(res.distances - d.reshape(2, 4, 9).min(1))) <= D_TOL
+    check_small_min_query(client, rng)
     after = client.status()
     assert after.requests_expired - before.requests_expired == 1
     assert after.requests_failed - before.requests_failed == 1
@@ -535,13 +541,10 @@ def test_the_server_answers_small_queries_between_the_slices_of_a_long_one(stack
     t = threading.Thread(target=long_query)
     t.start()
     time.sleep(0.5)  # the long query is in its slices by now (if not, the test checks nothing new)
-    q2, y2 = sample(rng, 1, 4)
-    results["short"] = client.query(q2, y2, mode="min", timeout=120)
+    check_small_min_query(client, rng, b=1)  # answered right, and before the long one
     done.append("short")
     t.join(180)
     assert done == ["short", "long"]
-    d, _ = reference(WEIGHTS, np.repeat(q2, 4, 0), np.tile(y2, (1, 1)))
-    assert np.max(np.abs(results["short"].distances - d.reshape(1, 4, 9).min(1))) <= D_TOL
     rows = rng.choice(1024, 8, replace=False)  # spot-check the long answer, rows from every slice
     d, _ = reference(WEIGHTS, np.repeat(q[rows], 256, 0), np.tile(y, (8, 1)))
     assert np.max(np.abs(results["long"].distances[rows] - d.reshape(8, 256, 9).min(1))) <= D_TOL
@@ -568,10 +571,7 @@ def test_a_cancelled_long_query_stops_on_the_server(stack):
     while client.status().requests_cancelled == before.requests_cancelled:
         assert time.monotonic() < end, "the cancelled query was not stopped"
         time.sleep(0.05)
-    q2, y2 = sample(rng, 2, 4)
-    res = client.query(q2, y2, mode="min", timeout=60)
-    d, _ = reference(WEIGHTS, np.repeat(q2, 4, 0), np.tile(y2, (2, 1)))
-    assert np.max(np.abs(res.distances - d.reshape(2, 4, 9).min(1))) <= D_TOL
+    check_small_min_query(client, rng)
     after = client.status()
     assert after.requests_cancelled - before.requests_cancelled == 1
     assert after.requests_failed - before.requests_failed == 1 and after.requests_ok - before.requests_ok == 1
