@@ -41,6 +41,7 @@ import contextlib
 import ctypes
 import dataclasses
 import json
+import logging
 import math
 import os
 import signal
@@ -57,6 +58,8 @@ from typing import IO, Callable, Iterator, Sequence
 
 import numpy as np
 from idf.errors import ConfigError, IdfError
+
+log = logging.getLogger("idf.orchestrate")
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MODEL = REPO / "services" / "idf_server" / "models" / "panda.npz"
@@ -241,23 +244,38 @@ class ServiceProcess:
         """SIGINT; SIGTERM after ``grace_s``; SIGKILL (whole group) ``term_s`` later. Exit code."""
         self.stopping = True
         for sig, wait_s in ((signal.SIGINT, grace_s), (signal.SIGTERM, term_s)):
-            if self.proc.poll() is not None:
+            if self._exited(0.0):
                 break
             with contextlib.suppress(ProcessLookupError):
                 self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout=wait_s)
+            if self._exited(wait_s):
                 break
-            except subprocess.TimeoutExpired:
-                continue
-        if self.proc.poll() is None:
+        if not self._exited(0.0):
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(timeout=10.0)
+            if not self._exited(10.0):
+                log.warning("%s (pid %d) not reaped 10 s after SIGKILL", self.name, self.proc.pid)
         with contextlib.suppress(ProcessLookupError, PermissionError):  # helpers it left behind
             os.killpg(self.proc.pid, signal.SIGKILL)
         self._join(5.0)
         return self.proc.returncode
+
+    def _exited(self, timeout: float) -> bool:
+        """Whether the process has exited (reaped) within ``timeout`` s. Reaps it directly when
+        Popen cannot: a KeyboardInterrupt raised by our signal handler inside ``Popen.poll`` can
+        leave Popen's internal wait lock held, and every later ``wait``/``poll`` then reports a
+        dead process as running."""
+        try:
+            self.proc.wait(timeout=timeout)
+            return True
+        except subprocess.TimeoutExpired:
+            pass
+        if self.proc._waitpid_lock.locked():  # (CPython's Popen) held, by no one any more
+            with contextlib.suppress(ChildProcessError):
+                pid, status = os.waitpid(self.proc.pid, os.WNOHANG)
+                if pid:
+                    self.proc.returncode = os.waitstatus_to_exitcode(status)
+        return self.proc.returncode is not None
 
     def _join(self, timeout: float) -> None:
         for t in self._threads:

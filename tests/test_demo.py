@@ -196,6 +196,17 @@ def test_stop_escalates_sigint_sigterm_sigkill(tmp_path):
     assert (tmp_path / "polite.out").read_text() == "up\n"
 
 
+def test_stop_reaps_a_process_whose_popen_wait_lock_was_left_held(tmp_path):
+    """A SIGINT turned KeyboardInterrupt inside Popen.poll can leave Popen's wait lock held (seen
+    once in a clean-clone run: the demo then crashed on TimeoutExpired after its sim had died);
+    stop() still reaps the process and returns its exit code."""
+    p = ServiceProcess("locked", _py("import time\nprint('up', flush=True)\ntime.sleep(60)"), tmp_path)
+    _wait_output(p, "up")
+    assert p.proc._waitpid_lock.acquire(False)  # as the interrupted poll() left it
+    assert p.stop(grace_s=0.3, term_s=0.3) != 0
+    assert not p.alive and _wait_dead([p.pid]) == []
+
+
 def test_stop_kills_the_process_group_and_children_die_with_the_orchestrator(tmp_path):
     # a child that forks a grandchild (same group) and ignores SIGINT/SIGTERM itself
     p = ServiceProcess("parent", _py("""
