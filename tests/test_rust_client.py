@@ -140,6 +140,32 @@ def test_rust_client_timed_series(binary, server):
     assert out.returncode == 2 and "--q" in out.stderr, out.stderr
 
 
+def test_rust_client_cancels_a_long_query(binary, server):
+    """Protocol 1.4 from Rust: ``idf-query --cancel-after`` gives up on a long query (tens of
+    seconds of CPU, timeout 120 s) and cancels it; the real server stops it at its next slice —
+    answered CANCELLED (exit status 3), counted in requests_cancelled, never as answered — and
+    serves on. A query answered before its patience ran out is printed as usual."""
+    rdv, client = server
+    env = dict(os.environ, IDF_ZENOH_RENDEZVOUS=rdv)
+    q = ",".join(f"{v:.6f}" for v in ROBOT.random_configurations(1, np.random.default_rng(6))[0])
+    before = client.status()
+    out = subprocess.run([str(binary), "--q", q, "--configs", "2048", "--points", "1024", "--gradients",
+                          "--timeout", "120", "--cancel-after", "0.5"], capture_output=True, text=True, timeout=180, env=env)  # fmt: skip
+    assert out.returncode == 3, out.stderr
+    assert "cancelled request" in out.stderr and "ERROR_CODE_CANCELLED" in out.stderr and out.stdout == "", out.stderr
+    after = client.status()
+    assert after.requests_cancelled - before.requests_cancelled == 1
+    assert after.requests_failed - before.requests_failed == 1 and after.requests_ok == before.requests_ok
+    # patience enough: answered, nothing cancelled
+    out = subprocess.run([str(binary), "--q", q, "--points", "20", "--timeout", "30", "--cancel-after", "30"],
+                         capture_output=True, text=True, timeout=120, env=env)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["distances"]["shape"] == [1, 9] and "cancelled" not in out.stderr
+    assert client.status().requests_cancelled == after.requests_cancelled
+    out = subprocess.run([str(binary), "--q", q, "--cancel-after", "-1"], capture_output=True, text=True, timeout=60, env=env)
+    assert out.returncode == 2 and "--cancel-after" in out.stderr, out.stderr
+
+
 def test_bench_rows_of_the_rust_client(binary, server, tmp_path):
     """bench.server's Rust rows (``--rust-client``): the e2e fields of the issue's benchmark."""
     from bench.server import _rust_rows, rust_client_path

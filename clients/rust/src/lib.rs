@@ -25,7 +25,7 @@ pub mod pb {
 
 use std::fmt;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use prost::Message;
 use zenoh::Wait;
@@ -390,7 +390,7 @@ impl DistanceRequest {
             links: self.links.clone(),
             omit_argmin: self.mode == Mode::Min && !self.argmin,
             timeout_s: timeout.as_secs_f64().min(MAX_TIMEOUT_S),
-            client_id: 0, // (1.4) this client never cancels a query (CancelQuery): 0 = not cancellable
+            client_id: 0, // (1.4) 0 = cannot be cancelled; `Client` sets its own (`Client::send`)
             version: Some(pb::ProtocolVersion {
                 major: PROTOCOL_MAJOR,
                 minor: PROTOCOL_MINOR,
@@ -621,12 +621,35 @@ pub fn check_chunk(s: &str, what: &str) -> Result<()> {
     }
 }
 
+/// The most request ids one `CancelQuery` names (SPEC §6.2a).
+pub const MAX_CANCEL_IDS: usize = 1024;
+
+/// A random nonzero 64-bit id, different in every process and every call: the standard library's
+/// per-process random hash keys, the clock and the process id mixed (no dependency).
+fn random_id() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u128(
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0),
+    );
+    h.write_u32(std::process::id());
+    h.finish().max(1)
+}
+
 /// A Zenoh session and the distance key of one robot (`<ns>/<robot>/distance`).
+///
+/// Queries carry this client's random `client_id` (protocol 1.4), so a query it no longer needs
+/// can be cancelled ([`Client::cancel`], [`PendingQuery::cancel`]; dropping a [`PendingQuery`]
+/// unanswered cancels it too). A `Client` is `Sync`: one thread may cancel what another waits for.
 pub struct Client {
     session: zenoh::Session,
     prefix: String,
     key: String,
     next_id: AtomicU64,
+    client_id: u64,
 }
 
 impl Client {
@@ -638,17 +661,66 @@ impl Client {
         let session = zenoh::open(options.config()?)
             .wait()
             .map_err(|e| Error::new(ErrorCode::Unavailable, format!("zenoh: cannot open a session ({e})")))?;
-        let seed = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_nanos() as u64)
-            .unwrap_or(1);
         let prefix = format!("{namespace}/{robot}");
         Ok(Client {
             session,
             key: format!("{prefix}/distance"),
             prefix,
-            next_id: AtomicU64::new(seed | 1),
+            // request ids start at random (SPEC §6.1: nonzero), so two clients' ids rarely meet
+            next_id: AtomicU64::new((random_id() >> 2).max(1)),
+            client_id: random_id(),
         })
+    }
+
+    /// This client's `client_id` (SPEC §6.1 field 10): random, nonzero, the same for all its
+    /// queries; 0 after [`Client::without_cancelling`].
+    pub fn client_id(&self) -> u64 {
+        self.client_id
+    }
+
+    /// Queries sent from now on cannot be cancelled (`client_id` 0, as a 1.3 client).
+    pub fn without_cancelling(mut self) -> Self {
+        self.client_id = 0;
+        self
+    }
+
+    /// Cancels this client's queries `request_ids` (SPEC §7.1 "Cancelling"): puts `CancelQuery`
+    /// messages (at most [`MAX_CANCEL_IDS`] ids each) on `<ns>/<robot>/cancel`, read by every
+    /// server. A query still queued is answered CANCELLED without being computed, one answered in
+    /// steps before its next step; one already answered is not affected. Its waiter (if any) gets
+    /// the CANCELLED error reply. A request id of 0 is INVALID_ARGUMENT; nothing to do (no ids, or
+    /// a client without cancelling) is Ok; a transport failure is UNAVAILABLE.
+    pub fn cancel(&self, request_ids: &[u64]) -> Result<()> {
+        if request_ids.contains(&0) {
+            return Err(invalid("cancel: request id 0 names no query"));
+        }
+        if self.client_id == 0 || request_ids.is_empty() {
+            return Ok(());
+        }
+        let key = format!("{}/cancel", self.prefix);
+        let mut ids: Vec<u64> = Vec::with_capacity(request_ids.len());
+        for id in request_ids {
+            if !ids.contains(id) {
+                ids.push(*id);
+            }
+        }
+        for chunk in ids.chunks(MAX_CANCEL_IDS) {
+            let msg = pb::CancelQuery {
+                client_id: self.client_id,
+                request_ids: chunk.to_vec(),
+                version: Some(pb::ProtocolVersion {
+                    major: PROTOCOL_MAJOR,
+                    minor: PROTOCOL_MINOR,
+                }),
+            };
+            self.session
+                .put(&key, msg.encode_to_vec())
+                .encoding(zenoh::bytes::Encoding::APPLICATION_PROTOBUF.with_schema("idf.v1.CancelQuery"))
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .wait()
+                .map_err(|e| Error::new(ErrorCode::Unavailable, format!("{key}: cannot cancel ({e})")))?;
+        }
+        Ok(())
     }
 
     /// The status of every server that answers `<ns>/<robot>/status/*` within `timeout`, sorted by
@@ -712,19 +784,27 @@ impl Client {
     }
 
     /// Sends `req` and waits for the first reply, at most `timeout` (SPEC §7.4: no reply →
-    /// TIMEOUT, or UNAVAILABLE when nothing answers the key).
+    /// TIMEOUT, or UNAVAILABLE when nothing answers the key). `send(req, timeout)?.wait()`.
     pub fn query(&self, req: &DistanceRequest, timeout: Duration) -> Result<DistanceAnswer> {
+        self.send(req, timeout)?.wait()
+    }
+
+    /// Sends `req` (stating `timeout`, how long its reply is waited for) and returns at once: the
+    /// [`PendingQuery`], to wait for ([`PendingQuery::wait`], [`PendingQuery::wait_for`]) or
+    /// cancel. Checks `req` first (INVALID_ARGUMENT / NON_FINITE, nothing sent).
+    pub fn send<'a>(&'a self, req: &'a DistanceRequest, timeout: Duration) -> Result<PendingQuery<'a>> {
         req.check()?;
         if timeout.is_zero() {
             return Err(invalid("timeout: expected a duration > 0"));
         }
-        let id = self.next_id.fetch_add(1, Ordering::Relaxed);
-        let payload = req.to_message_with_timeout(id, timeout).encode_to_vec();
-        let t0 = std::time::Instant::now();
+        let id = self.next_id.fetch_add(1, Ordering::Relaxed).max(1);
+        let mut msg = req.to_message_with_timeout(id, timeout);
+        msg.client_id = self.client_id;
+        let t0 = Instant::now();
         let replies = self
             .session
             .get(&self.key)
-            .payload(payload)
+            .payload(msg.encode_to_vec())
             .encoding(zenoh::bytes::Encoding::APPLICATION_PROTOBUF.with_schema("idf.v1.DistanceQuery"))
             .target(zenoh::query::QueryTarget::BestMatching)
             .consolidation(zenoh::query::ConsolidationMode::None)
@@ -736,21 +816,19 @@ impl Client {
                     format!("{}: cannot send the query ({e})", self.key),
                 )
             })?;
-        let reply = match replies.recv() {
-            Ok(r) => r,
-            Err(_) => {
-                // the channel ends without a reply: the deadline passed, or no queryable matched
-                let code = if t0.elapsed() + Duration::from_millis(5) >= timeout {
-                    ErrorCode::Timeout
-                } else {
-                    ErrorCode::Unavailable
-                };
-                return Err(Error::new(
-                    code,
-                    format!("{}: no reply within {:?}", self.key, t0.elapsed()),
-                ));
-            }
-        };
+        Ok(PendingQuery {
+            client: self,
+            req,
+            id,
+            timeout,
+            t0,
+            replies,
+            settled: false,
+        })
+    }
+
+    /// The first reply to query `id`, decoded and checked against `req`.
+    fn settle(&self, req: &DistanceRequest, id: u64, reply: zenoh::query::Reply) -> Result<DistanceAnswer> {
         let is_error_reply = reply.result().is_err();
         let bytes = match reply.result() {
             Ok(sample) => sample.payload().to_bytes().into_owned(),
@@ -777,5 +855,81 @@ impl Client {
             return Err(malformed(format!("{}: error reply without an error field", self.key)));
         }
         check_reply(req, id, &msg)
+    }
+}
+
+/// A query sent by [`Client::send`] whose reply has not been taken yet. [`PendingQuery::wait`]
+/// takes it; [`PendingQuery::cancel`] (or [`Client::cancel`] with its
+/// [`PendingQuery::request_id`], from any thread) tells the servers it is no longer wanted.
+/// Dropped before its reply came, it is cancelled: a server does not compute it for nobody.
+pub struct PendingQuery<'a> {
+    client: &'a Client,
+    req: &'a DistanceRequest,
+    id: u64,
+    timeout: Duration,
+    t0: Instant,
+    replies: zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>,
+    settled: bool,
+}
+
+impl PendingQuery<'_> {
+    /// The query's `request_id` (SPEC §6.1), what [`Client::cancel`] names.
+    pub fn request_id(&self) -> u64 {
+        self.id
+    }
+
+    /// Waits for the reply, at most until the query's timeout: the answer, or the error (the
+    /// server's, CANCELLED among them; TIMEOUT or UNAVAILABLE when no reply comes).
+    pub fn wait(mut self) -> Result<DistanceAnswer> {
+        self.settled = true;
+        match self.replies.recv() {
+            Ok(reply) => self.client.settle(self.req, self.id, reply),
+            Err(_) => Err(self.no_reply()),
+        }
+    }
+
+    /// Waits at most `patience` for the reply: `None` if none came by then (the query stays
+    /// pending: wait again, or cancel it), else the answer or error as [`PendingQuery::wait`].
+    pub fn wait_for(&mut self, patience: Duration) -> Option<Result<DistanceAnswer>> {
+        if self.settled {
+            return Some(Err(invalid(format!(
+                "request {}: its reply was taken already",
+                self.id
+            ))));
+        }
+        let out = match self.replies.recv_timeout(patience) {
+            Ok(None) => return None,
+            Ok(Some(reply)) => self.client.settle(self.req, self.id, reply),
+            Err(_) => Err(self.no_reply()),
+        };
+        self.settled = true;
+        Some(out)
+    }
+
+    /// Cancels the query (see [`Client::cancel`]); its reply, still to be waited for, is then
+    /// CANCELLED — or the answer, if it was computed before the cancel arrived.
+    pub fn cancel(&self) -> Result<()> {
+        self.client.cancel(&[self.id])
+    }
+
+    /// The channel ended without a reply: the deadline passed, or no queryable matched.
+    fn no_reply(&self) -> Error {
+        let code = if self.t0.elapsed() + Duration::from_millis(5) >= self.timeout {
+            ErrorCode::Timeout
+        } else {
+            ErrorCode::Unavailable
+        };
+        Error::new(
+            code,
+            format!("{}: no reply within {:?}", self.client.key, self.t0.elapsed()),
+        )
+    }
+}
+
+impl Drop for PendingQuery<'_> {
+    fn drop(&mut self) {
+        if !self.settled && self.t0.elapsed() < self.timeout {
+            let _ = self.cancel(); // best effort: cancelling only saves the servers work
+        }
     }
 }

@@ -8,7 +8,9 @@
 //! "radii": [m, …] (optional), "gradients": bool, "links": [k, …] (optional), "argmin": bool,
 //! "fp64": bool}. Without --input: the configuration --q (rad, comma separated; --configs B copies
 //! of it) and P points drawn at random (--seed) in the ±0.8 m cube. Zenoh flags as every idf
-//! program: --mode, --connect, --listen, --rendezvous, --no-rendezvous.
+//! program: --mode, --connect, --listen, --rendezvous, --no-rendezvous. `--cancel-after SECONDS`:
+//! give up on the (single) query after that long and cancel it (protocol 1.4): the server stops
+//! computing it and answers CANCELLED (exit status 3).
 
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
@@ -33,11 +35,12 @@ struct Args {
     warmup: usize,
     timeout: Duration,
     wait: Duration,
+    cancel_after: Option<Duration>,
 }
 
 fn usage() -> &'static str {
     "usage: idf-query [--input FILE | --q Q1,…,Qdof [--configs B] --points P [--query-mode min|pairs|grid] [--seed S]]\n\
-     \x20                [--gradients] [--fp64] [--repeat N --warmup W] [--timeout SECONDS] [--wait SECONDS] [--namespace NS] [--robot NAME]\n\
+     \x20                [--gradients] [--fp64] [--repeat N --warmup W] [--timeout SECONDS] [--wait SECONDS] [--cancel-after SECONDS] [--namespace NS] [--robot NAME]\n\
      \x20                [--server ID] [--mode peer|client] [--connect EP]… [--listen EP]… [--rendezvous EP | --no-rendezvous]"
 }
 
@@ -60,6 +63,7 @@ fn parse() -> Result<Args, Error> {
         warmup: 0,
         timeout: Duration::from_secs(1),
         wait: Duration::from_secs(30),
+        cancel_after: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -109,6 +113,16 @@ fn parse() -> Result<Args, Error> {
                     return Err(bad(format!("--wait: expected 0 ≤ seconds < 3600, got {s}")));
                 }
                 a.wait = Duration::from_secs_f64(s);
+            }
+            "--cancel-after" => {
+                let v = value("--cancel-after")?;
+                let s: f64 = v
+                    .parse()
+                    .map_err(|_| bad(format!("--cancel-after: expected seconds, got {v:?}")))?;
+                if !(0.0..3600.0).contains(&s) {
+                    return Err(bad(format!("--cancel-after: expected 0 ≤ seconds < 3600, got {s}")));
+                }
+                a.cancel_after = Some(Duration::from_secs_f64(s));
             }
             "--namespace" => a.namespace = value("--namespace")?,
             "--robot" => a.robot = value("--robot")?,
@@ -245,7 +259,21 @@ fn run() -> Result<(), Error> {
     // services start in any order: wait for a ready server first
     let status = client.wait_for_server(a.wait)?;
     if a.repeat == 0 {
-        println!("{}", answer_json(&client.query(&req, a.timeout)?));
+        let mut pending = client.send(&req, a.timeout)?;
+        let answer = match a.cancel_after {
+            None => pending.wait(),
+            // give up after that long (SPEC §7.1 "Cancelling"): the server stops computing it, and
+            // its reply is CANCELLED — or the answer, if that came first
+            Some(patience) => pending.wait_for(patience).unwrap_or_else(|| {
+                pending.cancel()?;
+                eprintln!(
+                    "idf-query: cancelled request {} after {patience:?}",
+                    pending.request_id()
+                );
+                pending.wait()
+            }),
+        };
+        println!("{}", answer_json(&answer?));
         return Ok(());
     }
     for _ in 0..a.warmup {
@@ -287,6 +315,7 @@ fn main() -> ExitCode {
             eprintln!("idf-query: {e}");
             ExitCode::from(match e.code {
                 ErrorCode::InvalidArgument | ErrorCode::NonFinite => 2,
+                ErrorCode::Cancelled => 3,
                 _ => 1,
             })
         }
