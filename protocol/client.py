@@ -56,6 +56,11 @@ class DistanceResult:
 _RESULT_FIELDS = {f.name for f in dataclasses.fields(DistanceResult)}
 
 
+def _names_a_link(links: object) -> bool:
+    """Whether ``links`` (a query's link selection) names a link by string."""
+    return isinstance(links, str) or (isinstance(links, (list, tuple)) and any(isinstance(k, str) for k in links))
+
+
 class IdfClient:
     """Distance queries and server status for one robot (thread safe; one session per process)."""
 
@@ -149,10 +154,13 @@ class IdfClient:
         argmin: bool = True,
     ) -> DistanceResult:
         """:meth:`query` for asyncio: no thread is blocked while waiting for the reply. Run it on
-        one kept event loop: ``asyncio.run`` per call adds a millisecond or more (docs/latency.md)."""
+        one kept event loop: ``asyncio.run`` per call adds a millisecond or more (docs/latency.md).
+        Links named by string are looked up (the first time, a status get) on a worker thread."""
+        loop = asyncio.get_running_loop()
+        if self._link_names is None and _names_a_link(links):
+            await loop.run_in_executor(None, self.link_names, timeout)  # not a blocking get on the loop
         dq = self._build(q, points, mode, gradients, radii, links, timeout, argmin)
         key = self._key(server_id)
-        loop = asyncio.get_running_loop()
         fut: asyncio.Future[ReplyData | None] = loop.create_future()
 
         def settle(value: ReplyData | None) -> None:

@@ -165,6 +165,29 @@ def test_pairs_and_grid_modes_and_link_subsets(client):
     assert lean.argmin is None and lean.gradients is None
 
 
+def test_async_query_looks_links_up_off_the_event_loop(client_session, keys, service):
+    """Links named by string: the first query_async looks the names up (a blocking status get) on
+    a worker thread, never on the event loop's; the answer is the named links'."""
+    threads = []
+
+    class Recording(IdfClient):
+        def statuses(self, timeout: float = 1.0):  # the blocking get
+            threads.append(threading.current_thread())
+            return super().statuses(timeout)
+
+    fresh = Recording(client_session, keys=keys)
+
+    async def named():
+        loop_thread = threading.current_thread()
+        r = await fresh.query_async(Q, Y, mode="grid", links=["hand", "base"])
+        return loop_thread, r, await fresh.query_async(Q, Y, mode="grid", links=("base",))
+
+    loop_thread, r, again = asyncio.run(named())
+    np.testing.assert_allclose(r.distances, euclid(Q, Y)[0][..., [2, 0]], atol=1e-6)
+    np.testing.assert_allclose(again.distances, euclid(Q, Y)[0][..., [0]], atol=1e-6)
+    assert len(threads) == 1 and threads[0] is not loop_thread  # looked up once, off the loop (then cached)
+
+
 def test_async_query(client):
     async def both():
         return await asyncio.gather(client.query_async(Q, Y), client.query_async(Q[:2], Y, mode="grid"))
