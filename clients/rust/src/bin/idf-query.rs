@@ -94,36 +94,9 @@ fn parse() -> Result<Args, Error> {
             "--warmup" => a.warmup = number("--warmup", value("--warmup")?)? as usize,
             "--gradients" => a.gradients = true,
             "--fp64" => a.fp64 = true,
-            "--timeout" => {
-                let v = value("--timeout")?;
-                let s: f64 = v
-                    .parse()
-                    .map_err(|_| bad(format!("--timeout: expected seconds, got {v:?}")))?;
-                if !(s > 0.0 && s < 3600.0) {
-                    return Err(bad(format!("--timeout: expected 0 < seconds < 3600, got {s}")));
-                }
-                a.timeout = Duration::from_secs_f64(s);
-            }
-            "--wait" => {
-                let v = value("--wait")?;
-                let s: f64 = v
-                    .parse()
-                    .map_err(|_| bad(format!("--wait: expected seconds, got {v:?}")))?;
-                if !(0.0..3600.0).contains(&s) {
-                    return Err(bad(format!("--wait: expected 0 ≤ seconds < 3600, got {s}")));
-                }
-                a.wait = Duration::from_secs_f64(s);
-            }
-            "--cancel-after" => {
-                let v = value("--cancel-after")?;
-                let s: f64 = v
-                    .parse()
-                    .map_err(|_| bad(format!("--cancel-after: expected seconds, got {v:?}")))?;
-                if !(0.0..3600.0).contains(&s) {
-                    return Err(bad(format!("--cancel-after: expected 0 ≤ seconds < 3600, got {s}")));
-                }
-                a.cancel_after = Some(Duration::from_secs_f64(s));
-            }
+            "--timeout" => a.timeout = seconds("--timeout", value("--timeout")?, false)?,
+            "--wait" => a.wait = seconds("--wait", value("--wait")?, true)?,
+            "--cancel-after" => a.cancel_after = Some(seconds("--cancel-after", value("--cancel-after")?, true)?),
             "--namespace" => a.namespace = value("--namespace")?,
             "--robot" => a.robot = value("--robot")?,
             "--server" => a.server = Some(value("--server")?),
@@ -140,6 +113,20 @@ fn parse() -> Result<Args, Error> {
         }
     }
     Ok(a)
+}
+
+/// A flag's duration: `v` seconds, below an hour, above 0 (or from 0 with `zero_ok`).
+fn seconds(name: &str, v: String, zero_ok: bool) -> Result<Duration, Error> {
+    let bad = |m: String| Error::new(ErrorCode::InvalidArgument, m);
+    let s: f64 = v
+        .parse()
+        .map_err(|_| bad(format!("{name}: expected seconds, got {v:?}")))?;
+    let low_ok = if zero_ok { s >= 0.0 } else { s > 0.0 };
+    if !(low_ok && s < 3600.0) {
+        let op = if zero_ok { "≤" } else { "<" };
+        return Err(bad(format!("{name}: expected 0 {op} seconds < 3600, got {s}")));
+    }
+    Ok(Duration::from_secs_f64(s))
 }
 
 /// A splitmix64 stream: uniform draws without a dependency.
