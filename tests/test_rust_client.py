@@ -166,6 +166,17 @@ def test_rust_client_cancels_a_long_query(binary, server):
     assert out.returncode == 2 and "--cancel-after" in out.stderr, out.stderr
 
 
+def test_rust_library_against_the_live_server(binary, server):
+    """clients/rust/tests/live.rs (ignored without a server) against the real one: a PendingQuery
+    dropped unanswered cancels its long query (the server counts it CANCELLED), the server serves
+    on, and Client::cancel refuses id 0."""
+    rdv, _ = server
+    out = subprocess.run([CARGO, "test", "--locked", "--quiet", "--test", "live", "--", "--ignored"], cwd=CRATE,
+                         capture_output=True, text=True, timeout=1800, env=dict(os.environ, IDF_ZENOH_RENDEZVOUS=rdv))  # fmt: skip
+    assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-4000:]
+    assert re.search(r"\b1 passed", out.stdout), out.stdout[-2000:]
+
+
 def test_bench_rows_of_the_rust_client(binary, server, tmp_path):
     """bench.server's Rust rows (``--rust-client``): the e2e fields of the issue's benchmark."""
     from bench.server import _rust_rows, rust_client_path
