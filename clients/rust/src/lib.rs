@@ -716,7 +716,6 @@ impl Client {
             self.session
                 .put(&key, msg.encode_to_vec())
                 .encoding(zenoh::bytes::Encoding::APPLICATION_PROTOBUF.with_schema("idf.v1.CancelQuery"))
-                .congestion_control(zenoh::qos::CongestionControl::Block)
                 .wait()
                 .map_err(|e| Error::new(ErrorCode::Unavailable, format!("{key}: cannot cancel ({e})")))?;
         }
