@@ -698,12 +698,8 @@ impl Client {
             return Ok(());
         }
         let key = format!("{}/cancel", self.prefix);
-        let mut ids: Vec<u64> = Vec::with_capacity(request_ids.len());
-        for id in request_ids {
-            if !ids.contains(id) {
-                ids.push(*id);
-            }
-        }
+        let mut seen = std::collections::HashSet::with_capacity(request_ids.len());
+        let ids: Vec<u64> = request_ids.iter().copied().filter(|id| seen.insert(*id)).collect();
         for chunk in ids.chunks(MAX_CANCEL_IDS) {
             let msg = pb::CancelQuery {
                 client_id: self.client_id,
