@@ -162,8 +162,9 @@ def test_rust_client_cancels_a_long_query(binary, server):
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["distances"]["shape"] == [1, 9] and "cancelled" not in out.stderr
     assert client.status().requests_cancelled == after.requests_cancelled
-    out = subprocess.run([str(binary), "--q", q, "--cancel-after", "-1"], capture_output=True, text=True, timeout=60, env=env)
-    assert out.returncode == 2 and "--cancel-after" in out.stderr, out.stderr
+    for bad in (["--cancel-after", "-1"], ["--cancel-after", "1", "--repeat", "5"]):
+        out = subprocess.run([str(binary), "--q", q, *bad], capture_output=True, text=True, timeout=60, env=env)
+        assert out.returncode == 2 and "--cancel-after" in out.stderr, out.stderr
 
 
 def test_rust_library_against_the_live_server(binary, server):

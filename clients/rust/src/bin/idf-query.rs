@@ -112,6 +112,11 @@ fn parse() -> Result<Args, Error> {
             other => return Err(bad(format!("unknown argument {other:?}\n{}", usage()))),
         }
     }
+    if a.cancel_after.is_some() && a.repeat > 0 {
+        return Err(bad(
+            "--cancel-after gives up on a single query: not with --repeat".into()
+        ));
+    }
     Ok(a)
 }
 
