@@ -7,7 +7,7 @@ servers), :mod:`protocol.topics`, :mod:`protocol.sim`, :mod:`protocol.server`, :
 :mod:`protocol.router` (``python -m protocol.router``).
 """
 
-from protocol.client import DistanceResult, IdfClient
+from protocol.client import DistanceResult, IdfClient, PendingQuery
 from protocol.codec import (
     PROTOCOL_VERSION,
     decode,
@@ -93,6 +93,7 @@ __all__ = [
     "MalformedError",
     "NonFiniteError",
     "ObstacleSet",
+    "PendingQuery",
     "PointCloud",
     "ProtocolError",
     "Publisher",

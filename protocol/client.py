@@ -186,6 +186,28 @@ class IdfClient:
             raise
         return self._finish(dq, first, t0, timeout, key)
 
+    def submit(
+        self,
+        q: np.ndarray,
+        points: np.ndarray,
+        mode: str | QueryMode = "min",
+        gradients: bool = False,
+        radii: np.ndarray | None = None,
+        links: Sequence[int | str] | None = None,
+        timeout: float = 1.0,
+        server_id: str | None = None,
+        *,
+        argmin: bool = True,
+    ) -> "PendingQuery":
+        """:meth:`query` without waiting: sends the query and returns its :class:`PendingQuery`
+        at once — take the answer later (``.result()``), or cancel it — so a thread can overlap a
+        query with its own work (e.g. send the next tick's query, then solve). Bad arguments
+        raise here, before anything is sent."""
+        dq = self._build(q, points, mode, gradients, radii, links, timeout, argmin)
+        pending = PendingQuery(self, dq, self._key(server_id), timeout)
+        self._send(dq, pending.key, timeout, pending._post)
+        return pending
+
     def cancel(self, request_ids: Sequence[int]) -> None:
         """Tell every server that this client no longer wants the answers to ``request_ids``
         (protocol 1.4 CancelQuery): one still holding such a query answers it CANCELLED rather than
@@ -317,3 +339,72 @@ class IdfClient:
 
 
 __all__ = ["DistanceResult", "IdfClient"]
+
+
+class PendingQuery:
+    """A query sent by :meth:`IdfClient.submit` whose answer has not been taken yet.
+
+    ``result()`` waits for the reply (at most until the query's timeout) and returns the
+    :class:`DistanceResult` or raises its error, the same each time; ``wait(s)`` waits at most
+    ``s`` seconds and says whether the reply (or the get's end) came; ``cancel()`` tells the
+    servers it is no longer wanted (protocol 1.4: a server still holding it answers CANCELLED, so
+    ``result()`` then raises :class:`~protocol.errors.QueryCancelledError` — or returns the answer,
+    if that came first). As a context manager it cancels on exit a query whose reply has not come.
+    ``latency_s`` of its result runs from sending to the reply's arrival (plus decoding), not to
+    the call of ``result()``.
+    """
+
+    def __init__(self, client: IdfClient, dq: DistanceQuery, key: str, timeout: float):
+        self.client, self.key, self.timeout = client, key, timeout
+        self._dq = dq
+        self._arrived = threading.Event()
+        self._reply: ReplyData | None = None
+        self._t_reply = 0.0
+        self._outcome: DistanceResult | BaseException | None = None
+        self._lock, self._post_lock = threading.Lock(), threading.Lock()
+        self._t0 = time.perf_counter()
+
+    @property
+    def request_id(self) -> int:
+        return self._dq.request_id
+
+    def _post(self, value: ReplyData | None) -> None:  # from a Zenoh thread: no decoding here
+        with self._post_lock:  # the first wins (result() posts None for a get that never ended)
+            if not self._arrived.is_set():
+                self._reply, self._t_reply = value, time.perf_counter()
+                self._arrived.set()
+
+    def done(self) -> bool:
+        """Whether the reply (or the end of the get without one) has come."""
+        return self._arrived.is_set()
+
+    def wait(self, seconds: float) -> bool:
+        """Wait at most ``seconds`` for the reply; whether it came (the query stays pending if not)."""
+        return self._arrived.wait(max(0.0, float(seconds)))
+
+    def result(self) -> DistanceResult:
+        """The answer, waiting for it (at most until the query's timeout, with a second's margin
+        for the get's own end); raises the query's error (the server's, TIMEOUT, UNAVAILABLE …)."""
+        if not self._arrived.wait(self.timeout + 1.0):
+            self._post(None)  # the get never ended: as if without a reply (TIMEOUT)
+        with self._lock:
+            if self._outcome is None:
+                t0 = self._t0 + (time.perf_counter() - self._t_reply)  # latency to the reply's arrival
+                try:
+                    self._outcome = self.client._finish(self._dq, self._reply, t0, self.timeout, self.key)
+                except ProtocolError as exc:
+                    self._outcome = exc
+        if isinstance(self._outcome, BaseException):
+            raise self._outcome
+        return self._outcome
+
+    def cancel(self) -> None:
+        """Cancel the query unless its reply came already (see :meth:`IdfClient.cancel`)."""
+        if not self._arrived.is_set():
+            self.client.cancel([self._dq.request_id])
+
+    def __enter__(self) -> "PendingQuery":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.cancel()

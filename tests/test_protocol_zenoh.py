@@ -36,6 +36,7 @@ from protocol import (
     Keys,
     Limits,
     LoadScenario,
+    NonFiniteError,
     ObstacleSet,
     ProtocolError,
     QueryMode,
@@ -186,6 +187,43 @@ def test_async_query_looks_links_up_off_the_event_loop(client_session, keys, ser
     np.testing.assert_allclose(r.distances, euclid(Q, Y)[0][..., [2, 0]], atol=1e-6)
     np.testing.assert_allclose(again.distances, euclid(Q, Y)[0][..., [0]], atol=1e-6)
     assert len(threads) == 1 and threads[0] is not loop_thread  # looked up once, off the loop (then cached)
+
+
+def test_submitted_queries_are_answered_when_taken(client):
+    """IdfClient.submit sends at once and returns a PendingQuery: several are out together, each
+    result() is the answer query() gives (the same object on a second call), its latency_s runs
+    to the reply's arrival, not to result(); errors are raised by result() — the server's, and
+    UNAVAILABLE for a key nobody serves — or by submit() itself for bad arguments."""
+    pending = [client.submit(Q, Y), client.submit(Q[:2], Y, mode="grid", gradients=True), client.submit(Q, Y, links=["hand"])]
+    assert len({p.request_id for p in pending}) == 3
+    assert pending[0].wait(30) and pending[0].done()
+    time.sleep(1.0)  # the caller busy with its own work: not counted in latency_s
+    first = pending[0].result()
+    assert first is pending[0].result() and first.latency_s < 1.0
+    np.testing.assert_allclose(first.distances, euclid(Q, Y)[0].min(axis=1), atol=1e-6)
+    np.testing.assert_array_equal(first.distances, client.query(Q, Y).distances)
+    grid = pending[1].result()
+    d, g = euclid(Q[:2], Y)
+    np.testing.assert_allclose(grid.distances, d, atol=1e-6)
+    np.testing.assert_allclose(grid.gradients, g, atol=1e-6)
+    np.testing.assert_allclose(pending[2].result().distances, euclid(Q, Y)[0].min(axis=1)[:, [2]], atol=1e-6)
+    q99 = np.zeros((1, 7))
+    q99[0, 0] = 99.0  # the handler crashes
+    failing = client.submit(q99, Y)
+    with pytest.raises(InternalError, match="simulated GPU failure"):
+        failing.result()
+    with pytest.raises(InternalError):  # the same error again
+        failing.result()
+    with pytest.raises(InvalidArgumentError, match="joint limits"):  # the server's validation
+        client.submit(np.full((1, 7), 11.0), Y).result()
+    with pytest.raises(UnavailableError):  # nothing serves that server's key
+        client.submit(Q, Y, server_id="nobody", timeout=2.0).result()
+    with pytest.raises(NonFiniteError):  # refused before sending
+        client.submit(Q, Y * np.nan)
+    with pytest.raises(InvalidArgumentError, match="timeout"):
+        client.submit(Q, Y, timeout=0)
+    with client.submit(Q, Y) as p:  # answered before the exit: nothing to cancel
+        assert p.result().distances.shape == (4, K)
 
 
 def test_async_query(client):

@@ -18,7 +18,7 @@ from idf.model.torch_model import reference
 from idf.model.weights import Architecture, IdfWeights, load_weights, save_weights
 from idf.robot import load_robot
 from protocol import IdfClient
-from protocol.errors import ErrorCode, ProtocolError, RequestTimeoutError
+from protocol.errors import ErrorCode, ProtocolError, QueryCancelledError, RequestTimeoutError
 from protocol.keys import Keys
 from protocol.messages import DistanceQuery, QueryMode
 from protocol.zenoh_config import ZenohOptions, open_session
@@ -575,6 +575,33 @@ def test_a_cancelled_long_query_stops_on_the_server(stack):
     after = client.status()
     assert after.requests_cancelled - before.requests_cancelled == 1
     assert after.requests_failed - before.requests_failed == 1 and after.requests_ok - before.requests_ok == 1
+
+
+def test_a_submitted_long_query_can_be_cancelled(stack):
+    """IdfClient.submit against the real server: a long query (tens of seconds of CPU) is out
+    while a small one is submitted and answered right; cancelling the long one makes its
+    result() raise QueryCancelledError (the server stopped it: counted CANCELLED, not OK); a
+    PendingQuery left by its ``with`` block unanswered is cancelled too."""
+    _, _, client, _ = stack
+    rng = np.random.default_rng(17)
+    q, y = sample(rng, 2048, 1024)
+    before = client.status()
+    long = client.submit(q, y, mode="min", gradients=True, timeout=120)
+    qs, ys = sample(rng, 2, 4)
+    small = client.submit(qs, ys, mode="min", timeout=60)
+    d, _ = reference(WEIGHTS, np.repeat(qs, 4, 0), np.tile(ys, (2, 1)))
+    assert np.max(np.abs(small.result().distances - d.reshape(2, 4, 9).min(1))) <= D_TOL
+    assert not long.done()  # (if it were, the test would check nothing)
+    long.cancel()
+    with pytest.raises(QueryCancelledError):
+        long.result()
+    with client.submit(q, y, mode="min", gradients=True, timeout=120) as left:
+        assert not left.wait(0.3)
+    with pytest.raises(QueryCancelledError):
+        left.result()
+    after = client.status()
+    assert after.requests_cancelled - before.requests_cancelled == 2
+    assert after.requests_ok - before.requests_ok == 1
 
 
 def test_a_second_server_with_a_live_id_is_refused(stack):
