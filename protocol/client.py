@@ -5,6 +5,9 @@
 ...     r = client.query(q, spheres_xyz, mode="min", gradients=True, radii=spheres_r)
 ...     r.distances, r.argmin, r.gradients   # (B, K) m, (B, K), (B, K, 7) m/rad
 
+``client.submit(...)`` sends without waiting: its :class:`PendingQuery` gives the answer later
+(``.result()``) or cancels it (``.cancel()``); ``await client.query_async(...)`` for asyncio.
+
 Failures raise :class:`~protocol.errors.ProtocolError` subclasses carrying the code: the server's
 (INVALID_ARGUMENT, TOO_LARGE, …), :class:`UnavailableError` when no server is reachable,
 :class:`RequestTimeoutError` (a ``TimeoutError``) when no reply came in time.
