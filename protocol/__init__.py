@@ -31,7 +31,7 @@ from protocol.errors import (
     UnimplementedError,
     UnsupportedVersionError,
 )
-from protocol.fleet import FleetClient, FleetConfig
+from protocol.fleet import FleetClient, FleetConfig, FleetPendingQuery
 from protocol.keys import Keys
 from protocol.limits import DEFAULT_LIMITS, Limits
 from protocol.liveliness import declare_alive, live, watch_alive
@@ -80,6 +80,7 @@ __all__ = [
     "ErrorInfo",
     "FleetClient",
     "FleetConfig",
+    "FleetPendingQuery",
     "Goal",
     "IdfClient",
     "InternalError",

@@ -44,7 +44,7 @@ import numpy as np
 import zenoh
 
 from idf.errors import ConfigError
-from protocol.client import DistanceResult, IdfClient
+from protocol.client import DistanceResult, IdfClient, PendingQuery
 from protocol.codec import decode
 from protocol.convert import REPLY_ENVELOPE_BYTES, Context, check_query
 from protocol.errors import (
@@ -357,6 +357,29 @@ class FleetClient:
         except asyncio.CancelledError:
             events.put(("cancelled",))  # the worker thread stops and cancels what is still out
             raise
+
+    def submit(
+        self,
+        q: np.ndarray,
+        points: np.ndarray,
+        mode: str | QueryMode = "min",
+        gradients: bool = False,
+        radii: np.ndarray | None = None,
+        links: Sequence[int | str] | None = None,
+        timeout: float = 1.0,
+        server_id: str | None = None,
+        *,
+        argmin: bool = True,
+    ) -> "PendingQuery | FleetPendingQuery":
+        """:meth:`query` without waiting, as :meth:`IdfClient.submit`: the query runs over the
+        fleet on a thread of its own and the returned :class:`FleetPendingQuery` (the same calls
+        as :class:`~protocol.client.PendingQuery`) gives its answer or cancels it — the thread
+        then stops and cancels its shares on the servers. Bad arguments raise here."""
+        if server_id is not None:
+            return self._client.submit(q, points, mode, gradients, radii, links, timeout, server_id, argmin=argmin)
+        dq = self._client._build(q, points, mode, gradients, radii, links, timeout, argmin)
+        events: queue.SimpleQueue = queue.SimpleQueue()
+        return FleetPendingQuery(lambda: self._query(dq, timeout, events), dq.request_id, events, timeout)
 
     def _run(self, dq: DistanceQuery, events: queue.SimpleQueue, t0: float, deadline: float,
              timeout: float) -> DistanceResult:
@@ -739,4 +762,52 @@ def _busy(prev: ServerStatus | None, cur: ServerStatus) -> float:
     return float(min(1.0, max(0.0, n * mean / (cur.uptime_s - prev.uptime_s))))
 
 
-__all__ = ["FleetClient", "FleetConfig", "FleetStats", "QueryTrace", "ServerView", "max_rows"]
+class FleetPendingQuery:
+    """A fleet query sent by :meth:`FleetClient.submit`, run on a thread of its own: ``result()``
+    (its answer, or raises its error — :class:`~protocol.errors.QueryCancelledError` once
+    cancelled), ``wait(s)``, ``done()``, ``cancel()`` (the thread stops and cancels the shares
+    still out), ``request_id``; as a context manager it cancels on exit a query not yet done."""
+
+    def __init__(self, run, request_id: int, events: queue.SimpleQueue, timeout: float):
+        self.request_id, self.timeout = request_id, timeout
+        self._events = events
+        self._done = threading.Event()
+        self._outcome: DistanceResult | BaseException | None = None
+        threading.Thread(target=self._work, args=(run,), name=f"idf-fleet-query-{request_id}", daemon=True).start()
+
+    def _work(self, run) -> None:
+        try:
+            self._outcome = run()
+        except BaseException as exc:  # noqa: BLE001 - result() raises it on the caller's thread
+            self._outcome = exc
+        finally:
+            self._done.set()
+
+    def done(self) -> bool:
+        return self._done.is_set()
+
+    def wait(self, seconds: float) -> bool:
+        """Wait at most ``seconds`` for the query to end; whether it has."""
+        return self._done.wait(max(0.0, float(seconds)))
+
+    def result(self) -> DistanceResult:
+        """The answer, waiting for it (the fleet query ends by its timeout); raises its error."""
+        if not self._done.wait(self.timeout + 5.0):  # (the worker is bounded by the timeout itself)
+            raise RequestTimeoutError(f"fleet query {self.request_id}: not ended {self.timeout} s + 5 s after it "
+                                      "was sent", self.request_id)
+        if isinstance(self._outcome, BaseException):
+            raise self._outcome
+        return self._outcome  # type: ignore[return-value]
+
+    def cancel(self) -> None:
+        if not self._done.is_set():
+            self._events.put(("cancelled",))
+
+    def __enter__(self) -> "FleetPendingQuery":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.cancel()
+
+
+__all__ = ["FleetClient", "FleetPendingQuery", "FleetConfig", "FleetStats", "QueryTrace", "ServerView", "max_rows"]

@@ -184,6 +184,11 @@ def test_small_queries_go_whole_and_match_a_single_server(fleet, single, session
         assert res.latency_s >= res.compute_time_s > 0 and res.model_id == whole["s0"].model_id
     assert used == {"s0", "s1"}                                  # idle servers tie: round robin breaks it
     assert_same(asyncio.run(fleet.query_async(q, y, mode="min", gradients=True, radii=r)), whole["s0"])
+    pending = [fleet.submit(q, y, mode="min", gradients=True, radii=r) for _ in range(3)]  # out together
+    for p in pending:
+        assert_same(p.result(), whole["s0"])
+    assert len({p.request_id for p in pending}) == 3
+    assert fleet.submit(q, y, server_id="s1").result().server_id == "s1"
     assert fleet.query(q, y, server_id="s1").server_id == "s1"
     with FleetClient(session, keys=keys, config=FleetConfig(policy="round_robin")) as rr:
         rr.wait_for_servers(2, timeout=20)

@@ -6,6 +6,7 @@ and the other shares of a failed query stopped on their servers, and bad cancels
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import threading
 import time
@@ -314,3 +315,31 @@ def test_a_fleet_query_cancelled_by_its_asyncio_task_is_stopped_on_its_servers(s
         by_id = {s.server_id: s for s in f.statuses()}
         assert by_id["fa"].requests_cancelled == len(a.started) and by_id["fb"].requests_cancelled == len(b.started)
         assert f.query(Q[:1], Y, timeout=5).distances.shape == (1, 3)  # the fleet serves on
+
+
+def test_a_submitted_fleet_query_cancelled_is_stopped_on_its_servers(server_session, client_session):
+    """FleetClient.submit runs the query on a thread of its own: cancel() stops it (result()
+    raises QueryCancelledError) and cancels its shares, split over two servers here; a
+    FleetPendingQuery left by its ``with`` block unfinished is cancelled too."""
+    keys = Keys("fleetsubmit", NS)
+    a, b = Endless(), Endless()
+    with serve_distance(server_session, keys, a, ServerInfo("fa", "m", link_names=LINKS)), \
+            serve_distance(server_session, keys, b, ServerInfo("fb", "m", link_names=LINKS)), \
+            FleetClient(client_session, keys=keys, config=FleetConfig(split_evaluations=4)) as f:
+        f.wait_for_servers(2, timeout=10)
+        for use_with in (False, True):
+            a.running.clear()
+            b.running.clear()
+            pending = f.submit(np.full((8, 7), 0.25, np.float32), Y, timeout=60)
+            with pending if use_with else contextlib.nullcontext():
+                wait_for(lambda: a.running.is_set() and b.running.is_set())  # shares on both servers
+                assert not pending.done()
+                if not use_with:
+                    pending.cancel()
+            with pytest.raises(QueryCancelledError):
+                pending.result()
+            wait_for(lambda: sorted(a.closed) == sorted(a.started) and sorted(b.closed) == sorted(b.started))
+        by_id = {s.server_id: s for s in f.statuses()}
+        assert by_id["fa"].requests_cancelled == len(a.started) == 2
+        assert by_id["fb"].requests_cancelled == len(b.started) == 2
+        assert f.submit(Q[:1], Y, timeout=5).result().distances.shape == (1, 3)  # the fleet serves on
