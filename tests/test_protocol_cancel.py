@@ -285,15 +285,23 @@ def test_a_failed_fleet_query_cancels_its_other_shares(server_session, client_se
         wait_for(lambda: {s.server_id: s for s in f.statuses()}["a-slow"].requests_cancelled >= len(slow.started))
 
 
-def test_a_fleet_query_cancelled_by_its_asyncio_task_is_stopped_on_its_servers(server_session, client_session):
-    """FleetClient.query_async runs the query on a worker thread: cancelling the task stops that
-    thread's query and cancels its shares on the servers, split over two of them here."""
-    keys = Keys("fleettask", NS)
-    a, b = Endless(), Endless()
+@contextlib.contextmanager
+def endless_pair(server_session, client_session, robot: str, a: Endless, b: Endless):
+    """Two stand-in servers fa, fb answering with ``a`` and ``b``, and a FleetClient that splits
+    every query of more than 4 evaluations between them."""
+    keys = Keys(robot, NS)
     with serve_distance(server_session, keys, a, ServerInfo("fa", "m", link_names=LINKS)), \
             serve_distance(server_session, keys, b, ServerInfo("fb", "m", link_names=LINKS)), \
             FleetClient(client_session, keys=keys, config=FleetConfig(split_evaluations=4)) as f:
         f.wait_for_servers(2, timeout=10)
+        yield f
+
+
+def test_a_fleet_query_cancelled_by_its_asyncio_task_is_stopped_on_its_servers(server_session, client_session):
+    """FleetClient.query_async runs the query on a worker thread: cancelling the task stops that
+    thread's query and cancels its shares on the servers, split over two of them here."""
+    a, b = Endless(), Endless()
+    with endless_pair(server_session, client_session, "fleettask", a, b) as f:
 
         async def run():
             task = asyncio.ensure_future(f.query_async(np.full((8, 7), 0.25, np.float32), Y, timeout=60))
@@ -321,12 +329,8 @@ def test_a_submitted_fleet_query_cancelled_is_stopped_on_its_servers(server_sess
     """FleetClient.submit runs the query on a thread of its own: cancel() stops it (result()
     raises QueryCancelledError) and cancels its shares, split over two servers here; a
     FleetPendingQuery left by its ``with`` block unfinished is cancelled too."""
-    keys = Keys("fleetsubmit", NS)
     a, b = Endless(), Endless()
-    with serve_distance(server_session, keys, a, ServerInfo("fa", "m", link_names=LINKS)), \
-            serve_distance(server_session, keys, b, ServerInfo("fb", "m", link_names=LINKS)), \
-            FleetClient(client_session, keys=keys, config=FleetConfig(split_evaluations=4)) as f:
-        f.wait_for_servers(2, timeout=10)
+    with endless_pair(server_session, client_session, "fleetsubmit", a, b) as f:
         for use_with in (False, True):
             a.running.clear()
             b.running.clear()
