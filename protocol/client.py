@@ -382,8 +382,9 @@ class PendingQuery:
         return self._arrived.is_set()
 
     def wait(self, seconds: float) -> bool:
-        """Wait at most ``seconds`` for the reply; whether it came (the query stays pending if not)."""
-        return self._arrived.wait(max(0.0, float(seconds)))
+        """Wait at most ``seconds`` for the reply; whether it came (the query stays pending if not).
+        Never longer than the query's timeout + 1 s: its get has ended by then."""
+        return self._arrived.wait(min(max(0.0, float(seconds)), self.timeout + 1.0))  # (NaN → 0)
 
     def result(self) -> DistanceResult:
         """The answer, waiting for it (at most until the query's timeout, with a second's margin

@@ -787,8 +787,9 @@ class FleetPendingQuery:
         return self._done.is_set()
 
     def wait(self, seconds: float) -> bool:
-        """Wait at most ``seconds`` for the query to end; whether it has."""
-        return self._done.wait(max(0.0, float(seconds)))
+        """Wait at most ``seconds`` for the query to end (never longer than its timeout + 5 s);
+        whether it has."""
+        return self._done.wait(min(max(0.0, float(seconds)), self.timeout + 5.0))  # (NaN → 0)
 
     def result(self) -> DistanceResult:
         """The answer, waiting for it (the fleet query ends by its timeout); raises its error."""

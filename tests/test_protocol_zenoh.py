@@ -202,6 +202,7 @@ def test_submitted_queries_are_answered_when_taken(client):
     assert first is pending[0].result() and first.latency_s < 1.0
     np.testing.assert_allclose(first.distances, euclid(Q, Y)[0].min(axis=1), atol=1e-6)
     np.testing.assert_array_equal(first.distances, client.query(Q, Y).distances)
+    assert pending[1].wait(float("inf")) and pending[1].wait(-1.0)  # waits are bounded, never refused
     grid = pending[1].result()
     d, g = euclid(Q[:2], Y)
     np.testing.assert_allclose(grid.distances, d, atol=1e-6)
