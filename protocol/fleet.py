@@ -811,4 +811,4 @@ class FleetPendingQuery:
         self.cancel()
 
 
-__all__ = ["FleetClient", "FleetPendingQuery", "FleetConfig", "FleetStats", "QueryTrace", "ServerView", "max_rows"]
+__all__ = ["FleetClient", "FleetConfig", "FleetPendingQuery", "FleetStats", "QueryTrace", "ServerView", "max_rows"]
