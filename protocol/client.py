@@ -40,6 +40,7 @@ from protocol.transport import ReplyData, check_first_reply, check_timeout, enco
 _QUERY_ENCODING = encoding_for(DistanceQuery)
 _UINT64 = (1 << 64) - 1
 _TARGET, _CONSOLIDATION = zenoh.QueryTarget.BEST_MATCHING, zenoh.ConsolidationMode.NONE
+_GET_END_MARGIN_S = 1.0  # a get ends (None) by its own timeout: waits for it allow this much more
 
 
 @dataclass(frozen=True)
@@ -134,7 +135,7 @@ class IdfClient:
             self._send(dq, key, timeout, box.put)
             spin_until(box, min(self.spin_s, timeout))
             try:
-                return box.get(timeout=timeout + 1.0)  # the get ends (None) by its own timeout
+                return box.get(timeout=timeout + _GET_END_MARGIN_S)
             except queue.Empty:
                 return None
         for reply in self.session.get(key, payload=encode(dq), encoding=_QUERY_ENCODING, timeout=timeout,
@@ -181,7 +182,7 @@ class IdfClient:
         t0 = time.perf_counter()
         self._send(dq, key, timeout, post)
         try:
-            first = await asyncio.wait_for(fut, timeout + 1.0)
+            first = await asyncio.wait_for(fut, timeout + _GET_END_MARGIN_S)
         except asyncio.TimeoutError:
             first = None
         except asyncio.CancelledError:  # the caller's task was cancelled: so is the query
@@ -341,74 +342,93 @@ class IdfClient:
         return self._link_names
 
 
-__all__ = ["DistanceResult", "IdfClient"]
+class _Pending:
+    """What :class:`PendingQuery` and :class:`~protocol.fleet.FleetPendingQuery` share: a query
+    out, whose end (``_ended``) comes at most ``timeout + margin_s`` after it was sent. A subclass
+    gives :meth:`_outcome` (the answer, or raises) and :meth:`_cancel`."""
 
-
-class PendingQuery:
-    """A query sent by :meth:`IdfClient.submit` whose answer has not been taken yet.
-
-    ``result()`` waits for the reply (at most until the query's timeout) and returns the
-    :class:`DistanceResult` or raises its error, the same each time; ``wait(s)`` waits at most
-    ``s`` seconds and says whether the reply (or the get's end) came; ``cancel()`` tells the
-    servers it is no longer wanted (protocol 1.4: a server still holding it answers CANCELLED, so
-    ``result()`` then raises :class:`~protocol.errors.QueryCancelledError` — or returns the answer,
-    if that came first). As a context manager it cancels on exit a query whose reply has not come.
-    ``latency_s`` of its result runs from sending to the reply's arrival (plus decoding), not to
-    the call of ``result()``.
-    """
-
-    def __init__(self, client: IdfClient, dq: DistanceQuery, key: str, timeout: float):
-        self.client, self.key, self.timeout = client, key, timeout
-        self._dq = dq
-        self._arrived = threading.Event()
-        self._reply: ReplyData | None = None
-        self._t_reply = 0.0
-        self._outcome: DistanceResult | BaseException | None = None
-        self._lock, self._post_lock = threading.Lock(), threading.Lock()
-        self._t0 = time.perf_counter()
-
-    @property
-    def request_id(self) -> int:
-        return self._dq.request_id
-
-    def _post(self, value: ReplyData | None) -> None:  # from a Zenoh thread: no decoding here
-        with self._post_lock:  # the first wins (result() posts None for a get that never ended)
-            if not self._arrived.is_set():
-                self._reply, self._t_reply = value, time.perf_counter()
-                self._arrived.set()
+    def __init__(self, request_id: int, timeout: float, margin_s: float):
+        self.request_id, self.timeout = request_id, timeout
+        self._margin_s = margin_s
+        self._ended = threading.Event()
 
     def done(self) -> bool:
-        """Whether the reply (or the end of the get without one) has come."""
-        return self._arrived.is_set()
+        """Whether the query has ended (its reply came, or it ended without one)."""
+        return self._ended.is_set()
 
     def wait(self, seconds: float) -> bool:
-        """Wait at most ``seconds`` for the reply; whether it came (the query stays pending if not).
-        Never longer than the query's timeout + 1 s: its get has ended by then."""
-        return self._arrived.wait(min(max(0.0, float(seconds)), self.timeout + 1.0))  # (NaN → 0)
+        """Wait at most ``seconds`` (never beyond the query's end) for the query to end; whether
+        it has (it stays pending if not)."""
+        return self._ended.wait(min(max(0.0, float(seconds)), self.timeout + self._margin_s))  # (NaN → 0)
 
     def result(self) -> DistanceResult:
-        """The answer, waiting for it (at most until the query's timeout, with a second's margin
-        for the get's own end); raises the query's error (the server's, TIMEOUT, UNAVAILABLE …)."""
-        if not self._arrived.wait(self.timeout + 1.0):
-            self._post(None)  # the get never ended: as if without a reply (TIMEOUT)
-        with self._lock:
-            if self._outcome is None:
-                t0 = self._t0 + (time.perf_counter() - self._t_reply)  # latency to the reply's arrival
-                try:
-                    self._outcome = self.client._finish(self._dq, self._reply, t0, self.timeout, self.key)
-                except ProtocolError as exc:
-                    self._outcome = exc
-        if isinstance(self._outcome, BaseException):
-            raise self._outcome
-        return self._outcome
+        """The answer, waiting for it (at most until the query's end); raises the query's error
+        (the server's, CANCELLED, TIMEOUT, UNAVAILABLE …), the same on every call."""
+        return self._outcome(self._ended.wait(self.timeout + self._margin_s))
 
     def cancel(self) -> None:
-        """Cancel the query unless its reply came already (see :meth:`IdfClient.cancel`)."""
-        if not self._arrived.is_set():
-            self.client.cancel([self._dq.request_id])
+        """Cancel the query unless it has ended (protocol 1.4: see :meth:`IdfClient.cancel`)."""
+        if not self._ended.is_set():
+            self._cancel()
 
-    def __enter__(self) -> "PendingQuery":
+    def _outcome(self, ended: bool) -> DistanceResult:
+        raise NotImplementedError
+
+    def _cancel(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self):
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.cancel()
+
+
+class PendingQuery(_Pending):
+    """A query sent by :meth:`IdfClient.submit` whose answer has not been taken yet.
+
+    ``result()`` waits for the reply (at most until the query's timeout, with the get's margin)
+    and returns the :class:`DistanceResult` or raises its error, the same each time; ``wait(s)``
+    waits at most ``s`` seconds and says whether the reply (or the get's end) came; ``cancel()``
+    tells the servers it is no longer wanted (protocol 1.4: a server still holding it answers
+    CANCELLED, so ``result()`` then raises :class:`~protocol.errors.QueryCancelledError` — or
+    returns the answer, if that came first). As a context manager it cancels on exit a query
+    whose reply has not come. ``latency_s`` of its result runs from sending to the reply's arrival
+    (plus decoding), not to the call of ``result()``.
+    """
+
+    def __init__(self, client: IdfClient, dq: DistanceQuery, key: str, timeout: float):
+        super().__init__(dq.request_id, timeout, _GET_END_MARGIN_S)
+        self.client, self.key = client, key
+        self._dq = dq
+        self._reply: ReplyData | None = None
+        self._t_reply = 0.0
+        self._answer: DistanceResult | ProtocolError | None = None
+        self._lock, self._post_lock = threading.Lock(), threading.Lock()
+        self._t0 = time.perf_counter()
+
+    def _post(self, value: ReplyData | None) -> None:  # from a Zenoh thread: no decoding here
+        with self._post_lock:  # the first wins (_outcome posts None for a get that never ended)
+            if not self._ended.is_set():
+                self._reply, self._t_reply = value, time.perf_counter()
+                self._ended.set()
+
+    def _outcome(self, ended: bool) -> DistanceResult:
+        if not ended:
+            self._post(None)  # the get never ended: as if without a reply (TIMEOUT)
+        with self._lock:  # decoded once
+            if self._answer is None:
+                t0 = self._t0 + (time.perf_counter() - self._t_reply)  # latency to the reply's arrival
+                try:
+                    self._answer = self.client._finish(self._dq, self._reply, t0, self.timeout, self.key)
+                except ProtocolError as exc:
+                    self._answer = exc
+        if isinstance(self._answer, ProtocolError):
+            raise self._answer
+        return self._answer
+
+    def _cancel(self) -> None:
+        self.client.cancel([self.request_id])
+
+
+__all__ = ["DistanceResult", "IdfClient", "PendingQuery"]

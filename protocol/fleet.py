@@ -44,7 +44,7 @@ import numpy as np
 import zenoh
 
 from idf.errors import ConfigError
-from protocol.client import DistanceResult, IdfClient, PendingQuery
+from protocol.client import DistanceResult, IdfClient, PendingQuery, _Pending
 from protocol.codec import decode
 from protocol.convert import REPLY_ENVELOPE_BYTES, Context, check_query
 from protocol.errors import (
@@ -762,53 +762,37 @@ def _busy(prev: ServerStatus | None, cur: ServerStatus) -> float:
     return float(min(1.0, max(0.0, n * mean / (cur.uptime_s - prev.uptime_s))))
 
 
-class FleetPendingQuery:
-    """A fleet query sent by :meth:`FleetClient.submit`, run on a thread of its own: ``result()``
-    (its answer, or raises its error — :class:`~protocol.errors.QueryCancelledError` once
-    cancelled), ``wait(s)``, ``done()``, ``cancel()`` (the thread stops and cancels the shares
-    still out), ``request_id``; as a context manager it cancels on exit a query not yet done."""
+class FleetPendingQuery(_Pending):
+    """A fleet query sent by :meth:`FleetClient.submit`, run on a thread of its own, with the
+    calls of :class:`~protocol.client.PendingQuery`: ``result()`` (its answer, or raises its
+    error — :class:`~protocol.errors.QueryCancelledError` once cancelled), ``wait(s)``, ``done()``,
+    ``cancel()`` (the thread stops and cancels the shares still out), ``request_id``; as a context
+    manager it cancels on exit a query not yet done."""
 
     def __init__(self, run, request_id: int, events: queue.SimpleQueue, timeout: float):
-        self.request_id, self.timeout = request_id, timeout
+        super().__init__(request_id, timeout, 5.0)  # (the thread itself ends by the timeout)
         self._events = events
-        self._done = threading.Event()
-        self._outcome: DistanceResult | BaseException | None = None
+        self._answer: DistanceResult | BaseException | None = None
         threading.Thread(target=self._work, args=(run,), name=f"idf-fleet-query-{request_id}", daemon=True).start()
 
     def _work(self, run) -> None:
         try:
-            self._outcome = run()
+            self._answer = run()
         except BaseException as exc:  # noqa: BLE001 - result() raises it on the caller's thread
-            self._outcome = exc
+            self._answer = exc
         finally:
-            self._done.set()
+            self._ended.set()
 
-    def done(self) -> bool:
-        return self._done.is_set()
+    def _outcome(self, ended: bool) -> DistanceResult:
+        if not ended:
+            raise RequestTimeoutError(f"fleet query {self.request_id}: not ended {self.timeout} s + "
+                                      f"{self._margin_s:g} s after it was sent", self.request_id)
+        if isinstance(self._answer, BaseException):
+            raise self._answer
+        return self._answer  # type: ignore[return-value]
 
-    def wait(self, seconds: float) -> bool:
-        """Wait at most ``seconds`` for the query to end (never longer than its timeout + 5 s);
-        whether it has."""
-        return self._done.wait(min(max(0.0, float(seconds)), self.timeout + 5.0))  # (NaN → 0)
-
-    def result(self) -> DistanceResult:
-        """The answer, waiting for it (the fleet query ends by its timeout); raises its error."""
-        if not self._done.wait(self.timeout + 5.0):  # (the worker is bounded by the timeout itself)
-            raise RequestTimeoutError(f"fleet query {self.request_id}: not ended {self.timeout} s + 5 s after it "
-                                      "was sent", self.request_id)
-        if isinstance(self._outcome, BaseException):
-            raise self._outcome
-        return self._outcome  # type: ignore[return-value]
-
-    def cancel(self) -> None:
-        if not self._done.is_set():
-            self._events.put(("cancelled",))
-
-    def __enter__(self) -> "FleetPendingQuery":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.cancel()
+    def _cancel(self) -> None:
+        self._events.put(("cancelled",))
 
 
 __all__ = ["FleetClient", "FleetConfig", "FleetPendingQuery", "FleetStats", "QueryTrace", "ServerView", "max_rows"]

@@ -33,14 +33,12 @@ from protocol import (
     ServerInfo,
     TooLargeError,
     UnavailableError,
-    ZenohOptions,
-    open_session,
     serve_distance,
 )
 from protocol.convert import REPLY_ENVELOPE_BYTES
 from protocol.fleet import FleetClient, FleetConfig, max_rows
 from protocol.messages import DistanceQuery, QueryMode, ServerStatus
-from services.orchestrate import free_port
+from tests.loopback import port, server_session  # noqa: F401 - fixtures
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -123,14 +121,9 @@ def echo_answer(dq: DistanceQuery):
 
 
 @pytest.fixture(scope="module")
-def port():
-    return free_port()
-
-
-@pytest.fixture(scope="module")
-def session(port):
-    with open_session(ZenohOptions(listen=(f"tcp/127.0.0.1:{port}",), rendezvous="")) as s:
-        yield s
+def session(server_session):
+    """The tests' session (tests/loopback.py's listening one): the servers connect to it."""
+    return server_session
 
 
 @pytest.fixture(scope="module")
