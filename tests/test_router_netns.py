@@ -38,7 +38,8 @@ from idf.errors import ConfigError  # noqa: E402
 from protocol import IdfClient, Keys, ServerInfo, ZenohOptions, open_session, serve_distance  # noqa: E402
 from protocol.fleet import FleetClient, FleetConfig  # noqa: E402
 from protocol.router import router_options  # noqa: E402
-from tests.test_fleet import echo_answer, free_port, inputs, start_server, stop, wait_ready, wait_until  # noqa: E402
+from services.orchestrate import free_port  # noqa: E402
+from tests.test_fleet import echo_answer, inputs, start_server, stop, wait_ready, wait_until  # noqa: E402
 
 pytestmark = pytest.mark.timeout(120)
 
