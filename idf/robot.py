@@ -10,9 +10,11 @@ are not thread safe: use one :class:`Robot` per thread or process (``Robot.copy(
 
 from __future__ import annotations
 
+import itertools
 import os
 import sys
 import tomllib
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -55,6 +57,7 @@ class RobotConfig:
     ee_frame: str
     locked_joints: dict[str, float] = field(default_factory=dict)
     acceleration_limits: tuple[float, ...] | None = None
+    srdf: str | None = None  # share-relative SRDF whose <disable_collisions> prune the self-collision pairs
 
     @staticmethod
     def from_file(path: str | os.PathLike) -> "RobotConfig":
@@ -80,6 +83,7 @@ class RobotConfig:
             ee_frame=str(raw["ee_frame"]),
             locked_joints={k: float(v) for k, v in raw.get("locked_joints", {}).items()},
             acceleration_limits=None if acc is None else tuple(float(a) for a in acc),
+            srdf=None if raw.get("srdf") is None else str(raw["srdf"]),
         )
 
     @staticmethod
@@ -105,6 +109,8 @@ class Robot:
         acceleration_limits: (rad/s^2), shape (dof,), or ``None`` when unknown.
         link_names: the K links of the distance function, in output order.
         link_geometry_ids: for each link, the ids of its objects in ``geom_model``.
+        self_collision_pairs: pairs ``(a, b)`` of ``geom_model`` ids that may touch each other
+            (see :meth:`_self_collision_pairs`).
     """
 
     def __init__(self, config: RobotConfig):
@@ -171,9 +177,33 @@ class Robot:
                 group.extend(frame_of[ul])
             ids.append(tuple(group))
         self.link_geometry_ids = tuple(ids)
+        self.geometry_link = {gid: k for k, group in enumerate(ids) for gid in group}  # object → link index
+        self.self_collision_pairs = self._self_collision_pairs(share)
         if not self.model.existFrame(config.ee_frame):
             raise ConfigError(f"robot {config.name!r}: ee_frame {config.ee_frame!r} not in the URDF")
         self.ee_frame_id = self.model.getFrameId(config.ee_frame)
+
+    def _self_collision_pairs(self, share: Path) -> tuple[tuple[int, int], ...]:
+        """Pairs of collision objects (ids, a < b) of the distance function's links that can
+        touch: on different URDF links moved by different joints (objects on one rigid body, or
+        on bodies welded by a locked joint, keep their distance), minus the link pairs the SRDF
+        disables (``<disable_collisions>``: adjacent links, and pairs its generator never saw
+        in contact within the joint limits) — the convention of MoveIt's collision matrix."""
+        disabled: set[frozenset[str]] = set()
+        if self.config.srdf is not None:
+            path = share / self.config.srdf
+            try:
+                root = ET.parse(path).getroot()
+            except (OSError, ET.ParseError) as exc:
+                raise ConfigError(f"robot {self.config.name!r}: cannot read SRDF {path}: {exc}") from exc
+            disabled = {frozenset((e.get("link1"), e.get("link2"))) for e in root.iter("disable_collisions")}
+        objects = self.geom_model.geometryObjects
+        frame = {gid: self.model.frames[objects[gid].parentFrame].name for gid in self.geometry_link}
+        return tuple(
+            (a, b) for a, b in itertools.combinations(sorted(self.geometry_link), 2)
+            if frame[a] != frame[b] and objects[a].parentJoint != objects[b].parentJoint
+            and frozenset((frame[a], frame[b])) not in disabled
+        )
 
     @property
     def name(self) -> str:

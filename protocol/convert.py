@@ -43,8 +43,9 @@ from protocol.messages import (
 )
 from protocol.tensors import FLOAT, INT, from_tensor, to_tensor
 
-PROTOCOL_VERSION = (1, 4)  # (major, minor); SPEC.md "Versioning" (1.1: DistanceQuery.omit_argmin,
-# 1.2: EpisodeMetrics.at_goal_since_s, 1.3: DistanceQuery.timeout_s, 1.4: CancelQuery, client_id)
+PROTOCOL_VERSION = (1, 5)  # (major, minor); SPEC.md "Versioning" (1.1: DistanceQuery.omit_argmin,
+# 1.2: EpisodeMetrics.at_goal_since_s, 1.3: DistanceQuery.timeout_s, 1.4: CancelQuery, client_id,
+# 1.5: EpisodeMetrics.self_collision_count, min_self_clearance_m)
 DEFAULT_DOF = 7            # the Panda arm
 DEFAULT_LINKS = 9          # link0..link7, hand
 REPLY_ENVELOPE_BYTES = 4096  # a reply's bytes besides its arrays: ids (<= 256 B each), tensor headers, version
@@ -202,6 +203,9 @@ def _metrics_to_pb(m: EpisodeMetrics, out: pb.EpisodeMetrics) -> None:
         out.time_to_goal_s = m.time_to_goal_s
     if m.at_goal_since_s is not None:
         out.at_goal_since_s = m.at_goal_since_s
+    out.self_collision_count = m.self_collision_count
+    if m.min_self_clearance_m is not None:
+        out.min_self_clearance_m = m.min_self_clearance_m
     set_version(out)
 
 
@@ -442,6 +446,8 @@ def _metrics_from_pb(p: pb.EpisodeMetrics, ctx: Context) -> EpisodeMetrics:
         time_to_goal_s=p.time_to_goal_s if p.HasField("time_to_goal_s") else None,
         stamp_ns=p.stamp_ns,
         at_goal_since_s=p.at_goal_since_s if p.HasField("at_goal_since_s") else None,
+        self_collision_count=p.self_collision_count,
+        min_self_clearance_m=p.min_self_clearance_m if p.HasField("min_self_clearance_m") else None,
     )
 
 

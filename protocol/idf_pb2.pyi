@@ -358,7 +358,7 @@ class SimControlRequest(_message.Message):
     def __init__(self, request_id: _Optional[int] = ..., reset: _Optional[_Union[Reset, _Mapping]] = ..., load_scenario: _Optional[_Union[LoadScenario, _Mapping]] = ..., set_seed: _Optional[_Union[SetSeed, _Mapping]] = ..., step: _Optional[_Union[Step, _Mapping]] = ..., read_metrics: _Optional[_Union[ReadMetrics, _Mapping]] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
 
 class EpisodeMetrics(_message.Message):
-    __slots__ = ("stamp_ns", "scenario", "seed", "sim_time_s", "steps", "min_clearance_m", "collision_count", "reached", "time_to_goal_s", "at_goal_since_s", "version")
+    __slots__ = ("stamp_ns", "scenario", "seed", "sim_time_s", "steps", "min_clearance_m", "collision_count", "reached", "time_to_goal_s", "at_goal_since_s", "self_collision_count", "min_self_clearance_m", "version")
     STAMP_NS_FIELD_NUMBER: _ClassVar[int]
     SCENARIO_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
@@ -369,6 +369,8 @@ class EpisodeMetrics(_message.Message):
     REACHED_FIELD_NUMBER: _ClassVar[int]
     TIME_TO_GOAL_S_FIELD_NUMBER: _ClassVar[int]
     AT_GOAL_SINCE_S_FIELD_NUMBER: _ClassVar[int]
+    SELF_COLLISION_COUNT_FIELD_NUMBER: _ClassVar[int]
+    MIN_SELF_CLEARANCE_M_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     stamp_ns: int
     scenario: str
@@ -380,8 +382,10 @@ class EpisodeMetrics(_message.Message):
     reached: bool
     time_to_goal_s: float
     at_goal_since_s: float
+    self_collision_count: int
+    min_self_clearance_m: float
     version: ProtocolVersion
-    def __init__(self, stamp_ns: _Optional[int] = ..., scenario: _Optional[str] = ..., seed: _Optional[int] = ..., sim_time_s: _Optional[float] = ..., steps: _Optional[int] = ..., min_clearance_m: _Optional[float] = ..., collision_count: _Optional[int] = ..., reached: _Optional[bool] = ..., time_to_goal_s: _Optional[float] = ..., at_goal_since_s: _Optional[float] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
+    def __init__(self, stamp_ns: _Optional[int] = ..., scenario: _Optional[str] = ..., seed: _Optional[int] = ..., sim_time_s: _Optional[float] = ..., steps: _Optional[int] = ..., min_clearance_m: _Optional[float] = ..., collision_count: _Optional[int] = ..., reached: _Optional[bool] = ..., time_to_goal_s: _Optional[float] = ..., at_goal_since_s: _Optional[float] = ..., self_collision_count: _Optional[int] = ..., min_self_clearance_m: _Optional[float] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
 
 class SimControlReply(_message.Message):
     __slots__ = ("request_id", "error", "state", "metrics", "version")

@@ -73,7 +73,7 @@ def valid_messages() -> dict[str, tuple[str, Message]]:
     state = JointState(positions=Q_HOME, velocities=np.linspace(-0.3, 0.3, 7), stamp_ns=1_700_000_000_123_456_789, sequence=42)
     metrics = EpisodeMetrics(scenario="two_spheres", seed=7, sim_time_s=3.5, steps=700, min_clearance_m=0.0425,
                              collision_count=0, reached=True, time_to_goal_s=2.75, stamp_ns=3_500_000_000,
-                             at_goal_since_s=3.25)
+                             at_goal_since_s=3.25, self_collision_count=1, min_self_clearance_m=-0.0015)
     return {
         "distance_query_min": ("MIN mode, 2 configurations (FP32) x 3 spheres, gradients on, request 7, "
                                "the client waits 0.25 s (timeout_s)",

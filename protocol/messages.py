@@ -591,6 +591,8 @@ class EpisodeMetrics(Message):
     time_to_goal_s: float | None = None
     stamp_ns: int = 0
     at_goal_since_s: float | None = None  # (1.2) while at the goal: its latest entry (s of sim time)
+    self_collision_count: int = 0  # (1.5) self-collision events: two of the robot's links came into contact
+    min_self_clearance_m: float | None = None  # (1.5) m: smallest distance between two links that can touch
 
     def __post_init__(self) -> None:
         set_field(self, "scenario", check_str(self.scenario, "scenario"))
@@ -617,6 +619,9 @@ class EpisodeMetrics(Message):
                     f"sim_time_s] = [{self.time_to_goal_s}, {self.sim_time_s}]"
                 )
             set_field(self, "at_goal_since_s", since)
+        set_field(self, "self_collision_count", check_int(self.self_collision_count, "self_collision_count", 0, UINT32_MAX))
+        if self.min_self_clearance_m is not None:
+            set_field(self, "min_self_clearance_m", check_float(self.min_self_clearance_m, "min_self_clearance_m"))
 
 
 @dataclass(frozen=True, eq=False)

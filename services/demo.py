@@ -21,9 +21,10 @@ wall seconds. Then the controller, the sim (closing the recording) and the serve
 Progress goes to stderr. The last stdout line is one JSON object::
 
     {"reached", "time_to_goal_s", "final_position_error_m", "min_true_clearance_m", "collisions",
-     "control_rate_hz", "idf_query_p50_ms", "idf_query_p99_ms"}
+     "self_collisions", "control_rate_hz", "idf_query_p50_ms", "idf_query_p99_ms"}
 
-clearance (m) and collisions (events) from the sim's exact coal ground truth, rate (Hz, ticks
+clearance (m) and collisions (events; with the obstacles, and between the robot's own links)
+from the sim's exact coal ground truth, rate (Hz, ticks
 per wall second) and the distance-query round trip (ms, client side) from the controller's
 final report; ``time_to_goal_s`` (sim time) is null when the goal was not reached. Exit code 0
 only if the goal was reached with no collision, 1 otherwise, 2 when the stack failed (then the
@@ -56,7 +57,7 @@ from services.orchestrate import (
 )
 
 SUMMARY_KEYS = ("reached", "time_to_goal_s", "final_position_error_m", "min_true_clearance_m", "collisions",
-                "control_rate_hz", "idf_query_p50_ms", "idf_query_p99_ms")
+                "self_collisions", "control_rate_hz", "idf_query_p50_ms", "idf_query_p99_ms")
 CONTROL_PERIOD_S = 0.005  # the sim's lockstep period = the QP step (200 Hz of sim time)
 # The experiment's tuned lockstep flags (margin 3 cm, …; see services/controller/experiments.py).
 QP_IK_FLAGS = QP_IK_LOCKSTEP_FLAGS + ("--dt", str(CONTROL_PERIOD_S), "--report-interval", "1.0")
@@ -112,6 +113,7 @@ class DemoResult:
             "final_position_error_m": _finite_or_none(e.final_position_error_m),
             "min_true_clearance_m": e.min_clearance_m,
             "collisions": e.collisions,
+            "self_collisions": e.self_collisions,
             "control_rate_hz": _finite_or_none(self.controller_report.get("control_rate_hz")),
             "idf_query_p50_ms": _finite_or_none(idf.get("p50_ms")),
             "idf_query_p99_ms": _finite_or_none(idf.get("p99_ms")),

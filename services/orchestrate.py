@@ -448,7 +448,9 @@ class EpisodeResult:
     """One episode as the simulator's ground truth saw it (sim-time s, m, rad; wall s).
 
     ``min_clearance_m`` None: no obstacle. ``time_to_goal_s`` None: not reached. ``collisions``:
-    collision events (free → penetrating). ``final_*_error`` from the last state and goal.
+    collision events (free → penetrating); ``self_collisions`` the same between the robot's own
+    links (protocol 1.5; 0 from an older simulator), ``min_self_clearance_m`` their smallest
+    distance (None: not watched). ``final_*_error`` from the last state and goal.
     ``end``: why the episode ended — "reached" (goal held for ``hold_s``), "duration" (the
     scenario's time ran out / ``max_sim_s``) or "wall_timeout". ``held_since_s``: with "reached",
     the entry into the goal the hold ran from (``time_to_goal_s`` when the end effector never left
@@ -467,11 +469,14 @@ class EpisodeResult:
     final_orientation_error_rad: float
     end: str
     held_since_s: float | None = None
+    self_collisions: int = 0
+    min_self_clearance_m: float | None = None
 
     @property
     def success(self) -> bool:
-        """Reached and held the goal (``end == "reached"``) without a single collision."""
-        return self.reached and self.end == "reached" and self.collisions == 0
+        """Reached and held the goal (``end == "reached"``) without a single collision, with
+        the obstacles or between the robot's own links."""
+        return self.reached and self.end == "reached" and self.collisions == 0 and self.self_collisions == 0
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self) | {"success": self.success}
@@ -568,4 +573,5 @@ class EpisodeRunner:
             min_clearance_m=m.min_clearance_m, collisions=int(m.collision_count), sim_time_s=float(m.sim_time_s),
             periods=int(m.steps), wall_s=time.monotonic() - t0, final_position_error_m=float(pos),
             final_orientation_error_rad=float(rot), end=end, held_since_s=hold.since if end == "reached" else None,
+            self_collisions=int(m.self_collision_count), min_self_clearance_m=m.min_self_clearance_m,
         )

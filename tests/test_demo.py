@@ -37,7 +37,7 @@ from services.orchestrate import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-SUMMARY_KEYS = {"reached", "time_to_goal_s", "final_position_error_m", "min_true_clearance_m", "collisions",
+SUMMARY_KEYS = {"reached", "time_to_goal_s", "final_position_error_m", "min_true_clearance_m", "collisions", "self_collisions",
                 "control_rate_hz", "idf_query_p50_ms", "idf_query_p99_ms"}
 pytestmark = pytest.mark.timeout(180)
 
@@ -90,7 +90,7 @@ def test_demo_runs_three_processes_over_zenoh_and_prints_the_summary(tmp_path):
     # 0.6 s is too short to reach the goal 0.7 m away: exit code 1, "not reached", and no collision
     assert out.returncode == 1, out.stderr[-3000:]
     assert summary["reached"] is False and summary["time_to_goal_s"] is None
-    assert summary["collisions"] == 0
+    assert summary["collisions"] == 0 and summary["self_collisions"] == 0
     assert 0.0 < summary["min_true_clearance_m"] < 0.5
     # it moved towards the goal: the nominal fig2 start (seed None) is 0.700 m from it; 0.6 s of
     # lockstep control closes ~0.09 m of that (final ≈ 0.61 m), so an arm that stands still fails
@@ -151,9 +151,12 @@ def test_summary_line_from_episode_and_controller_report():
     res = DemoResult(ep, report)
     assert res.success and res.summary() == {
         "reached": True, "time_to_goal_s": 2.3, "final_position_error_m": 1e-4, "min_true_clearance_m": 0.012,
-        "collisions": 0, "control_rate_hz": 80.0, "idf_query_p50_ms": 5.0, "idf_query_p99_ms": 9.0}
+        "collisions": 0, "self_collisions": 0, "control_rate_hz": 80.0, "idf_query_p50_ms": 5.0,
+        "idf_query_p99_ms": 9.0}
     collided = DemoResult(dataclasses.replace(ep, collisions=1), {})
     assert not collided.success and collided.summary()["idf_query_p50_ms"] is None
+    folded = DemoResult(dataclasses.replace(ep, self_collisions=1), {})
+    assert not folded.success and folded.summary()["self_collisions"] == 1
 
 
 # ------------------------------------------------------------------------------- orchestrate

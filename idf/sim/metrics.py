@@ -8,6 +8,10 @@ Definitions (times in s of sim time, distances in m):
   (clearance ≥ 0) into collision (clearance < 0) between consecutive evaluations. A long
   contact counts once; ``collision_steps`` counts the physics steps spent in collision and
   ``collision_time`` their duration (steps × dt).
+* ``self_collisions`` — the same for the robot's own links (:mod:`idf.sim.self_collision`):
+  events of two links that can touch going into contact (self-clearance ``≤ 0``), with
+  ``self_collision_steps``; ``min_self_clearance`` the episode's smallest self-clearance and
+  ``min_self_clearance_links`` its pair of link indices (``inf`` / ``(-1, -1)`` when not watched).
 * ``reached`` / ``time_to_goal`` — the first time the end-effector was within both the
   position and the orientation tolerance of the goal (``None`` until then). Reaching does not
   end the episode and a later departure does not undo it.
@@ -25,6 +29,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from idf.sim.ground_truth import Clearance
+from idf.sim.self_collision import SelfClearance
 from idf.sim.scenario import Goal
 
 
@@ -43,6 +48,12 @@ class EpisodeMetrics:
     collision_steps: int = 0
     collision_time: float = 0.0
     in_collision: bool = False
+    self_collisions: int = 0
+    self_collision_steps: int = 0
+    in_self_collision: bool = False
+    min_self_clearance: float = float("inf")
+    min_self_clearance_links: tuple[int, int] = (-1, -1)
+    self_evaluations: int = 0
     reached: bool = False
     time_to_goal: float | None = None
     at_goal_since: float | None = None
@@ -122,6 +133,26 @@ class MetricsTracker:
             if not m["in_collision"]:
                 m["collisions"] += 1
         m["in_collision"] = hit
+
+    @property
+    def min_self_clearance(self) -> float:
+        return self._m["min_self_clearance"]
+
+    def update_self_clearance(self, clearance: SelfClearance, steps: int, dt: float) -> None:
+        """Record one self-clearance evaluation standing for ``steps`` physics steps of ``dt`` s."""
+        if self._m["done"]:
+            return
+        m = self._m
+        m["self_evaluations"] += 1
+        if clearance.minimum < m["min_self_clearance"]:
+            m["min_self_clearance"] = clearance.minimum
+            m["min_self_clearance_links"] = tuple(clearance.links)
+        hit = clearance.collision
+        if hit:
+            m["self_collision_steps"] += int(steps)
+            if not m["in_self_collision"]:
+                m["self_collisions"] += 1
+        m["in_self_collision"] = hit
 
     def snapshot(self) -> EpisodeMetrics:
         return EpisodeMetrics(**self._m)

@@ -8,6 +8,12 @@ of :mod:`idf.sim.schedule` — by default adaptively, as often as needed to neve
 collision or a new minimum clearance below 0.1 m (every step when close, up to every
 ``check_every`` steps when far). Step 0 (after a reset) always evaluates. :attr:`clearance`
 is the latest evaluation (its ``t`` says when). The goal is checked at every step.
+
+Self-collision (:mod:`idf.sim.self_collision`, on by default) has a schedule of its own: the
+distance between two links changes only through the joints between them, at most as fast as a
+robot point moves, so the same bound never misses a contact between two of the robot's links
+and keeps the episode's minimum self-clearance exact below ``self_exact_below``.
+:attr:`self_clearance` is the latest self evaluation.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from idf.sim.ground_truth import GroundTruth
 from idf.sim.integrator import CommandMode, IntegratorConfig, JointIntegrator, JointLimits
 from idf.sim.metrics import EpisodeMetrics, MetricsTracker
 from idf.sim.scenario import Scenario
+from idf.sim.self_collision import SelfClearance, SelfCollisionCheck
 from idf.sim.schedule import CheckSchedule, ScheduleConfig, joint_reach, obstacle_speed
 from idf.sim.world import ObstacleSnapshot, World
 
@@ -34,7 +41,10 @@ class SimConfig:
     check_mode: ``"adaptive"`` or ``"fixed"`` ground-truth schedule; check_every: the longest
     interval between evaluations (adaptive) or the interval (fixed), in physics steps;
     exact_below: m, the adaptive schedule's exactness bound on the minimum clearance;
-    cloud_method: ``"bvh"`` (exact, coal-pruned) or ``"brute"``.
+    cloud_method: ``"bvh"`` (exact, coal-pruned) or ``"brute"``; self_collision: watch the
+    robot's own links too; self_exact_below: m, the self schedule's exactness bound (the
+    Panda's links sit 10–15 cm apart in ordinary poses: a lower bound than the obstacles' keeps
+    the self checks rare there).
     """
 
     rate_hz: float = 1000.0
@@ -44,6 +54,8 @@ class SimConfig:
     check_every: int = 20
     exact_below: float = 0.1
     cloud_method: str = "bvh"
+    self_collision: bool = True
+    self_exact_below: float = 0.02
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.rate_hz) and self.rate_hz > 0):
@@ -57,6 +69,7 @@ class SimConfig:
                 f"of {1.0 / self.rate_hz} s (rate_hz={self.rate_hz})"
             )
         self.schedule
+        self.self_schedule
         IntegratorConfig(1.0 / self.rate_hz, self.command_timeout)  # validates command_timeout
 
     @property
@@ -66,6 +79,10 @@ class SimConfig:
     @property
     def schedule(self) -> ScheduleConfig:
         return ScheduleConfig(self.check_mode, self.check_every, self.exact_below)
+
+    @property
+    def self_schedule(self) -> ScheduleConfig:
+        return ScheduleConfig(self.check_mode, self.check_every, self.self_exact_below)
 
     @property
     def steps_per_period(self) -> int:
@@ -104,7 +121,12 @@ class Simulator:
             JointLimits.of_robot(robot), IntegratorConfig(config.dt, config.command_timeout)
         )
         self._reach = joint_reach(robot)
+        self.self_check = SelfCollisionCheck(robot) if config.self_collision else None
+        self.self_schedule = CheckSchedule(self._reach, self.integrator.limits, config.dt, 0.0,
+                                           config.self_schedule)
+        self.self_clearance = SelfClearance.empty(0.0)
         self.evaluations = 0  # exact ground-truth evaluations since construction
+        self.self_evaluations = 0  # exact self-clearance evaluations since construction
         self.load(scenario, seed)
 
     # ------------------------------------------------------------------------------ episode
@@ -175,6 +197,14 @@ class Simulator:
                                                   self.config.dt)
             self._next_check = it.steps + self.schedule.interval(
                 self.clearance.minimum, it.qd, self.metrics_tracker.min_clearance)
+        if self.self_check is not None and (force or it.steps >= self._next_self_check):
+            self.self_clearance = self.self_check.evaluate(q, t)
+            self.self_evaluations += 1
+            fixed = self.config.check_mode == "fixed"
+            self.metrics_tracker.update_self_clearance(self.self_clearance, self.config.check_every if fixed else 1,
+                                                       self.config.dt)
+            self._next_self_check = it.steps + self.self_schedule.interval(
+                self.self_clearance.minimum, it.qd, self.metrics_tracker.min_self_clearance)
         self.metrics_tracker.update_goal(t, it.steps, self.robot.ee_pose(q))
 
     # ------------------------------------------------------------------------------ reading

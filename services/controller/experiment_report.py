@@ -34,8 +34,9 @@ def _mean(xs: Sequence[float]) -> float | None:
 
 
 def summarize_trials(trials: Sequence[EpisodeResult]) -> dict:
-    """Success rate, collisions (events, and trials with one), mean time to goal (sim s, reached
-    trials), minimum true clearance (m, over all trials), and the per-trial records."""
+    """Success rate, collisions with obstacles and between the robot's own links (events, and
+    trials with one), mean time to goal (sim s, reached trials), minimum true clearance (m, over
+    all trials), and the per-trial records."""
     n = len(trials)
     clearances = [t.min_clearance_m for t in trials if t.min_clearance_m is not None]
     return {
@@ -43,6 +44,8 @@ def summarize_trials(trials: Sequence[EpisodeResult]) -> dict:
         "reached_rate": sum(t.reached for t in trials) / n if n else 0.0,
         "collisions": int(sum(t.collisions for t in trials)),
         "collided_trials": int(sum(t.collisions > 0 for t in trials)),
+        "self_collisions": int(sum(t.self_collisions for t in trials)),
+        "self_collided_trials": int(sum(t.self_collisions > 0 for t in trials)),
         "mean_time_to_goal_s": _mean([t.time_to_goal_s for t in trials if t.reached]),
         "min_clearance_m": float(min(clearances)) if clearances else None,
         "median_min_clearance_m": float(np.median(clearances)) if clearances else None,

@@ -68,6 +68,8 @@ def parser() -> argparse.ArgumentParser:
                    help="ground-truth schedule (see idf/sim/schedule.py)")
     p.add_argument("--check-every", type=int, default=d.check_every,
                    help="longest interval (adaptive) or interval (fixed) between exact evaluations (steps)")
+    p.add_argument("--no-self-collision", dest="self_collision", action="store_false",
+                   help="do not watch the robot's own links for contact (idf/sim/self_collision.py)")
     p.add_argument("--republish", type=float, default=d.republish_s, dest="republish_s",
                    help="re-publish goal, static obstacles, metrics (and the idle lockstep state) every (s)")
     p.add_argument("--rerun-save", metavar="PATH", default=None, help="write a rerun recording (.rrd)")
@@ -89,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
             scenario=args.scenario, clock=args.clock, rate_hz=args.rate_hz, state_rate_hz=args.state_rate_hz,
             obstacle_rate_hz=args.obstacle_rate_hz, command_timeout=args.command_timeout,
             control_period=args.control_period, seed=args.seed, robot=args.robot, namespace=args.namespace,
-            check_mode=args.check_mode, check_every=args.check_every, republish_s=args.republish_s,
+            check_mode=args.check_mode, check_every=args.check_every, self_collision=args.self_collision,
+            republish_s=args.republish_s,
             rerun_save=args.rerun_save, rerun_spawn=args.rerun_spawn, rerun_rate_hz=args.rerun_rate_hz,
             sim_id=args.sim_id,
         )

@@ -8,7 +8,8 @@ Entities (all in the robot's base frame, metres; timeline ``sim_time`` in second
   ``world/obstacles/<cloud>`` — point clouds (logged when a scenario is loaded);
 * ``world/goal`` — goal position (green) and the tool z axis it asks for;
 * ``metrics/min_clearance`` (m), ``metrics/in_collision`` (0/1), ``metrics/collisions``
-  (events so far), ``clearance/<link>`` (m, per link), ``metrics/position_error`` (m).
+  (events so far), ``clearance/<link>`` (m, per link), ``metrics/position_error`` (m),
+  ``metrics/self_clearance`` (m, between the robot's own links) and ``metrics/self_collisions``.
 
 Logging is decimated to ``rate_hz`` of *sim* time (default 30 Hz), so a lockstep run gives the
 same recording on any machine and the sim is not slowed down. One :class:`RerunLog` owns its own
@@ -133,6 +134,10 @@ class RerunLog:
                 rec.log(f"clearance/{name}", rr.Scalars(float(d)))
         rec.log("metrics/in_collision", rr.Scalars(float(c.collision)))
         rec.log("metrics/collisions", rr.Scalars(float(m.collisions)))
+        sc = sim.self_clearance
+        if np.isfinite(sc.minimum):
+            rec.log("metrics/self_clearance", rr.Scalars(sc.minimum))
+            rec.log("metrics/self_collisions", rr.Scalars(float(m.self_collisions)))
         if np.isfinite(m.position_error):
             rec.log("metrics/position_error", rr.Scalars(m.position_error))
         self.frames += 1

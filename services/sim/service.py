@@ -94,6 +94,7 @@ class SimServiceConfig:
     namespace: str = "idf"
     check_mode: str = "adaptive"
     check_every: int = 20
+    self_collision: bool = True
     republish_s: float = 0.5
     rerun_save: str | None = None
     rerun_spawn: bool = False
@@ -118,7 +119,7 @@ class SimServiceConfig:
     def sim_config(self) -> SimConfig:
         return SimConfig(rate_hz=self.rate_hz, command_timeout=self.command_timeout,
                          control_period=self.control_period, check_mode=self.check_mode,
-                         check_every=self.check_every)
+                         check_every=self.check_every, self_collision=self.self_collision)
 
 
 def _ns(t: float) -> int:
@@ -202,6 +203,8 @@ class SimService:
             min_clearance_m=m.min_clearance if np.isfinite(m.min_clearance) else None,
             collision_count=m.collisions, reached=m.reached, time_to_goal_s=m.time_to_goal,
             at_goal_since_s=m.at_goal_since,
+            self_collision_count=m.self_collisions,
+            min_self_clearance_m=m.min_self_clearance if np.isfinite(m.min_self_clearance) else None,
             stamp_ns=_ns(self.sim.t),
         )
 

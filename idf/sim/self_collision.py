@@ -1,0 +1,107 @@
+"""Ground-truth self-collision: the exact distance between the robot's own links (coal).
+
+The distance function and the controllers see the robot against its environment only; a
+controller can still fold the arm into itself (a sampling MPC explores, and about 6 % of
+configurations drawn uniformly within the Panda's joint limits have two links in contact). The
+simulator therefore watches the robot's own links too, with the same exactness as the obstacles.
+
+Pairs: :attr:`idf.robot.Robot.self_collision_pairs` — collision objects on links moved by
+different joints, minus the pairs the robot's SRDF disables (adjacent links, and pairs never in
+contact within the joint limits; for the Panda 44 object pairs across 13 link pairs).
+
+Exactness at a fraction of the cost: every object has a bounding ball (its local AABB's), so
+``|c_a − c_b| − r_a − r_b`` bounds a pair's distance from below. The pairs are visited in the
+order of that bound and coal's exact mesh–mesh distance is computed until the next bound is no
+smaller than the best distance found — the minimum is the brute force's (``tests/test_sim_core``
+checks it against pinocchio's own pair evaluation), and a typical configuration needs a handful
+of the 44 distance calls instead of all (~4 ms on the 2-core CI box).
+
+Contact: coal reports 0 for meshes in contact (no penetration depth) and a negative distance for
+penetrating primitives (the Panda's finger boxes), so a clearance ``≤ 0`` is a self-collision.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import coal
+import numpy as np
+
+__all__ = ["SelfClearance", "SelfCollisionCheck"]
+
+
+@dataclass(frozen=True)
+class SelfClearance:
+    """The smallest distance between two links that can touch, at sim time ``t`` (s).
+
+    minimum: m (``inf`` for a robot without pairs; ``≤ 0``: in contact); links: the pair's link
+    indices (distance-function order, ``(-1, -1)`` for none); pairs_evaluated: exact distance
+    calls the evaluation needed.
+    """
+
+    t: float
+    minimum: float
+    links: tuple[int, int]
+    pairs_evaluated: int = 0
+
+    @property
+    def collision(self) -> bool:
+        return self.minimum <= 0.0
+
+    @staticmethod
+    def empty(t: float) -> "SelfClearance":
+        return SelfClearance(float(t), float("inf"), (-1, -1))
+
+
+class SelfCollisionCheck:
+    """Exact self-clearance of ``robot`` (shares its pinocchio data: one thread)."""
+
+    def __init__(self, robot):
+        self.robot = robot
+        self.pairs = np.array(robot.self_collision_pairs, dtype=np.int64).reshape(-1, 2)
+        objects = robot.geom_model.geometryObjects
+        self._gids = np.unique(self.pairs) if len(self.pairs) else np.zeros(0, np.int64)
+        slot = {int(g): i for i, g in enumerate(self._gids)}
+        self._slots = np.vectorize(slot.__getitem__, otypes=[np.int64])(self.pairs) if len(self.pairs) else self.pairs
+        self._geometry = [objects[int(g)].geometry for g in self._gids]
+        centers, radii = [], []
+        for geometry in self._geometry:
+            geometry.computeLocalAABB()
+            centers.append(np.array(geometry.aabb_center, dtype=np.float64))
+            radii.append(float(geometry.aabb_radius))
+        self._center = np.array(centers).reshape(-1, 3)
+        self._radius_sum = np.array(radii)[self._slots].sum(axis=1) if len(self.pairs) else np.zeros(0)
+        self._link_pairs = [(robot.geometry_link[int(a)], robot.geometry_link[int(b)]) for a, b in self.pairs]
+        self._request = coal.DistanceRequest()
+        self._result = coal.DistanceResult()
+
+    def pair_distance(self, placements, i: int) -> float:
+        """coal's distance (m) of pair ``i`` at the given object placements."""
+        (a, b), (sa, sb) = self.pairs[i], self._slots[i]
+        pa, pb = placements[int(a)], placements[int(b)]
+        self._result.clear()
+        return float(coal.distance(self._geometry[sa], coal.Transform3s(pa.rotation, pa.translation),
+                                   self._geometry[sb], coal.Transform3s(pb.rotation, pb.translation),
+                                   self._request, self._result))
+
+    def evaluate(self, q: np.ndarray, t: float = 0.0) -> SelfClearance:
+        """The self-clearance at configuration ``q`` (rad)."""
+        if not len(self.pairs):
+            return SelfClearance.empty(t)
+        placements = self.robot.geometry_placements(q)
+        world = np.array([placements[int(g)].act(c) for g, c in zip(self._gids, self._center)])
+        bound = np.linalg.norm(world[self._slots[:, 0]] - world[self._slots[:, 1]], axis=1) - self._radius_sum
+        best, arg, n = np.inf, -1, 0
+        for i in np.argsort(bound, kind="stable"):
+            if bound[i] >= best:
+                break
+            d = self.pair_distance(placements, int(i))
+            n += 1
+            if d < best:
+                best, arg = d, int(i)
+        return SelfClearance(float(t), float(best), self._link_pairs[arg], n)
+
+    def brute_force(self, q: np.ndarray) -> np.ndarray:
+        """Every pair's distance (m), shape (pairs,): the reference :meth:`evaluate` prunes."""
+        placements = self.robot.geometry_placements(q)
+        return np.array([self.pair_distance(placements, i) for i in range(len(self.pairs))])
