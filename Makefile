@@ -8,7 +8,7 @@ DATA ?= data/panda-6M.npz
 TEST_DATA ?= data/panda-test-300k.npz
 MODEL ?= services/idf_server/models/panda.npz
 
-.PHONY: install test rust-client data test-data train eval demo bench bench-kernels bench-scaleout bench-hol bench-cancel proto exp-qpik exp-mppi clean
+.PHONY: install test rust-client data test-data train eval demo bench bench-kernels bench-scaleout bench-hol bench-cancel bench-self-collision proto exp-qpik exp-mppi clean
 
 install: $(STAMP)
 
@@ -57,6 +57,9 @@ bench-hol: install
 
 bench-cancel: install
 	$(PY) -m bench.cancel --device $(or $(DEVICE),cpu)
+
+bench-self-collision: install
+	$(PY) -m bench.self_collision
 
 bench-kernels: install
 	$(PY) -m bench.kernels --device $(or $(DEVICE),cpu)

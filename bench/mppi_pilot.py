@@ -345,6 +345,7 @@ def run_trial(args: dict) -> dict:
         "iterations": (m.time_to_goal / period) if m.time_to_goal is not None else None,
         "periods_run": k, "sim_time_s": m.sim_time,
         "collisions": int(m.collisions), "collision_time_s": float(m.collision_time),
+        "self_collisions": int(m.self_collisions), "min_self_clearance_m": float(m.min_self_clearance),
         "min_clearance_m": float(m.min_clearance),
         "min_predicted_clearance_m": min_pred,
         "final_position_error_m": float(m.position_error),

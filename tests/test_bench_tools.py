@@ -372,3 +372,18 @@ def test_cancel_bench_runs_both_settings_and_accounts_for_every_query(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "bench.cancel", "--replan-ms", "0", "--out", str(out)],
                          cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--replan-ms" in bad.stderr
+
+
+def test_self_collision_bench_measures_both_ratios_and_agrees_with_every_step(tmp_path):
+    out = tmp_path / "self.json"
+    proc = subprocess.run([sys.executable, "-m", "bench.self_collision", "--configs", "100", "--out", str(out)],
+                          cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True,
+                          timeout=280)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    doc = json.loads(out.read_text())
+    assert doc["pairs"] == 44 and doc["configs"] == 100
+    r = doc["random"]
+    assert 0 < r["pruned_ms"] and 0 < r["brute_force_ms"] and 0 < r["mean_pairs_evaluated"] <= 44
+    s = doc["sweep_into_contact"]
+    assert s["same_result"] and s["fixed"]["self_collisions"] >= 1 and s["fixed"]["self_evaluations"] == 1600
+    assert doc["fig2_3s_at_rest"]["off"]["self_evaluations"] == 0 < doc["fig2_3s_at_rest"]["on"]["self_evaluations"]

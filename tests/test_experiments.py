@@ -228,7 +228,9 @@ def test_markdown_and_plot(tmp_path):
     for name in ("original", "modified"):
         doc[name] = summarize_mppi_arm(ArmResult(Arm(name, "mppi", ()), TRIALS, [report]), 0.01)
     md = mppi_markdown(doc)
-    assert "| Original (heuristic off) | 0.50 | 150 | 1.50 | 100 | 2 | 100 |" in md
+    assert "| Original (heuristic off) | 0.50 | 150 | 1.50 | 100 | 2 | 0 | 100 |" in md
+    old = {**doc, "original": {k: v for k, v in doc["original"].items() if not k.startswith("self_")}}
+    assert "| Original (heuristic off) | 0.50 | 150 | 1.50 | 100 | 2 | – | 100 |" in mppi_markdown(old)  # a 1.4 result
     assert md.count("| Paper,") == len(PAPER_TABLE_I) and "| tick |" in md
     assert "later entry (" in md and "original 0, modified 0." in md
     plot_results(doc, "mppi", tmp_path / "m.png")

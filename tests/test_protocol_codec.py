@@ -204,6 +204,8 @@ def test_obstacles_goal_metrics_round_trip_edge_cases():
     _round_trip(Goal(position=[0.1, 0.2, 0.3], position_only=True))
     _round_trip(EpisodeMetrics(min_clearance_m=0.0, reached=True, time_to_goal_s=0.0))  # present zeros stay present
     _round_trip(EpisodeMetrics(reached=True, time_to_goal_s=0.0, at_goal_since_s=0.0))
+    _round_trip(EpisodeMetrics(self_collision_count=3, min_self_clearance_m=0.0))  # 0: meshes in contact
+    _round_trip(EpisodeMetrics(min_self_clearance_m=0.125))
     _round_trip(EpisodeMetrics(min_clearance_m=-0.01))
     _round_trip(SimControlRequest(action=LoadScenario(text="")))
     _round_trip(SimControlRequest(action=Reset(positions=np.zeros(7))))
@@ -304,6 +306,13 @@ def test_misc_message_validation():
                 {"reached": False, "time_to_goal_s": None, "at_goal_since_s": 1.5}):
         with pytest.raises(InvalidArgumentError, match="at_goal_since_s"):
             EpisodeMetrics(**(ok | bad))  # before the first entry, after now, NaN, never reached
+    assert EpisodeMetrics(self_collision_count=2, min_self_clearance_m=-0.001).min_self_clearance_m == -0.001
+    for bad, field in (({"self_collision_count": -1}, "self_collision_count"),
+                       ({"self_collision_count": 2**32}, "self_collision_count"),
+                       ({"min_self_clearance_m": float("nan")}, "min_self_clearance_m"),
+                       ({"min_self_clearance_m": float("inf")}, "min_self_clearance_m")):
+        with pytest.raises(InvalidArgumentError, match=field):
+            EpisodeMetrics(**bad)
     with pytest.raises(InvalidArgumentError, match="exactly one"):
         LoadScenario(name="a", text="b")
     with pytest.raises(InvalidArgumentError, match="not a top-level message"):

@@ -171,6 +171,24 @@ def test_episode_control(lockstep):
     assert r.metrics.scenario == "fig2"
 
 
+def test_metrics_carry_self_collisions_over_zenoh(lockstep):
+    """(1.5) A reset into a configuration with two links in contact is counted as a
+    self-collision and its clearance (≤ 0) sent; a reset to the scenario's start clears both."""
+    from idf.sim.self_collision import SelfCollisionCheck
+
+    robot = load_robot()
+    check = SelfCollisionCheck(robot)
+    rng = np.random.default_rng(8)
+    folded = next(q for q in robot.random_configurations(400, rng) if check.evaluate(q).collision)
+    c = lockstep.client
+    r = c.reset(folded)
+    assert r.metrics.self_collision_count == 1 and r.metrics.min_self_clearance_m <= 0.0
+    r = c.step(2)
+    assert r.metrics.self_collision_count == 1  # one contact, one event
+    r = c.reset()
+    assert r.metrics.self_collision_count == 0 and r.metrics.min_self_clearance_m > 0.05
+
+
 def test_metrics_carry_the_goal_stay_over_zenoh(lockstep):
     """at_goal_since_s over the wire: a scene whose goal is the start pose is at the goal from
     t = 0 and stays there while the robot rests; the experiments' hold completes from it; a start

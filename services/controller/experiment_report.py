@@ -85,6 +85,8 @@ def summarize_mppi_arm(res: ArmResult, period_s: float) -> dict:
         "freq_hz": freq,
         "collisions": base["collisions"],
         "collided_trials": base["collided_trials"],
+        "self_collisions": base["self_collisions"],
+        "self_collided_trials": base["self_collided_trials"],
         "held_after_leaving": base["held_after_leaving"],
         "loop_hz": _mean(loop),
         "mean_time_to_goal_sim_s": base["mean_time_to_goal_s"],
@@ -152,17 +154,17 @@ def mppi_markdown(doc: dict) -> str:
                 "controller) on one machine: iterations and success are those of the lockstep clock, "
                 "unaffected; Freq. and Time were measured under that contention (a lower bound on one "
                 "stack's rate).", ""] if doc.get("jobs", 1) > 1 else []),
-             "| Method | Success rate | Iterations | Time, s | Freq., Hz | Collisions | Loop, Hz |",
-             "|---|---|---|---|---|---|---|"]
+             "| Method | Success rate | Iterations | Time, s | Freq., Hz | Collisions | Self-collisions | Loop, Hz |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, label in (("original", "Original (heuristic off)"), ("modified", "Modified (heuristic on)")):
         if name in doc:
             r = doc[name]
             lines.append(f"| {label} | {r['success_rate']:.2f} | {_fmt(r['iterations'], '.0f')} | "
                          f"{_fmt(r['time_s'], '.2f')} | {_fmt(r['freq_hz'], '.0f')} | {r['collisions']} | "
-                         f"{_fmt(r['loop_hz'], '.0f')} |")
+                         f"{r.get('self_collisions', '–')} | {_fmt(r['loop_hz'], '.0f')} |")
     for name, r in PAPER_TABLE_I.items():
         lines.append(f"| Paper, {name} (2080 Ti) | {r['success_rate']:.2f} | {r['iterations']} | {r['time_s']:.2f} | "
-                     f"{r['freq_hz']} | – | – |")
+                     f"{r['freq_hz']} | – | – | – |")
     pi = doc.get("paired_iterations")
     if pi and pi["speedup"] is not None:
         lo, hi = pi["speedup_ci95"]

@@ -347,7 +347,8 @@ class _Shared:
             bar = self.bars[arm]
             bar.update(1)
             bar.set_postfix(success=f"{sum(t.success for t in done)}/{len(done)}",
-                            collided=sum(t.collisions > 0 for t in done), minc=f"{minc:+.3f}")
+                            collided=sum(t.collisions > 0 for t in done),
+                            self_collided=sum(t.self_collisions > 0 for t in done), minc=f"{minc:+.3f}")
 
 
 def run_stack(job: int, shared: _Shared) -> None:
@@ -503,7 +504,9 @@ def run_experiment(cfg: ExperimentConfig, progress: Callable[[str], None]) -> di
         res = ArmResult(arm, [done[s] for s in seeds if s in done], list(checkpoint.reports.get(arm.name, [])),
                         shared.controller_s.get(arm.name, 0.0))
         progress(f"{arm.name}: {sum(t.success for t in res.trials)}/{len(res.trials)} succeeded, "
-                 f"{sum(t.collisions > 0 for t in res.trials)} collided ({res.wall_s:.0f} s of controller time this run)")
+                 f"{sum(t.collisions > 0 for t in res.trials)} collided, "
+                 f"{sum(t.self_collisions > 0 for t in res.trials)} self-collided "
+                 f"({res.wall_s:.0f} s of controller time this run)")
         results.append(res)
     status = shared.status
     doc: dict = {"trials": cfg.trials, "seed": cfg.seed, "jobs": cfg.jobs,
