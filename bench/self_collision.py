@@ -1,4 +1,4 @@
-"""What the simulator's self-collision watch costs (idf/sim/self_collision.py).
+"""What the simulator's self-collision watch costs (idf/self_collision.py).
 
     python -m bench.self_collision [--configs 2000] [--out bench/results/self-collision-cpu.json]
 
@@ -51,7 +51,7 @@ def main() -> int:
     out = checked_out(ap, args.out)
     from idf.robot import load_robot
     from idf.sim import SimConfig, Simulator, load_scenario
-    from idf.sim.self_collision import SelfCollisionCheck
+    from idf.self_collision import SelfCollisionCheck
 
     robot = load_robot("panda")
     check = SelfCollisionCheck(robot)

@@ -421,3 +421,43 @@ def test_qp_ik_discounts_pipelined_answer_age_by_obstacle_speed(robot, pairs_mod
     obstacles = ObstacleSet(spheres=Spheres(centers=[[0.4, 0.0, 0.4]], radii=[0.05], velocities=[[0.0, 0.0, 1.0]]))
     ctrl.tick(JointState(positions=READY, velocities=np.zeros(dof), sequence=1), True, obstacles)
     np.testing.assert_allclose(seen["d"], 0.1 - 1.0 * 0.015)
+
+
+@pytest.mark.parametrize("self_collision", [True, False])
+def test_qp_ik_controller_keeps_the_arm_off_itself(robot, self_collision):
+    """The controller's own self-collision rows (no query: computed in the controller) keep the
+    arm the margin away from itself on a goal beside the base; --no-self-collision goes through."""
+    from idf.self_collision import SelfCollisionCheck
+    from services.controller.qp_ik import QpIkController, QpIkServiceConfig
+
+    ctrl = QpIkController(robot, QpIkServiceConfig(self_collision=self_collision, dt_s=0.005), provider=None)
+    ctrl.set_goal(Goal(position=np.array([-0.1, 0.1, 0.2]), position_only=True))
+    check = SelfCollisionCheck(robot.copy())
+    q, v, closest = READY.copy(), np.zeros(7), np.inf
+    for _ in range(800):
+        v = ctrl.tick(JointState(positions=q, velocities=v), True, ObstacleSet())
+        q = q + v * 0.005
+        closest = min(closest, check.evaluate(q).minimum)
+    report = ctrl.report()
+    assert report["goal"]["position_error_m"] < 0.01
+    if self_collision:
+        assert closest >= 0.02 - 1e-3 and report["self_collision"]["min_clearance_m"] >= 0.02 - 1e-3
+        assert "self" in report["stages"]
+    else:
+        assert closest < 0.0 and report["self_collision"] == {"enabled": False, "influence_m": 0.1,
+                                                              "last_rows": 0, "min_clearance_m": None}
+
+
+def test_qp_ik_cli_self_collision_flags():
+    import argparse
+
+    from idf.errors import ConfigError
+    from services.controller.qp_ik import add_arguments, config_from_args
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    cfg = config_from_args(p.parse_args(["--no-self-collision", "--self-influence", "0.05"]))
+    assert cfg.self_collision is False and cfg.self_influence_m == 0.05
+    assert config_from_args(p.parse_args([])).self_collision is True
+    with pytest.raises(ConfigError, match="self_influence_m"):
+        config_from_args(p.parse_args(["--self-influence", "0.01"]))  # inside the 2 cm margin

@@ -483,3 +483,60 @@ def test_joint_rate_box_brakes_before_the_margin(side):
         q = q + dq * cfg.dt
         assert np.all(sign * (q - target) <= 1e-9), np.max(sign * (q - target))
     assert np.all(np.abs(q - target) < 1e-3)  # and it got there
+
+
+# ------------------------------------------------------------------------------- self-collision
+def test_self_pair_gradients_match_finite_differences(robot):
+    """∂d/∂q of SelfCollisionCheck.within (coal's witness points, joint Jacobians) against central
+    differences of the exact distance of the same link pair."""
+    from idf.self_collision import SelfCollisionCheck
+
+    check = SelfCollisionCheck(robot)
+    rng = np.random.default_rng(5)
+    checked = 0
+    for q in robot.random_configurations(300, rng):
+        near = check.within(q, 0.08)
+        for d, g, pair in zip(near.distances, near.gradients, near.links):
+            if d < 0.005:  # separated pairs only: the distance is smooth there
+                continue
+
+            def dist(qq, pair=tuple(pair)):
+                far = check.within(qq, 0.3)
+                return far.distances[[tuple(p) for p in far.links].index(pair)]
+
+            h = 1e-6
+            fd = np.array([(dist(q + h * e) - dist(q - h * e)) / (2 * h) for e in np.eye(7)])
+            np.testing.assert_allclose(g, fd, atol=1e-7, rtol=1e-6)
+            checked += 1
+        if checked >= 12:
+            break
+    assert checked >= 12
+
+
+def _reach_toward(robot, goal, self_rows: bool, ticks: int = 800):
+    from idf.self_collision import SelfCollisionCheck
+
+    check = SelfCollisionCheck(robot)
+    cfg = QpIkConfig(dt=0.005, orientation_weight=0.0)
+    q, dq, ws, closest = READY.copy(), np.zeros(7), QpWorkspace(), np.inf
+    for _ in range(ticks):
+        pairs = CollisionPairs.from_self(check.within(q, 0.1)) if self_rows else None
+        res = solve_qp_ik(robot, q, goal, cfg, pairs, dq=dq, workspace=ws)
+        assert res.ok
+        dq, q = res.velocity, q + res.dq
+        closest = min(closest, check.evaluate(q).minimum)
+    return closest, float(np.linalg.norm(robot.ee_pose(q)[:3, 3] - goal))
+
+
+def test_self_collision_rows_keep_the_arm_off_itself(robot):
+    """A goal beside the base that the plain QP reaches by folding the hand into link 0/1: with the
+    self rows the arm keeps the margin (2 cm) from itself and still reaches the goal."""
+    goal = np.array([-0.1, 0.1, 0.2])
+    closest_off, err_off = _reach_toward(robot, goal, self_rows=False)
+    closest_on, err_on = _reach_toward(robot, goal, self_rows=True)
+    assert closest_off < 0.0 and err_off < 1e-3  # the plain QP goes through itself
+    assert closest_on >= 0.02 - 1e-3 and err_on < 1e-3
+    from idf.self_collision import SelfPairs
+
+    empty = CollisionPairs.from_self(SelfPairs(np.zeros(0), np.zeros((0, 7)), np.zeros((0, 2), np.int64)))
+    assert len(empty) == 0 and CollisionPairs.concat(None, empty) is empty and CollisionPairs.concat() is None

@@ -1,4 +1,4 @@
-"""Self-collision ground truth (idf/sim/self_collision.py) against pinocchio's own collision
+"""Self-collision ground truth (idf/self_collision.py) against pinocchio's own collision
 pairs, the brute force over every pair, and the simulator evaluating it at every step.
 Real pinocchio + coal."""
 
@@ -11,7 +11,7 @@ import pytest
 from idf.errors import ConfigError
 from idf.robot import Robot, RobotConfig, load_robot, share_dir
 from idf.sim import SimConfig, Simulator, load_scenario
-from idf.sim.self_collision import SelfCollisionCheck
+from idf.self_collision import SelfCollisionCheck
 
 READY = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
 

@@ -174,7 +174,7 @@ def test_episode_control(lockstep):
 def test_metrics_carry_self_collisions_over_zenoh(lockstep):
     """(1.5) A reset into a configuration with two links in contact is counted as a
     self-collision and its clearance (≤ 0) sent; a reset to the scenario's start clears both."""
-    from idf.sim.self_collision import SelfCollisionCheck
+    from idf.self_collision import SelfCollisionCheck
 
     robot = load_robot()
     check = SelfCollisionCheck(robot)

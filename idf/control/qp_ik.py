@@ -128,13 +128,17 @@ class QpIkConfig:
             )
 
 
+SELF = -2  # CollisionPairs.obstacles of a pair of the robot's own links
+
+
 @dataclass(frozen=True)
 class CollisionPairs:
     """M (link, obstacle) pairs: clearance Γ_k(q, y_s) − r_s and its gradient, at the current q.
 
     distances: (M,) m. gradients: (M, dof) ∂Γ/∂q, m/rad. links: (M,) link index k.
-    obstacles: (M,) obstacle (point) index s, −1 when unknown. speeds: (M,) m/s, a bound on how
-    fast obstacle s moves (0: static).
+    obstacles: (M,) obstacle (point) index s, −1 when unknown, ``SELF`` (−2) for a pair of the
+    robot's own links (:func:`CollisionPairs.from_self`; ``links`` is then the pair's second link).
+    speeds: (M,) m/s, a bound on how fast obstacle s moves (0: static).
     """
 
     distances: np.ndarray
@@ -196,6 +200,25 @@ class CollisionPairs:
             validate.array(obstacle_speeds, "obstacle_speeds", (s,)), k)
         return CollisionPairs(d.reshape(-1), g.reshape(s * k, -1), np.tile(np.arange(k), s),
                               np.repeat(np.arange(s), k), sp)
+
+    @staticmethod
+    def from_self(pairs) -> "CollisionPairs":
+        """Self-collision pairs (:meth:`idf.self_collision.SelfCollisionCheck.within`): distance
+        between two links and its gradient; the same velocity-damper row as an obstacle's."""
+        m = len(pairs.distances)
+        return CollisionPairs(pairs.distances, pairs.gradients, np.asarray(pairs.links).reshape(m, 2)[:, 1],
+                              np.full(m, SELF), np.zeros(m))
+
+    @staticmethod
+    def concat(*parts: "CollisionPairs | None") -> "CollisionPairs | None":
+        """The pairs of every part in order (None parts skipped; None if there are none)."""
+        parts = tuple(p for p in parts if p is not None)
+        if len(parts) <= 1:
+            return parts[0] if parts else None
+        out = object.__new__(CollisionPairs)
+        for name in ("distances", "gradients", "links", "obstacles", "speeds"):
+            object.__setattr__(out, name, np.concatenate([getattr(p, name) for p in parts]))
+        return out
 
     def subset(self, index: np.ndarray) -> "CollisionPairs":
         """The pairs at ``index`` (already validated: no checks repeated)."""

@@ -8,7 +8,7 @@ Definitions (times in s of sim time, distances in m):
   (clearance ≥ 0) into collision (clearance < 0) between consecutive evaluations. A long
   contact counts once; ``collision_steps`` counts the physics steps spent in collision and
   ``collision_time`` their duration (steps × dt).
-* ``self_collisions`` — the same for the robot's own links (:mod:`idf.sim.self_collision`):
+* ``self_collisions`` — the same for the robot's own links (:mod:`idf.self_collision`):
   events of two links that can touch going into contact (self-clearance ``≤ 0``), with
   ``self_collision_steps``; ``min_self_clearance`` the episode's smallest self-clearance and
   ``min_self_clearance_links`` its pair of link indices (``inf`` / ``(-1, -1)`` when not watched).
@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from idf.sim.ground_truth import Clearance
-from idf.sim.self_collision import SelfClearance
+from idf.self_collision import SelfClearance
 from idf.sim.scenario import Goal
 
 

@@ -9,7 +9,7 @@ collision or a new minimum clearance below 0.1 m (every step when close, up to e
 ``check_every`` steps when far). Step 0 (after a reset) always evaluates. :attr:`clearance`
 is the latest evaluation (its ``t`` says when). The goal is checked at every step.
 
-Self-collision (:mod:`idf.sim.self_collision`, on by default) has a schedule of its own: the
+Self-collision (:mod:`idf.self_collision`, on by default) has a schedule of its own: the
 distance between two links changes only through the joints between them, at most as fast as a
 robot point moves, so the same bound never misses a contact between two of the robot's links
 and keeps the episode's minimum self-clearance exact below ``self_exact_below``.
@@ -27,7 +27,7 @@ from idf.sim.ground_truth import GroundTruth
 from idf.sim.integrator import CommandMode, IntegratorConfig, JointIntegrator, JointLimits
 from idf.sim.metrics import EpisodeMetrics, MetricsTracker
 from idf.sim.scenario import Scenario
-from idf.sim.self_collision import SelfClearance, SelfCollisionCheck
+from idf.self_collision import SelfClearance, SelfCollisionCheck
 from idf.sim.schedule import CheckSchedule, ScheduleConfig, joint_reach, obstacle_speed
 from idf.sim.world import ObstacleSnapshot, World
 

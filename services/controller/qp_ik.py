@@ -9,6 +9,10 @@ Clocks: ``realtime`` ticks at ``--rate-hz`` (default and floor 200 Hz) on the wa
 ``lockstep`` answers every new state with exactly one command (the simulator advances one
 control period per command), so set ``--dt`` to the simulator's control period.
 
+Self-collision: pairs of the robot's own links closer than ``--self-influence`` (0.1 m) get the
+same velocity-damper row as an obstacle, on their exact distance and its gradient
+(:mod:`idf.self_collision`, computed here, no query); ``--no-self-collision`` leaves them out.
+
 Safe stop: a zero velocity command whenever the state is older than ``--state-timeout``, the
 distance server did not answer within ``--idf-timeout``, the obstacles are older than
 ``--obstacle-timeout`` (when set) or the newest obstacle message was refused, or the QP failed;
@@ -37,6 +41,7 @@ from idf.control.qp_ik import COLLISION_MODES, CollisionPairs, QpIkConfig, QpWor
 from idf.control.tasks import PoseGoal, pose_error
 from idf.errors import ConfigError, IdfError
 from idf.robot import Robot, load_robot
+from idf.self_collision import SelfCollisionCheck
 from services.controller.common import (
     CLOCKS,
     MIN_RATE_HZ,
@@ -79,12 +84,19 @@ class QpIkServiceConfig:
     # "closest": per link its closest obstacle point (one MIN query); "per-sphere": per link and
     # per sphere, eq. (2) verbatim (one GRID query), plus per link the closest cloud point
     obstacle_pairs: str = "closest"
+    # self-collision rows: per pair of the robot's own links closer than self_influence_m, the
+    # obstacles' velocity damper on their exact distance (idf/self_collision.py), margin included
+    self_collision: bool = True
+    self_influence_m: float = 0.1
     controller_id: str = field(default_factory=lambda: f"qp-ik-{os.getpid()}")
     qp: QpIkConfig = QpIkConfig()
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
             raise ConfigError(f"clock: {self.clock!r} unknown; expected one of {CLOCKS}")
+        if not (np.isfinite(self.self_influence_m) and self.self_influence_m > self.qp.collision_margin):
+            raise ConfigError(f"self_influence_m: expected a distance > the margin ({self.qp.collision_margin} m), "
+                              f"got {self.self_influence_m!r}")
         if self.obstacle_pairs not in OBSTACLE_PAIRS:
             raise ConfigError(f"obstacle_pairs: {self.obstacle_pairs!r} unknown; expected one of {OBSTACLE_PAIRS}")
         if not (np.isfinite(self.rate_hz) and self.rate_hz >= MIN_RATE_HZ):
@@ -134,6 +146,9 @@ class QpIkController:
         self.qp_iterations = 0
         self.collision_rows = 0
         self.idf_min_clearance_m = float("inf")  # over the run, as the IDF sees it
+        self.self_check = SelfCollisionCheck(robot) if config.self_collision else None
+        self.self_min_clearance_m = float("inf")  # over the run, of the pairs within the influence distance
+        self.self_rows = 0
         self.errors = (float("nan"), float("nan"))
 
     def set_goal(self, msg) -> None:
@@ -189,6 +204,13 @@ class QpIkController:
                     self.log(f"distance query failed: {exc}")
                 self.last_idf_error = str(exc)
                 reasons.add("idf_unavailable")
+        if not reasons and self.self_check is not None:
+            with self.timer.stage("self"):
+                near = self.self_check.within(q, self.cfg.self_influence_m)
+            self.self_rows = len(near)
+            if len(near):
+                self.self_min_clearance_m = min(self.self_min_clearance_m, float(near.distances.min()))
+                pairs = CollisionPairs.concat(pairs, CollisionPairs.from_self(near))
         if not reasons:
             self.counts["qp_solves"] += 1
             with self.timer.stage("qp"):
@@ -227,10 +249,7 @@ class QpIkController:
             md = self.provider.min_distances(q[None], pts[n_s:], radii[n_s:], True)
             cp = self._aged(CollisionPairs.from_min_distances(md, speeds[n_s:]))
             parts.append(CollisionPairs(cp.distances, cp.gradients, cp.links, cp.obstacles + n_s, cp.speeds))
-        if len(parts) == 1:
-            return parts[0]
-        return CollisionPairs(*(np.concatenate([getattr(p, f) for p in parts])
-                                for f in ("distances", "gradients", "links", "obstacles", "speeds")))
+        return CollisionPairs.concat(*parts)
 
     def report(self) -> dict:
         c = self.counts
@@ -245,6 +264,10 @@ class QpIkController:
             "idf": {"collision_avoidance": self.cfg.collision_avoidance, "obstacle_pairs": self.cfg.obstacle_pairs,
                     "last_error": self.last_idf_error,
                     "min_clearance_m": None if not np.isfinite(self.idf_min_clearance_m) else self.idf_min_clearance_m},
+            "self_collision": {"enabled": self.self_check is not None, "influence_m": self.cfg.self_influence_m,
+                               "last_rows": self.self_rows,
+                               "min_clearance_m": None if not np.isfinite(self.self_min_clearance_m)
+                               else self.self_min_clearance_m},
             "goal": {"set": self.goal is not None, "position_error_m": pos, "orientation_error_rad": rot,
                      "reached": bool(pos <= self.tolerances[0] and rot <= self.tolerances[1])},
         }
@@ -306,6 +329,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--obstacle-pairs", choices=OBSTACLE_PAIRS, default=d.obstacle_pairs,
                    help="closest: per link its closest obstacle (one min query); per-sphere: per link and "
                         "sphere, eq. (2) verbatim (one grid query), plus per link the closest cloud point")
+    p.add_argument("--no-self-collision", dest="self_collision", action="store_false",
+                   help="no constraint rows between the robot's own links")
+    p.add_argument("--self-influence", type=float, default=d.self_influence_m,
+                   help="pairs of the robot's own links closer than this get a constraint, m")
     g = p.add_argument_group("QP (idf.control.qp_ik.QpIkConfig)")
     g.add_argument("--margin", type=float, default=q.collision_margin, help="clearance kept from obstacles, m")
     g.add_argument("--influence-distance", type=float, default=q.influence_distance, help="pairs closer than this get a constraint, m")
@@ -337,7 +364,8 @@ def config_from_args(args: argparse.Namespace) -> QpIkServiceConfig:
         obstacle_timeout_s=args.obstacle_timeout, report_interval_s=args.report_interval,
         duration_s=args.duration, spin_s=args.spin, idf_pipeline=args.idf_pipeline,
         idf_max_age_s=args.idf_max_age, collision_avoidance=args.collision_avoidance,
-        obstacle_pairs=args.obstacle_pairs, qp=qp, **extra,
+        obstacle_pairs=args.obstacle_pairs, self_collision=args.self_collision,
+        self_influence_m=args.self_influence, qp=qp, **extra,
     )
 
 

@@ -69,7 +69,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--check-every", type=int, default=d.check_every,
                    help="longest interval (adaptive) or interval (fixed) between exact evaluations (steps)")
     p.add_argument("--no-self-collision", dest="self_collision", action="store_false",
-                   help="do not watch the robot's own links for contact (idf/sim/self_collision.py)")
+                   help="do not watch the robot's own links for contact (idf/self_collision.py)")
     p.add_argument("--republish", type=float, default=d.republish_s, dest="republish_s",
                    help="re-publish goal, static obstacles, metrics (and the idle lockstep state) every (s)")
     p.add_argument("--rerun-save", metavar="PATH", default=None, help="write a rerun recording (.rrd)")

@@ -1,4 +1,4 @@
-"""Ground-truth self-collision: the exact distance between the robot's own links (coal).
+"""Self-collision: the exact distance between the robot's own links (coal), and its gradient.
 
 The distance function and the controllers see the robot against its environment only; a
 controller can still fold the arm into itself (a sampling MPC explores, and about 6 % of
@@ -18,6 +18,10 @@ of the 44 distance calls instead of all (~4 ms on the 2-core CI box).
 
 Contact: coal reports 0 for meshes in contact (no penetration depth) and a negative distance for
 penetrating primitives (the Panda's finger boxes), so a clearance ``≤ 0`` is a self-collision.
+
+Used by the simulator (:mod:`idf.sim`: the ground truth it counts) and by the QP-IK controller
+(:meth:`SelfCollisionCheck.within`: the pairs closer than an influence distance with their
+distance gradient ∂d/∂q = n·(J(p_b) − J(p_a)) from coal's witness points, as constraint rows).
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from dataclasses import dataclass
 import coal
 import numpy as np
 
-__all__ = ["SelfClearance", "SelfCollisionCheck"]
+__all__ = ["SelfClearance", "SelfCollisionCheck", "SelfPairs"]
 
 
 @dataclass(frozen=True)
@@ -51,6 +55,26 @@ class SelfClearance:
     @staticmethod
     def empty(t: float) -> "SelfClearance":
         return SelfClearance(float(t), float("inf"), (-1, -1))
+
+
+@dataclass(frozen=True)
+class SelfPairs:
+    """The link pairs closer than an influence distance at one configuration.
+
+    distances: (M,) m; gradients: (M, dof) ∂d/∂q, m/rad; links: (M, 2) link indices
+    (distance-function order).
+    """
+
+    distances: np.ndarray
+    gradients: np.ndarray
+    links: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.distances)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 class SelfCollisionCheck:
@@ -100,6 +124,53 @@ class SelfCollisionCheck:
             if d < best:
                 best, arg = d, int(i)
         return SelfClearance(float(t), float(best), self._link_pairs[arg], n)
+
+    def within(self, q: np.ndarray, influence: float) -> SelfPairs:
+        """Every pair closer than ``influence`` (m) at ``q`` (rad): its distance and gradient.
+
+        Per link pair the closest of its object pairs (a link pair is one constraint). The
+        gradient moves coal's witness points apart along their separation ``n``; for a pair in
+        contact (no separation) ``n`` is the direction between the objects' ball centers.
+        """
+        import pinocchio as pin
+
+        n_dof = self.robot.dof
+        empty = SelfPairs(np.zeros(0), np.zeros((0, n_dof)), np.zeros((0, 2), np.int64))
+        if not len(self.pairs):
+            return empty
+        placements = self.robot.geometry_placements(q)
+        world = np.array([placements[int(g)].act(c) for g, c in zip(self._gids, self._center)])
+        bound = np.linalg.norm(world[self._slots[:, 0]] - world[self._slots[:, 1]], axis=1) - self._radius_sum
+        best: dict[tuple[int, int], tuple[float, int, np.ndarray, np.ndarray]] = {}
+        for i in np.flatnonzero(bound < influence):
+            d = self.pair_distance(placements, int(i))
+            key = self._link_pairs[i]
+            if d < influence and (key not in best or d < best[key][0]):
+                best[key] = (d, int(i), np.array(self._result.getNearestPoint1()),
+                             np.array(self._result.getNearestPoint2()))
+        if not best:
+            return empty
+        model, data = self.robot.model, self.robot.data
+        pin.computeJointJacobians(model, data, np.asarray(q, np.float64))
+        objects = self.robot.geom_model.geometryObjects
+
+        def point_jacobian(gid: int, p: np.ndarray) -> np.ndarray:
+            jid = int(objects[gid].parentJoint)
+            jac = pin.getJointJacobian(model, data, jid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+            return jac[:3] - _skew(p - data.oMi[jid].translation) @ jac[3:]
+
+        dist, grads, links = [], [], []
+        for key, (d, i, pa, pb) in sorted(best.items()):
+            sep = pb - pa
+            if d <= 0.0 or np.linalg.norm(sep) < 1e-9:  # in contact: no witness direction
+                sa, sb = self._slots[i]
+                sep = world[sb] - world[sa]
+            n = sep / max(np.linalg.norm(sep), 1e-12)
+            a, b = (int(g) for g in self.pairs[i])
+            grads.append(n @ (point_jacobian(b, pb) - point_jacobian(a, pa)))
+            dist.append(d)
+            links.append(key)
+        return SelfPairs(np.array(dist), np.array(grads), np.array(links, np.int64))
 
     def brute_force(self, q: np.ndarray) -> np.ndarray:
         """Every pair's distance (m), shape (pairs,): the reference :meth:`evaluate` prunes."""
