@@ -1,9 +1,9 @@
 """Self-collision: the exact distance between the robot's own links (coal), and its gradient.
 
-The distance function and the controllers see the robot against its environment only; a
-controller can still fold the arm into itself (a sampling MPC explores, and about 6 % of
-configurations drawn uniformly within the Panda's joint limits have two links in contact). The
-simulator therefore watches the robot's own links too, with the same exactness as the obstacles.
+The learned distance function sees the robot against its environment only; a controller can
+still fold the arm into itself (a sampling MPC explores, and about 6 % of configurations drawn
+uniformly within the Panda's joint limits have two links in contact). The simulator therefore
+watches the robot's own links too, with the same exactness as the obstacles.
 
 Pairs: :attr:`idf.robot.Robot.self_collision_pairs` — collision objects on links moved by
 different joints, minus the pairs the robot's SRDF disables (adjacent links, and pairs never in
@@ -12,9 +12,10 @@ contact within the joint limits; for the Panda 44 object pairs across 13 link pa
 Exactness at a fraction of the cost: every object has a bounding ball (its local AABB's), so
 ``|c_a − c_b| − r_a − r_b`` bounds a pair's distance from below. The pairs are visited in the
 order of that bound and coal's exact mesh–mesh distance is computed until the next bound is no
-smaller than the best distance found — the minimum is the brute force's (``tests/test_sim_core``
-checks it against pinocchio's own pair evaluation), and a typical configuration needs a handful
-of the 44 distance calls instead of all (~4 ms on the 2-core CI box).
+smaller than the best distance found — the minimum is the brute force's
+(``tests/test_self_collision.py`` checks it against pinocchio's own pair evaluation), and a
+typical configuration needs ~8 of the 44 distance calls (``make bench-self-collision``: 5.7× less
+time than all of them on the 2-core CI box).
 
 Contact: coal reports 0 for meshes in contact (no penetration depth) and a negative distance for
 penetrating primitives (the Panda's finger boxes), so a clearance ``≤ 0`` is a self-collision.
@@ -108,13 +109,18 @@ class SelfCollisionCheck:
                                    self._geometry[sb], coal.Transform3s(pb.rotation, pb.translation),
                                    self._request, self._result))
 
+    def _bounds(self, q: np.ndarray):
+        """Object placements at ``q``, ball centers (world), and every pair's lower bound (m)."""
+        placements = self.robot.geometry_placements(q)
+        world = np.array([placements[int(g)].act(c) for g, c in zip(self._gids, self._center)])
+        bound = np.linalg.norm(world[self._slots[:, 0]] - world[self._slots[:, 1]], axis=1) - self._radius_sum
+        return placements, world, bound
+
     def evaluate(self, q: np.ndarray, t: float = 0.0) -> SelfClearance:
         """The self-clearance at configuration ``q`` (rad)."""
         if not len(self.pairs):
             return SelfClearance.empty(t)
-        placements = self.robot.geometry_placements(q)
-        world = np.array([placements[int(g)].act(c) for g, c in zip(self._gids, self._center)])
-        bound = np.linalg.norm(world[self._slots[:, 0]] - world[self._slots[:, 1]], axis=1) - self._radius_sum
+        placements, _, bound = self._bounds(q)
         best, arg, n = np.inf, -1, 0
         for i in np.argsort(bound, kind="stable"):
             if bound[i] >= best:
@@ -138,9 +144,7 @@ class SelfCollisionCheck:
         empty = SelfPairs(np.zeros(0), np.zeros((0, n_dof)), np.zeros((0, 2), np.int64))
         if not len(self.pairs):
             return empty
-        placements = self.robot.geometry_placements(q)
-        world = np.array([placements[int(g)].act(c) for g, c in zip(self._gids, self._center)])
-        bound = np.linalg.norm(world[self._slots[:, 0]] - world[self._slots[:, 1]], axis=1) - self._radius_sum
+        placements, world, bound = self._bounds(q)
         best: dict[tuple[int, int], tuple[float, int, np.ndarray, np.ndarray]] = {}
         for i in np.flatnonzero(bound < influence):
             d = self.pair_distance(placements, int(i))

@@ -23,11 +23,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from idf.errors import ConfigError
+from idf.self_collision import SelfClearance, SelfCollisionCheck
 from idf.sim.ground_truth import GroundTruth
 from idf.sim.integrator import CommandMode, IntegratorConfig, JointIntegrator, JointLimits
 from idf.sim.metrics import EpisodeMetrics, MetricsTracker
 from idf.sim.scenario import Scenario
-from idf.self_collision import SelfClearance, SelfCollisionCheck
 from idf.sim.schedule import CheckSchedule, ScheduleConfig, joint_reach, obstacle_speed
 from idf.sim.world import ObstacleSnapshot, World
 
