@@ -28,8 +28,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from idf.sim.ground_truth import Clearance
 from idf.self_collision import SelfClearance
+from idf.sim.ground_truth import Clearance
 from idf.sim.scenario import Goal
 
 
