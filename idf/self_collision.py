@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import coal
 import numpy as np
+import pinocchio as pin
 
 __all__ = ["SelfClearance", "SelfCollisionCheck", "SelfPairs"]
 
@@ -74,10 +75,6 @@ class SelfPairs:
         return len(self.distances)
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 class SelfCollisionCheck:
     """Exact self-clearance of ``robot`` (shares its pinocchio data: one thread)."""
 
@@ -86,8 +83,7 @@ class SelfCollisionCheck:
         self.pairs = np.array(robot.self_collision_pairs, dtype=np.int64).reshape(-1, 2)
         objects = robot.geom_model.geometryObjects
         self._gids = np.unique(self.pairs) if len(self.pairs) else np.zeros(0, np.int64)
-        slot = {int(g): i for i, g in enumerate(self._gids)}
-        self._slots = np.vectorize(slot.__getitem__, otypes=[np.int64])(self.pairs) if len(self.pairs) else self.pairs
+        self._slots = np.searchsorted(self._gids, self.pairs)  # pair → rows of the involved objects
         self._geometry = [objects[int(g)].geometry for g in self._gids]
         centers, radii = [], []
         for geometry in self._geometry:
@@ -138,8 +134,6 @@ class SelfCollisionCheck:
         gradient moves coal's witness points apart along their separation ``n``; for a pair in
         contact (no separation) ``n`` is the direction between the objects' ball centers.
         """
-        import pinocchio as pin
-
         n_dof = self.robot.dof
         empty = SelfPairs(np.zeros(0), np.zeros((0, n_dof)), np.zeros((0, 2), np.int64))
         if not len(self.pairs):
@@ -161,7 +155,7 @@ class SelfCollisionCheck:
         def point_jacobian(gid: int, p: np.ndarray) -> np.ndarray:
             jid = int(objects[gid].parentJoint)
             jac = pin.getJointJacobian(model, data, jid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-            return jac[:3] - _skew(p - data.oMi[jid].translation) @ jac[3:]
+            return jac[:3] - pin.skew(p - data.oMi[jid].translation) @ jac[3:]
 
         dist, grads, links = [], [], []
         for key, (d, i, pa, pb) in sorted(best.items()):

@@ -175,11 +175,10 @@ def test_metrics_carry_self_collisions_over_zenoh(lockstep):
     """(1.5) A reset into a configuration with two links in contact is counted as a
     self-collision and its clearance (≤ 0) sent; a reset to the scenario's start clears both."""
     from idf.self_collision import SelfCollisionCheck
+    from tests.test_self_collision import _colliding
 
     robot = load_robot()
-    check = SelfCollisionCheck(robot)
-    rng = np.random.default_rng(8)
-    folded = next(q for q in robot.random_configurations(400, rng) if check.evaluate(q).collision)
+    folded = _colliding(robot, SelfCollisionCheck(robot), 1, 8)[0]
     c = lockstep.client
     r = c.reset(folded)
     assert r.metrics.self_collision_count == 1 and r.metrics.min_self_clearance_m <= 0.0

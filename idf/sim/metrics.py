@@ -67,6 +67,16 @@ class EpisodeMetrics:
         return asdict(self)
 
 
+def _count_contact(m: dict, hit: bool, steps: int, events: str, steps_key: str, inside: str) -> None:
+    """One evaluation's contact bookkeeping: ``steps`` more steps in contact while ``hit``, one
+    more event when free → contact (a long contact counts once)."""
+    if hit:
+        m[steps_key] += int(steps)
+        if not m[inside]:
+            m[events] += 1
+    m[inside] = hit
+
+
 @dataclass
 class MetricsTracker:
     """Accumulates :class:`EpisodeMetrics` from per-step goal checks and clearance results."""
@@ -126,20 +136,15 @@ class MetricsTracker:
             m["min_clearance"] = cmin
             m["min_clearance_link"] = clearance.closest_link
             m["min_clearance_time"] = float(clearance.t)
-        hit = clearance.collision
-        if hit:
-            m["collision_steps"] += int(steps)
-            m["collision_time"] = m["collision_steps"] * float(dt)
-            if not m["in_collision"]:
-                m["collisions"] += 1
-        m["in_collision"] = hit
+        _count_contact(m, clearance.collision, steps, "collisions", "collision_steps", "in_collision")
+        m["collision_time"] = m["collision_steps"] * float(dt)
 
     @property
     def min_self_clearance(self) -> float:
         return self._m["min_self_clearance"]
 
-    def update_self_clearance(self, clearance: SelfClearance, steps: int, dt: float) -> None:
-        """Record one self-clearance evaluation standing for ``steps`` physics steps of ``dt`` s."""
+    def update_self_clearance(self, clearance: SelfClearance, steps: int) -> None:
+        """Record one self-clearance evaluation standing for ``steps`` physics steps."""
         if self._m["done"]:
             return
         m = self._m
@@ -147,12 +152,7 @@ class MetricsTracker:
         if clearance.minimum < m["min_self_clearance"]:
             m["min_self_clearance"] = clearance.minimum
             m["min_self_clearance_links"] = tuple(clearance.links)
-        hit = clearance.collision
-        if hit:
-            m["self_collision_steps"] += int(steps)
-            if not m["in_self_collision"]:
-                m["self_collisions"] += 1
-        m["in_self_collision"] = hit
+        _count_contact(m, clearance.collision, steps, "self_collisions", "self_collision_steps", "in_self_collision")
 
     def snapshot(self) -> EpisodeMetrics:
         return EpisodeMetrics(**self._m)

@@ -201,8 +201,7 @@ class Simulator:
             self.self_clearance = self.self_check.evaluate(q, t)
             self.self_evaluations += 1
             fixed = self.config.check_mode == "fixed"
-            self.metrics_tracker.update_self_clearance(self.self_clearance, self.config.check_every if fixed else 1,
-                                                       self.config.dt)
+            self.metrics_tracker.update_self_clearance(self.self_clearance, self.config.check_every if fixed else 1)
             self._next_self_check = it.steps + self.self_schedule.interval(
                 self.self_clearance.minimum, it.qd, self.metrics_tracker.min_self_clearance)
         self.metrics_tracker.update_goal(t, it.steps, self.robot.ee_pose(q))
