@@ -10,7 +10,11 @@ Two ratios, each against its baseline measured in the same run:
 * an episode: the simulator's own schedule against evaluating at every physics step, for the
   arm swept at constant joint velocity from the ready pose into contact and back (the test's
   sweep), and the cost of the watch on a plain 1 kHz run of the fig2 scene (the simulator's wall
-  time with it on against off).
+  time with it on against off);
+* MPPI's self-collision term (the sphere lower bound, idf/control/self_distance.py): per rollout
+  state, the batched spheres at N·H = 15 000 states against the exact bound-ordered evaluation
+  (the baseline above) on a subset, the bound's tightness against coal at close range, and one
+  MPPI step (N = 500, H = 30, no obstacles) with the term against without.
 """
 
 from __future__ import annotations
@@ -41,6 +45,54 @@ def _sweep(sim, start, target, steps):
     for _ in range(steps):
         sim.command("velocity", v)
         sim.step(1)
+
+
+def _mppi_term(robot, check, configs: int) -> dict:
+    import torch
+
+    from idf.control.mppi import CostConfig, Mppi, MppiConfig
+    from idf.control.self_distance import SelfDistance
+
+    sd = SelfDistance(robot)
+    rng = np.random.default_rng(1)
+    states = READY + 0.4 * rng.standard_normal((15000, robot.dof))  # rollouts spread around a pose
+    qt = torch.tensor(states, dtype=torch.float32)
+    sd.link_pair_distances(qt)
+    t0 = time.perf_counter()
+    for _ in range(5):
+        sd.link_pair_distances(qt)
+    batched_s = (time.perf_counter() - t0) / 5 / len(states)
+    exact_s = _per_call(check.evaluate, states[:300])
+    # tightness per link pair against coal (uniform configurations)
+    link_of = robot.geometry_link
+    gaps, violations = [], 0
+    qs = robot.random_configurations(min(configs, 500), np.random.default_rng(2))
+    bounds = sd.link_pair_distances(torch.tensor(qs, dtype=torch.float64)).numpy()
+    for q, bound in zip(qs, bounds):
+        per_link: dict = {}
+        for d, (a, b) in zip(check.brute_force(q), check.pairs):
+            key = (link_of[int(a)], link_of[int(b)])
+            per_link[key] = min(per_link.get(key, np.inf), d)
+        for p, key in enumerate(map(tuple, sd.link_pairs)):
+            violations += int(bound[p] > max(per_link[key], 0.0) + 1e-9)
+            if per_link[key] < 0.1:
+                gaps.append(per_link[key] - bound[p])
+    steps = {}
+    for w in (0.0, CostConfig().self_collision, 0.0, CostConfig().self_collision):  # alternated: best of two
+        m = Mppi(robot, None, MppiConfig(cost=CostConfig(self_collision=w)))
+        goal = robot.ee_pose(READY)[:3, 3] + np.array([0.2, 0.1, -0.1])
+        for _ in range(3):
+            m.step(READY, np.zeros(robot.dof), goal)
+        t0 = time.perf_counter()
+        for _ in range(10):
+            m.step(READY, np.zeros(robot.dof), goal)
+        key = "on" if w else "off"
+        steps[key] = min(steps.get(key, np.inf), (time.perf_counter() - t0) / 10)
+    return {"balls": sd.spheres.count, "link_pairs": len(sd.link_pairs), "states": len(states),
+            "batched_us_per_state": batched_s * 1e6, "exact_us_per_state": exact_s * 1e6, "speedup": exact_s / batched_s,
+            "gap_median_m": float(np.median(gaps)), "gap_p90_m": float(np.percentile(gaps, 90)),
+            "close_pairs": len(gaps), "bound_violations": violations,
+            "step_on_ms": steps["on"] * 1e3, "step_off_ms": steps["off"] * 1e3, "step_ratio": steps["on"] / steps["off"]}
 
 
 def main() -> int:
@@ -87,6 +139,7 @@ def main() -> int:
             e = episode["on" if on else "off"]
             e["wall_s"] = min(e["wall_s"], time.perf_counter() - t0)
             e["self_evaluations"] = sim.self_evaluations
+    mppi = _mppi_term(robot, check, args.configs)
     doc = {
         "bench": "self-collision", "date": date.today().isoformat(), "host": platform.node(), "cpus": os.cpu_count(),
         "machine": platform.processor() or platform.machine(), "pairs": int(len(check.pairs)),
@@ -100,12 +153,16 @@ def main() -> int:
                                        "same_result": all(sweep["adaptive"][k] == sweep["fixed"][k] for k in
                                                           ("self_collisions", "self_collision_steps", "min_self_clearance_m"))},
         "fig2_3s_at_rest": episode | {"overhead": episode["on"]["wall_s"] / episode["off"]["wall_s"]},
+        "mppi_sphere_term": mppi,
     }
     write_result(out, doc)
     r, s = doc["random"], doc["sweep_into_contact"]
     print(f"per evaluation: {r['pruned_ms']:.3f} ms vs brute force {r['brute_force_ms']:.3f} ms ({r['speedup']:.1f}x), "
           f"{r['mean_pairs_evaluated']:.1f} of {doc['pairs']} pairs; sweep: {s['evaluations_saved']:.1f}x fewer evaluations, "
           f"same result {s['same_result']}; fig2 at rest: {doc['fig2_3s_at_rest']['overhead']:.3f}x the sim's wall time")
+    print(f"MPPI sphere term: {mppi['batched_us_per_state']:.2f} us/state batched vs exact {mppi['exact_us_per_state']:.0f} "
+          f"us/state ({mppi['speedup']:.0f}x); gap to coal below 10 cm: median {mppi['gap_median_m'] * 100:.1f} cm, "
+          f"violations {mppi['bound_violations']}; MPPI step {mppi['step_on_ms']:.1f} vs {mppi['step_off_ms']:.1f} ms")
     return 0
 
 

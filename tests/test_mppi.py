@@ -798,6 +798,9 @@ def test_service_flags_build_the_config():
     assert config_from_args(p.parse_args(["--rollout-impl", "torch"])).mppi.rollout_impl == "torch"
     assert config_from_args(p.parse_args(["--min-std", "0.02"])).mppi.min_std == 0.02
     assert config_from_args(p.parse_args(["--precision-std", "0.1"])).mppi.precision_std == 0.1
+    assert config_from_args(p.parse_args(["--no-self-collision"])).mppi.cost.self_collision == 0.0
+    own = config_from_args(p.parse_args(["--self-collision-weight", "50", "--self-collision-margin", "0.03"])).mppi.cost
+    assert (own.self_collision, own.self_collision_margin) == (50.0, 0.03)
     with pytest.raises(SystemExit):
         p.parse_args(["--heuristic", "maybe"])
 

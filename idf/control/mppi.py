@@ -22,7 +22,9 @@ horizon step, mean μ_h and standard deviation σ_h (H, dof). One :meth:`Mppi.st
    launch, :mod:`idf.control.rollout_warp`; the "rollout" evaluation of eq. (4) stays in torch);
 5. **FK** of the end effector for all N·H states (:class:`~idf.control.batched_fk.BatchedFK`);
 6. **cost** per state (see :class:`CostConfig`), discounted by γ^h, plus terminal terms: the
-   terms that need no distances first, while the collision query (7) is in flight;
+   terms that need no distances first, while the collision query (7) is in flight — among them
+   self-collision, a hinge on the sphere lower bound of each link pair's distance
+   (:mod:`idf.control.self_distance`);
 7. **collision** query: per state and link, min over obstacle spheres of Γ − r (no gradients),
    on a worker thread while FK and the other costs are computed (``overlap_query``); obstacles
    are taken as static over the horizon (their current positions), or, with
@@ -60,6 +62,7 @@ from idf import validate
 from idf.control.batched_fk import BatchedFK, rotation_error
 from idf.control.provider import DistanceProvider, MinDistances
 from idf.control.rollout_warp import Reprojection, sample_rollout_warp
+from idf.control.self_distance import SelfDistance
 from idf.control.tasks import PoseGoal
 from idf.control.reprojection import (
     ClosestPair,
@@ -98,16 +101,22 @@ class CostConfig:
     terminal_velocity: float = 30.0
     collision: float = 5000.0  # [cost] per link and state at Γ − r = 0, linear hinge
     collision_margin: float = 0.05  # [m] the hinge starts at Γ − r = margin
+    # [cost] per link pair and state at a sphere self-distance of 0 (linear hinge; 0: no term). The
+    # spheres (idf.spheres) bound the exact distance from below, by ~4 cm at close range on the Panda,
+    # so the hinge's start sits at roughly margin + 4 cm of true clearance.
+    self_collision: float = 5000.0
+    self_collision_margin: float = 0.01  # [m]
     control: float = 0.0  # [cost]/[(rad/s²)²] on ‖u‖²
     discount: float = 0.98  # γ
 
     def __post_init__(self) -> None:
         for name in ("position", "orientation", "terminal", "joint_limit", "joint_limit_margin", "stop",
-                     "stop_deceleration", "terminal_velocity", "collision", "control"):
+                     "stop_deceleration", "terminal_velocity", "collision", "self_collision", "control"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):  # NaN, inf refused
                 raise ConfigError(f"cost.{name}: {getattr(self, name)}, expected finite and ≥ 0")
-        if not (math.isfinite(self.collision_margin) and self.collision_margin > 0):
-            raise ConfigError(f"cost.collision_margin: {self.collision_margin} m, expected > 0")
+        for name in ("collision_margin", "self_collision_margin"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ConfigError(f"cost.{name}: {getattr(self, name)} m, expected > 0")
         if not 0 < self.discount <= 1:
             raise ConfigError(f"cost.discount: {self.discount}, expected in (0, 1]")
 
@@ -232,6 +241,9 @@ class MppiStep:
     timing: dict[str, float]  # [s] per stage (STAGES) and "total"
     query_s: float = float("nan")  # [s] duration of the rollout distance query itself (overlapped)
     query_compute_s: float = float("nan")  # [s] of which the server's compute (decode → encode), if known
+    # [m] the plan's (the mean particle's rollout) smallest sphere self-distance (a lower bound of
+    # the exact one; inf without the self-collision term)
+    plan_self_distance: float = float("inf")
 
 
 def rollout(
@@ -329,6 +341,9 @@ class Mppi:
         self.device = resolve_device(device)
         self.dof = robot.dof
         self.fk = BatchedFK(robot)
+        # the robot against itself: a sphere lower bound per link pair for every rollout state
+        self.self_distance = (SelfDistance(robot, self.fk)
+                              if self.cfg.cost.self_collision > 0 and robot.self_collision_pairs else None)
         dev, f32 = self.device, torch.float32
         t = lambda a: torch.as_tensor(np.asarray(a, np.float64), dtype=f32, device=dev)  # noqa: E731
         acc = np.full(self.dof, self.cfg.max_acceleration)
@@ -521,8 +536,8 @@ class Mppi:
         p_goal: torch.Tensor,
         R_goal: torch.Tensor | None,
     ) -> dict[str, torch.Tensor]:
-        """The weighted, discounted per-term (N,) costs that need no distances (goal, limits,
-        stopping, control, terminal): computed while the rollout distance query is in flight."""
+        """The weighted, discounted per-term (N,) costs that need no distance query (goal, limits,
+        stopping, self-collision, control, terminal): computed while the rollout query is in flight."""
         c = self.cfg.cost
         goal = c.position * (p_ee - p_goal).norm(dim=-1)
         if R_goal is not None:
@@ -532,6 +547,11 @@ class Mppi:
         excess = (qd.abs() - c.stop_deceleration * self.t_left[:, None]).clamp_min(0)
         stop = c.stop * (excess * excess).sum(-1)
         terms = {"goal": goal, "joint_limits": limits, "stop": stop}
+        if self.self_distance is not None:  # (N, H, link pairs) m, hinge summed over the pairs
+            d_self = self.self_distance.link_pair_distances(q)
+            self._plan_self = d_self[0].min()
+            m = c.self_collision_margin
+            terms["self_collision"] = c.self_collision * ((m - d_self).clamp_min(0) / m).sum(-1)
         if c.control:
             terms["control"] = c.control * (u * u).sum(-1)
         out = {k: (v * self.discount).sum(-1) for k, v in terms.items()}
@@ -680,11 +700,12 @@ class Mppi:
             self.std = torch.maximum(var.sqrt(), floor).clamp(max=cfg.max_std)
         action = torch.maximum(torch.minimum(self.mean[0], self.a_max), -self.a_max)
         best_terms = torch.stack(list(terms.values()))[:, torch.argmin(total)]
-        stats = torch.stack([cmin, total.mean(), dist.min() if dist is not None else total.new_tensor(math.inf)])
+        stats = torch.stack([cmin, total.mean(), dist.min() if dist is not None else total.new_tensor(math.inf),
+                             self._plan_self if self.self_distance is not None else total.new_tensor(math.inf)])
         # one device → host copy (and sync) for everything the step reports
         packed = torch.cat([action, stats, best_terms]).cpu().numpy()
         action_np = packed[: self.dof].astype(np.float64)
-        stats_np, best_np = packed[self.dof : self.dof + 3], packed[self.dof + 3 :]
+        stats_np, best_np = packed[self.dof : self.dof + 4], packed[self.dof + 4 :]
         sw.lap("update")
         self.iteration += 1
         dt0 = cfg.control_dt
@@ -704,4 +725,5 @@ class Mppi:
             timing=sw.total(),
             query_s=self.last_query_s if points is not None else float("nan"),
             query_compute_s=self.last_query_compute_s if points is not None else float("nan"),
+            plan_self_distance=float(stats_np[3]),
         )

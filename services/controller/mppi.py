@@ -145,6 +145,7 @@ class MppiController:
         self.last_idf_error = ""
         self.fc_sum = 0.0
         self.min_rollout_distance_m = float("inf")
+        self.min_plan_self_m = float("inf")  # the plans' smallest sphere self-distance
         self.last_step: MppiStep | None = None
         self.errors = (float("nan"), float("nan"))
 
@@ -249,6 +250,7 @@ class MppiController:
             self.counts["heuristic_active"] += 1
         self.fc_sum += step.fc
         self.min_rollout_distance_m = min(self.min_rollout_distance_m, step.min_rollout_distance)
+        self.min_plan_self_m = min(self.min_plan_self_m, step.plan_self_distance)
         T = self.robot.ee_pose(q)
         pos = float(np.linalg.norm(T[:3, 3] - self.goal.position))
         rot = 0.0
@@ -279,6 +281,10 @@ class MppiController:
                      "device": str(self.mppi.device), "heuristic": mcfg.heuristic.enabled,
                      "last_cost_min": None if self.last_step is None else self.last_step.cost_min},
             "heuristic": {"active_fraction": c["heuristic_active"] / its, "mean_fc": self.fc_sum / its},
+            "self_collision": {"enabled": self.mppi.self_distance is not None,
+                               "weight": mcfg.cost.self_collision, "margin_m": mcfg.cost.self_collision_margin,
+                               "min_plan_sphere_distance_m": None if not np.isfinite(self.min_plan_self_m)
+                               else self.min_plan_self_m},
             "idf": {"last_error": self.last_idf_error,
                     "min_rollout_distance_m": None if not np.isfinite(self.min_rollout_distance_m)
                     else self.min_rollout_distance_m},
@@ -376,6 +382,12 @@ def add_mppi_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--collision-weight", type=float, default=c.collision, help="cost per link and state at Γ − r = 0")
     g.add_argument("--collision-margin", type=float, default=c.collision_margin, help="m, the collision hinge starts here")
     g.add_argument("--orientation-weight", type=float, default=c.orientation, help="0: position only")
+    g.add_argument("--self-collision-weight", type=float, default=c.self_collision,
+                   help="cost per link pair and state at a sphere self-distance of 0 (idf.spheres; 0: no term)")
+    g.add_argument("--self-collision-margin", type=float, default=c.self_collision_margin,
+                   help="m, the self-collision hinge starts here (on the spheres' lower bound)")
+    g.add_argument("--no-self-collision", dest="self_collision_weight", action="store_const", const=0.0,
+                   help="no self-collision term (= --self-collision-weight 0)")
     g = p.add_argument_group("heuristic, eq. (4) (idf.control.reprojection.HeuristicConfig)")
     g.add_argument("--heuristic", type=_on_off, default=h.enabled, metavar="on|off", help="IDF-gradient reprojection of the samples")
     g.add_argument("--heuristic-mode", choices=HEURISTIC_MODES, default=h.mode)
@@ -397,7 +409,9 @@ def config_from_args(args: argparse.Namespace) -> MppiServiceConfig:
                                 steps=args.heuristic_steps, evaluation=args.heuristic_evaluation,
                                 fraction=args.heuristic_fraction, lookahead=args.heuristic_lookahead)
     cost = dataclasses.replace(CostConfig(), collision=args.collision_weight,
-                               collision_margin=args.collision_margin, orientation=args.orientation_weight)
+                               collision_margin=args.collision_margin, orientation=args.orientation_weight,
+                               self_collision=args.self_collision_weight,
+                               self_collision_margin=args.self_collision_margin)
     mppi = MppiConfig(particles=args.particles, horizon=args.horizon, dt=args.dt, control_dt=args.control_dt,
                       temperature=args.temperature, init_std=args.init_std, min_std=args.min_std,
                       precision_std=args.precision_std,
