@@ -13,15 +13,15 @@ coal over thousands of configurations), and a state the spheres call clear is cl
 Fitting (deterministic, from the geometry alone, ~0.1 s an object): a box gets the ball of its
 8 corners (a ball holding a convex set's corners holds the set). A mesh gets ``per_mesh`` centers
 inside it (k-means of a grid of interior points: deep centers bulge least beyond a face); its
-triangles are cut into pieces of at most 1 cm, each piece goes to the nearest center, and each
-ball's radius reaches the farthest vertex of its pieces. A ball is convex, so it holds the pieces
+triangles are cut into pieces of at most 1 cm, each piece goes to the center its farthest vertex is
+nearest to, and each ball's radius reaches the farthest vertex of its pieces. A ball is convex, so it holds the pieces
 whose vertices it holds: the balls cover the surface, and two solids' distance (or first contact)
 is attained on their surfaces.
 
 How loose: on the Panda (4 balls a link mesh, 1 a finger box: 36 balls), for link pairs closer
-than 10 cm the spheres' distance is 4.4 cm below coal's in the median (6.7 cm at p90; 300 uniform
-configurations); 16 balls a mesh only bring that to 4.2 cm — the meshes' flat faces and edges,
-not the count, set it. A cost on it is conservative by that much.
+than 10 cm the spheres' distance is 4.2 cm below coal's in the median (6.9 cm at p90; 300 uniform
+configurations); more balls do not tighten it (8 a mesh: 4.5 cm) — the meshes' flat faces and
+edges, not the count, set it. A cost on it is conservative by that much.
 
 Frames: centers in the parent joint's frame (m), the frames of :class:`~idf.control.batched_fk.BatchedFK`.
 """
@@ -122,8 +122,8 @@ def fit_spheres(geometry, per_mesh: int = 4, grid: float = 0.01, piece: float = 
 
     A box gets the ball of its corners. A mesh: ``per_mesh`` centers from k-means of a ``grid``
     (m) of points inside its hull (deep centers bulge least beyond a face); its surface cut into
-    triangles no longer than ``piece`` (m), each given to the nearest center; each ball's radius
-    reaches the farthest vertex of its triangles.
+    triangles no longer than ``piece`` (m), each given to the center its farthest vertex is
+    nearest to; each ball's radius reaches the farthest vertex of its triangles.
     """
     if per_mesh < 1 or not grid > 0 or not piece > 0:
         raise ConfigError(f"fit_spheres: per_mesh {per_mesh} (≥ 1), grid {grid} m and piece {piece} m (> 0)")
@@ -133,7 +133,9 @@ def fit_spheres(geometry, per_mesh: int = 4, grid: float = 0.01, piece: float = 
         return c[None], np.array([r])
     centers = _kmeans(_interior_grid(v, grid), per_mesh)
     pieces = _subdivide(v, tris, piece)
-    label = np.argmin(((pieces.mean(1)[:, None] - centers[None]) ** 2).sum(-1), 1)
+    # each piece to the center its farthest vertex is nearest to (the ball it grows least)
+    reach = np.sqrt(((pieces[:, :, None] - centers[None, None]) ** 2).sum(-1)).max(1)  # (pieces, k)
+    label = np.argmin(reach, 1)
     keep = [i for i in range(len(centers)) if np.any(label == i)]
     radii = [float(np.sqrt(((pieces[label == i].reshape(-1, 3) - centers[i]) ** 2).sum(1)).max()) for i in keep]
     return centers[keep], np.array(radii)

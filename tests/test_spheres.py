@@ -59,7 +59,7 @@ def test_every_objects_surface_lies_inside_its_balls(robot):
 def test_sphere_distance_bounds_coal_from_below_and_is_not_vacuous(robot, spheres):
     """Per link pair over 300 uniform configurations (~6 % in self-contact): the spheres' distance
     never exceeds coal's exact one, is ≤ 0 whenever coal reports contact, and stays within a few
-    centimetres of it at close range (median gap 4.4 cm measured; a model of huge balls fails)."""
+    centimetres of it at close range (median gap 4.2 cm measured; a model of huge balls fails)."""
     check = SelfCollisionCheck(robot.copy())
     link_of = robot.geometry_link
     qs = robot.random_configurations(300, np.random.default_rng(2))
@@ -87,9 +87,11 @@ def test_sphere_distance_bounds_coal_from_below_and_is_not_vacuous(robot, sphere
 
 
 @pytest.mark.parametrize("method", ["groups", "gather"])
-def test_batched_self_distance_matches_the_reference(robot, spheres, method):
-    """Torch (float64, any batch shape, both evaluation paths) = the per-configuration pinocchio
-    reference of the same spheres."""
+def test_batched_self_distance_matches_the_reference(robot, spheres, method, monkeypatch):
+    """Torch (float64, any batch shape, both evaluation paths, in chunks too) = the
+    per-configuration pinocchio reference of the same spheres."""
+    from idf.control import self_distance
+
     sd = SelfDistance(robot, method=method)
     qs = robot.random_configurations(40, np.random.default_rng(3))
     ref = np.array([spheres.link_pair_distances(spheres.world_centers(robot, q)) for q in qs])
@@ -98,6 +100,9 @@ def test_batched_self_distance_matches_the_reference(robot, spheres, method):
     np.testing.assert_allclose(out.reshape(40, -1).numpy(), ref, atol=1e-12)
     out32 = sd.link_pair_distances(torch.tensor(qs, dtype=torch.float32))
     np.testing.assert_allclose(out32.numpy(), ref, atol=2e-6)
+    monkeypatch.setattr(self_distance, "CHUNK", 7)  # 40 states in 6 passes
+    np.testing.assert_allclose(sd.link_pair_distances(torch.tensor(qs, dtype=torch.float64)).numpy(), ref, atol=1e-12)
+    assert sd.link_pair_distances(torch.zeros(0, 7)).shape == (0, len(spheres.link_pairs))
     with pytest.raises(ConfigError, match="method"):
         SelfDistance(robot, method="fast")
 

@@ -24,6 +24,7 @@ from idf.spheres import RobotSpheres
 
 __all__ = ["SelfDistance"]
 
+CHUNK = 1 << 15  # states per evaluation pass (the gather's temporaries: ~240 MB in float32 on the Panda)
 _FITTED: dict[tuple[str, int], RobotSpheres] = {}
 
 
@@ -106,14 +107,18 @@ class SelfDistance:
         batch = q.shape[:-1]
         flat = q.reshape(-1, self.dof)
         P = len(self.link_pairs)
-        if P == 0:
-            return flat.new_zeros(*batch, 0)
-        X = self.centers(flat)  # (S, 3, B)
+        if P == 0 or flat.shape[0] == 0:
+            return flat.new_zeros(*batch, P)
         _, groups, (pa, pb, rsum) = self._const(q.device, q.dtype)
-        if self.method == "gather" or (self.method == "auto" and q.device.type == "cuda"):  # one gather of every ball pair (P·M, 3, B): a few launches
-            d = (X[pa] - X[pb]).norm(dim=1) - rsum[:, None]
-            out = d.reshape(P, -1, d.shape[-1]).amin(1).T
-        else:  # per link pair (n_a, n_b, 3, B), no padding: ~2× less work than the gather
-            out = torch.stack([((X[a][:, None] - X[b][None]).square_().sum(2).sqrt_() - offset[:, :, None])
-                               .flatten(0, 1).amin(0) for a, b, offset in groups], -1)
+        gather = self.method == "gather" or (self.method == "auto" and q.device.type == "cuda")
+        parts = []
+        for chunk in flat.split(CHUNK):  # bounded temporaries: (P·M, 3, chunk) at most
+            X = self.centers(chunk)  # (S, 3, B)
+            if gather:  # one gather of every ball pair (P·M, 3, B): a few launches
+                d = (X[pa] - X[pb]).norm(dim=1) - rsum[:, None]
+                parts.append(d.reshape(P, -1, d.shape[-1]).amin(1).T)
+            else:  # per link pair (n_a, n_b, 3, B), no padding: ~2× less work than the gather
+                parts.append(torch.stack([((X[a][:, None] - X[b][None]).square_().sum(2).sqrt_() - offset[:, :, None])
+                                          .flatten(0, 1).amin(0) for a, b, offset in groups], -1))
+        out = parts[0] if len(parts) == 1 else torch.cat(parts)
         return out.reshape(*batch, P)
