@@ -64,15 +64,11 @@ def _mppi_term(robot, check, configs: int) -> dict:
     batched_s = (time.perf_counter() - t0) / 5 / len(states)
     exact_s = _per_call(check.evaluate, states[:300])
     # tightness per link pair against coal (uniform configurations)
-    link_of = robot.geometry_link
     gaps, violations = [], 0
     qs = robot.random_configurations(min(configs, 500), np.random.default_rng(2))
     bounds = sd.link_pair_distances(torch.tensor(qs, dtype=torch.float64)).numpy()
     for q, bound in zip(qs, bounds):
-        per_link: dict = {}
-        for d, (a, b) in zip(check.brute_force(q), check.pairs):
-            key = (link_of[int(a)], link_of[int(b)])
-            per_link[key] = min(per_link.get(key, np.inf), d)
+        per_link = check.link_pair_minima(q)
         for p, key in enumerate(map(tuple, sd.link_pairs)):
             violations += int(bound[p] > max(per_link[key], 0.0) + 1e-9)
             if per_link[key] < 0.1:

@@ -170,6 +170,14 @@ class SelfCollisionCheck:
             links.append(key)
         return SelfPairs(np.array(dist), np.array(grads), np.array(links, np.int64))
 
+    def link_pair_minima(self, q: np.ndarray) -> dict[tuple[int, int], float]:
+        """Per link pair (link indices), the smallest distance (m) of its object pairs at ``q``
+        (the brute force, every pair evaluated): the exact counterpart of a per-link-pair bound."""
+        out: dict[tuple[int, int], float] = {}
+        for key, d in zip(self._link_pairs, self.brute_force(q)):
+            out[key] = min(out.get(key, np.inf), float(d))
+        return out
+
     def brute_force(self, q: np.ndarray) -> np.ndarray:
         """Every pair's distance (m), shape (pairs,): the reference :meth:`evaluate` prunes."""
         placements = self.robot.geometry_placements(q)

@@ -694,6 +694,8 @@ def test_service_message_handling(robot, provider):
     its = ctrl.counts["iterations"]
     assert its >= 3 and ctrl.counts["heuristic_active"] == its and rep["heuristic"]["active_fraction"] == 1.0
     assert 0.0 < rep["heuristic"]["mean_fc"] <= 1.0 and rep["safe_stop"]["stops"] == 3
+    own = rep["self_collision"]  # the plans' sphere bound at Q_HOME's neighbourhood: clear, finite
+    assert own["enabled"] and own["weight"] > 0 and 0.0 < own["min_plan_sphere_distance_m"] < 1.0
     json_safe = __import__("json").dumps(rep, default=float)
     assert "idf_unavailable" in json_safe
     ctrl.close()

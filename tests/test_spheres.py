@@ -65,11 +65,8 @@ def test_sphere_distance_bounds_coal_from_below_and_is_not_vacuous(robot, sphere
     qs = robot.random_configurations(300, np.random.default_rng(2))
     gaps, contacts = [], 0
     for q in qs:
-        exact = check.brute_force(q)
-        per_link: dict[tuple[int, int], float] = {}
-        for d, (a, b) in zip(exact, check.pairs):
-            key = (link_of[int(a)], link_of[int(b)])
-            per_link[key] = min(per_link.get(key, np.inf), d)
+        per_link = check.link_pair_minima(q)
+        assert min(per_link.values()) == pytest.approx(check.evaluate(q).minimum, abs=1e-12)
         bound = spheres.link_pair_distances(spheres.world_centers(robot, q))
         for p, key in enumerate(map(tuple, spheres.link_pairs)):
             e = per_link[key]
