@@ -97,8 +97,13 @@ def test_batched_self_distance_matches_the_reference(robot, spheres, method, mon
     np.testing.assert_allclose(out.reshape(40, -1).numpy(), ref, atol=1e-12)
     out32 = sd.link_pair_distances(torch.tensor(qs, dtype=torch.float32))
     np.testing.assert_allclose(out32.numpy(), ref, atol=2e-6)
-    monkeypatch.setattr(self_distance, "CHUNK", 7)  # 40 states in 6 passes
-    np.testing.assert_allclose(sd.link_pair_distances(torch.tensor(qs, dtype=torch.float64)).numpy(), ref, atol=1e-12)
+    monkeypatch.setattr(self_distance, "CHUNK", 7)  # 40 states in 6 passes, with the FK poses given too
+    q64 = torch.tensor(qs, dtype=torch.float64)
+    np.testing.assert_allclose(sd.link_pair_distances(q64).numpy(), ref, atol=1e-12)
+    poses = sd.fk.joint_poses(q64)
+    np.testing.assert_allclose(sd.link_pair_distances(q64, poses).numpy(), ref, atol=1e-12)
+    for a, b in zip(sd.fk.ee_pose(q64, poses), sd.fk.ee_pose(q64)):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
     assert sd.link_pair_distances(torch.zeros(0, 7)).shape == (0, len(spheres.link_pairs))
     with pytest.raises(ConfigError, match="method"):
         SelfDistance(robot, method="fast")

@@ -203,15 +203,16 @@ class BatchedFK:
         return Rs, ps
 
     def frame_poses(
-        self, q: torch.Tensor, frames: Sequence[str | int]
+        self, q: torch.Tensor, frames: Sequence[str | int], poses=None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Positions (..., F, 3) m and rotations (..., F, 3, 3) of pinocchio frames (names or ids)
-        in the base frame, for q (..., dof)."""
+        in the base frame, for q (..., dof). ``poses``: :meth:`joint_poses` of q flattened to
+        (B, dof), already computed for another use (covering the frames' parent joints)."""
         q = self._check(q)
         batch = q.shape[:-1]
         qf = q.reshape(-1, self.dof)
         parents, rots, trans = self._frames(frames)
-        Rs, ps = self.joint_poses(qf, upto=max(parents))
+        Rs, ps = poses if poses is not None else self.joint_poses(qf, upto=max(parents))
         B, F = qf.shape[0], len(parents)
         out_p: list[torch.Tensor] = [torch.empty(0)] * F
         out_r: list[torch.Tensor] = [torch.empty(0)] * F
@@ -230,9 +231,10 @@ class BatchedFK:
         p = torch.stack(out_p, 0).permute(2, 0, 1).reshape(*batch, F, 3)
         return p, R
 
-    def ee_pose(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """End-effector (``ee_frame``) position (..., 3) m and rotation (..., 3, 3), base frame."""
-        p, R = self.frame_poses(q, [self.ee_frame])
+    def ee_pose(self, q: torch.Tensor, poses=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """End-effector (``ee_frame``) position (..., 3) m and rotation (..., 3, 3), base frame
+        (``poses``: as in :meth:`frame_poses`)."""
+        p, R = self.frame_poses(q, [self.ee_frame], poses)
         return p[..., 0, :], R[..., 0, :, :]
 
 

@@ -535,9 +535,11 @@ class Mppi:
         R_ee: torch.Tensor,
         p_goal: torch.Tensor,
         R_goal: torch.Tensor | None,
+        poses=None,
     ) -> dict[str, torch.Tensor]:
         """The weighted, discounted per-term (N,) costs that need no distance query (goal, limits,
-        stopping, self-collision, control, terminal): computed while the rollout query is in flight."""
+        stopping, self-collision, control, terminal): computed while the rollout query is in flight.
+        ``poses``: the FK joint poses of q (N·H states) from the FK stage, reused for the spheres."""
         c = self.cfg.cost
         goal = c.position * (p_ee - p_goal).norm(dim=-1)
         if R_goal is not None:
@@ -548,7 +550,7 @@ class Mppi:
         stop = c.stop * (excess * excess).sum(-1)
         terms = {"goal": goal, "joint_limits": limits, "stop": stop}
         if self.self_distance is not None:  # (N, H, link pairs) m, hinge summed over the pairs
-            d_self = self.self_distance.link_pair_distances(q)
+            d_self = self.self_distance.link_pair_distances(q, poses)
             self._plan_self = d_self[0].min()
             m = c.self_collision_margin
             terms["self_collision"] = c.self_collision * ((m - d_self).clamp_min(0) / m).sum(-1)
@@ -669,11 +671,13 @@ class Mppi:
             q_query = torch.maximum(torch.minimum(qs, self.q_max), self.q_min)
             flat = q_query.reshape(-1, self.dof).cpu().numpy()
             pending = self._submit(flat, points, radii, velocities=velocities)
-        p_ee, R_ee = self.fk.ee_pose(qs)
+        # one FK pass for the end effector and (self-collision term) the link spheres
+        poses = self.fk.joint_poses(qs.reshape(-1, self.dof))
+        p_ee, R_ee = self.fk.ee_pose(qs, poses)
         sw.lap("fk")
         p_goal = torch.as_tensor(goal.position, dtype=torch.float32, device=dev)
         R_goal = None if goal.rotation is None else torch.as_tensor(goal.rotation, dtype=torch.float32, device=dev)
-        terms = self._costs(u, qs, qds, p_ee, R_ee, p_goal, R_goal)  # still overlapping the query
+        terms = self._costs(u, qs, qds, p_ee, R_ee, p_goal, R_goal, poses)  # still overlapping the query
         sw.lap("cost")
         dist = None
         if pending is not None:

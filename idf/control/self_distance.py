@@ -87,12 +87,16 @@ class SelfDistance:
             self._consts[key] = (by_joint, groups, padded)
         return self._consts[key]
 
-    def centers(self, q: torch.Tensor) -> torch.Tensor:
-        """Ball centers (S, 3, B) m in the base frame for flat q (B, dof), batch last."""
+    def centers(self, q: torch.Tensor, poses=None) -> torch.Tensor:
+        """Ball centers (S, 3, B) m in the base frame for flat q (B, dof), batch last
+        (``poses``: ``fk.joint_poses(q)`` if already computed)."""
         by_joint = self._const(q.device, q.dtype)[0]
         B = q.shape[0]
         upto = max(self._joints)
-        Rs, ps = self.fk.joint_poses(q, upto=upto) if upto >= 0 else ([], [])
+        if poses is not None:
+            Rs, ps = poses
+        else:
+            Rs, ps = self.fk.joint_poses(q, upto=upto) if upto >= 0 else ([], [])
         out = torch.empty(self.spheres.count, 3, B, dtype=q.dtype, device=q.device)
         for j, idx, local in by_joint:
             if j < 0:  # on the base: fixed
@@ -101,8 +105,9 @@ class SelfDistance:
                 out[idx] = (local @ Rs[j].reshape(3, 3 * B)).reshape(-1, 3, B) + ps[j][None]
         return out
 
-    def link_pair_distances(self, q: torch.Tensor) -> torch.Tensor:
-        """(..., P) m: per link pair (``link_pairs``) the sphere lower bound of its distance."""
+    def link_pair_distances(self, q: torch.Tensor, poses=None) -> torch.Tensor:
+        """(..., P) m: per link pair (``link_pairs``) the sphere lower bound of its distance.
+        ``poses``: ``fk.joint_poses`` of q flattened to (B, dof), if already computed."""
         q = self.fk._check(q)
         batch = q.shape[:-1]
         flat = q.reshape(-1, self.dof)
@@ -112,8 +117,11 @@ class SelfDistance:
         _, groups, (pa, pb, rsum) = self._const(q.device, q.dtype)
         gather = self.method == "gather" or (self.method == "auto" and q.device.type == "cuda")
         parts = []
-        for chunk in flat.split(CHUNK):  # bounded temporaries: (P·M, 3, chunk) at most
-            X = self.centers(chunk)  # (S, 3, B)
+        for start in range(0, flat.shape[0], CHUNK):  # bounded temporaries: (P·M, 3, CHUNK) at most
+            chunk = flat[start : start + CHUNK]
+            sub = None if poses is None else ([R[..., start : start + CHUNK] for R in poses[0]],
+                                               [p[..., start : start + CHUNK] for p in poses[1]])
+            X = self.centers(chunk, sub)  # (S, 3, B)
             if gather:  # one gather of every ball pair (P·M, 3, B): a few launches
                 d = (X[pa] - X[pb]).norm(dim=1) - rsum[:, None]
                 parts.append(d.reshape(P, -1, d.shape[-1]).amin(1).T)
