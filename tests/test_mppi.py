@@ -647,9 +647,13 @@ def test_service_message_handling(robot, provider):
     from protocol import Goal, JointState, ObstacleSet, Spheres
     from services.controller.mppi import MppiController, MppiServiceConfig
 
+    import io
+    import json
+
     flaky = FlakyProvider(provider)
     cfg = MppiServiceConfig(device="cpu", mppi=MppiConfig(particles=32, horizon=8))
-    ctrl = MppiController(robot, cfg, flaky)
+    log = io.StringIO()
+    ctrl = MppiController(robot, cfg, flaky, iteration_log=log)
     ctrl.warmup(1)
     qd = np.full(7, 0.4)
 
@@ -696,6 +700,8 @@ def test_service_message_handling(robot, provider):
     assert 0.0 < rep["heuristic"]["mean_fc"] <= 1.0 and rep["safe_stop"]["stops"] == 3
     own = rep["self_collision"]  # the plans' sphere bound at Q_HOME's neighbourhood: clear, finite
     assert own["enabled"] and own["weight"] > 0 and 0.0 < own["min_plan_sphere_distance_m"] < 1.0
+    lines = [json.loads(x) for x in log.getvalue().splitlines()]
+    assert len(lines) == its and min(x["plan_self_distance_m"] for x in lines) == own["min_plan_sphere_distance_m"]
     json_safe = __import__("json").dumps(rep, default=float)
     assert "idf_unavailable" in json_safe
     ctrl.close()

@@ -265,6 +265,7 @@ class MppiController:
                    "closest_distance_m": None if step.closest is None else step.closest.distance,
                    "cost_min": step.cost_min, "cost_mean": step.cost_mean,
                    "min_rollout_distance_m": step.min_rollout_distance if np.isfinite(step.min_rollout_distance) else None,
+                   "plan_self_distance_m": step.plan_self_distance if np.isfinite(step.plan_self_distance) else None,
                    "position_error_m": pos, "orientation_error_rad": rot}
             self.iteration_log.write(json.dumps(rec) + "\n")
 
