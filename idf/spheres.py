@@ -8,19 +8,20 @@ joint's frame, and for two covered objects A ⊂ ∪ S_i, B ⊂ ∪ T_j,
     d(A, B) ≥ min_ij (|c_i − c_j| − r_i − r_j),
 
 so the sphere distance never exceeds the true one (``tests/test_spheres.py`` checks it against
-coal over thousands of configurations), and a state the spheres call clear is clear.
+coal over hundreds of configurations, contacts among them), and a state the spheres call clear is
+clear.
 
 Fitting (deterministic, from the geometry alone, ~0.1 s an object): a box gets the ball of its
 8 corners (a ball holding a convex set's corners holds the set). A mesh gets ``per_mesh`` centers
 inside it (k-means of a grid of interior points: deep centers bulge least beyond a face); its
-triangles are cut into pieces of at most 1 cm, each piece goes to the center its farthest vertex is
-nearest to, and each ball's radius reaches the farthest vertex of its pieces. A ball is convex, so it holds the pieces
-whose vertices it holds: the balls cover the surface, and two solids' distance (or first contact)
-is attained on their surfaces.
+triangles are cut into pieces of at most 1 cm, each piece goes to the center its farthest vertex
+is nearest to, and each ball's radius reaches the farthest vertex of its pieces. A ball is convex,
+so it holds the pieces whose vertices it holds: the balls cover the surface, and two solids'
+distance (or first contact) is attained on their surfaces.
 
 How loose: on the Panda (4 balls a link mesh, 1 a finger box: 36 balls), for link pairs closer
-than 10 cm the spheres' distance is 4.2 cm below coal's in the median (6.9 cm at p90; 300 uniform
-configurations); more balls do not tighten it (8 a mesh: 4.5 cm) — the meshes' flat faces and
+than 10 cm the spheres' distance is 4.1–4.2 cm below coal's in the median (6.2–6.9 cm at p90;
+300–500 uniform configurations, the test and ``make bench-self-collision``); more balls do not tighten it (8 a mesh: 4.5 cm) — the meshes' flat faces and
 edges, not the count, set it. A cost on it is conservative by that much.
 
 Frames: centers in the parent joint's frame (m), the frames of :class:`~idf.control.batched_fk.BatchedFK`.
@@ -36,6 +37,7 @@ import numpy as np
 from idf.errors import ConfigError
 
 __all__ = ["RobotSpheres", "fit_spheres", "enclosing_ball"]
+
 
 def enclosing_ball(points: np.ndarray, iterations: int = 400) -> tuple[np.ndarray, float]:
     """A ball holding every point (n, 3): center and the exact radius of the farthest point.
@@ -64,7 +66,7 @@ def _surface(geometry) -> tuple[np.ndarray, np.ndarray]:
         tris = np.array([[t[i] for i in range(3)] for t in (geometry.tri_indices(j) for j in range(geometry.num_tris))],
                         np.int64).reshape(-1, 3)
         return v, tris
-    raise ConfigError(f"sphere model: geometry {type(geometry).__name__} is not supported (meshes and boxes are)")
+    raise ConfigError(f"sphere model: geometry {type(geometry).__name__} is not supported (meshes, boxes and spheres are)")
 
 
 def _pattern(n: int) -> np.ndarray:
@@ -91,9 +93,12 @@ def _subdivide(v: np.ndarray, tris: np.ndarray, edge: float) -> np.ndarray:
 
 def _interior_grid(v: np.ndarray, spacing: float) -> np.ndarray:
     """Points (n, 3) of a regular grid inside the convex hull of ``v`` (its vertices if none)."""
-    from scipy.spatial import ConvexHull
+    from scipy.spatial import ConvexHull, QhullError
 
-    eq = ConvexHull(v).equations  # n·x + d ≤ 0 inside
+    try:
+        eq = ConvexHull(v).equations  # n·x + d ≤ 0 inside
+    except QhullError:  # flat or degenerate: centers among the vertices (still a valid cover)
+        return v
     lo, hi = v.min(0), v.max(0)
     axes = [np.arange(a + 0.5 * spacing, b, spacing) for a, b in zip(lo, hi)]
     g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
@@ -127,6 +132,8 @@ def fit_spheres(geometry, per_mesh: int = 4, grid: float = 0.01, piece: float = 
     """
     if per_mesh < 1 or not grid > 0 or not piece > 0:
         raise ConfigError(f"fit_spheres: per_mesh {per_mesh} (≥ 1), grid {grid} m and piece {piece} m (> 0)")
+    if isinstance(geometry, coal.Sphere):  # itself
+        return np.zeros((1, 3)), np.array([float(geometry.radius)])
     v, tris = _surface(geometry)
     if not len(tris):
         c, r = enclosing_ball(v)

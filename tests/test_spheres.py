@@ -56,6 +56,26 @@ def test_every_objects_surface_lies_inside_its_balls(robot):
         assert inside.all(), f"object {gid}: {np.count_nonzero(~inside)} surface points outside its balls"
 
 
+def test_flat_meshes_spheres_and_unsupported_geometry():
+    """A flat mesh (no interior: its hull is degenerate) is still covered; a sphere is itself; a
+    geometry type without a cover is refused by name."""
+    import coal
+
+    square = coal.BVHModelOBBRSS()
+    square.beginModel(2, 4)
+    square.addVertices(np.array([[0, 0, 0], [0.2, 0, 0], [0.2, 0.1, 0], [0, 0.1, 0]], np.float64))
+    square.addTriangles(np.array([[0, 1, 2], [0, 2, 3]], np.int32))
+    square.endModel()
+    c, r = fit_spheres(square)
+    pts = np.random.default_rng(4).uniform([0, 0, 0], [0.2, 0.1, 0], (2000, 3))
+    assert (np.linalg.norm(pts[:, None] - c[None], axis=-1) <= r[None] + 1e-12).any(1).all()
+    c, r = fit_spheres(coal.Sphere(0.07))
+    np.testing.assert_allclose(c, [[0, 0, 0]])
+    np.testing.assert_allclose(r, [0.07])
+    with pytest.raises(ConfigError, match="Cylinder is not supported"):
+        fit_spheres(coal.Cylinder(0.05, 0.2))
+
+
 def test_sphere_distance_bounds_coal_from_below_and_is_not_vacuous(robot, spheres):
     """Per link pair over 300 uniform configurations (~6 % in self-contact): the spheres' distance
     never exceeds coal's exact one, is ≤ 0 whenever coal reports contact, and stays within a few
