@@ -36,7 +36,7 @@ import numpy as np
 
 from idf.errors import ConfigError
 
-__all__ = ["RobotSpheres", "fit_spheres", "enclosing_ball"]
+__all__ = ["RobotSpheres", "enclosing_ball", "fit_spheres", "robot_spheres"]
 
 
 def enclosing_ball(points: np.ndarray, iterations: int = 400) -> tuple[np.ndarray, float]:
@@ -227,3 +227,14 @@ class RobotSpheres:
         ca, cb = centers[..., self.pair_a, :], centers[..., self.pair_b, :]
         d = np.linalg.norm(ca - cb, axis=-1) - self.radius[self.pair_a] - self.radius[self.pair_b]
         return d.min(-1)
+
+
+_FITTED: dict[tuple[str, int], RobotSpheres] = {}
+
+
+def robot_spheres(robot, per_mesh: int = 4) -> RobotSpheres:
+    """The sphere model of ``robot`` (fitted once per process and robot file)."""
+    key = (f"{robot.config.urdf}|{robot.config.srdf}", per_mesh)
+    if key not in _FITTED:
+        _FITTED[key] = RobotSpheres.fit(robot, per_mesh)
+    return _FITTED[key]

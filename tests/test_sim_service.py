@@ -291,7 +291,7 @@ def test_rerun_recording_and_clean_shutdown(lockstep, rrd):
     for link in robot.link_names:
         assert f"/world/robot/{link}/" in summary
     for entity in ("/world/obstacles/spheres", "/world/goal", "/metrics/min_clearance", "/metrics/in_collision",
-                   "/clearance/hand"):
+                   "/clearance/hand", "/world/robot_spheres"):
         assert entity in summary, entity
     t, values = _last_episode(store, "/metrics/min_clearance")
     # 30 Hz of sim time: a frame after the episode's first physics step (1 ms), then one at the

@@ -20,21 +20,11 @@ import torch
 
 from idf.control.batched_fk import BatchedFK
 from idf.errors import ConfigError
-from idf.spheres import RobotSpheres
+from idf.spheres import RobotSpheres, robot_spheres
 
-__all__ = ["SelfDistance"]
+__all__ = ["SelfDistance", "robot_spheres"]
 
 CHUNK = 1 << 15  # states per evaluation pass (the gather's temporaries: ~240 MB in float32 on the Panda)
-_FITTED: dict[tuple[str, int], RobotSpheres] = {}
-
-
-def robot_spheres(robot, per_mesh: int = 4) -> RobotSpheres:
-    """The sphere model of ``robot`` (fitted once per process and robot file)."""
-    key = (str(robot.config.urdf) + "|" + str(robot.config.srdf), per_mesh)
-    if key not in _FITTED:
-        _FITTED[key] = RobotSpheres.fit(robot, per_mesh)
-    return _FITTED[key]
-
 
 class SelfDistance:
     """Per-link-pair sphere distances for batches of configurations.

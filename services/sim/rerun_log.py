@@ -4,6 +4,9 @@ Entities (all in the robot's base frame, metres; timeline ``sim_time`` in second
 
 * ``world/robot/<object>`` — each collision object (the geometry the ground truth uses): its
   mesh (coal BVH triangles) or box, logged once (static), and a ``Transform3D`` per frame;
+* ``world/robot_spheres`` — the conservative sphere model MPPI's self-collision term uses
+  (``idf.spheres``: balls covering every object that can touch another link), translucent, per
+  frame;
 * ``world/obstacles/spheres`` — sphere centers with radii (red, per frame);
   ``world/obstacles/<cloud>`` — point clouds (logged when a scenario is loaded);
 * ``world/goal`` — goal position (green) and the tool z axis it asks for;
@@ -26,11 +29,13 @@ import numpy as np
 import rerun as rr
 
 from idf.sim.simulator import Simulator
+from idf.spheres import robot_spheres
 
 log = logging.getLogger("idf.sim.rerun")
 
 ROBOT_COLOR = (200, 200, 210, 255)
 SPHERE_COLOR = (230, 40, 40, 200)
+MODEL_COLOR = (90, 160, 230, 60)  # the robot's sphere model: translucent blue
 CLOUD_COLOR = (120, 120, 255, 255)
 GOAL_COLOR = (40, 200, 60, 255)
 
@@ -86,6 +91,7 @@ class RerunLog:
                 else:
                     log.warning("rerun: no view for %s (%s)", obj.name, type(obj.geometry).__name__)
                 self._paths.append((gid, path))
+        self._spheres = robot_spheres(robot) if robot.self_collision_pairs else None
 
     def log_scenario(self) -> None:
         """Log what a scenario fixes: clouds and goal (call after a load or a seed change)."""
@@ -122,6 +128,9 @@ class RerunLog:
         for gid, path in self._paths:
             pose = placements[gid]
             rec.log(path, rr.Transform3D(translation=pose.translation, mat3x3=pose.rotation))
+        if self._spheres is not None:
+            rec.log("world/robot_spheres", rr.Points3D(self._spheres.world_centers(sim.robot, st.q),
+                                                       radii=self._spheres.radius, colors=[MODEL_COLOR]))
         obs = sim.obstacles()
         if len(obs.sphere_names):
             rec.log("world/obstacles/spheres", rr.Points3D(obs.sphere_centers, radii=obs.sphere_radii,
