@@ -47,6 +47,43 @@ def _sweep(sim, start, target, steps):
         sim.step(1)
 
 
+def _plot(robot, spheres, doc: dict, path: Path) -> None:
+    """The sphere model over the collision meshes at the ready pose, and the bound's gap to coal."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from services.sim.rerun_log import mesh_of
+
+    fig = plt.figure(figsize=(12, 5.2))
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    placements = robot.geometry_placements(READY)
+    for ids in robot.link_geometry_ids:
+        for gid in ids:
+            mesh = mesh_of(robot.geom_model.geometryObjects[gid].geometry)
+            if mesh is not None:
+                v = np.asarray(mesh[0], np.float64) @ placements[gid].rotation.T + placements[gid].translation
+                ax.scatter(*v.T, s=1, color="0.4")
+    u, w = np.mgrid[0 : 2 * np.pi : 16j, 0 : np.pi : 9j]
+    unit = np.stack([np.cos(u) * np.sin(w), np.sin(u) * np.sin(w), np.cos(w)])
+    for c, r, k in zip(spheres.world_centers(robot, READY), spheres.radius, spheres.link):
+        x, y, z = (c[:, None, None] + r * unit)
+        ax.plot_wireframe(x, y, z, color=f"C{k % 10}", lw=0.3, alpha=0.5)
+    ax.set(xlabel="x [m]", ylabel="y [m]", zlabel="z [m]", title=f"{spheres.count} balls over the collision meshes (ready pose)")
+    ax.set_box_aspect((1, 1, 1.3))
+    m = doc["mppi_sphere_term"]
+    ax2 = fig.add_subplot(1, 2, 2)
+    ax2.hist(np.array(m["gaps_m"]) * 100, bins=30, color="C0")
+    ax2.axvline(m["gap_median_m"] * 100, color="k", ls="--", label=f"median {m['gap_median_m'] * 100:.1f} cm")
+    ax2.set(xlabel="coal distance − sphere bound [cm]", ylabel="link pairs",
+            title=f"the bound's gap, pairs closer than 10 cm ({m['close_pairs']}; violations {m['bound_violations']})")
+    ax2.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _mppi_term(robot, check, configs: int) -> dict:
     import torch
 
@@ -87,7 +124,7 @@ def _mppi_term(robot, check, configs: int) -> dict:
     return {"balls": sd.spheres.count, "link_pairs": len(sd.link_pairs), "states": len(states),
             "batched_us_per_state": batched_s * 1e6, "exact_us_per_state": exact_s * 1e6, "speedup": exact_s / batched_s,
             "gap_median_m": float(np.median(gaps)), "gap_p90_m": float(np.percentile(gaps, 90)),
-            "close_pairs": len(gaps), "bound_violations": violations,
+            "close_pairs": len(gaps), "bound_violations": violations, "gaps_m": [float(g) for g in gaps],
             "step_on_ms": steps["on"] * 1e3, "step_off_ms": steps["off"] * 1e3, "step_ratio": steps["on"] / steps["off"]}
 
 
@@ -152,6 +189,9 @@ def main() -> int:
         "mppi_sphere_term": mppi,
     }
     write_result(out, doc)
+    from idf.spheres import robot_spheres
+
+    _plot(robot, robot_spheres(robot), doc, out.with_suffix(".png"))
     r, s = doc["random"], doc["sweep_into_contact"]
     print(f"per evaluation: {r['pruned_ms']:.3f} ms vs brute force {r['brute_force_ms']:.3f} ms ({r['speedup']:.1f}x), "
           f"{r['mean_pairs_evaluated']:.1f} of {doc['pairs']} pairs; sweep: {s['evaluations_saved']:.1f}x fewer evaluations, "
