@@ -387,3 +387,7 @@ def test_self_collision_bench_measures_both_ratios_and_agrees_with_every_step(tm
     s = doc["sweep_into_contact"]
     assert s["same_result"] and s["fixed"]["self_collisions"] >= 1 and s["fixed"]["self_evaluations"] == 1600
     assert doc["fig2_3s_at_rest"]["off"]["self_evaluations"] == 0 < doc["fig2_3s_at_rest"]["on"]["self_evaluations"]
+    m = doc["mppi_sphere_term"]  # MPPI's sphere bound: valid against coal, batched, a plot
+    assert m["bound_violations"] == 0 and m["balls"] == 36 and m["link_pairs"] == 13 and m["close_pairs"] > 0
+    assert 0 < m["batched_us_per_state"] and 0 < m["exact_us_per_state"] and min(m["gaps_m"]) >= 0
+    assert out.with_suffix(".png").stat().st_size > 10_000
