@@ -54,16 +54,16 @@ def _plot(robot, spheres, doc: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from services.sim.rerun_log import mesh_of
+    from idf.distances import mesh_arrays
 
     fig = plt.figure(figsize=(12, 5.2))
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     placements = robot.geometry_placements(READY)
     for ids in robot.link_geometry_ids:
         for gid in ids:
-            mesh = mesh_of(robot.geom_model.geometryObjects[gid].geometry)
+            mesh = mesh_arrays(robot.geom_model.geometryObjects[gid].geometry)
             if mesh is not None:
-                v = np.asarray(mesh[0], np.float64) @ placements[gid].rotation.T + placements[gid].translation
+                v = mesh[0] @ placements[gid].rotation.T + placements[gid].translation
                 ax.scatter(*v.T, s=1, color="0.4")
     u, w = np.mgrid[0 : 2 * np.pi : 16j, 0 : np.pi : 9j]
     unit = np.stack([np.cos(u) * np.sin(w), np.sin(u) * np.sin(w), np.cos(w)])

@@ -48,7 +48,7 @@ from idf import validate
 from idf.errors import ConfigError, ValidationError
 from idf.robot import Robot, RobotConfig, load_robot
 
-__all__ = ["ExactDistance", "Solid", "exact_distances", "default_workers", "worker_pool"]
+__all__ = ["ExactDistance", "Solid", "exact_distances", "default_workers", "mesh_arrays", "worker_pool"]
 
 _WINDING_BLOCK = 1024  # points per block of the vectorized winding number (memory ~ block x T)
 
@@ -144,11 +144,21 @@ def _box_triangles(half: np.ndarray) -> np.ndarray:
     return corners[np.array(tris)]
 
 
+def mesh_arrays(geo) -> tuple[np.ndarray, np.ndarray] | None:
+    """Vertices (V, 3) m (float64) and triangles (T, 3) (int64) of a coal BVH mesh in its own
+    frame; None for other geometry or a mesh without triangles."""
+    if not isinstance(geo, coal.BVHModelBase) or geo.num_tris == 0:
+        return None
+    verts = np.array(geo.vertices(), dtype=np.float64).reshape(-1, 3)
+    idx = np.array([[geo.tri_indices(i)[j] for j in range(3)] for i in range(geo.num_tris)], np.int64)
+    return verts, idx
+
+
 def _mesh_triangles(geo: coal.BVHModelBase, name: str) -> np.ndarray:
-    verts = np.array(geo.vertices(), dtype=np.float64)
-    idx = np.array([[geo.tri_indices(i)[j] for j in range(3)] for i in range(geo.num_tris)])
-    if idx.size == 0:
+    mesh = mesh_arrays(geo)
+    if mesh is None:
         raise ConfigError(f"collision mesh {name!r}: has no triangles")
+    verts, idx = mesh
     # Weld duplicated vertices (STL stores each triangle's corners) before the closedness check.
     _, weld = np.unique(np.round(verts, 9), axis=0, return_inverse=True)
     welded = weld.reshape(-1)[idx]

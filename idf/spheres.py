@@ -34,39 +34,10 @@ from dataclasses import dataclass
 import coal
 import numpy as np
 
+from idf.distances import mesh_arrays
 from idf.errors import ConfigError
 
-__all__ = ["RobotSpheres", "enclosing_ball", "fit_spheres", "robot_spheres"]
-
-
-def enclosing_ball(points: np.ndarray, iterations: int = 400) -> tuple[np.ndarray, float]:
-    """A ball holding every point (n, 3): center and the exact radius of the farthest point.
-
-    The center follows Bădoiu–Clarkson (step 1/(i+1) toward the farthest point), within a few
-    percent of the minimal ball; whatever the center, the radius makes the ball enclose all points.
-    """
-    pts = np.asarray(points, np.float64).reshape(-1, 3)
-    if not len(pts):
-        raise ConfigError("enclosing_ball: no points")
-    c = 0.5 * (pts.min(0) + pts.max(0))
-    for i in range(1, iterations + 1):
-        far = pts[np.argmax(((pts - c) ** 2).sum(1))]
-        c = c + (far - c) / (i + 1)
-    return c, float(np.sqrt(((pts - c) ** 2).sum(1)).max())
-
-
-def _surface(geometry) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices (n, 3) and triangles (t, 3) of a mesh or box, in the object's own frame."""
-    if isinstance(geometry, coal.Box):
-        h = np.asarray(geometry.halfSide, np.float64)
-        signs = np.array([[(-1) ** (1 - ((i >> a) & 1)) for a in range(3)] for i in range(8)], np.float64)
-        return signs * h, np.zeros((0, 3), np.int64)  # a box is the convex hull of its corners
-    if hasattr(geometry, "vertices") and hasattr(geometry, "tri_indices"):
-        v = np.asarray(geometry.vertices(), np.float64).reshape(-1, 3)
-        tris = np.array([[t[i] for i in range(3)] for t in (geometry.tri_indices(j) for j in range(geometry.num_tris))],
-                        np.int64).reshape(-1, 3)
-        return v, tris
-    raise ConfigError(f"sphere model: geometry {type(geometry).__name__} is not supported (meshes, boxes and spheres are)")
+__all__ = ["RobotSpheres", "fit_spheres", "robot_spheres"]
 
 
 def _pattern(n: int) -> np.ndarray:
@@ -134,10 +105,13 @@ def fit_spheres(geometry, per_mesh: int = 4, grid: float = 0.01, piece: float = 
         raise ConfigError(f"fit_spheres: per_mesh {per_mesh} (≥ 1), grid {grid} m and piece {piece} m (> 0)")
     if isinstance(geometry, coal.Sphere):  # itself
         return np.zeros((1, 3)), np.array([float(geometry.radius)])
-    v, tris = _surface(geometry)
-    if not len(tris):
-        c, r = enclosing_ball(v)
-        return c[None], np.array([r])
+    if isinstance(geometry, coal.Box):  # the ball through its corners
+        return np.zeros((1, 3)), np.array([float(np.linalg.norm(geometry.halfSide))])
+    mesh = mesh_arrays(geometry)
+    if mesh is None:
+        raise ConfigError(f"sphere model: geometry {type(geometry).__name__} is not supported "
+                          f"(meshes with triangles, boxes and spheres are)")
+    v, tris = mesh
     centers = _kmeans(_interior_grid(v, grid), per_mesh)
     pieces = _subdivide(v, tris, piece)
     # each piece to the center its farthest vertex is nearest to (the ball it grows least)

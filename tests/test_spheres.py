@@ -11,7 +11,8 @@ import torch
 from idf.control.self_distance import SelfDistance, robot_spheres
 from idf.errors import ConfigError
 from idf.self_collision import SelfCollisionCheck
-from idf.spheres import _surface, enclosing_ball, fit_spheres
+from idf.distances import mesh_arrays
+from idf.spheres import fit_spheres
 
 READY = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
 
@@ -28,17 +29,6 @@ def spheres(robot):
     return robot_spheres(robot)
 
 
-def test_enclosing_ball_holds_every_point_and_is_near_minimal():
-    rng = np.random.default_rng(0)
-    dirs = rng.standard_normal((500, 3))
-    pts = np.array([1.0, -2.0, 0.5]) + dirs / np.linalg.norm(dirs, axis=1, keepdims=True)  # on a unit sphere
-    c, r = enclosing_ball(pts)
-    assert np.linalg.norm(pts - c, axis=1).max() <= r + 1e-12
-    assert r <= 1.05 and np.linalg.norm(c - [1.0, -2.0, 0.5]) < 0.05
-    with pytest.raises(ConfigError):
-        enclosing_ball(np.zeros((0, 3)))
-
-
 def test_every_objects_surface_lies_inside_its_balls(robot):
     """Random points on every triangle (and box face) of every object are inside the union of the
     object's balls: the cover is complete, not just at the vertices."""
@@ -46,8 +36,9 @@ def test_every_objects_surface_lies_inside_its_balls(robot):
     for gid in sorted({int(g) for pair in robot.self_collision_pairs for g in pair}):
         geometry = robot.geom_model.geometryObjects[gid].geometry
         c, r = fit_spheres(geometry)
-        v, tris = _surface(geometry)
-        if len(tris):
+        mesh = mesh_arrays(geometry)
+        if mesh is not None:
+            v, tris = mesh
             w = rng.dirichlet(np.ones(3), size=(len(tris), 20))  # (t, 20, 3) barycentric
             pts = np.einsum("tsk,tkd->tsd", w, v[tris]).reshape(-1, 3)
         else:  # a box: uniform in the box

@@ -215,10 +215,8 @@ class CollisionPairs:
         parts = tuple(p for p in parts if p is not None)
         if len(parts) <= 1:
             return parts[0] if parts else None
-        out = object.__new__(CollisionPairs)
-        for name in ("distances", "gradients", "links", "obstacles", "speeds"):
-            object.__setattr__(out, name, np.concatenate([getattr(p, name) for p in parts]))
-        return out
+        return CollisionPairs(*(np.concatenate([getattr(p, name) for p in parts])
+                                for name in ("distances", "gradients", "links", "obstacles", "speeds")))
 
     def subset(self, index: np.ndarray) -> "CollisionPairs":
         """The pairs at ``index`` (already validated: no checks repeated)."""

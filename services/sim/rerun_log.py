@@ -28,6 +28,7 @@ import coal
 import numpy as np
 import rerun as rr
 
+from idf.distances import mesh_arrays
 from idf.sim.simulator import Simulator
 from idf.spheres import robot_spheres
 
@@ -41,13 +42,9 @@ GOAL_COLOR = (40, 200, 60, 255)
 
 
 def mesh_of(geometry) -> tuple[np.ndarray, np.ndarray] | None:
-    """(vertices (V, 3) m, triangles (T, 3) int) of a coal BVH mesh, in its own frame."""
-    if not isinstance(geometry, coal.BVHModelBase) or geometry.num_tris == 0:
-        return None
-    verts = np.array(geometry.vertices(), dtype=np.float32)
-    tris = np.array([[geometry.tri_indices(i)[j] for j in range(3)] for i in range(geometry.num_tris)],
-                    dtype=np.uint32)
-    return verts, tris
+    """(vertices (V, 3) m float32, triangles (T, 3) uint32) of a coal BVH mesh, in its own frame."""
+    mesh = mesh_arrays(geometry)
+    return None if mesh is None else (mesh[0].astype(np.float32), mesh[1].astype(np.uint32))
 
 
 class RerunLog:
