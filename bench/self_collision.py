@@ -12,9 +12,11 @@ Two ratios, each against its baseline measured in the same run:
   sweep), and the cost of the watch on a plain 1 kHz run of the fig2 scene (the simulator's wall
   time with it on against off);
 * MPPI's self-collision term (the sphere lower bound, idf/control/self_distance.py): per rollout
-  state, the batched spheres at N·H = 15 000 states against the exact bound-ordered evaluation
-  (the baseline above) on a subset, the bound's tightness against coal at close range, and one
-  MPPI step (N = 500, H = 30, no obstacles) with the term against without.
+  state, the batched spheres at N·H = 15 000 states — the coarse model alone, refined by the
+  fine one where the coarse bound is inside MPPI's margin (what MPPI runs), and refined
+  everywhere — against the exact bound-ordered evaluation (the baseline above) on a subset; each
+  bound's tightness against coal at close range; and one MPPI step (N = 500, H = 30, no
+  obstacles) with the term against without.
 """
 
 from __future__ import annotations
@@ -47,8 +49,8 @@ def _sweep(sim, start, target, steps):
         sim.step(1)
 
 
-def _plot(robot, spheres, doc: dict, path: Path) -> None:
-    """The sphere model over the collision meshes at the ready pose, and the bound's gap to coal."""
+def _plot(robot, levels, doc: dict, path: Path) -> None:
+    """Both sphere models over the collision meshes at the ready pose, and each bound's gap to coal."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -56,28 +58,32 @@ def _plot(robot, spheres, doc: dict, path: Path) -> None:
 
     from idf.distances import mesh_arrays
 
-    fig = plt.figure(figsize=(12, 5.2))
-    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    fig = plt.figure(figsize=(16, 5.2))
     placements = robot.geometry_placements(READY)
-    for ids in robot.link_geometry_ids:
-        for gid in ids:
-            mesh = mesh_arrays(robot.geom_model.geometryObjects[gid].geometry)
-            if mesh is not None:
-                v = mesh[0] @ placements[gid].rotation.T + placements[gid].translation
-                ax.scatter(*v.T, s=1, color="0.4")
     u, w = np.mgrid[0 : 2 * np.pi : 16j, 0 : np.pi : 9j]
     unit = np.stack([np.cos(u) * np.sin(w), np.sin(u) * np.sin(w), np.cos(w)])
-    for c, r, k in zip(spheres.world_centers(robot, READY), spheres.radius, spheres.link):
-        x, y, z = (c[:, None, None] + r * unit)
-        ax.plot_wireframe(x, y, z, color=f"C{k % 10}", lw=0.3, alpha=0.5)
-    ax.set(xlabel="x [m]", ylabel="y [m]", zlabel="z [m]", title=f"{spheres.count} balls over the collision meshes (ready pose)")
-    ax.set_box_aspect((1, 1, 1.3))
+    for i, (spheres, name) in enumerate(zip(levels, ("coarse", "fine"))):
+        ax = fig.add_subplot(1, 3, i + 1, projection="3d")
+        for ids in robot.link_geometry_ids:
+            for gid in ids:
+                mesh = mesh_arrays(robot.geom_model.geometryObjects[gid].geometry)
+                if mesh is not None:
+                    v = mesh[0] @ placements[gid].rotation.T + placements[gid].translation
+                    ax.scatter(*v.T, s=1, color="0.4")
+        for c, r, k in zip(spheres.world_centers(robot, READY), spheres.radius, spheres.link):
+            x, y, z = (c[:, None, None] + r * unit)
+            ax.plot_wireframe(x, y, z, color=f"C{k % 10}", lw=0.3, alpha=0.5)
+        ax.set(xlabel="x [m]", ylabel="y [m]", zlabel="z [m]", title=f"{name}: {spheres.count} balls (ready pose)")
+        ax.set_box_aspect((1, 1, 1.3))
     m = doc["mppi_sphere_term"]
-    ax2 = fig.add_subplot(1, 2, 2)
-    ax2.hist(np.array(m["gaps_m"]) * 100, bins=30, color="C0")
-    ax2.axvline(m["gap_median_m"] * 100, color="k", ls="--", label=f"median {m['gap_median_m'] * 100:.1f} cm")
+    ax2 = fig.add_subplot(1, 3, 3)
+    bins = np.linspace(0, 8, 33)
+    for key, label in (("coarse", "coarse"), ("refined", "refined everywhere")):
+        g = m["gaps"][key]
+        ax2.hist(np.array(g["gaps_m"]) * 100, bins=bins, alpha=0.6, label=f"{label}: median {g['median_m'] * 100:.1f} cm")
     ax2.set(xlabel="coal distance − sphere bound [cm]", ylabel="link pairs",
-            title=f"the bound's gap, pairs closer than 10 cm ({m['close_pairs']}; violations {m['bound_violations']})")
+            title=f"the bound's gap, clear pairs closer than 10 cm ({len(m['gaps']['coarse']['gaps_m'])}; "
+                  f"violations {m['bound_violations']})")
     ax2.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -91,25 +97,34 @@ def _mppi_term(robot, check, configs: int) -> dict:
     from idf.control.self_distance import SelfDistance
 
     sd = SelfDistance(robot)
+    margin = CostConfig().self_collision_margin
     rng = np.random.default_rng(1)
     states = READY + 0.4 * rng.standard_normal((15000, robot.dof))  # rollouts spread around a pose
     qt = torch.tensor(states, dtype=torch.float32)
-    sd.link_pair_distances(qt)
-    t0 = time.perf_counter()
-    for _ in range(5):
-        sd.link_pair_distances(qt)
-    batched_s = (time.perf_counter() - t0) / 5 / len(states)
+    per_state = {}
+    for key, below in (("coarse", -np.inf), ("refined_at_margin", margin), ("refined", np.inf)):
+        sd.link_pair_distances(qt, refine_below=below)
+        reps = 2 if key == "refined" else 5
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            sd.link_pair_distances(qt, refine_below=below)
+        per_state[key] = (time.perf_counter() - t0) / reps / len(states)
+    refined_fraction = float((sd.link_pair_distances(qt, refine_below=-np.inf) < margin).float().mean())
     exact_s = _per_call(check.evaluate, states[:300])
-    # tightness per link pair against coal (uniform configurations)
-    gaps, violations = [], 0
+    # tightness per link pair against coal (uniform configurations): clear pairs closer than 10 cm
     qs = robot.random_configurations(min(configs, 500), np.random.default_rng(2))
-    bounds = sd.link_pair_distances(torch.tensor(qs, dtype=torch.float64)).numpy()
-    for q, bound in zip(qs, bounds):
+    q64 = torch.tensor(qs, dtype=torch.float64)
+    bounds = {"coarse": sd.link_pair_distances(q64, refine_below=-np.inf).numpy(),
+              "refined": sd.link_pair_distances(q64).numpy()}
+    gaps = {k: [] for k in bounds}
+    violations = 0
+    for i, q in enumerate(qs):
         per_link = check.link_pair_minima(q)
         for p, key in enumerate(map(tuple, sd.link_pairs)):
-            violations += int(bound[p] > max(per_link[key], 0.0) + 1e-9)
-            if per_link[key] < 0.1:
-                gaps.append(per_link[key] - bound[p])
+            for k, b in bounds.items():
+                violations += int(b[i, p] > max(per_link[key], 0.0) + 1e-9)
+                if 0 < per_link[key] < 0.1:
+                    gaps[k].append(float(per_link[key] - b[i, p]))
     steps = {}
     for w in (0.0, CostConfig().self_collision, 0.0, CostConfig().self_collision):  # alternated: best of two
         m = Mppi(robot, None, MppiConfig(cost=CostConfig(self_collision=w)))
@@ -121,10 +136,14 @@ def _mppi_term(robot, check, configs: int) -> dict:
             m.step(READY, np.zeros(robot.dof), goal)
         key = "on" if w else "off"
         steps[key] = min(steps.get(key, np.inf), (time.perf_counter() - t0) / 10)
-    return {"balls": sd.spheres.count, "link_pairs": len(sd.link_pairs), "states": len(states),
-            "batched_us_per_state": batched_s * 1e6, "exact_us_per_state": exact_s * 1e6, "speedup": exact_s / batched_s,
-            "gap_median_m": float(np.median(gaps)), "gap_p90_m": float(np.percentile(gaps, 90)),
-            "close_pairs": len(gaps), "bound_violations": violations, "gaps_m": [float(g) for g in gaps],
+    return {"balls": {"coarse": sd.levels[0].spheres.count, "fine": sd.levels[1].spheres.count},
+            "link_pairs": len(sd.link_pairs), "states": len(states), "margin_m": margin,
+            "refined_fraction_at_margin": refined_fraction,
+            "us_per_state": {k: v * 1e6 for k, v in per_state.items()},
+            "exact_us_per_state": exact_s * 1e6, "speedup_at_margin": exact_s / per_state["refined_at_margin"],
+            "gaps": {k: {"median_m": float(np.median(g)), "p90_m": float(np.percentile(g, 90)), "max_m": float(np.max(g)),
+                         "gaps_m": g} for k, g in gaps.items()},
+            "bound_violations": violations,
             "step_on_ms": steps["on"] * 1e3, "step_off_ms": steps["off"] * 1e3, "step_ratio": steps["on"] / steps["off"]}
 
 
@@ -196,9 +215,13 @@ def main() -> int:
     print(f"per evaluation: {r['pruned_ms']:.3f} ms vs brute force {r['brute_force_ms']:.3f} ms ({r['speedup']:.1f}x), "
           f"{r['mean_pairs_evaluated']:.1f} of {doc['pairs']} pairs; sweep: {s['evaluations_saved']:.1f}x fewer evaluations, "
           f"same result {s['same_result']}; fig2 at rest: {doc['fig2_3s_at_rest']['overhead']:.3f}x the sim's wall time")
-    print(f"MPPI sphere term: {mppi['batched_us_per_state']:.2f} us/state batched vs exact {mppi['exact_us_per_state']:.0f} "
-          f"us/state ({mppi['speedup']:.0f}x); gap to coal below 10 cm: median {mppi['gap_median_m'] * 100:.1f} cm, "
-          f"violations {mppi['bound_violations']}; MPPI step {mppi['step_on_ms']:.1f} vs {mppi['step_off_ms']:.1f} ms")
+    us, g = mppi["us_per_state"], mppi["gaps"]
+    print(f"MPPI sphere term: {us['coarse']:.2f} us/state coarse, {us['refined_at_margin']:.2f} refined inside the "
+          f"margin ({mppi['refined_fraction_at_margin'] * 100:.1f} % of entries), {us['refined']:.1f} refined everywhere; "
+          f"exact {mppi['exact_us_per_state']:.0f} us/state ({mppi['speedup_at_margin']:.0f}x); gap to coal below 10 cm: "
+          f"median {g['coarse']['median_m'] * 100:.1f} cm coarse, {g['refined']['median_m'] * 100:.1f} cm refined (max "
+          f"{g['refined']['max_m'] * 100:.1f}), violations {mppi['bound_violations']}; MPPI step {mppi['step_on_ms']:.1f} "
+          f"vs {mppi['step_off_ms']:.1f} ms")
     return 0
 
 

@@ -29,6 +29,7 @@ Frames: centers in the parent joint's frame (m), the frames of :class:`~idf.cont
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import coal
@@ -37,7 +38,10 @@ import numpy as np
 from idf.distances import mesh_arrays
 from idf.errors import ConfigError
 
-__all__ = ["RobotSpheres", "fit_spheres", "robot_spheres"]
+__all__ = ["COARSE_BULGE", "FINE_BULGE", "RobotSpheres", "fit_sphere_levels", "fit_spheres", "robot_spheres"]
+
+COARSE_BULGE = 0.04  # m: the model every state is bounded with (36 balls on the Panda)
+FINE_BULGE = 0.015  # m: the model close pairs are refined with (180 balls)
 
 
 def _pattern(n: int) -> np.ndarray:
@@ -62,64 +66,104 @@ def _subdivide(v: np.ndarray, tris: np.ndarray, edge: float) -> np.ndarray:
     return np.concatenate(parts)
 
 
-def _interior_grid(v: np.ndarray, spacing: float) -> np.ndarray:
-    """Points (n, 3) of a regular grid inside the convex hull of ``v`` (its vertices if none)."""
+def _interior_grid(v: np.ndarray, spacing: float, most: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points (n, 3) of a regular grid strictly inside the convex hull of ``v`` and their depths
+    (n,) m, the distance to the hull's boundary (the vertices at depth 0 if the hull is flat or
+    thinner than the grid). The spacing grows past ``spacing`` (m) to keep about ``most`` points."""
     from scipy.spatial import ConvexHull, QhullError
 
     try:
-        eq = ConvexHull(v).equations  # n·x + d ≤ 0 inside
+        hull = ConvexHull(v)
     except QhullError:  # flat or degenerate: centers among the vertices (still a valid cover)
-        return v
+        return v, np.zeros(len(v))
+    eq = hull.equations  # n·x + d ≤ 0 inside, |n| = 1
+    spacing = max(spacing, (hull.volume / most) ** (1 / 3))
     lo, hi = v.min(0), v.max(0)
     axes = [np.arange(a + 0.5 * spacing, b, spacing) for a, b in zip(lo, hi)]
     g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    g = g[(g @ eq[:, :3].T + eq[:, 3] <= 0).all(1)]
-    return g if len(g) else v
+    depth = -(g @ eq[:, :3].T + eq[:, 3]).max(1)
+    inside = depth > 0
+    if not inside.any():
+        return v, np.zeros(len(v))
+    return g[inside], depth[inside]
 
 
-def _kmeans(x: np.ndarray, k: int, iterations: int = 50) -> np.ndarray:
-    """k centers (k', 3), k' ≤ k: Lloyd's iterations from a farthest-point start (deterministic)."""
-    seeds = [int(np.argmax(((x - x.mean(0)) ** 2).sum(1)))]
-    for _ in range(1, min(k, len(x))):
-        seeds.append(int(np.argmax(np.min(((x[:, None] - x[seeds][None]) ** 2).sum(-1), 1))))
-    centers = x[seeds]
-    for _ in range(iterations):
-        label = np.argmin(((x[:, None] - centers[None]) ** 2).sum(-1), 1)
-        new = np.array([x[label == i].mean(0) if np.any(label == i) else centers[i] for i in range(len(centers))])
-        if np.allclose(new, centers):
-            break
-        centers = new
-    return centers
+def _reach(points: np.ndarray, pieces: np.ndarray) -> np.ndarray:
+    """(t, n) m: the farthest vertex of each piece (t, 3, 3) from each point (n, 3), in float32
+    (for choosing balls; their radii are computed exactly). Distances go to the pieces' shared
+    vertices once, then the max over each piece's three."""
+    import torch
+
+    flat = pieces.reshape(-1, 3)
+    uniq, inv = np.unique(np.round(flat, 9), axis=0, return_inverse=True)  # the shared vertices once
+    d = torch.cdist(torch.as_tensor(uniq, dtype=torch.float32), torch.as_tensor(points, dtype=torch.float32))
+    idx = torch.as_tensor(inv.reshape(-1, 3))
+    out = torch.maximum(d[idx[:, 0]], d[idx[:, 1]])
+    torch.maximum(out, d[idx[:, 2]], out=out)
+    return out.numpy()
 
 
-def fit_spheres(geometry, per_mesh: int = 4, grid: float = 0.01, piece: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
-    """Balls covering one collision object's surface: centers (k, 3) m in the object's frame,
-    radii (k,) m.
+def _cover(points: np.ndarray, depth: np.ndarray, pieces: np.ndarray, excess: np.ndarray,
+           bulge: float) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy set cover of the pieces by candidate balls allowed ``bulge`` beyond their depth."""
+    take = excess <= bulge  # (pieces, candidates)
+    lone = np.flatnonzero(~take.any(1))  # thin features: the candidate needing least bulge
+    take[lone, np.argmin(excess[lone], 1)] = True
+    free = np.ones(len(pieces), bool)
+    counts = take.sum(0)
+    chosen = []
+    while free.any():
+        c = int(np.argmax(counts))
+        new = np.flatnonzero(take[:, c] & free)
+        chosen.append(c)
+        free[new] = False
+        counts -= take[new].sum(0)
+    chosen = np.array(chosen)
+    label = np.argmin(np.where(take[:, chosen], excess[:, chosen], np.inf), 1)  # one ball a piece
+    keep = [i for i in range(len(chosen)) if np.any(label == i)]
+    centers = points[chosen[keep]]
+    radii = np.array([np.sqrt(((pieces[label == i].reshape(-1, 3) - points[chosen[i]]) ** 2).sum(1)).max() for i in keep])
+    return centers, radii
 
-    A box gets the ball of its corners. A mesh: ``per_mesh`` centers from k-means of a ``grid``
-    (m) of points inside its hull (deep centers bulge least beyond a face); its surface cut into
-    triangles no longer than ``piece`` (m), each given to the center its farthest vertex is
-    nearest to; each ball's radius reaches the farthest vertex of its triangles.
+
+def fit_sphere_levels(geometry, bulges: Sequence[float] = (COARSE_BULGE,), grid: float = 0.01,
+                      piece: float = 0.01, most: int = 1500) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Balls covering one collision object's surface, one set per ``bulges`` entry: each a pair of
+    centers (k, 3) m in the object's frame and radii (k,) m.
+
+    A box gets the ball of its corners; a sphere is itself. A mesh: the surface is cut into
+    triangles no longer than ``piece`` (m); the candidates are a ``grid`` (m, coarser when there
+    would be more than ``most``) of points inside its convex hull, each at a depth d (its distance
+    to the hull's boundary). A candidate may take a piece whose farthest vertex is within
+    d + bulge: its ball then holds the piece and lies within ``bulge`` of the hull (it sits inside
+    the ball of radius d the hull holds). Greedily the candidate taking most untaken pieces becomes
+    a ball until every piece is taken (a piece no candidate takes within the bulge goes to the one
+    needing least); each ball's radius then reaches exactly the farthest vertex of its pieces.
+    Smaller bulge: tighter, more balls.
     """
-    if per_mesh < 1 or not grid > 0 or not piece > 0:
-        raise ConfigError(f"fit_spheres: per_mesh {per_mesh} (≥ 1), grid {grid} m and piece {piece} m (> 0)")
+    bulges = [float(b) for b in bulges]
+    if not bulges or not all(0 < b < np.inf for b in bulges) or not grid > 0 or not piece > 0 or most < 1:
+        raise ConfigError(f"fit_spheres: bulges {bulges} m, grid {grid} m and piece {piece} m "
+                          f"(> 0, finite), most {most} (≥ 1)")
     if isinstance(geometry, coal.Sphere):  # itself
-        return np.zeros((1, 3)), np.array([float(geometry.radius)])
+        return [(np.zeros((1, 3)), np.array([float(geometry.radius)]))] * len(bulges)
     if isinstance(geometry, coal.Box):  # the ball through its corners
-        return np.zeros((1, 3)), np.array([float(np.linalg.norm(geometry.halfSide))])
+        return [(np.zeros((1, 3)), np.array([float(np.linalg.norm(geometry.halfSide))]))] * len(bulges)
     mesh = mesh_arrays(geometry)
     if mesh is None:
         raise ConfigError(f"sphere model: geometry {type(geometry).__name__} is not supported "
                           f"(meshes with triangles, boxes and spheres are)")
     v, tris = mesh
-    centers = _kmeans(_interior_grid(v, grid), per_mesh)
+    points, depth = _interior_grid(v, grid, most)
     pieces = _subdivide(v, tris, piece)
-    # each piece to the center its farthest vertex is nearest to (the ball it grows least)
-    reach = np.sqrt(((pieces[:, :, None] - centers[None, None]) ** 2).sum(-1)).max(1)  # (pieces, k)
-    label = np.argmin(reach, 1)
-    keep = [i for i in range(len(centers)) if np.any(label == i)]
-    radii = [float(np.sqrt(((pieces[label == i].reshape(-1, 3) - centers[i]) ** 2).sum(1)).max()) for i in keep]
-    return centers[keep], np.array(radii)
+    excess = _reach(points, pieces)
+    excess -= depth[None].astype(np.float32)  # (pieces, candidates): the bulge each needs
+    return [_cover(points, depth, pieces, excess, b) for b in bulges]
+
+
+def fit_spheres(geometry, bulge: float = COARSE_BULGE, **kwargs) -> tuple[np.ndarray, np.ndarray]:
+    """One set of :func:`fit_sphere_levels`: centers (k, 3) m, radii (k,) m."""
+    return fit_sphere_levels(geometry, (bulge,), **kwargs)[0]
 
 
 @dataclass(frozen=True)
@@ -145,14 +189,21 @@ class RobotSpheres:
     pair_b: np.ndarray
 
     @staticmethod
-    def fit(robot, per_mesh: int = 4) -> "RobotSpheres":
-        """Fit every object of ``robot.self_collision_pairs`` (objects in no pair get no ball)."""
+    def fit(robot, bulges: Sequence[float] = (COARSE_BULGE,)) -> tuple["RobotSpheres", ...]:
+        """One model per ``bulges`` entry (m), of every object of ``robot.self_collision_pairs``
+        (objects in no pair get no ball); the objects' candidates are computed once for all."""
         objects = robot.geom_model.geometryObjects
         used = sorted({int(g) for pair in robot.self_collision_pairs for g in pair})
+        fits = {gid: fit_sphere_levels(objects[gid].geometry, bulges) for gid in used}
+        return tuple(RobotSpheres._assemble(robot, used, {g: f[i] for g, f in fits.items()}) for i in range(len(bulges)))
+
+    @staticmethod
+    def _assemble(robot, used: list[int], fits: dict) -> "RobotSpheres":
+        objects = robot.geom_model.geometryObjects
         joint, center, radius, link, owner = [], [], [], [], []
         for gid in used:
             obj = objects[gid]
-            c, r = fit_spheres(obj.geometry, per_mesh)
+            c, r = fits[gid]
             R, t = np.asarray(obj.placement.rotation), np.asarray(obj.placement.translation)
             center.append(c @ R.T + t)  # object frame → its joint's frame
             radius.append(r)
@@ -203,12 +254,13 @@ class RobotSpheres:
         return d.min(-1)
 
 
-_FITTED: dict[tuple[str, int], RobotSpheres] = {}
+_FITTED: dict[tuple[str, tuple[float, ...]], tuple[RobotSpheres, ...]] = {}
 
 
-def robot_spheres(robot, per_mesh: int = 4) -> RobotSpheres:
-    """The sphere model of ``robot`` (fitted once per process and robot file)."""
-    key = (f"{robot.config.urdf}|{robot.config.srdf}", per_mesh)
+def robot_spheres(robot, bulges: Sequence[float] = (COARSE_BULGE, FINE_BULGE)) -> tuple[RobotSpheres, ...]:
+    """The sphere models of ``robot``, one per ``bulges`` entry (m), fitted once per process and
+    robot file (the default: the coarse model and the fine one, ~2 s on the Panda)."""
+    key = (f"{robot.config.urdf}|{robot.config.srdf}", tuple(float(b) for b in bulges))
     if key not in _FITTED:
-        _FITTED[key] = RobotSpheres.fit(robot, per_mesh)
+        _FITTED[key] = RobotSpheres.fit(robot, key[1])
     return _FITTED[key]

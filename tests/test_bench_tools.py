@@ -388,6 +388,11 @@ def test_self_collision_bench_measures_both_ratios_and_agrees_with_every_step(tm
     assert s["same_result"] and s["fixed"]["self_collisions"] >= 1 and s["fixed"]["self_evaluations"] == 1600
     assert doc["fig2_3s_at_rest"]["off"]["self_evaluations"] == 0 < doc["fig2_3s_at_rest"]["on"]["self_evaluations"]
     m = doc["mppi_sphere_term"]  # MPPI's sphere bound: valid against coal, batched, a plot
-    assert m["bound_violations"] == 0 and m["balls"] == 36 and m["link_pairs"] == 13 and m["close_pairs"] > 0
-    assert 0 < m["batched_us_per_state"] and 0 < m["exact_us_per_state"] and min(m["gaps_m"]) >= 0
+    assert m["bound_violations"] == 0 and m["balls"] == {"coarse": 38, "fine": 204} and m["link_pairs"] == 13
+    assert all(u > 0 for u in m["us_per_state"].values()) and 0 < m["exact_us_per_state"]
+    assert 0 < m["refined_fraction_at_margin"] < 1
+    for key, bulge in (("coarse", 0.04), ("refined", 0.015)):  # each within its two bulges of coal
+        g = m["gaps"][key]["gaps_m"]
+        assert len(g) > 0 and 0 <= min(g) and max(g) <= 2 * bulge + 1e-6
+    assert m["gaps"]["refined"]["median_m"] < m["gaps"]["coarse"]["median_m"]
     assert out.with_suffix(".png").stat().st_size > 10_000

@@ -1,18 +1,22 @@
-"""The sphere model (idf.spheres) and its batched self-distance (idf.control.self_distance):
-coverage of the real geometry, a lower bound of coal's exact distances, torch = numpy reference,
+"""The sphere models (idf.spheres) and their batched self-distance (idf.control.self_distance):
+coverage of the real geometry, each ball within its bulge of its object, a lower bound of coal's
+exact distances within the bulges, torch = numpy reference (both levels, refined where asked),
 and the MPPI self-collision term keeping the arm off itself."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
+from scipy.spatial import ConvexHull
 
 from idf.control.self_distance import SelfDistance, robot_spheres
+from idf.distances import mesh_arrays
 from idf.errors import ConfigError
 from idf.self_collision import SelfCollisionCheck
-from idf.distances import mesh_arrays
-from idf.spheres import fit_spheres
+from idf.spheres import COARSE_BULGE, FINE_BULGE, fit_sphere_levels, fit_spheres
 
 READY = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
 
@@ -25,17 +29,40 @@ def robot():
 
 
 @pytest.fixture(scope="module")
-def spheres(robot):
-    return robot_spheres(robot)
+def levels(robot):
+    return robot_spheres(robot)  # (coarse, fine)
 
 
-def test_every_objects_surface_lies_inside_its_balls(robot):
-    """Random points on every triangle (and box face) of every object are inside the union of the
-    object's balls: the cover is complete, not just at the vertices."""
+@pytest.fixture(scope="module")
+def exact(robot):
+    """Coal's per-link-pair minima at 300 uniform configurations (~6 % in self-contact)."""
+    check = SelfCollisionCheck(robot.copy())
+    qs = robot.random_configurations(300, np.random.default_rng(2))
+    minima = [check.link_pair_minima(q) for q in qs]
+    assert min(minima[0].values()) == pytest.approx(check.evaluate(qs[0]).minimum, abs=1e-12)
+    return qs, minima
+
+
+def _bulges(geometry, c, r):
+    """How far each ball reaches beyond its object: r − depth of its center (convex objects)."""
+    import coal
+
+    if isinstance(geometry, coal.Box):
+        return r - np.min(geometry.halfSide)
+    v, _ = mesh_arrays(geometry)
+    eq = ConvexHull(v).equations
+    return (c @ eq[:, :3].T + eq[:, 3]).max(1) + r
+
+
+def test_every_objects_surface_is_covered_and_no_ball_bulges_past_its_level(robot):
+    """Random points on every triangle (and in every box) of every object are inside the union of
+    the object's balls, at both levels (the cover is complete, not just at the vertices); every
+    ball's center is inside its object and reaches at most the level's bulge beyond it; the
+    fine level has more, smaller balls."""
     rng = np.random.default_rng(1)
+    counts = {COARSE_BULGE: 0, FINE_BULGE: 0}
     for gid in sorted({int(g) for pair in robot.self_collision_pairs for g in pair}):
         geometry = robot.geom_model.geometryObjects[gid].geometry
-        c, r = fit_spheres(geometry)
         mesh = mesh_arrays(geometry)
         if mesh is not None:
             v, tris = mesh
@@ -43,13 +70,18 @@ def test_every_objects_surface_lies_inside_its_balls(robot):
             pts = np.einsum("tsk,tkd->tsd", w, v[tris]).reshape(-1, 3)
         else:  # a box: uniform in the box
             pts = rng.uniform(-1, 1, (2000, 3)) * geometry.halfSide
-        inside = (np.linalg.norm(pts[:, None] - c[None], axis=-1) <= r[None] + 1e-12).any(1)
-        assert inside.all(), f"object {gid}: {np.count_nonzero(~inside)} surface points outside its balls"
+        for bulge, (c, r) in zip((COARSE_BULGE, FINE_BULGE), fit_sphere_levels(geometry, (COARSE_BULGE, FINE_BULGE))):
+            inside = (np.linalg.norm(pts[:, None] - c[None], axis=-1) <= r[None] + 1e-12).any(1)
+            assert inside.all(), f"object {gid}, bulge {bulge}: {np.count_nonzero(~inside)} surface points outside"
+            b = _bulges(geometry, c, r)
+            assert np.all(b <= bulge + 1e-6) and np.all(r > b), (gid, bulge, b.max())
+            counts[bulge] += len(r)
+    assert counts[FINE_BULGE] > 3 * counts[COARSE_BULGE]
 
 
 def test_flat_meshes_spheres_and_unsupported_geometry():
     """A flat mesh (no interior: its hull is degenerate) is still covered; a sphere is itself; a
-    geometry type without a cover is refused by name."""
+    geometry type without a cover and a bad bulge are refused by name."""
     import coal
 
     square = coal.BVHModelOBBRSS()
@@ -57,7 +89,7 @@ def test_flat_meshes_spheres_and_unsupported_geometry():
     square.addVertices(np.array([[0, 0, 0], [0.2, 0, 0], [0.2, 0.1, 0], [0, 0.1, 0]], np.float64))
     square.addTriangles(np.array([[0, 1, 2], [0, 2, 3]], np.int32))
     square.endModel()
-    c, r = fit_spheres(square)
+    c, r = fit_spheres(square, 0.02)
     pts = np.random.default_rng(4).uniform([0, 0, 0], [0.2, 0.1, 0], (2000, 3))
     assert (np.linalg.norm(pts[:, None] - c[None], axis=-1) <= r[None] + 1e-12).any(1).all()
     c, r = fit_spheres(coal.Sphere(0.07))
@@ -65,59 +97,106 @@ def test_flat_meshes_spheres_and_unsupported_geometry():
     np.testing.assert_allclose(r, [0.07])
     with pytest.raises(ConfigError, match="Cylinder is not supported"):
         fit_spheres(coal.Cylinder(0.05, 0.2))
+    for bad in (0.0, -0.01, math.nan, math.inf):
+        with pytest.raises(ConfigError, match="bulges"):
+            fit_spheres(coal.Sphere(0.07), bad)
 
 
-def test_sphere_distance_bounds_coal_from_below_and_is_not_vacuous(robot, spheres):
-    """Per link pair over 300 uniform configurations (~6 % in self-contact): the spheres' distance
-    never exceeds coal's exact one, is ≤ 0 whenever coal reports contact, and stays within a few
-    centimetres of it at close range (median gap 4.2 cm measured; a model of huge balls fails)."""
-    check = SelfCollisionCheck(robot.copy())
-    link_of = robot.geometry_link
-    qs = robot.random_configurations(300, np.random.default_rng(2))
+def _check_bound(bound, minima, link_pairs, slack):
+    """bound (configs, P) never above coal's distance, ≤ 0 in contact, and within ``slack`` of it
+    for clear pairs closer than 10 cm; returns the close gaps."""
     gaps, contacts = [], 0
-    for q in qs:
-        per_link = check.link_pair_minima(q)
-        assert min(per_link.values()) == pytest.approx(check.evaluate(q).minimum, abs=1e-12)
-        bound = spheres.link_pair_distances(spheres.world_centers(robot, q))
-        for p, key in enumerate(map(tuple, spheres.link_pairs)):
+    for row, per_link in zip(bound, minima):
+        for p, key in enumerate(map(tuple, link_pairs)):
             e = per_link[key]
             if e <= 0:
                 contacts += 1
-                assert bound[p] <= 0.0, (q, key, e, bound[p])
+                assert row[p] <= 0.0, (key, e, row[p])
             else:
-                assert bound[p] <= e + 1e-9, (q, key, e, bound[p])
-            if e < 0.1:
-                gaps.append(e - bound[p])
+                assert row[p] <= e + 1e-9, (key, e, row[p])
+                if e < 0.1:
+                    gaps.append(e - row[p])
+                    assert e - row[p] <= slack, (key, e, row[p])
     assert contacts >= 5  # the contact branch was exercised
-    assert sorted(map(tuple, spheres.link_pairs)) == sorted({(link_of[int(a)], link_of[int(b)])
-                                                              for a, b in robot.self_collision_pairs})
-    assert 0.0 <= np.median(gaps) < 0.06, np.median(gaps)
+    return np.array(gaps)
+
+
+def test_sphere_distance_bounds_coal_from_below_within_the_bulges(robot, levels, exact):
+    """Per link pair over 300 uniform configurations: each level's sphere distance never exceeds
+    coal's exact one, is ≤ 0 whenever coal reports contact, and for clear pairs is within the two
+    objects' bulges of it (8 cm coarse, 3 cm fine: the meshes are convex, so a ball within b of its
+    object makes the bound lose at most b a side); the fine level is the tighter (medians measured:
+    3.6 and 1.7 cm)."""
+    qs, minima = exact
+    coarse, fine = levels
+    link_of = robot.geometry_link
+    assert sorted(map(tuple, coarse.link_pairs)) == sorted({(link_of[int(a)], link_of[int(b)])
+                                                             for a, b in robot.self_collision_pairs})
+    medians = []
+    for model, bulge in ((coarse, COARSE_BULGE), (fine, FINE_BULGE)):
+        bound = np.array([model.link_pair_distances(model.world_centers(robot, q)) for q in qs])
+        medians.append(np.median(_check_bound(bound, minima, model.link_pairs, 2 * bulge + 1e-6)))
+    assert 0.0 <= medians[1] < 0.7 * medians[0], medians
 
 
 @pytest.mark.parametrize("method", ["groups", "gather"])
-def test_batched_self_distance_matches_the_reference(robot, spheres, method, monkeypatch):
+def test_batched_self_distance_matches_the_reference(robot, levels, method, monkeypatch):
     """Torch (float64, any batch shape, both evaluation paths, in chunks too) = the
-    per-configuration pinocchio reference of the same spheres."""
+    per-configuration pinocchio reference: the coarse model unrefined, max(coarse, fine) where
+    refined — everywhere (inf) or only where the coarse bound is below the threshold."""
     from idf.control import self_distance
 
+    coarse, fine = levels
     sd = SelfDistance(robot, method=method)
     qs = robot.random_configurations(40, np.random.default_rng(3))
-    ref = np.array([spheres.link_pair_distances(spheres.world_centers(robot, q)) for q in qs])
-    out = sd.link_pair_distances(torch.tensor(qs.reshape(4, 10, 7), dtype=torch.float64))
-    assert out.shape == (4, 10, len(spheres.link_pairs))
-    np.testing.assert_allclose(out.reshape(40, -1).numpy(), ref, atol=1e-12)
-    out32 = sd.link_pair_distances(torch.tensor(qs, dtype=torch.float32))
-    np.testing.assert_allclose(out32.numpy(), ref, atol=2e-6)
-    monkeypatch.setattr(self_distance, "CHUNK", 7)  # 40 states in 6 passes, with the FK poses given too
+    ref_c = np.array([coarse.link_pair_distances(coarse.world_centers(robot, q)) for q in qs])
+    ref_f = np.array([fine.link_pair_distances(fine.world_centers(robot, q)) for q in qs])
+    both = np.maximum(ref_c, ref_f)
     q64 = torch.tensor(qs, dtype=torch.float64)
-    np.testing.assert_allclose(sd.link_pair_distances(q64).numpy(), ref, atol=1e-12)
+    out = sd.link_pair_distances(q64.reshape(4, 10, 7))
+    assert out.shape == (4, 10, len(coarse.link_pairs))
+    np.testing.assert_allclose(out.reshape(40, -1).numpy(), both, atol=1e-12)
+    np.testing.assert_allclose(sd.link_pair_distances(q64, refine_below=-math.inf).numpy(), ref_c, atol=1e-12)
+    below = float(np.quantile(ref_c, 0.3))  # some entries refined, most not
+    part = np.where(ref_c < below, both, ref_c)
+    assert 0 < np.count_nonzero(part != ref_c) < part.size // 2
+    np.testing.assert_allclose(sd.link_pair_distances(q64, refine_below=below).numpy(), part, atol=1e-12)
+    out32 = sd.link_pair_distances(torch.tensor(qs, dtype=torch.float32))
+    np.testing.assert_allclose(out32.numpy(), both, atol=2e-6)
+    monkeypatch.setattr(self_distance, "CHUNK", 7)  # 40 states in 6 passes, refined in small passes,
+    monkeypatch.setattr(self_distance, "REFINE_CHUNK", 5000)  # with the FK poses given too
+    np.testing.assert_allclose(sd.link_pair_distances(q64).numpy(), both, atol=1e-12)
     poses = sd.fk.joint_poses(q64)
-    np.testing.assert_allclose(sd.link_pair_distances(q64, poses).numpy(), ref, atol=1e-12)
+    np.testing.assert_allclose(sd.link_pair_distances(q64, poses).numpy(), both, atol=1e-12)
     for a, b in zip(sd.fk.ee_pose(q64, poses), sd.fk.ee_pose(q64)):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
-    assert sd.link_pair_distances(torch.zeros(0, 7)).shape == (0, len(spheres.link_pairs))
+    assert sd.link_pair_distances(torch.zeros(0, 7)).shape == (0, len(coarse.link_pairs))
+    one = SelfDistance(robot, spheres=(coarse,), method=method)  # one level: never refined
+    np.testing.assert_allclose(one.link_pair_distances(q64).numpy(), ref_c, atol=1e-12)
+
+
+def test_refining_inside_the_margin_gives_the_full_hinge(robot):
+    """MPPI's hinge on the bound refined only below its margin equals the hinge on the bound
+    refined everywhere (where the coarse bound is past the margin both leave the hinge at 0)."""
+    sd = SelfDistance(robot)
+    q = torch.tensor(READY + 0.5 * np.random.default_rng(5).standard_normal((3000, 7)), dtype=torch.float64)
+    m = 0.01
+    hinge = lambda d: (m - d).clamp_min(0).sum(-1)  # noqa: E731
+    part, full = sd.link_pair_distances(q, refine_below=m), sd.link_pair_distances(q)
+    assert torch.count_nonzero(hinge(part)) > 10  # the close states are there
+    torch.testing.assert_close(hinge(part), hinge(full), rtol=0, atol=1e-12)
+    assert torch.count_nonzero(part != full) > 0  # and it did skip work
+
+
+def test_self_distance_refuses_bad_settings(robot, levels):
     with pytest.raises(ConfigError, match="method"):
         SelfDistance(robot, method="fast")
+    with pytest.raises(ConfigError, match="NaN"):
+        SelfDistance(robot, refine_below=math.nan)
+    with pytest.raises(ConfigError, match="NaN"):
+        SelfDistance(robot).link_pair_distances(torch.zeros(1, 7), refine_below=math.nan)
+    with pytest.raises(ConfigError, match="sphere models"):
+        SelfDistance(robot, spheres=())
 
 
 @pytest.mark.parametrize("weight", [5000.0, 0.0])

@@ -24,7 +24,8 @@ horizon step, mean μ_h and standard deviation σ_h (H, dof). One :meth:`Mppi.st
 6. **cost** per state (see :class:`CostConfig`), discounted by γ^h, plus terminal terms: the
    terms that need no distances first, while the collision query (7) is in flight — among them
    self-collision, a hinge on the sphere lower bound of each link pair's distance
-   (:mod:`idf.control.self_distance`);
+   (:mod:`idf.control.self_distance`: the coarse model everywhere, the fine one where the coarse
+   bound is inside the margin);
 7. **collision** query: per state and link, min over obstacle spheres of Γ − r (no gradients),
    on a worker thread while FK and the other costs are computed (``overlap_query``); obstacles
    are taken as static over the horizon (their current positions), or, with
@@ -102,8 +103,8 @@ class CostConfig:
     collision: float = 5000.0  # [cost] per link and state at Γ − r = 0, linear hinge
     collision_margin: float = 0.05  # [m] the hinge starts at Γ − r = margin
     # [cost] per link pair and state at a sphere self-distance of 0 (linear hinge; 0: no term). The
-    # spheres (idf.spheres) bound the exact distance from below, by ~4 cm at close range on the Panda,
-    # so the hinge's start sits at roughly margin + 4 cm of true clearance.
+    # spheres (idf.spheres; inside the margin the fine model) bound the exact distance from below,
+    # by ≤ 3 cm (median 1.7 cm) on the Panda, so the hinge starts at margin + 1–3 cm of true clearance.
     self_collision: float = 5000.0
     self_collision_margin: float = 0.01  # [m]
     control: float = 0.0  # [cost]/[(rad/s²)²] on ‖u‖²
@@ -550,7 +551,7 @@ class Mppi:
         stop = c.stop * (excess * excess).sum(-1)
         terms = {"goal": goal, "joint_limits": limits, "stop": stop}
         if self.self_distance is not None:  # (N, H, link pairs) m, hinge summed over the pairs
-            d_self = self.self_distance.link_pair_distances(q, poses)
+            d_self = self.self_distance.link_pair_distances(q, poses, refine_below=c.self_collision_margin)
             self._plan_self = d_self[0].min()
             m = c.self_collision_margin
             terms["self_collision"] = c.self_collision * ((m - d_self).clamp_min(0) / m).sum(-1)

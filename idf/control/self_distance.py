@@ -2,18 +2,28 @@
 
 A sampling MPC needs a self-collision term for every rollout state (N·H = 15 000 at STORM's
 defaults), far more than the exact coal evaluation (~1 ms a configuration) affords. The sphere
-model of :mod:`idf.spheres` covers every collision object by balls fixed in its joint's frame;
+models of :mod:`idf.spheres` cover every collision object by balls fixed in its joint's frame;
 one FK pass places them, and per link pair the smallest ``|c_a − c_b| − r_a − r_b`` over the
 pair's ball pairs is a lower bound of the exact distance (never above it: a state it calls
-clear is clear; it is conservative by ~4 cm at close range on the Panda).
+clear is clear).
+
+Two levels: every state is bounded with the coarse model (38 balls on the Panda, each within
+4 cm of its object); the (state, link pair) entries it puts below ``refine_below`` are bounded
+again with the fine one (204 balls, within 1.5 cm: the bound is then within 3 cm of coal's
+distance) and keep the larger of the two bounds. A hinge cost at margin m needs the fine bound
+only where the coarse one is below m (elsewhere both leave it at zero), so MPPI refines there.
 
 Example::
 
-    sd = SelfDistance(robot)                 # fits (or reuses) the robot's spheres
+    sd = SelfDistance(robot)                 # fits (or reuses) the robot's sphere models
     d = sd.link_pair_distances(q)            # q (..., dof) → (..., P) m; sd.link_pairs (P, 2)
+    d = sd.link_pair_distances(q, refine_below=0.01)   # fine bound only where the coarse is < 1 cm
 """
 
 from __future__ import annotations
+
+import math
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -24,33 +34,19 @@ from idf.spheres import RobotSpheres, robot_spheres
 
 __all__ = ["SelfDistance", "robot_spheres"]
 
-CHUNK = 1 << 15  # states per evaluation pass (the gather's temporaries: ~240 MB in float32 on the Panda)
+CHUNK = 1 << 15  # states per coarse pass (the gather's temporaries: ~280 MB in float32 on the Panda)
+REFINE_CHUNK = 1 << 22  # ball pairs × entries per refining pass (~50 MB in float32)
 
-class SelfDistance:
-    """Per-link-pair sphere distances for batches of configurations.
 
-    Args:
-        robot: the loaded robot (its ``self_collision_pairs``).
-        fk: a :class:`BatchedFK` of the same robot to reuse (one is built otherwise).
-        spheres: a sphere model (default :func:`robot_spheres`).
-        method: "gather" (every ball pair in one gather, padded: few launches, for CUDA),
-            "groups" (a loop over link pairs, no padding: less work, for the CPU) or "auto".
-    """
+class _Level:
+    """One sphere model's constants: its balls by joint, per link pair its balls on each side
+    with the radius sums (+inf where the pair list has no such ball pair: objects the SRDF or
+    the kinematics exclude), and the padded gather of every ball pair."""
 
-    def __init__(self, robot, fk: BatchedFK | None = None, spheres: RobotSpheres | None = None,
-                 method: str = "auto"):
-        if method not in ("auto", "gather", "groups"):
-            raise ConfigError(f"SelfDistance method: {method!r}, expected 'auto', 'gather' or 'groups'")
-        self.method = method
-        self.fk = fk or BatchedFK(robot)
-        self.spheres = spheres or robot_spheres(robot)
-        s = self.spheres
-        self.link_pairs = s.link_pairs
-        self.dof = self.fk.dof
-        self._joints = sorted({int(j) for j in s.joint})
-        # per link pair: its balls on each side and the (n_a, n_b) radius sums, +inf where the
-        # pair list has no such ball pair (objects the SRDF or the kinematics exclude)
-        self._groups = []
+    def __init__(self, spheres: RobotSpheres):
+        self.spheres = s = spheres
+        self.joints = sorted({int(j) for j in s.joint})
+        self.groups = []
         for p in range(len(s.link_pairs)):
             a_balls = np.unique(s.pair_a[p])
             b_balls = np.unique(s.pair_b[p])
@@ -58,18 +54,18 @@ class SelfDistance:
             ia = np.searchsorted(a_balls, s.pair_a[p])
             ib = np.searchsorted(b_balls, s.pair_b[p])
             offset[ia, ib] = s.radius[s.pair_a[p]] + s.radius[s.pair_b[p]]
-            self._groups.append((a_balls, b_balls, offset))
+            self.groups.append((a_balls, b_balls, offset))
         self._consts: dict[tuple[str, torch.dtype], tuple] = {}
 
-    def _const(self, device: torch.device, dtype: torch.dtype):
+    def const(self, device: torch.device, dtype: torch.dtype):
         key = (str(device), dtype)
         if key not in self._consts:
             t = lambda a: torch.as_tensor(np.asarray(a), dtype=dtype, device=device)  # noqa: E731
             s = self.spheres
             by_joint = [(j, torch.as_tensor(np.flatnonzero(s.joint == j), device=device), t(s.center[s.joint == j]))
-                        for j in self._joints]
+                        for j in self.joints]
             groups = [(torch.as_tensor(a, device=device), torch.as_tensor(b, device=device), t(o))
-                      for a, b, o in self._groups]
+                      for a, b, o in self.groups]
             # one gather over every link pair's ball pairs, padded to (P, M) (the GPU path: a few
             # launches instead of one per link pair)
             pa, pb = torch.as_tensor(s.pair_a.reshape(-1), device=device), torch.as_tensor(s.pair_b.reshape(-1), device=device)
@@ -77,16 +73,11 @@ class SelfDistance:
             self._consts[key] = (by_joint, groups, padded)
         return self._consts[key]
 
-    def centers(self, q: torch.Tensor, poses=None) -> torch.Tensor:
-        """Ball centers (S, 3, B) m in the base frame for flat q (B, dof), batch last
-        (``poses``: ``fk.joint_poses(q)`` if already computed)."""
-        by_joint = self._const(q.device, q.dtype)[0]
+    def centers(self, q: torch.Tensor, poses) -> torch.Tensor:
+        """Ball centers (S, 3, B) m in the base frame from the joint poses of flat q (B, dof)."""
+        by_joint = self.const(q.device, q.dtype)[0]
         B = q.shape[0]
-        upto = max(self._joints)
-        if poses is not None:
-            Rs, ps = poses
-        else:
-            Rs, ps = self.fk.joint_poses(q, upto=upto) if upto >= 0 else ([], [])
+        Rs, ps = poses
         out = torch.empty(self.spheres.count, 3, B, dtype=q.dtype, device=q.device)
         for j, idx, local in by_joint:
             if j < 0:  # on the base: fixed
@@ -95,28 +86,105 @@ class SelfDistance:
                 out[idx] = (local @ Rs[j].reshape(3, 3 * B)).reshape(-1, 3, B) + ps[j][None]
         return out
 
-    def link_pair_distances(self, q: torch.Tensor, poses=None) -> torch.Tensor:
+
+class SelfDistance:
+    """Per-link-pair sphere distances for batches of configurations.
+
+    Args:
+        robot: the loaded robot (its ``self_collision_pairs``).
+        fk: a :class:`BatchedFK` of the same robot to reuse (one is built otherwise).
+        spheres: the sphere models, coarse first (default :func:`robot_spheres`: coarse and
+            fine); each later model refines the entries the bound so far puts below
+            ``refine_below``. One model: no refinement.
+        method: the first level's evaluation: "gather" (every ball pair in one gather, padded:
+            few launches, for CUDA), "groups" (a loop over link pairs, no padding: less work,
+            for the CPU) or "auto".
+        refine_below: m, the default of :meth:`link_pair_distances` (inf: refine every entry).
+    """
+
+    def __init__(self, robot, fk: BatchedFK | None = None, spheres: Sequence[RobotSpheres] | None = None,
+                 method: str = "auto", refine_below: float = math.inf):
+        if method not in ("auto", "gather", "groups"):
+            raise ConfigError(f"SelfDistance method: {method!r}, expected 'auto', 'gather' or 'groups'")
+        self.method = method
+        self.refine_below = self._check_below(refine_below)
+        self.fk = fk or BatchedFK(robot)
+        models = tuple(robot_spheres(robot) if spheres is None else spheres)
+        if not models or any(not np.array_equal(m.link_pairs, models[0].link_pairs) for m in models):
+            raise ConfigError("SelfDistance: one or more sphere models of the same link pairs")
+        self.levels = [_Level(m) for m in models]
+        self.spheres = models[0]
+        self.link_pairs = self.spheres.link_pairs
+        self.dof = self.fk.dof
+        self._upto = max((j for lv in self.levels for j in lv.joints), default=-1)
+
+    @staticmethod
+    def _check_below(value: float) -> float:
+        value = float(value)
+        if math.isnan(value):
+            raise ConfigError("SelfDistance refine_below: NaN")
+        return value
+
+    def link_pair_distances(self, q: torch.Tensor, poses=None, refine_below: float | None = None) -> torch.Tensor:
         """(..., P) m: per link pair (``link_pairs``) the sphere lower bound of its distance.
-        ``poses``: ``fk.joint_poses`` of q flattened to (B, dof), if already computed."""
+        ``poses``: ``fk.joint_poses`` of q flattened to (B, dof), if already computed.
+        ``refine_below`` (m; default the constructor's): entries whose bound is below it are
+        bounded again with the next model, keeping the larger bound."""
+        below = self.refine_below if refine_below is None else self._check_below(refine_below)
         q = self.fk._check(q)
         batch = q.shape[:-1]
         flat = q.reshape(-1, self.dof)
         P = len(self.link_pairs)
         if P == 0 or flat.shape[0] == 0:
             return flat.new_zeros(*batch, P)
-        _, groups, (pa, pb, rsum) = self._const(q.device, q.dtype)
-        gather = self.method == "gather" or (self.method == "auto" and q.device.type == "cuda")
+        if poses is None:
+            poses = self.fk.joint_poses(flat, upto=self._upto) if self._upto >= 0 else ([], [])
+        out = self._coarse(flat, poses)
+        for level in self.levels[1:]:
+            self._refine(level, flat, poses, out, below)
+        return out.reshape(*batch, P)
+
+    def _coarse(self, flat: torch.Tensor, poses) -> torch.Tensor:
+        level = self.levels[0]
+        _, groups, (pa, pb, rsum) = level.const(flat.device, flat.dtype)
+        P = len(self.link_pairs)
+        gather = self.method == "gather" or (self.method == "auto" and flat.device.type == "cuda")
         parts = []
         for start in range(0, flat.shape[0], CHUNK):  # bounded temporaries: (P·M, 3, CHUNK) at most
             chunk = flat[start : start + CHUNK]
-            sub = None if poses is None else ([R[..., start : start + CHUNK] for R in poses[0]],
-                                               [p[..., start : start + CHUNK] for p in poses[1]])
-            X = self.centers(chunk, sub)  # (S, 3, B)
+            sub = ([R[..., start : start + CHUNK] for R in poses[0]], [p[..., start : start + CHUNK] for p in poses[1]])
+            X = level.centers(chunk, sub)  # (S, 3, B)
             if gather:  # one gather of every ball pair (P·M, 3, B): a few launches
                 d = (X[pa] - X[pb]).norm(dim=1) - rsum[:, None]
                 parts.append(d.reshape(P, -1, d.shape[-1]).amin(1).T)
             else:  # per link pair (n_a, n_b, 3, B), no padding: ~2× less work than the gather
                 parts.append(torch.stack([((X[a][:, None] - X[b][None]).square_().sum(2).sqrt_() - offset[:, :, None])
                                           .flatten(0, 1).amin(0) for a, b, offset in groups], -1))
-        out = parts[0] if len(parts) == 1 else torch.cat(parts)
-        return out.reshape(*batch, P)
+        return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+    @staticmethod
+    def _refine(level: _Level, flat: torch.Tensor, poses, out: torch.Tensor, below: float) -> None:
+        """Raise ``out`` (B, P), in place, to ``level``'s bound where it is below ``below``."""
+        if below == -math.inf:
+            return
+        state, pair = (out < below).nonzero(as_tuple=True)
+        if state.numel() == 0:
+            return
+        states, column = torch.unique(state, return_inverse=True)  # the states to place balls for
+        sub = ([R.index_select(-1, states) for R in poses[0]], [p.index_select(-1, states) for p in poses[1]])
+        X = level.centers(flat.index_select(0, states), sub)  # (S, 3, U)
+        groups = level.const(flat.device, flat.dtype)[1]
+        order = torch.argsort(pair, stable=True)  # entries grouped by link pair
+        counts = torch.bincount(pair, minlength=len(groups)).tolist()
+        start = 0
+        for p, n in enumerate(counts):
+            a, b, offset = groups[p]
+            step = max(1, REFINE_CHUNK // max(1, offset.numel()))
+            for lo in range(start, start + n, step):
+                e = order[lo : min(lo + step, start + n)]
+                cols = column[e]
+                xa, xb = (X.index_select(0, i).index_select(2, cols) for i in (a, b))  # (n_a | n_b, 3, E)
+                d = ((xa[:, None] - xb[None]).square_().sum(2).sqrt_() - offset[:, :, None]).flatten(0, 1).amin(0)
+                rows = state[e]
+                out[rows, p] = torch.maximum(out[rows, p], d)
+            start += n

@@ -30,7 +30,7 @@ import rerun as rr
 
 from idf.distances import mesh_arrays
 from idf.sim.simulator import Simulator
-from idf.spheres import robot_spheres
+from idf.spheres import COARSE_BULGE, robot_spheres
 
 log = logging.getLogger("idf.sim.rerun")
 
@@ -88,7 +88,7 @@ class RerunLog:
                 else:
                     log.warning("rerun: no view for %s (%s)", obj.name, type(obj.geometry).__name__)
                 self._paths.append((gid, path))
-        self._spheres = robot_spheres(robot) if robot.self_collision_pairs else None
+        self._spheres = robot_spheres(robot, (COARSE_BULGE,))[0] if robot.self_collision_pairs else None
 
     def log_scenario(self) -> None:
         """Log what a scenario fixes: clouds and goal (call after a load or a seed change)."""
