@@ -87,6 +87,16 @@ class _Level:
         return out
 
 
+def _pair_bound(xa: torch.Tensor, xb: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
+    """(B,) min over ball pairs of |a − b| − offset, from centers xa (n_a, 3, B), xb (n_b, 3, B)
+    and radius sums offset (n_a, n_b): the squared distance built one axis at a time (fewer,
+    smaller temporaries than the (n_a, n_b, 3, B) difference; the same arithmetic)."""
+    d = (xa[:, None, 0] - xb[None, :, 0]).square_()
+    for k in (1, 2):
+        d.add_((xa[:, None, k] - xb[None, :, k]).square_())
+    return (d.sqrt_() - offset[:, :, None]).flatten(0, 1).amin(0)
+
+
 class SelfDistance:
     """Per-link-pair sphere distances for batches of configurations.
 
@@ -157,9 +167,8 @@ class SelfDistance:
             if gather:  # one gather of every ball pair (P·M, 3, B): a few launches
                 d = (X[pa] - X[pb]).norm(dim=1) - rsum[:, None]
                 parts.append(d.reshape(P, -1, d.shape[-1]).amin(1).T)
-            else:  # per link pair (n_a, n_b, 3, B), no padding: ~2× less work than the gather
-                parts.append(torch.stack([((X[a][:, None] - X[b][None]).square_().sum(2).sqrt_() - offset[:, :, None])
-                                          .flatten(0, 1).amin(0) for a, b, offset in groups], -1))
+            else:  # per link pair (n_a, n_b, B), no padding: ~2× less work than the gather
+                parts.append(torch.stack([_pair_bound(X[a], X[b], offset) for a, b, offset in groups], -1))
         return parts[0] if len(parts) == 1 else torch.cat(parts)
 
     @staticmethod
@@ -184,7 +193,7 @@ class SelfDistance:
                 e = order[lo : min(lo + step, start + n)]
                 cols = column[e]
                 xa, xb = (X.index_select(0, i).index_select(2, cols) for i in (a, b))  # (n_a | n_b, 3, E)
-                d = ((xa[:, None] - xb[None]).square_().sum(2).sqrt_() - offset[:, :, None]).flatten(0, 1).amin(0)
+                d = _pair_bound(xa, xb, offset)
                 rows = state[e]
                 out[rows, p] = torch.maximum(out[rows, p], d)
             start += n
