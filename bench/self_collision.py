@@ -82,7 +82,7 @@ def _plot(robot, levels, doc: dict, path: Path) -> None:
         g = m["gaps"][key]
         ax2.hist(np.array(g["gaps_m"]) * 100, bins=bins, alpha=0.6, label=f"{label}: median {g['median_m'] * 100:.1f} cm")
     ax2.set(xlabel="coal distance − sphere bound [cm]", ylabel="link pairs",
-            title=f"the bound's gap, clear pairs closer than 10 cm ({len(m['gaps']['coarse']['gaps_m'])}; "
+            title=f"the bound's gap, clear pairs closer than 10 cm\n({len(m['gaps']['coarse']['gaps_m'])} pairs; "
                   f"violations {m['bound_violations']})")
     ax2.legend()
     fig.tight_layout()

@@ -11,18 +11,23 @@ so the sphere distance never exceeds the true one (``tests/test_spheres.py`` che
 coal over hundreds of configurations, contacts among them), and a state the spheres call clear is
 clear.
 
-Fitting (deterministic, from the geometry alone, ~0.1 s an object): a box gets the ball of its
-8 corners (a ball holding a convex set's corners holds the set). A mesh gets ``per_mesh`` centers
-inside it (k-means of a grid of interior points: deep centers bulge least beyond a face); its
-triangles are cut into pieces of at most 1 cm, each piece goes to the center its farthest vertex
-is nearest to, and each ball's radius reaches the farthest vertex of its pieces. A ball is convex,
-so it holds the pieces whose vertices it holds: the balls cover the surface, and two solids'
-distance (or first contact) is attained on their surfaces.
+Fitting (deterministic, from the geometry alone; both Panda models in ~3 s): a box gets the ball
+of its 8 corners (a ball holding a convex set's corners holds the set). A mesh is covered greedily
+under a *bulge* b: its surface cut into pieces of at most 1 cm, candidate centers on a 1 cm grid
+inside its convex hull, a candidate at depth d may take a piece whose farthest vertex is within
+d + b, and the candidate taking most untaken pieces becomes a ball until all are taken
+(:func:`fit_sphere_levels`). A ball is convex, so it holds the pieces whose vertices it holds:
+the balls cover the surface, and two solids' distance (or first contact) is attained on their
+surfaces. A ball of radius ≤ d + b centered at depth d lies within b of the hull, so for convex
+objects (the Panda's collision meshes are) the bound is at most b_A + b_B below the true distance.
 
-How loose: on the Panda (4 balls a link mesh, 1 a finger box: 36 balls), for link pairs closer
-than 10 cm the spheres' distance is 4.1–4.2 cm below coal's in the median (6.2–6.9 cm at p90;
-300–500 uniform configurations, the test and ``make bench-self-collision``); more balls do not tighten it (8 a mesh: 4.5 cm) — the meshes' flat faces and
-edges, not the count, set it. A cost on it is conservative by that much.
+How loose, on the Panda (300–500 uniform configurations, clear link pairs closer than 10 cm;
+``tests/test_spheres.py``, ``make bench-self-collision``): the coarse model (b = 4 cm, 38 balls)
+is 3.6 cm below coal in the median, the fine one (b = 1.5 cm, 204 balls) 1.7 cm, at most 2.8 cm
+(the guarantee: 3 cm). The earlier fit (4 k-means centers a mesh, radius to the farthest vertex)
+gave 4.1 cm with 36 balls and did not tighten with more balls; bounding the bulge does.
+:mod:`idf.control.self_distance` bounds every state with the coarse model and refines the
+close entries with the fine one.
 
 Frames: centers in the parent joint's frame (m), the frames of :class:`~idf.control.batched_fk.BatchedFK`.
 """
@@ -40,8 +45,8 @@ from idf.errors import ConfigError
 
 __all__ = ["COARSE_BULGE", "FINE_BULGE", "RobotSpheres", "fit_sphere_levels", "fit_spheres", "robot_spheres"]
 
-COARSE_BULGE = 0.04  # m: the model every state is bounded with (36 balls on the Panda)
-FINE_BULGE = 0.015  # m: the model close pairs are refined with (180 balls)
+COARSE_BULGE = 0.04  # m: the model every state is bounded with (38 balls on the Panda)
+FINE_BULGE = 0.015  # m: the model close pairs are refined with (204 balls)
 
 
 def _pattern(n: int) -> np.ndarray:
