@@ -106,7 +106,7 @@ class SelfDistance:
         spheres: the sphere models, coarse first (default :func:`robot_spheres`: coarse and
             fine); each later model refines the entries the bound so far puts below
             ``refine_below``. One model: no refinement.
-        method: the first level's evaluation: "gather" (every ball pair in one gather, padded:
+        method: the evaluation, both levels: "gather" (every ball pair in one gather, padded:
             few launches, for CUDA), "groups" (a loop over link pairs, no padding: less work,
             for the CPU) or "auto".
         refine_below: m, the default of :meth:`link_pair_distances` (inf: refine every entry).
@@ -154,11 +154,14 @@ class SelfDistance:
             self._refine(level, flat, poses, out, below)
         return out.reshape(*batch, P)
 
+    def _gather(self, device: torch.device) -> bool:
+        return self.method == "gather" or (self.method == "auto" and device.type == "cuda")
+
     def _coarse(self, flat: torch.Tensor, poses) -> torch.Tensor:
         level = self.levels[0]
         _, groups, (pa, pb, rsum) = level.const(flat.device, flat.dtype)
         P = len(self.link_pairs)
-        gather = self.method == "gather" or (self.method == "auto" and flat.device.type == "cuda")
+        gather = self._gather(flat.device)
         parts = []
         for start in range(0, flat.shape[0], CHUNK):  # bounded temporaries: (P·M, 3, CHUNK) at most
             chunk = flat[start : start + CHUNK]
@@ -171,8 +174,7 @@ class SelfDistance:
                 parts.append(torch.stack([_pair_bound(X[a], X[b], offset) for a, b, offset in groups], -1))
         return parts[0] if len(parts) == 1 else torch.cat(parts)
 
-    @staticmethod
-    def _refine(level: _Level, flat: torch.Tensor, poses, out: torch.Tensor, below: float) -> None:
+    def _refine(self, level: _Level, flat: torch.Tensor, poses, out: torch.Tensor, below: float) -> None:
         """Raise ``out`` (B, P), in place, to ``level``'s bound where it is below ``below``."""
         if below == -math.inf:
             return
@@ -182,8 +184,18 @@ class SelfDistance:
         states, column = torch.unique(state, return_inverse=True)  # the states to place balls for
         sub = ([R.index_select(-1, states) for R in poses[0]], [p.index_select(-1, states) for p in poses[1]])
         X = level.centers(flat.index_select(0, states), sub)  # (S, 3, U)
-        groups = level.const(flat.device, flat.dtype)[1]
-        order = torch.argsort(pair, stable=True)  # entries grouped by link pair
+        _, groups, (pa, pb, rsum) = level.const(flat.device, flat.dtype)
+        if self._gather(flat.device):  # every entry's padded ball pairs in one gather: few launches
+            P = len(groups)
+            pa, pb, rsum = pa.view(P, -1), pb.view(P, -1), rsum.view(P, -1)
+            Xt = X.permute(2, 0, 1).contiguous()  # (U, S, 3)
+            step = max(1, REFINE_CHUNK // pa.shape[1])
+            for lo in range(0, state.numel(), step):
+                s_, p_, c_ = state[lo : lo + step], pair[lo : lo + step], column[lo : lo + step]
+                d = (Xt[c_[:, None], pa[p_]] - Xt[c_[:, None], pb[p_]]).norm(dim=-1) - rsum[p_]  # (E, M)
+                out[s_, p_] = torch.maximum(out[s_, p_], d.amin(1))
+            return
+        order = torch.argsort(pair, stable=True)  # per link pair (n_a, n_b, E), no padding
         counts = torch.bincount(pair, minlength=len(groups)).tolist()
         start = 0
         for p, n in enumerate(counts):
