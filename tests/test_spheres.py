@@ -229,3 +229,13 @@ def test_cost_config_refuses_bad_self_collision_settings():
                 {"self_collision_margin": float("inf")}):
         with pytest.raises(ConfigError, match="self_collision"):
             CostConfig(**bad)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA")
+def test_cuda_self_distance_matches_the_cpu(robot):
+    """The CUDA path (padded gathers at both levels) = the CPU's per-pair path."""
+    sd = SelfDistance(robot)
+    q = torch.tensor(robot.random_configurations(3000, np.random.default_rng(6)), dtype=torch.float64)
+    for below in (0.01, math.inf):
+        torch.testing.assert_close(sd.link_pair_distances(q.cuda(), refine_below=below).cpu(),
+                                   sd.link_pair_distances(q, refine_below=below), rtol=0, atol=1e-9)
