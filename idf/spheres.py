@@ -13,10 +13,10 @@ clear.
 
 Fitting (deterministic, from the geometry alone; both Panda models in ~3 s): a box gets the ball
 of its 8 corners (a ball holding a convex set's corners holds the set). A mesh is covered greedily
-under a *bulge* b: its surface cut into pieces of at most 1 cm, candidate centers on a 1 cm grid
-inside its convex hull, a candidate at depth d may take a piece whose farthest vertex is within
-d + b, and the candidate taking most untaken pieces becomes a ball until all are taken
-(:func:`fit_sphere_levels`). A ball is convex, so it holds the pieces whose vertices it holds:
+under a *bulge* b: its surface cut into pieces of at most 1 cm, candidate centers on a grid inside
+its convex hull (1 cm, coarser past ~1500 points), a candidate at depth d may take a piece whose
+farthest vertex is within d + b, and the candidate taking most untaken pieces becomes a ball until
+all are taken (:func:`fit_sphere_levels`). A ball is convex, so it holds the pieces whose vertices it holds:
 the balls cover the surface, and two solids' distance (or first contact) is attained on their
 surfaces. A ball of radius ≤ d + b centered at depth d lies within b of the hull, so for convex
 objects (the Panda's collision meshes are) the bound is at most b_A + b_B below the true distance.
@@ -108,8 +108,7 @@ def _reach(points: np.ndarray, pieces: np.ndarray) -> np.ndarray:
     return out.numpy()
 
 
-def _cover(points: np.ndarray, depth: np.ndarray, pieces: np.ndarray, excess: np.ndarray,
-           bulge: float) -> tuple[np.ndarray, np.ndarray]:
+def _cover(points: np.ndarray, pieces: np.ndarray, excess: np.ndarray, bulge: float) -> tuple[np.ndarray, np.ndarray]:
     """Greedy set cover of the pieces by candidate balls allowed ``bulge`` beyond their depth."""
     take = excess <= bulge  # (pieces, candidates)
     lone = np.flatnonzero(~take.any(1))  # thin features: the candidate needing least bulge
@@ -163,7 +162,7 @@ def fit_sphere_levels(geometry, bulges: Sequence[float] = (COARSE_BULGE,), grid:
     pieces = _subdivide(v, tris, piece)
     excess = _reach(points, pieces)
     excess -= depth[None].astype(np.float32)  # (pieces, candidates): the bulge each needs
-    return [_cover(points, depth, pieces, excess, b) for b in bulges]
+    return [_cover(points, pieces, excess, b) for b in bulges]
 
 
 def fit_spheres(geometry, bulge: float = COARSE_BULGE, **kwargs) -> tuple[np.ndarray, np.ndarray]:
