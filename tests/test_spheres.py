@@ -171,8 +171,9 @@ def test_batched_self_distance_matches_the_reference(robot, levels, method, monk
     for a, b in zip(sd.fk.ee_pose(q64, poses), sd.fk.ee_pose(q64)):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
     assert sd.link_pair_distances(torch.zeros(0, 7)).shape == (0, len(coarse.link_pairs))
-    one = SelfDistance(robot, spheres=(coarse,), method=method)  # one level: never refined
-    np.testing.assert_allclose(one.link_pair_distances(q64).numpy(), ref_c, atol=1e-12)
+    for one in ((coarse,), coarse):  # one level: never refined
+        np.testing.assert_allclose(SelfDistance(robot, spheres=one, method=method).link_pair_distances(q64).numpy(),
+                                   ref_c, atol=1e-12)
 
 
 def test_refining_inside_the_margin_gives_the_full_hinge(robot):

@@ -105,20 +105,22 @@ class SelfDistance:
         fk: a :class:`BatchedFK` of the same robot to reuse (one is built otherwise).
         spheres: the sphere models, coarse first (default :func:`robot_spheres`: coarse and
             fine); each later model refines the entries the bound so far puts below
-            ``refine_below``. One model: no refinement.
+            ``refine_below``. One model (or a bare :class:`RobotSpheres`): no refinement.
         method: the evaluation, both levels: "gather" (every ball pair in one gather, padded:
             few launches, for CUDA), "groups" (a loop over link pairs, no padding: less work,
             for the CPU) or "auto".
         refine_below: m, the default of :meth:`link_pair_distances` (inf: refine every entry).
     """
 
-    def __init__(self, robot, fk: BatchedFK | None = None, spheres: Sequence[RobotSpheres] | None = None,
+    def __init__(self, robot, fk: BatchedFK | None = None, spheres: Sequence[RobotSpheres] | RobotSpheres | None = None,
                  method: str = "auto", refine_below: float = math.inf):
         if method not in ("auto", "gather", "groups"):
             raise ConfigError(f"SelfDistance method: {method!r}, expected 'auto', 'gather' or 'groups'")
         self.method = method
         self.refine_below = self._check_below(refine_below)
         self.fk = fk or BatchedFK(robot)
+        if isinstance(spheres, RobotSpheres):  # one model: no refinement
+            spheres = (spheres,)
         models = tuple(robot_spheres(robot) if spheres is None else spheres)
         if not models or any(not np.array_equal(m.link_pairs, models[0].link_pairs) for m in models):
             raise ConfigError("SelfDistance: one or more sphere models of the same link pairs")
