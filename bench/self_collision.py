@@ -62,14 +62,13 @@ def _plot(robot, levels, doc: dict, path: Path) -> None:
     placements = robot.geometry_placements(READY)
     u, w = np.mgrid[0 : 2 * np.pi : 16j, 0 : np.pi : 9j]
     unit = np.stack([np.cos(u) * np.sin(w), np.sin(u) * np.sin(w), np.cos(w)])
+    meshes = [mesh_arrays(robot.geom_model.geometryObjects[gid].geometry) for ids in robot.link_geometry_ids for gid in ids]
+    gids = [gid for ids in robot.link_geometry_ids for gid in ids]
+    surface = np.concatenate([m[0] @ placements[g].rotation.T + placements[g].translation
+                              for g, m in zip(gids, meshes) if m is not None])
     for i, (spheres, name) in enumerate(zip(levels, ("coarse", "fine"))):
         ax = fig.add_subplot(1, 3, i + 1, projection="3d")
-        for ids in robot.link_geometry_ids:
-            for gid in ids:
-                mesh = mesh_arrays(robot.geom_model.geometryObjects[gid].geometry)
-                if mesh is not None:
-                    v = mesh[0] @ placements[gid].rotation.T + placements[gid].translation
-                    ax.scatter(*v.T, s=1, color="0.4")
+        ax.scatter(*surface.T, s=1, color="0.4")
         for c, r, k in zip(spheres.world_centers(robot, READY), spheres.radius, spheres.link):
             x, y, z = (c[:, None, None] + r * unit)
             ax.plot_wireframe(x, y, z, color=f"C{k % 10}", lw=0.3, alpha=0.5)

@@ -258,13 +258,15 @@ class RobotSpheres:
         return d.min(-1)
 
 
-_FITTED: dict[tuple[str, tuple[float, ...]], tuple[RobotSpheres, ...]] = {}
+_FITTED: dict[tuple[str, float], RobotSpheres] = {}  # (robot files, bulge) → model
 
 
 def robot_spheres(robot, bulges: Sequence[float] = (COARSE_BULGE, FINE_BULGE)) -> tuple[RobotSpheres, ...]:
-    """The sphere models of ``robot``, one per ``bulges`` entry (m), fitted once per process and
-    robot file (the default: the coarse model and the fine one, ~2 s on the Panda)."""
-    key = (f"{robot.config.urdf}|{robot.config.srdf}", tuple(float(b) for b in bulges))
-    if key not in _FITTED:
-        _FITTED[key] = RobotSpheres.fit(robot, key[1])
-    return _FITTED[key]
+    """The sphere models of ``robot``, one per ``bulges`` entry (m), each fitted once per process
+    and robot file (the missing ones together; the default, coarse and fine: ~3 s on the Panda)."""
+    name = f"{robot.config.urdf}|{robot.config.srdf}"
+    wanted = [float(b) for b in bulges]
+    missing = [b for b in dict.fromkeys(wanted) if (name, b) not in _FITTED]
+    if missing:
+        _FITTED.update({(name, b): m for b, m in zip(missing, RobotSpheres.fit(robot, missing))})
+    return tuple(_FITTED[(name, b)] for b in wanted)

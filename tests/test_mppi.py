@@ -702,7 +702,7 @@ def test_service_message_handling(robot, provider):
     assert own["enabled"] and own["weight"] > 0 and 0.0 < own["min_plan_sphere_distance_m"] < 1.0
     lines = [json.loads(x) for x in log.getvalue().splitlines()]
     assert len(lines) == its and min(x["plan_self_distance_m"] for x in lines) == own["min_plan_sphere_distance_m"]
-    json_safe = __import__("json").dumps(rep, default=float)
+    json_safe = json.dumps(rep, default=float)
     assert "idf_unavailable" in json_safe
     ctrl.close()
 
