@@ -8,7 +8,7 @@ DATA ?= data/panda-6M.npz
 TEST_DATA ?= data/panda-test-300k.npz
 MODEL ?= services/idf_server/models/panda.npz
 
-.PHONY: install test rust-client data test-data train eval demo bench bench-kernels bench-scaleout bench-hol bench-cancel bench-self-collision proto exp-qpik exp-mppi clean
+.PHONY: install test rust-client data test-data train eval demo bench bench-kernels bench-scaleout bench-hol bench-cancel bench-self-collision bench-self-distance proto exp-qpik exp-mppi clean
 
 install: $(STAMP)
 
@@ -60,6 +60,9 @@ bench-cancel: install
 
 bench-self-collision: install
 	$(PY) -m bench.self_collision
+
+bench-self-distance: install
+	$(PY) -m bench.self_distance --device $(or $(DEVICE),cpu)
 
 bench-kernels: install
 	$(PY) -m bench.kernels --device $(or $(DEVICE),cpu)

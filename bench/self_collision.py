@@ -31,8 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from bench.results_io import checked_out, write_result
+from bench.self_distance import READY, mppi_steps, per_state_us, rollout_like_states
 
-READY = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
 
 
 def _per_call(fn, items) -> float:
@@ -92,22 +92,14 @@ def _plot(robot, levels, doc: dict, path: Path) -> None:
 def _mppi_term(robot, check, configs: int) -> dict:
     import torch
 
-    from idf.control.mppi import CostConfig, Mppi, MppiConfig
+    from idf.control.mppi import CostConfig
     from idf.control.self_distance import SelfDistance
 
     sd = SelfDistance(robot)
     margin = CostConfig().self_collision_margin
-    rng = np.random.default_rng(1)
-    states = READY + 0.4 * rng.standard_normal((15000, robot.dof))  # rollouts spread around a pose
+    states = rollout_like_states(15000, robot.dof)
     qt = torch.tensor(states, dtype=torch.float32)
-    per_state = {}
-    for key, below in (("coarse", -np.inf), ("refined_at_margin", margin), ("refined", np.inf)):
-        sd.link_pair_distances(qt, refine_below=below)
-        reps = 2 if key == "refined" else 5
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            sd.link_pair_distances(qt, refine_below=below)
-        per_state[key] = (time.perf_counter() - t0) / reps / len(states)
+    per_state = per_state_us(sd, qt, margin, reps=6)  # µs a state (bench.self_distance: the same on a GPU)
     refined_fraction = float((sd.link_pair_distances(qt, refine_below=-np.inf) < margin).float().mean())
     exact_s = _per_call(check.evaluate, states[:300])
     # tightness per link pair against coal (uniform configurations): clear pairs closer than 10 cm
@@ -124,26 +116,16 @@ def _mppi_term(robot, check, configs: int) -> dict:
                 violations += int(b[i, p] > max(per_link[key], 0.0) + 1e-9)
                 if 0 < per_link[key] < 0.1:
                     gaps[k].append(float(per_link[key] - b[i, p]))
-    steps = {}
-    for w in (0.0, CostConfig().self_collision, 0.0, CostConfig().self_collision):  # alternated: best of two
-        m = Mppi(robot, None, MppiConfig(cost=CostConfig(self_collision=w)))
-        goal = robot.ee_pose(READY)[:3, 3] + np.array([0.2, 0.1, -0.1])
-        for _ in range(3):
-            m.step(READY, np.zeros(robot.dof), goal)
-        t0 = time.perf_counter()
-        for _ in range(10):
-            m.step(READY, np.zeros(robot.dof), goal)
-        key = "on" if w else "off"
-        steps[key] = min(steps.get(key, np.inf), (time.perf_counter() - t0) / 10)
+    step = mppi_steps(robot, "cpu")
     return {"balls": {"coarse": sd.levels[0].spheres.count, "fine": sd.levels[1].spheres.count},
             "link_pairs": len(sd.link_pairs), "states": len(states), "margin_m": margin,
             "refined_fraction_at_margin": refined_fraction,
-            "us_per_state": {k: v * 1e6 for k, v in per_state.items()},
-            "exact_us_per_state": exact_s * 1e6, "speedup_at_margin": exact_s / per_state["refined_at_margin"],
+            "us_per_state": per_state,
+            "exact_us_per_state": exact_s * 1e6, "speedup_at_margin": exact_s * 1e6 / per_state["refined_at_margin"],
             "gaps": {k: {"median_m": float(np.median(g)), "p90_m": float(np.percentile(g, 90)), "max_m": float(np.max(g)),
                          "gaps_m": g} for k, g in gaps.items()},
             "bound_violations": violations,
-            "step_on_ms": steps["on"] * 1e3, "step_off_ms": steps["off"] * 1e3, "step_ratio": steps["on"] / steps["off"]}
+            **{k: step[k] for k in ("step_on_ms", "step_off_ms", "step_ratio", "term_ms")}}
 
 
 def main() -> int:

@@ -396,3 +396,33 @@ def test_self_collision_bench_measures_both_ratios_and_agrees_with_every_step(tm
         assert len(g) > 0 and 0 <= min(g) and max(g) <= 2 * bulge + 1e-6
     assert m["gaps"]["refined"]["median_m"] < m["gaps"]["coarse"]["median_m"]
     assert out.with_suffix(".png").stat().st_size > 10_000
+
+
+def test_self_distance_bench_times_every_mode_and_the_mppi_step_and_renders(tmp_path):
+    out = tmp_path / "sd.json"
+    proc = subprocess.run([sys.executable, "-m", "bench.self_distance", "--states", "600", "--reps", "1",
+                           "--mppi-steps", "1", "--out", str(out)],
+                          cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True,
+                          timeout=280)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    doc = json.loads(out.read_text())
+    assert doc["device"] == "cpu" and doc["states"] == 600 and doc["balls"] == {"coarse": 38, "fine": 204}
+    assert set(doc["us_per_state"]) == {"coarse", "refined_at_margin", "refined"}
+    assert all(v > 0 for v in doc["us_per_state"].values()) and doc["ratio_to_coarse"]["coarse"] == 1.0
+    assert 0 < doc["refined_fraction_at_margin"] < 1
+    m = doc["mppi"]
+    assert (m["particles"], m["horizon"]) == (500, 30)
+    for key in ("on", "off"):  # the stages add up to the step
+        st = m["stages_ms"][key]
+        assert abs(sum(v for s, v in st.items() if s != "total") - st["total"]) <= 0.05 * st["total"]
+    assert m["step_ratio"] == m["step_on_ms"] / m["step_off_ms"] and m["term_ms"] > 0
+    png = out.with_suffix(".png")
+    assert png.stat().st_size > 10_000
+    png.unlink()
+    again = subprocess.run([sys.executable, "-m", "bench.self_distance", "--render", str(out)],
+                           cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0 and png.stat().st_size > 10_000, again.stderr[-2000:]
+    for bad in (["--states", "0"], ["--device", "tpu"], ["--render", str(tmp_path / "missing.json")]):
+        proc = subprocess.run([sys.executable, "-m", "bench.self_distance", *bad, "--out", str(tmp_path / "x.json")],
+                              cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and "error" in proc.stderr, (bad, proc.stderr[-500:])
