@@ -8,7 +8,7 @@ DATA ?= data/panda-6M.npz
 TEST_DATA ?= data/panda-test-300k.npz
 MODEL ?= services/idf_server/models/panda.npz
 
-.PHONY: install test rust-client data test-data train eval demo bench bench-kernels bench-scaleout bench-hol bench-cancel bench-self-collision bench-self-distance proto exp-qpik exp-mppi clean
+.PHONY: install test rust-client data test-data train eval demo demo-mppi bench bench-kernels bench-scaleout bench-hol bench-cancel bench-self-collision bench-self-distance proto exp-qpik exp-mppi clean
 
 install: $(STAMP)
 
@@ -45,6 +45,10 @@ eval: install $(TEST_DATA)
 
 demo: install
 	$(PY) -m services.demo
+
+# The same scene with the sampling MPC (eq. 4 on): seconds on a GPU host, a few minutes on a CPU.
+demo-mppi: install
+	$(PY) -m services.demo --controller mppi --rrd demo-mppi.rrd
 
 bench: install
 	$(PY) -m bench.server --device $(or $(DEVICE),cpu)

@@ -2,6 +2,7 @@
 
     python -m services.demo                      # GPU server if present, else CPU; writes demo.rrd
     python -m services.demo --device cpu --rrd /tmp/fig2.rrd --echo
+    python -m services.demo --controller mppi    # make demo-mppi: the sampling MPC with eq. (4)
     rerun demo.rrd                               # look at it afterwards
 
 Three processes on an isolated loopback Zenoh (a free rendezvous port per run,
@@ -10,6 +11,12 @@ Three processes on an isolated loopback Zenoh (a free rendezvous port per run,
 lockstep clock makes the run deterministic and independent of how loaded the machine is: sim time
 advances one 5 ms control period per controller command, so a slow tick slows the run down but
 never lets the spheres move while the controller is thinking.
+
+``--controller mppi`` runs ``idf-controller mppi --heuristic on`` instead (STORM's N = 500,
+H = 30, one iteration per 10 ms of sim time, the experiment's lockstep flags; its torch device
+follows ``--device``): on a GPU host a reach takes seconds; with the server on a 2-core CPU each
+iteration waits ~0.3 s for its 15 000-state rollout query, so the reach takes a few minutes
+(``--controller-flag=--particles --controller-flag=100`` is quicker and rougher).
 
 Sequence: server and sim start together; once the server is ready (its Warp kernels compiled;
 on a CPU the first run can take a minute, later runs hit Warp's kernel cache) the controller
@@ -42,7 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from idf.errors import ConfigError, IdfError
-from services.controller.experiments import QP_IK_LOCKSTEP_FLAGS
+from services.controller.experiments import MPPI_LOCKSTEP_FLAGS, QP_IK_LOCKSTEP_FLAGS
 from services.orchestrate import (
     DEFAULT_MODEL,
     SINGLE_THREAD_ENV,
@@ -58,9 +65,14 @@ from services.orchestrate import (
 
 SUMMARY_KEYS = ("reached", "time_to_goal_s", "final_position_error_m", "min_true_clearance_m", "collisions",
                 "self_collisions", "control_rate_hz", "idf_query_p50_ms", "idf_query_p99_ms")
-CONTROL_PERIOD_S = 0.005  # the sim's lockstep period = the QP step (200 Hz of sim time)
-# The experiment's tuned lockstep flags (margin 3 cm, …; see services/controller/experiments.py).
-QP_IK_FLAGS = QP_IK_LOCKSTEP_FLAGS + ("--dt", str(CONTROL_PERIOD_S), "--report-interval", "1.0")
+# The sim's lockstep period per controller: the QP step (200 Hz of sim time), MPPI's iteration.
+CONTROL_PERIOD_S = {"qp-ik": 0.005, "mppi": 0.01}
+# The experiments' lockstep flags (QP-IK: margin 3 cm, …; see services/controller/experiments.py).
+QP_IK_FLAGS = QP_IK_LOCKSTEP_FLAGS + ("--dt", str(CONTROL_PERIOD_S["qp-ik"]), "--report-interval", "1.0")
+MPPI_FLAGS = MPPI_LOCKSTEP_FLAGS + ("--control-dt", str(CONTROL_PERIOD_S["mppi"]), "--heuristic", "on",
+                                    "--report-interval", "1.0")
+DEFAULT_TIMEOUT_S = {"qp-ik": 240.0, "mppi": 900.0}  # wall s; MPPI on a CPU server: ~0.3 s an iteration
+PROGRESS_EVERY_S = {"qp-ik": 1.0, "mppi": 5.0}  # wall s between progress lines
 
 
 @dataclass(frozen=True)
@@ -69,19 +81,24 @@ class DemoConfig:
 
     scenario: str = "fig2"
     seed: int | None = None  # None: the nominal scene
-    device: str = "auto"  # idf-server --device
+    controller: str = "qp-ik"  # "qp-ik" | "mppi"
+    device: str = "auto"  # idf-server --device (and MPPI's torch device)
     model: str = str(DEFAULT_MODEL)
     rrd: str | None = "demo.rrd"  # None: no recording
     hold_s: float = 1.0  # sim s the goal is held before the episode ends
     max_sim_s: float | None = None  # sim s; default the scenario's duration
-    timeout_s: float = 240.0  # wall bound on the episode
+    timeout_s: float | None = None  # wall bound on the episode; None: DEFAULT_TIMEOUT_S of the controller
     server_timeout_s: float = 400.0  # wall bound on the server's start (kernel compilation)
-    controller_flags: tuple[str, ...] = QP_IK_FLAGS
+    extra_flags: tuple[str, ...] = ()  # after the controller's own (QP_IK_FLAGS / MPPI_FLAGS): they win
     namespace: str = "idf"
     log_dir: str | None = None  # None: a fresh temporary folder (kept, printed)
     echo: bool = False  # copy the services' stderr to ours
 
     def __post_init__(self) -> None:
+        if self.controller not in CONTROL_PERIOD_S:
+            raise ConfigError(f"controller: {self.controller!r}, expected one of {sorted(CONTROL_PERIOD_S)}")
+        if self.timeout_s is None:
+            object.__setattr__(self, "timeout_s", DEFAULT_TIMEOUT_S[self.controller])
         for name in ("hold_s", "timeout_s", "server_timeout_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -92,6 +109,12 @@ class DemoConfig:
             raise ConfigError(f"seed: expected a non-negative integer, got {self.seed!r}")
         if not Path(self.model).is_file():
             raise ConfigError(f"model: {self.model!r} is not a file")
+
+    @property
+    def controller_flags(self) -> tuple[str, ...]:
+        """The controller's flags: its lockstep defaults, then ``extra_flags``."""
+        own = QP_IK_FLAGS if self.controller == "qp-ik" else MPPI_FLAGS + ("--device", self.device)
+        return own + tuple(self.extra_flags)
 
 
 @dataclass
@@ -105,7 +128,7 @@ class DemoResult:
     def summary(self) -> dict:
         """The demo's JSON line (see the module docstring)."""
         stages = self.controller_report.get("stages", {})
-        idf = stages.get("idf", {})
+        idf = stages.get("idf", stages.get("idf_query", {}))  # QP-IK's / MPPI's round trip
         e = self.episode
         return {
             "reached": e.reached,
@@ -137,8 +160,9 @@ def run_demo(cfg: DemoConfig, progress=log) -> DemoResult:
     from idf.sim import load_scenario
 
     duration = load_scenario(cfg.scenario).duration
-    controller_id = f"demo-qp-ik-{int(time.time() * 1e3) % 10**8}"
-    sim_flags = ["--scenario", cfg.scenario, "--clock", "lockstep", "--control-period", str(CONTROL_PERIOD_S),
+    name = cfg.controller
+    controller_id = f"demo-{name}-{int(time.time() * 1e3) % 10**8}"
+    sim_flags = ["--scenario", cfg.scenario, "--clock", "lockstep", "--control-period", str(CONTROL_PERIOD_S[name]),
                  "--log-level", "INFO"]  # its shutdown line counts the commands it applied
     if cfg.seed is not None:
         sim_flags += ["--seed", str(cfg.seed)]
@@ -153,13 +177,14 @@ def run_demo(cfg: DemoConfig, progress=log) -> DemoResult:
         stack.wait_sim(timeout=120.0)
         progress("waiting for the distance server (first start on a CPU compiles the Warp kernels)")
         status = stack.wait_server(timeout=cfg.server_timeout_s)
-        stack.start("qp-ik", controller_argv("qp-ik", *cfg.controller_flags, "--id", controller_id),
+        stack.start(name, controller_argv(name, *cfg.controller_flags, "--id", controller_id),
                     env=SINGLE_THREAD_ENV)
-        stack.wait_controller(controller_id, timeout=120.0)
+        stack.wait_controller(controller_id, timeout=300.0)
         runner = EpisodeRunner(stack, duration)
         try:
-            progress(f"episode: scenario {cfg.scenario!r} seed {cfg.seed}, hold {cfg.hold_s:g} s at the goal")
+            progress(f"episode: {name}, scenario {cfg.scenario!r} seed {cfg.seed}, hold {cfg.hold_s:g} s at the goal")
             episode = runner.run(cfg.seed, hold_s=cfg.hold_s, max_sim_s=cfg.max_sim_s, timeout_s=cfg.timeout_s,
+                                 progress_every_s=PROGRESS_EVERY_S[name],
                                  progress=lambda m: progress(
                                      f"sim t = {m.sim_time_s:5.2f} s  min clearance "
                                      f"{_fmt(m.min_clearance_m)}  collisions {m.collision_count}  "
@@ -167,8 +192,8 @@ def run_demo(cfg: DemoConfig, progress=log) -> DemoResult:
         finally:
             runner.close()
         progress(f"episode ended ({episode.end}) after {episode.wall_s:.1f} s wall, {episode.sim_time_s:.2f} s sim")
-        stack.stop("qp-ik")  # lockstep: sim time stops with it
-        report = stack.services["qp-ik"].last_json() or {}
+        stack.stop(name)  # lockstep: sim time stops with it
+        report = stack.services[name].last_json() or {}
         stack.stop("idf-sim")  # finishes the recording
         if cfg.rrd:
             progress(f"recording {cfg.rrd} ({Path(cfg.rrd).stat().st_size / 1e6:.1f} MB)"
@@ -187,20 +212,24 @@ def parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--scenario", default=d.scenario, help="idf-sim scenario name or .toml path")
     p.add_argument("--seed", type=int, default=d.seed, help="randomize the scene with this seed (default: nominal)")
-    p.add_argument("--device", default=d.device, help="idf-server device: auto | cpu | cuda | cuda:N")
+    p.add_argument("--controller", choices=sorted(CONTROL_PERIOD_S), default=d.controller,
+                   help="QP inverse kinematics (eq. 2) or the sampling MPC with eq. (4)")
+    p.add_argument("--device", default=d.device, help="idf-server device (and MPPI's): auto | cpu | cuda | cuda:N")
     p.add_argument("--model", default=d.model, help="weights file for idf-server")
     p.add_argument("--rrd", default=d.rrd, help="rerun recording to write ('' for none)")
     p.add_argument("--hold", type=float, default=d.hold_s, dest="hold_s", help="sim s to hold the goal before stopping")
     p.add_argument("--max-sim-time", type=float, default=d.max_sim_s, dest="max_sim_s",
                    help="sim s bound on the episode (default: the scenario's duration)")
-    p.add_argument("--timeout", type=float, default=d.timeout_s, dest="timeout_s", help="wall s bound on the episode")
+    p.add_argument("--timeout", type=float, default=None, dest="timeout_s",
+                   help=f"wall s bound on the episode (default: {DEFAULT_TIMEOUT_S})")
     p.add_argument("--server-timeout", type=float, default=d.server_timeout_s, dest="server_timeout_s",
                    help="wall s for the server to become ready")
     p.add_argument("--namespace", default=d.namespace, help="key-expression namespace of the stack")
     p.add_argument("--log-dir", default=d.log_dir, help="service logs (default: a new temporary folder)")
     p.add_argument("--echo", action="store_true", help="copy the services' stderr to ours")
     p.add_argument("--controller-flag", action="append", default=None, metavar="FLAG", dest="controller_flags",
-                   help="replace the QP-IK flags (repeat; e.g. --controller-flag=--margin --controller-flag=0.04)")
+                   help="add to the controller's flags (repeat; later flags win, e.g. --controller-flag=--margin "
+                        "--controller-flag=0.04)")
     return p
 
 
@@ -208,11 +237,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
         cfg = DemoConfig(
-            scenario=args.scenario, seed=args.seed, device=args.device, model=args.model, rrd=args.rrd or None,
+            scenario=args.scenario, seed=args.seed, controller=args.controller, device=args.device,
+            model=args.model, rrd=args.rrd or None,
             hold_s=args.hold_s, max_sim_s=args.max_sim_s, timeout_s=args.timeout_s,
             server_timeout_s=args.server_timeout_s, namespace=args.namespace, log_dir=args.log_dir,
             echo=args.echo,
-            controller_flags=tuple(args.controller_flags) if args.controller_flags else QP_IK_FLAGS,
+            extra_flags=tuple(args.controller_flags or ()),
         )
         t0 = time.monotonic()
         with signals_as_interrupt():

@@ -112,6 +112,36 @@ def test_demo_runs_three_processes_over_zenoh_and_prints_the_summary(tmp_path):
     assert _wait_dead(_started_pids(out.stderr).values()) == []
 
 
+def test_demo_runs_mppi_with_the_heuristic_and_extra_flags_win(tmp_path):
+    logs = tmp_path / "logs"
+    # `make demo-mppi` (N = 500, H = 30) takes minutes with a CPU server; a smaller MPPI, 0.5 s of sim
+    extra = ["--controller-flag=--particles", "--controller-flag=64", "--controller-flag=--horizon",
+             "--controller-flag=12"]
+    out = subprocess.run(
+        [sys.executable, "-m", "services.demo", "--controller", "mppi", "--device", "cpu", "--rrd", "",
+         "--log-dir", str(logs), "--max-sim-time", "0.5", "--hold", "0", "--timeout", "120", *extra],
+        cwd=ROOT, capture_output=True, text=True, timeout=170,
+    )
+    lines = [ln for ln in out.stdout.splitlines() if ln.strip()]
+    assert lines, f"no stdout; stderr:\n{out.stderr[-3000:]}"
+    summary = json.loads(lines[-1])
+    assert set(summary) == SUMMARY_KEYS and out.returncode == 1, out.stderr[-3000:]  # 0.5 s: not there yet
+    assert summary["reached"] is False and summary["collisions"] == 0 and summary["self_collisions"] == 0
+    # it moved towards the goal (from rest MPPI accelerates gently: ~2 cm in 0.4 s at N = 64)
+    assert summary["final_position_error_m"] < _fig2_start_position_error() - 0.005, summary
+    assert summary["control_rate_hz"] > 0 and 0 < summary["idf_query_p50_ms"] <= summary["idf_query_p99_ms"]
+    report = [json.loads(ln) for ln in (logs / "mppi.out").read_text().splitlines() if ln.startswith("{")][-1]
+    assert report["mppi"]["heuristic"] is True and report["mppi"]["device"] == "cpu"
+    assert (report["mppi"]["particles"], report["mppi"]["horizon"]) == (64, 12)  # the extra flags won
+    assert report["counts"]["iterations"] >= 45 and report["counts"]["idf_errors"] == 0
+    assert report["self_collision"]["enabled"] is True
+    # lockstep at MPPI's 10 ms: one command per iteration
+    stats = re.search(r"stopped: \{'commands': (\d+)", (logs / "idf-sim.err").read_text())
+    assert stats and int(stats[1]) >= 45
+    assert set(_started_pids(out.stderr)) == {"idf-server", "idf-sim", "mppi"}
+    assert _wait_dead(_started_pids(out.stderr).values()) == []
+
+
 def test_demo_interrupted_while_starting_leaves_no_process(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.demo", "--device", "cpu", "--rrd", "", "--log-dir", str(tmp_path)],
@@ -274,6 +304,12 @@ def test_config_errors_name_the_argument(tmp_path):
         DemoConfig(hold_s=-1.0)
     with pytest.raises(ConfigError, match="model: 'nope.npz' is not a file"):
         DemoConfig(model="nope.npz")
+    with pytest.raises(ConfigError, match="controller: 'rrt', expected one of"):
+        DemoConfig(controller="rrt")
+    cfg = DemoConfig(controller="mppi", device="cpu", extra_flags=("--particles", "64"))
+    assert cfg.timeout_s == 900.0 and cfg.controller_flags[-2:] == ("--particles", "64")
+    assert ("--device", "cpu") == cfg.controller_flags[cfg.controller_flags.index("--device"):][:2]
+    assert DemoConfig().timeout_s == 240.0 and "--heuristic" not in DemoConfig().controller_flags
 
 
 # ------------------------------------------------------------------------------- the demo's QP-IK flags
