@@ -5,13 +5,16 @@
 
 The sphere bound of every link pair at N·H rollout states spread around the ready pose, timed on
 ``--device`` for the three ways MPPI can ask for it — the coarse model alone, refined by the fine
-one where the coarse bound is inside MPPI's margin (what MPPI runs), refined everywhere — each as a
-ratio against the coarse pass in the same run; on a GPU also the same three on the CPU (torch,
-this process's threads) and the largest difference between the device's bounds and the CPU's.
-Then one MPPI step (N = 500, H = 30, no obstacles, stage times synchronized) with the term against
-without, alternated, the best of two rounds each, and where the step's time goes ("cost" holds
-the term). Without matplotlib (a GPU machine's bundle) the JSON is written alone; ``--render``
-draws its PNG elsewhere. ``bench.self_collision`` measures the bound's tightness against coal (CPU only).
+one where the coarse bound is inside MPPI's margin (what MPPI runs), refined everywhere — with
+each evaluation (:data:`SelfDistance` methods: "warp", one Warp launch; "gather", torch's padded
+gather, on CUDA only; "groups", torch per link pair), as ratios against the default of that device ("auto":
+warp on CUDA, groups on the CPU) in the same run; on a GPU also the CPU's default, and the
+largest difference between the device's bounds and the CPU's. Then one MPPI step (N = 500,
+H = 30, no obstacles, stage times synchronized) without the term, with it, and on a GPU with it
+by the torch gather, alternated, the best of two rounds each, and where the step's time goes
+("cost" holds the term). Without matplotlib (a GPU machine's bundle) the JSON is written alone;
+``--render`` draws its PNG elsewhere. ``bench.self_collision`` measures the bound's tightness
+against coal (CPU only).
 """
 
 from __future__ import annotations
@@ -59,14 +62,18 @@ def per_state_us(sd, q, margin: float, reps: int) -> dict[str, float]:
     return out
 
 
-def mppi_steps(robot, device: str, rounds: int = 2, steps: int = 10) -> dict:
+def mppi_steps(robot, device: str, rounds: int = 2, steps: int = 10, impls: tuple[str, ...] = ()) -> dict:
+    """One MPPI step (N = 500, H = 30, no obstacles) without the self-collision term ("off"), with
+    it ("on", the default evaluation) and with it by each of ``impls`` ("on_<impl>"): ms a stage."""
     from idf.control.mppi import CostConfig, Mppi, MppiConfig
 
     goal = robot.ee_pose(READY)[:3, 3] + np.array([0.2, 0.1, -0.1])
+    variants = {"off": MppiConfig(cost=CostConfig(self_collision=0.0)), "on": MppiConfig()}
+    variants |= {f"on_{impl}": MppiConfig(self_distance_impl=impl) for impl in impls}
     best: dict[str, dict] = {}
     for _ in range(rounds):
-        for key, w in (("off", 0.0), ("on", CostConfig().self_collision)):
-            m = Mppi(robot, None, MppiConfig(cost=CostConfig(self_collision=w)), device=device)
+        for key, cfg in variants.items():
+            m = Mppi(robot, None, cfg, device=device)
             for _ in range(3):
                 m.step(READY, np.zeros(robot.dof), goal)
             stages: dict[str, float] = {}
@@ -88,25 +95,29 @@ def _plot(doc: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.2))
     keys = [k for k, _ in MODES]
     x = np.arange(len(keys))
-    sides = [(doc["device"], doc["us_per_state"])] + ([("cpu", doc["cpu_us_per_state"])] if "cpu_us_per_state" in doc else [])
+    sides = [(f"{doc['device']} {m}", t) for m, t in doc["methods"].items()]
+    if "cpu_us_per_state" in doc:
+        sides.append(("cpu groups", doc["cpu_us_per_state"]))
+    width = 0.8 / len(sides)
     for i, (name, t) in enumerate(sides):
-        a.bar(x + 0.4 * i, [t[k] for k in keys], width=0.4, label=name)
-    a.set(xticks=x + 0.2 * (len(sides) - 1), xticklabels=["coarse", "refined at margin", "refined everywhere"],
-          yscale="log", ylabel="µs per rollout state", title=f"sphere bound, {doc['states']} states ({doc['balls']['coarse']} coarse / "
-          f"{doc['balls']['fine']} fine balls)")
-    a.legend()
+        a.bar(x + width * i, [t[k] for k in keys], width=width, label=name)
+    a.set(xticks=x + width * (len(sides) - 1) / 2, xticklabels=["coarse", "refined at margin", "refined everywhere"],
+          yscale="log", ylabel="µs per rollout state",
+          title=f"sphere bound, {doc['states']} states ({doc['balls']['coarse']} coarse / {doc['balls']['fine']} fine balls)")
+    a.legend(fontsize=8)
     st = doc["mppi"]["stages_ms"]
-    stages = [s for s in st["on"] if s != "total"]
-    bottom = np.zeros(2)
+    names = list(st)
+    stages = [s for s in st["off"] if s != "total"]
+    bottom = np.zeros(len(names))
     for s in stages:
-        v = np.array([st["off"][s], st["on"][s]])
-        b.bar(["term off", "term on"], v, bottom=bottom, label=s)
+        v = np.array([st[n][s] for n in names])
+        b.bar(names, v, bottom=bottom, label=s)
         bottom += v
     b.set(ylabel="ms per MPPI step", title=f"MPPI step on {doc['device']} (N={doc['mppi']['particles']}, "
-          f"H={doc['mppi']['horizon']}, no obstacles): ×{doc['mppi']['step_ratio']:.2f}")
+          f"H={doc['mppi']['horizon']}, no obstacles): term on ×{doc['mppi']['step_ratio']:.2f}")
     b.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -137,7 +148,7 @@ def main(argv=None) -> int:
     import torch
 
     from idf.control.mppi import CostConfig, resolve_device
-    from idf.control.self_distance import SelfDistance
+    from idf.control.self_distance import METHODS, SelfDistance
     from idf.errors import IdfError
     from idf.robot import load_robot
 
@@ -150,26 +161,38 @@ def main(argv=None) -> int:
     margin = CostConfig().self_collision_margin
     states = rollout_like_states(args.states, robot.dof)
     q_cpu = torch.tensor(states, dtype=torch.float32)
-    sd = SelfDistance(robot)  # constants follow the device of q
     q = q_cpu.to(device)
+    default = "warp" if device.type == "cuda" else "groups"  # what "auto" picks for float32 here
+    # the padded gather is a GPU path (~100× groups on the CPU): timed on CUDA only
+    methods = [default] + [m for m in METHODS if m not in ("auto", default) and (m != "gather" or device.type == "cuda")]
+    sds = {m: SelfDistance(robot, method=m) for m in methods}  # constants follow the device of q
+    sd = sds[default]
     doc = {"bench": "self-distance", "date": date.today().isoformat(), "host": platform.node(),
            "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine(),
            "device": str(device), "card": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
            "torch": torch.__version__, "states": args.states, "margin_m": margin,
            "balls": {"coarse": sd.levels[0].spheres.count, "fine": sd.levels[1].spheres.count},
-           "link_pairs": len(sd.link_pairs)}
+           "link_pairs": len(sd.link_pairs), "default": default}
     coarse = sd.link_pair_distances(q, refine_below=-np.inf)
     doc["refined_fraction_at_margin"] = float((coarse < margin).float().mean())
-    doc["us_per_state"] = t = per_state_us(sd, q, margin, args.reps)
+    at_margin = sd.link_pair_distances(q, refine_below=margin)
+    doc["max_abs_diff_between_methods_m"] = max(
+        float((s_.link_pair_distances(q, refine_below=margin) - at_margin).abs().max()) for s_ in sds.values())
+    # the CPU's Warp kernel runs one thread: its "refined everywhere" is timed once
+    doc["methods"] = {m: per_state_us(s_, q, margin, args.reps if m != "warp" or device.type == "cuda" else 1)
+                      for m, s_ in sds.items()}
+    doc["us_per_state"] = t = doc["methods"][default]
+    doc["ratio_to_default"] = {m: {k: v / t[k] for k, v in ts.items()} for m, ts in doc["methods"].items()}
     doc["ratio_to_coarse"] = {k: v / t["coarse"] for k, v in t.items()}
     if device.type == "cuda":
         sd_cpu = SelfDistance(robot)
         doc["cpu_us_per_state"] = c = per_state_us(sd_cpu, q_cpu, margin, args.reps)
         doc["cpu_over_device"] = {k: c[k] / t[k] for k in t}
-        diff = (sd.link_pair_distances(q, refine_below=margin).cpu() - sd_cpu.link_pair_distances(q_cpu, refine_below=margin))
+        diff = at_margin.cpu() - sd_cpu.link_pair_distances(q_cpu, refine_below=margin)
         doc["max_abs_diff_to_cpu_m"] = float(diff.abs().max())
     if args.mppi_steps:
-        doc["mppi"] = mppi_steps(robot, str(device), steps=args.mppi_steps)
+        doc["mppi"] = mppi_steps(robot, str(device), steps=args.mppi_steps,
+                                 impls=("gather",) if device.type == "cuda" else ())
     try:
         import matplotlib  # noqa: F401
     except ImportError:
@@ -178,7 +201,7 @@ def main(argv=None) -> int:
     else:
         plot = _plot if args.mppi_steps else None
     write_result(out, doc, plot)
-    print(f"{device}: " + ", ".join(f"{k} {v:.3f} µs/state" for k, v in t.items())
+    print(f"{device} ({default}): " + ", ".join(f"{k} {v:.3f} µs/state" for k, v in t.items())
           + (f"; MPPI step {doc['mppi']['step_on_ms']:.2f} vs {doc['mppi']['step_off_ms']:.2f} ms "
              f"(×{doc['mppi']['step_ratio']:.2f})" if args.mppi_steps else ""))
     return 0

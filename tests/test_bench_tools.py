@@ -409,6 +409,9 @@ def test_self_distance_bench_times_every_mode_and_the_mppi_step_and_renders(tmp_
     assert doc["device"] == "cpu" and doc["states"] == 600 and doc["balls"] == {"coarse": 38, "fine": 204}
     assert set(doc["us_per_state"]) == {"coarse", "refined_at_margin", "refined"}
     assert all(v > 0 for v in doc["us_per_state"].values()) and doc["ratio_to_coarse"]["coarse"] == 1.0
+    assert doc["default"] == "groups" and set(doc["methods"]) == {"groups", "warp"}  # the CPU's evaluations
+    assert doc["methods"]["groups"] == doc["us_per_state"] and doc["ratio_to_default"]["groups"]["coarse"] == 1.0
+    assert doc["max_abs_diff_between_methods_m"] < 1e-5  # warp = torch on the same states
     assert 0 < doc["refined_fraction_at_margin"] < 1
     m = doc["mppi"]
     assert (m["particles"], m["horizon"]) == (500, 30)

@@ -355,6 +355,8 @@ def test_warp_sample_rollout_equals_the_torch_path(robot, device, case):
     assert not torch.allclose(q[:, 1:], q_ref[:, :-1], atol=1e-3)  # steps differ
     with pytest.raises(ConfigError, match="rollout_impl"):
         MppiConfig(rollout_impl="numba")
+    with pytest.raises(ConfigError, match="self_distance_impl"):
+        MppiConfig(self_distance_impl="bvh")
 
 
 def test_step_durations_and_shift(robot):
@@ -804,6 +806,7 @@ def test_service_flags_build_the_config():
     assert config_from_args(p.parse_args(["--heuristic-lookahead", "0.3"])).mppi.heuristic.lookahead == 0.3
     assert config_from_args(p.parse_args(["--fixed-samples"])).mppi.fixed_samples is True
     assert config_from_args(p.parse_args(["--rollout-impl", "torch"])).mppi.rollout_impl == "torch"
+    assert config_from_args(p.parse_args(["--self-distance-impl", "warp"])).mppi.self_distance_impl == "warp"
     assert config_from_args(p.parse_args(["--min-std", "0.02"])).mppi.min_std == 0.02
     assert config_from_args(p.parse_args(["--precision-std", "0.1"])).mppi.precision_std == 0.1
     assert config_from_args(p.parse_args(["--no-self-collision"])).mppi.cost.self_collision == 0.0

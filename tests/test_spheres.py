@@ -176,6 +176,40 @@ def test_batched_self_distance_matches_the_reference(robot, levels, method, monk
                                    ref_c, atol=1e-12)
 
 
+def test_warp_self_distance_matches_the_reference(robot, levels):
+    """The one-launch Warp kernel (here on the CPU; MPPI's default on CUDA) = the per-configuration
+    reference in float32, at every refinement setting, for one and two models, any batch shape,
+    with the FK poses given; it refuses float64 and more than two models."""
+    coarse, fine = levels
+    sd = SelfDistance(robot, method="warp")
+    qs = robot.random_configurations(60, np.random.default_rng(8))
+    qs[:20] = READY + 0.5 * np.random.default_rng(9).standard_normal((20, 7))  # close pairs: refined
+    ref_c = np.array([coarse.link_pair_distances(coarse.world_centers(robot, q)) for q in qs])
+    ref_f = np.array([fine.link_pair_distances(fine.world_centers(robot, q)) for q in qs])
+    both = np.maximum(ref_c, ref_f)
+    q32 = torch.tensor(qs, dtype=torch.float32)
+    out = sd.link_pair_distances(q32.reshape(3, 20, 7))
+    assert out.shape == (3, 20, len(coarse.link_pairs)) and out.dtype == torch.float32
+    np.testing.assert_allclose(out.reshape(60, -1).numpy(), both, atol=2e-6)
+    np.testing.assert_allclose(sd.link_pair_distances(q32, refine_below=-math.inf).numpy(), ref_c, atol=2e-6)
+    below = float(np.quantile(ref_c, 0.3))
+    part = np.where(ref_c < below, both, ref_c)
+    assert 0 < np.count_nonzero(part != ref_c) < part.size // 2
+    np.testing.assert_allclose(sd.link_pair_distances(q32, refine_below=below).numpy(), part, atol=2e-6)
+    poses = sd.fk.joint_poses(q32)  # every joint, as MPPI's FK pass gives them
+    np.testing.assert_allclose(sd.link_pair_distances(q32, poses, refine_below=below).numpy(), part, atol=2e-6)
+    torch.testing.assert_close(sd.link_pair_distances(q32, refine_below=0.01),
+                               SelfDistance(robot, method="groups").link_pair_distances(q32, refine_below=0.01),
+                               rtol=0, atol=1e-6)
+    np.testing.assert_allclose(SelfDistance(robot, spheres=coarse, method="warp").link_pair_distances(q32).numpy(),
+                               ref_c, atol=2e-6)
+    assert sd.link_pair_distances(torch.zeros(0, 7)).shape == (0, len(coarse.link_pairs))
+    with pytest.raises(ConfigError, match="float32"):
+        sd.link_pair_distances(q32.double())
+    with pytest.raises(ConfigError, match="at most two"):
+        SelfDistance(robot, spheres=(coarse, fine, fine), method="warp")
+
+
 def test_refining_inside_the_margin_gives_the_full_hinge(robot):
     """MPPI's hinge on the bound refined only below its margin equals the hinge on the bound
     refined everywhere (where the coarse bound is past the margin both leave the hinge at 0)."""
@@ -200,15 +234,18 @@ def test_self_distance_refuses_bad_settings(robot, levels):
         SelfDistance(robot, spheres=())
 
 
-@pytest.mark.parametrize("weight", [5000.0, 0.0])
-def test_mppi_self_collision_term_keeps_the_arm_off_itself(robot, weight):
+@pytest.mark.parametrize("weight, impl", [(5000.0, "auto"), (0.0, "auto"), (5000.0, "warp")])
+def test_mppi_self_collision_term_keeps_the_arm_off_itself(robot, weight, impl):
     """A position goal beside the base that the unconstrained reach folds the arm into itself for
-    (coal: −1.2 cm): with the sphere term the arm reaches it with centimetres of exact clearance."""
+    (coal: −1.2 cm): with the sphere term (torch on the CPU, or the Warp kernel CUDA runs) the arm
+    reaches it with centimetres of exact clearance."""
     from idf.control.mppi import CostConfig, Mppi, MppiConfig
 
     goal = np.array([-0.15, -0.1, 0.25])
-    mppi = Mppi(robot, None, MppiConfig(particles=200, horizon=20, seed=0, cost=CostConfig(self_collision=weight)))
+    mppi = Mppi(robot, None, MppiConfig(particles=200, horizon=20, seed=0, self_distance_impl=impl,
+                                        cost=CostConfig(self_collision=weight)))
     assert (mppi.self_distance is not None) == (weight > 0)
+    assert weight == 0 or mppi.self_distance.method == impl
     check = SelfCollisionCheck(robot.copy())
     q, qd, closest, plan = READY.copy(), np.zeros(7), np.inf, np.inf
     for _ in range(160):
@@ -234,9 +271,15 @@ def test_cost_config_refuses_bad_self_collision_settings():
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA")
 def test_cuda_self_distance_matches_the_cpu(robot):
-    """The CUDA path (padded gathers at both levels) = the CPU's per-pair path."""
+    """The CUDA paths (padded gathers in float64; the Warp kernel, the float32 default) = the
+    CPU's per-pair path."""
     sd = SelfDistance(robot)
     q = torch.tensor(robot.random_configurations(3000, np.random.default_rng(6)), dtype=torch.float64)
+    q[:1000] = torch.tensor(READY) + 0.5 * torch.randn(1000, 7, generator=torch.Generator().manual_seed(0),
+                                                      dtype=torch.float64)
     for below in (0.01, math.inf):
         torch.testing.assert_close(sd.link_pair_distances(q.cuda(), refine_below=below).cpu(),
                                    sd.link_pair_distances(q, refine_below=below), rtol=0, atol=1e-9)
+        q32 = q.float()
+        torch.testing.assert_close(sd.link_pair_distances(q32.cuda(), refine_below=below).cpu(),
+                                   sd.link_pair_distances(q32, refine_below=below), rtol=0, atol=2e-6)

@@ -63,6 +63,7 @@ from idf import validate
 from idf.control.batched_fk import BatchedFK, rotation_error
 from idf.control.provider import DistanceProvider, MinDistances
 from idf.control.rollout_warp import Reprojection, sample_rollout_warp
+from idf.control.self_distance import METHODS as SELF_DISTANCE_IMPLS
 from idf.control.self_distance import SelfDistance
 from idf.control.tasks import PoseGoal
 from idf.control.reprojection import (
@@ -164,6 +165,9 @@ class MppiConfig:
     # the provider has ``min_distance_values_many`` (the Zenoh client), else one after another.
     obstacle_prediction: float = 0.0
     rollout_impl: str = "auto"  # "torch" (a loop over H) | "warp" (one launch) | "auto": warp on CUDA
+    # the self-collision bound's evaluation (SelfDistance's method): "groups" | "gather" | "warp"
+    # (one launch, no host sync) | "auto": warp on CUDA, groups on the CPU
+    self_distance_impl: str = "auto"
     # On CUDA, synchronize at every stage boundary so each stage's time is its device time; False
     # lets the launches run ahead of the device (stage times then fall where the host waits;
     # "total" stays exact).
@@ -211,6 +215,8 @@ class MppiConfig:
             raise ConfigError(f"shift: {self.shift!r}, expected 'repeat' or 'zero'")
         if self.rollout_impl not in ("auto", "torch", "warp"):
             raise ConfigError(f"rollout_impl: {self.rollout_impl!r}, expected 'auto', 'torch' or 'warp'")
+        if self.self_distance_impl not in SELF_DISTANCE_IMPLS:
+            raise ConfigError(f"self_distance_impl: {self.self_distance_impl!r}, expected one of {SELF_DISTANCE_IMPLS}")
         if self.max_acceleration <= 0:
             raise ConfigError(f"max_acceleration: {self.max_acceleration}, expected > 0")
         if not (math.isfinite(self.obstacle_prediction) and self.obstacle_prediction >= 0):
@@ -343,7 +349,7 @@ class Mppi:
         self.dof = robot.dof
         self.fk = BatchedFK(robot)
         # the robot against itself: a sphere lower bound per link pair for every rollout state
-        self.self_distance = (SelfDistance(robot, self.fk)
+        self.self_distance = (SelfDistance(robot, self.fk, method=self.cfg.self_distance_impl)
                               if self.cfg.cost.self_collision > 0 and robot.self_collision_pairs else None)
         dev, f32 = self.device, torch.float32
         t = lambda a: torch.as_tensor(np.asarray(a, np.float64), dtype=f32, device=dev)  # noqa: E731

@@ -13,6 +13,11 @@ again with the fine one (204 balls, within 1.5 cm: the bound is then within 3 cm
 distance) and keep the larger of the two bounds. A hinge cost at margin m needs the fine bound
 only where the coarse one is below m (elsewhere both leave it at zero), so MPPI refines there.
 
+Three evaluations of the same bound: "groups" (per link pair, no padding: the CPU's), "gather"
+(every ball pair in one padded gather: few launches) and "warp" (both levels in one Warp launch,
+:mod:`idf.control.self_distance_warp`: no temporaries, no host sync; float32, at most two models:
+CUDA's).
+
 Example::
 
     sd = SelfDistance(robot)                 # fits (or reuses) the robot's sphere models
@@ -29,10 +34,12 @@ import numpy as np
 import torch
 
 from idf.control.batched_fk import BatchedFK
+from idf.control.self_distance_warp import WarpLevel, self_bounds_warp
 from idf.errors import ConfigError
 from idf.spheres import RobotSpheres, robot_spheres
 
-__all__ = ["SelfDistance", "robot_spheres"]
+__all__ = ["METHODS", "SelfDistance", "robot_spheres"]
+METHODS = ("auto", "gather", "groups", "warp")
 
 CHUNK = 1 << 15  # states per coarse pass (the gather's temporaries: ~280 MB in float32 on the Panda)
 REFINE_CHUNK = 1 << 22  # ball pairs × entries per refining pass (~50 MB in float32)
@@ -106,16 +113,17 @@ class SelfDistance:
         spheres: the sphere models, coarse first (default :func:`robot_spheres`: coarse and
             fine); each later model refines the entries the bound so far puts below
             ``refine_below``. One model (or a bare :class:`RobotSpheres`): no refinement.
-        method: the evaluation, both levels: "gather" (every ball pair in one gather, padded:
-            few launches, for CUDA), "groups" (a loop over link pairs, no padding: less work,
-            for the CPU) or "auto".
+        method: the evaluation, every level: "gather" (every ball pair in one gather, padded:
+            few launches), "groups" (a loop over link pairs, no padding: less work, for the
+            CPU), "warp" (one Warp launch; float32 and at most two models) or "auto": "warp" on
+            CUDA where it applies (else "gather"), "groups" on the CPU.
         refine_below: m, the default of :meth:`link_pair_distances` (inf: refine every entry).
     """
 
     def __init__(self, robot, fk: BatchedFK | None = None, spheres: Sequence[RobotSpheres] | RobotSpheres | None = None,
                  method: str = "auto", refine_below: float = math.inf):
-        if method not in ("auto", "gather", "groups"):
-            raise ConfigError(f"SelfDistance method: {method!r}, expected 'auto', 'gather' or 'groups'")
+        if method not in METHODS:
+            raise ConfigError(f"SelfDistance method: {method!r}, expected one of {METHODS}")
         self.method = method
         self.refine_below = self._check_below(refine_below)
         self.fk = fk or BatchedFK(robot)
@@ -124,7 +132,10 @@ class SelfDistance:
         models = tuple(robot_spheres(robot) if spheres is None else spheres)
         if not models or any(not np.array_equal(m.link_pairs, models[0].link_pairs) for m in models):
             raise ConfigError("SelfDistance: one or more sphere models of the same link pairs")
+        if method == "warp" and len(models) > 2:
+            raise ConfigError(f"SelfDistance method 'warp': at most two sphere models, got {len(models)}")
         self.levels = [_Level(m) for m in models]
+        self._warp_levels = [WarpLevel(m) for m in models] if len(models) <= 2 else None
         self.spheres = models[0]
         self.link_pairs = self.spheres.link_pairs
         self.dof = self.fk.dof
@@ -149,12 +160,25 @@ class SelfDistance:
         P = len(self.link_pairs)
         if P == 0 or flat.shape[0] == 0:
             return flat.new_zeros(*batch, P)
+        warp = self._use_warp(flat)
         if poses is None:
             poses = self.fk.joint_poses(flat, upto=self._upto) if self._upto >= 0 else ([], [])
+        if warp:
+            fine = self._warp_levels[1] if len(self._warp_levels) > 1 else None
+            out = self_bounds_warp(poses, flat.shape[0], flat.device, self._warp_levels[0], fine, below, P)
+            return out.reshape(*batch, P)
         out = self._coarse(flat, poses)
         for level in self.levels[1:]:
             self._refine(level, flat, poses, out, below)
         return out.reshape(*batch, P)
+
+    def _use_warp(self, flat: torch.Tensor) -> bool:
+        if self.method == "warp":
+            if flat.dtype != torch.float32:
+                raise ConfigError(f"SelfDistance method 'warp': float32 configurations only, got {flat.dtype}")
+            return True
+        return (self.method == "auto" and flat.device.type == "cuda" and flat.dtype == torch.float32
+                and self._warp_levels is not None)
 
     def _gather(self, device: torch.device) -> bool:
         return self.method == "gather" or (self.method == "auto" and device.type == "cuda")

@@ -51,6 +51,7 @@ from idf.control.provider import DistanceProvider
 from idf.control.reprojection import EVALUATIONS as HEURISTIC_EVALUATIONS
 from idf.control.reprojection import MODES as HEURISTIC_MODES
 from idf.control.reprojection import HeuristicConfig
+from idf.control.self_distance import METHODS as SELF_DISTANCE_IMPLS
 from idf.control.tasks import PoseGoal
 from idf.errors import ConfigError, IdfError, ValidationError
 from idf.robot import Robot, load_robot
@@ -378,6 +379,9 @@ def add_mppi_args(p: argparse.ArgumentParser) -> None:
                    help="on CUDA, no device sync between stages (launches run ahead; stage times approximate)")
     g.add_argument("--rollout-impl", choices=("auto", "torch", "warp"), default=m.rollout_impl,
                    help="particles + eq. (4) + rollout: one Warp launch, or torch ops (auto: warp on CUDA)")
+    g.add_argument("--self-distance-impl", choices=SELF_DISTANCE_IMPLS, default=m.self_distance_impl,
+                   help="the self-collision sphere bound: one Warp launch (warp), a padded torch gather, or "
+                        "torch per link pair (groups) (auto: warp on CUDA, groups on the CPU)")
     g.add_argument("--fixed-samples", action="store_true", default=m.fixed_samples,
                    help="reuse one draw of the sampling noise every iteration (STORM's fixed_samples)")
     g.add_argument("--collision-weight", type=float, default=c.collision, help="cost per link and state at Γ − r = 0")
@@ -417,7 +421,8 @@ def config_from_args(args: argparse.Namespace) -> MppiServiceConfig:
                       temperature=args.temperature, init_std=args.init_std, min_std=args.min_std,
                       precision_std=args.precision_std,
                       max_acceleration=args.max_acceleration, seed=args.seed, fixed_samples=args.fixed_samples,
-                      rollout_impl=args.rollout_impl, stage_sync=args.stage_sync,
+                      rollout_impl=args.rollout_impl, self_distance_impl=args.self_distance_impl,
+                      stage_sync=args.stage_sync,
                       obstacle_prediction=args.obstacle_prediction,
                       cost=cost, heuristic=heuristic)
     extra = {} if args.id is None else {"controller_id": args.id}
