@@ -48,10 +48,14 @@ def _pair_min(
     b: int,
 ) -> float:
     best = INF
+    last = int(-1)
+    xa = wp.vec3()
     for k in range(start[pair], start[pair + 1]):
         ia = pa[k]
         ib = pb[k]
-        xa = _center(Rt, p, joint[ia], center[ia], b)
+        if ia != last:  # the pairs are sorted by their first ball: place it once
+            xa = _center(Rt, p, joint[ia], center[ia], b)
+            last = ia
         xb = _center(Rt, p, joint[ib], center[ib], b)
         best = wp.min(best, wp.length(xa - xb) - (radius[ia] + radius[ib]))
     return best
