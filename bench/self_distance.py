@@ -162,7 +162,7 @@ def main(argv=None) -> int:
     states = rollout_like_states(args.states, robot.dof)
     q_cpu = torch.tensor(states, dtype=torch.float32)
     q = q_cpu.to(device)
-    default = "warp" if device.type == "cuda" else "groups"  # what "auto" picks for float32 here
+    default = SelfDistance(robot).evaluation(device, torch.float32)  # what "auto" picks here
     # the padded gather is a GPU path (~100× groups on the CPU): timed on CUDA only
     methods = [default] + [m for m in METHODS if m not in ("auto", default) and (m != "gather" or device.type == "cuda")]
     sds = {m: SelfDistance(robot, method=m) for m in methods}  # constants follow the device of q

@@ -208,6 +208,12 @@ def test_warp_self_distance_matches_the_reference(robot, levels):
         sd.link_pair_distances(q32.double())
     with pytest.raises(ConfigError, match="at most two"):
         SelfDistance(robot, spheres=(coarse, fine, fine), method="warp")
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")  # "auto": warp on CUDA where it applies
+    auto = SelfDistance(robot)
+    assert [auto.evaluation(d, t) for d, t in ((cpu, torch.float32), (cuda, torch.float32), (cuda, torch.float64))] \
+        == ["groups", "warp", "gather"]
+    assert SelfDistance(robot, spheres=(coarse, fine, fine)).evaluation(cuda, torch.float32) == "gather"
+    assert SelfDistance(robot, method="groups").evaluation(cuda, torch.float32) == "groups"
 
 
 def test_refining_inside_the_margin_gives_the_full_hinge(robot):

@@ -63,6 +63,14 @@ class _Level:
             offset[ia, ib] = s.radius[s.pair_a[p]] + s.radius[s.pair_b[p]]
             self.groups.append((a_balls, b_balls, offset))
         self._consts: dict[tuple[str, torch.dtype], tuple] = {}
+        self._warp: WarpLevel | None = None
+
+    @property
+    def warp(self) -> WarpLevel:
+        """The model as the Warp kernel reads it (built on first use)."""
+        if self._warp is None:
+            self._warp = WarpLevel(self.spheres)
+        return self._warp
 
     def const(self, device: torch.device, dtype: torch.dtype):
         key = (str(device), dtype)
@@ -135,7 +143,6 @@ class SelfDistance:
         if method == "warp" and len(models) > 2:
             raise ConfigError(f"SelfDistance method 'warp': at most two sphere models, got {len(models)}")
         self.levels = [_Level(m) for m in models]
-        self._warp_levels = [WarpLevel(m) for m in models] if len(models) <= 2 else None
         self.spheres = models[0]
         self.link_pairs = self.spheres.link_pairs
         self.dof = self.fk.dof
@@ -160,34 +167,36 @@ class SelfDistance:
         P = len(self.link_pairs)
         if P == 0 or flat.shape[0] == 0:
             return flat.new_zeros(*batch, P)
-        warp = self._use_warp(flat)
         if poses is None:
             poses = self.fk.joint_poses(flat, upto=self._upto) if self._upto >= 0 else ([], [])
-        if warp:
-            fine = self._warp_levels[1] if len(self._warp_levels) > 1 else None
-            out = self_bounds_warp(poses, flat.shape[0], flat.device, self._warp_levels[0], fine, below, P)
+        if self.evaluation(flat.device, flat.dtype) == "warp":
+            used = (poses[0][: self._upto + 1], poses[1][: self._upto + 1])  # the joints balls hang on
+            fine = self.levels[1].warp if len(self.levels) > 1 else None
+            out = self_bounds_warp(used, flat.shape[0], flat.device, self.levels[0].warp, fine, below, P)
             return out.reshape(*batch, P)
         out = self._coarse(flat, poses)
         for level in self.levels[1:]:
             self._refine(level, flat, poses, out, below)
         return out.reshape(*batch, P)
 
-    def _use_warp(self, flat: torch.Tensor) -> bool:
+    def evaluation(self, device: torch.device, dtype: torch.dtype) -> str:
+        """The method that evaluates configurations of ``dtype`` on ``device``: ``method``, or for
+        "auto" warp on CUDA (float32, at most two models; else gather), groups on the CPU."""
         if self.method == "warp":
-            if flat.dtype != torch.float32:
-                raise ConfigError(f"SelfDistance method 'warp': float32 configurations only, got {flat.dtype}")
-            return True
-        return (self.method == "auto" and flat.device.type == "cuda" and flat.dtype == torch.float32
-                and self._warp_levels is not None)
-
-    def _gather(self, device: torch.device) -> bool:
-        return self.method == "gather" or (self.method == "auto" and device.type == "cuda")
+            if dtype != torch.float32:
+                raise ConfigError(f"SelfDistance method 'warp': float32 configurations only, got {dtype}")
+            return "warp"
+        if self.method != "auto":
+            return self.method
+        if device.type != "cuda":
+            return "groups"
+        return "warp" if dtype == torch.float32 and len(self.levels) <= 2 else "gather"
 
     def _coarse(self, flat: torch.Tensor, poses) -> torch.Tensor:
         level = self.levels[0]
         _, groups, (pa, pb, rsum) = level.const(flat.device, flat.dtype)
         P = len(self.link_pairs)
-        gather = self._gather(flat.device)
+        gather = self.evaluation(flat.device, flat.dtype) == "gather"
         parts = []
         for start in range(0, flat.shape[0], CHUNK):  # bounded temporaries: (P·M, 3, CHUNK) at most
             chunk = flat[start : start + CHUNK]
@@ -211,7 +220,7 @@ class SelfDistance:
         sub = ([R.index_select(-1, states) for R in poses[0]], [p.index_select(-1, states) for p in poses[1]])
         X = level.centers(flat.index_select(0, states), sub)  # (S, 3, U)
         _, groups, (pa, pb, rsum) = level.const(flat.device, flat.dtype)
-        if self._gather(flat.device):  # every entry's padded ball pairs in one gather: few launches
+        if self.evaluation(flat.device, flat.dtype) == "gather":  # every entry's padded ball pairs at once
             P = len(groups)
             pa, pb, rsum = pa.view(P, -1), pb.view(P, -1), rsum.view(P, -1)
             Xt = X.permute(2, 0, 1).contiguous()  # (U, S, 3)

@@ -104,21 +104,20 @@ class WarpLevel:
         self.joint = np.asarray(spheres.joint, np.int32)
         self.center = np.asarray(spheres.center, np.float32)
         self.radius = np.asarray(spheres.radius, np.float32)
-        self._arrays: dict[str, list] = {}
-        self._tensors: list[dict] = []
+        self._on: dict[str, tuple[dict, list]] = {}  # device → (torch tensors, the Warp views of them)
 
     def arrays(self, device: torch.device) -> list:
         """The kernel's arguments on ``device``: torch tensors shared with Warp (copied on
         torch's stream, which the kernel launches on), made once per device."""
         key = str(device)
-        if key not in self._arrays:
+        if key not in self._on:
             t = {k: torch.as_tensor(getattr(self, k), device=device)
                  for k in ("joint", "center", "radius", "start", "pa", "pb")}
-            self._tensors.append(t)  # keep the shared memory alive
-            self._arrays[key] = [wp.from_torch(t["joint"], dtype=wp.int32), wp.from_torch(t["center"], dtype=wp.vec3),
-                                 wp.from_torch(t["radius"], dtype=wp.float32), wp.from_torch(t["start"], dtype=wp.int32),
-                                 wp.from_torch(t["pa"], dtype=wp.int32), wp.from_torch(t["pb"], dtype=wp.int32)]
-        return self._arrays[key]
+            views = [wp.from_torch(t["joint"], dtype=wp.int32), wp.from_torch(t["center"], dtype=wp.vec3),
+                     wp.from_torch(t["radius"], dtype=wp.float32), wp.from_torch(t["start"], dtype=wp.int32),
+                     wp.from_torch(t["pa"], dtype=wp.int32), wp.from_torch(t["pb"], dtype=wp.int32)]
+            self._on[key] = (t, views)  # the tensors kept: the views share their memory
+        return self._on[key][1]
 
 
 def self_bounds_warp(poses, B: int, device: torch.device, coarse: WarpLevel, fine: WarpLevel | None, below: float,
