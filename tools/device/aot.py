@@ -66,6 +66,7 @@ def main() -> None:
     from services.idf_server.kernels import mlp as mlp_module
     from services.idf_server.kernels import reduce as reduce_module
     import idf.control.rollout_warp  # noqa: F401 - registers MPPI's kernel module
+    import idf.control.self_distance_warp  # noqa: F401 - and its self-collision kernel's
 
     weights = load_weights(ROOT / "services/idf_server/models/panda.npz")
     kernels = []
@@ -88,6 +89,7 @@ def main() -> None:
     modules[id(mlp_module)] = mlp_module.__name__  # min_finish
     modules[id(reduce_module)] = reduce_module.__name__  # dense_min
     modules["mppi"] = "idf.control.rollout_warp"  # MPPI's one-launch sampling/eq. (4)/rollout
+    modules["self"] = "idf.control.self_distance_warp"  # MPPI's self-collision bound (both levels)
     if only:
         name = lambda m: "wp_" + (m if isinstance(m, str) else m.name)  # noqa: E731
         modules = {k: m for k, m in modules.items() if name(m).startswith(only)}
