@@ -4,7 +4,8 @@ On a GPU the torch version is launches, temporaries and a host sync: the coarse 
 ball pair of every link pair, padded to the longest row (P·M = 1352 ball pairs a state on the
 Panda where 376 are real: ~1 GB of temporaries at N·H = 15 000 states), and the refinement finds
 its entries with ``nonzero``/``unique`` (a device → host sync in the middle of the MPPI step).
-Here one thread per (state, link pair) places the balls it needs from the FK joint poses and
+Here one thread per (link pair, state) — pair-major, so a warp's threads run one loop length
+and read consecutive states' poses — places the balls it needs from the FK joint poses and
 takes the min over the pair's ball pairs of the coarse model, of ``|a − b| − r_a − r_b``; where
 that bound is below ``below`` it takes the fine model's min too and keeps the larger. No
 temporaries, no sync; float32. The same kernel runs on the CPU (one thread: slower than torch's
@@ -81,10 +82,12 @@ def _self_bound_kernel(
     below: float,
     out: wp.array2d[float],
 ):
+    # pair-major: the threads of a warp share a link pair (one loop length, uniform CSR reads)
+    # and read consecutive states' poses (batch-last: coalesced)
     tid = wp.tid()
-    P = out.shape[1]
-    b = tid // P
-    pair = tid - b * P
+    B = out.shape[0]
+    pair = tid // B
+    b = tid - pair * B
     d = _pair_min(Rt, p, c_joint, c_center, c_radius, c_start, c_pa, c_pb, pair, b)
     if refine != 0 and d < below:
         d = wp.max(d, _pair_min(Rt, p, f_joint, f_center, f_radius, f_start, f_pa, f_pb, pair, b))
