@@ -11,7 +11,8 @@ so the sphere distance never exceeds the true one (``tests/test_spheres.py`` che
 coal over hundreds of configurations, contacts among them), and a state the spheres call clear is
 clear.
 
-Fitting (deterministic, from the geometry alone; both Panda models in ~3 s): a box gets the ball
+Fitting (deterministic, from the geometry alone; both Panda models in ~3 s, kept in a cache
+between processes: :func:`fit_sphere_levels`): a box gets the ball
 of its 8 corners (a ball holding a convex set's corners holds the set). A mesh is covered greedily
 under a *bulge* b: its surface cut into pieces of at most 1 cm, candidate centers on a grid inside
 its convex hull (1 cm, coarser past ~1500 points), a candidate at depth d may take a piece whose
@@ -34,8 +35,13 @@ Frames: centers in the parent joint's frame (m), the frames of :class:`~idf.cont
 
 from __future__ import annotations
 
+import hashlib
+import logging
+import os
+import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import coal
 import numpy as np
@@ -43,10 +49,28 @@ import numpy as np
 from idf.distances import mesh_arrays
 from idf.errors import ConfigError
 
-__all__ = ["COARSE_BULGE", "FINE_BULGE", "RobotSpheres", "fit_sphere_levels", "fit_spheres", "robot_spheres"]
+__all__ = ["COARSE_BULGE", "FINE_BULGE", "RobotSpheres", "cache_root", "fit_sphere_levels", "fit_spheres",
+           "robot_spheres"]
 
 COARSE_BULGE = 0.04  # m: the model every state is bounded with (38 balls on the Panda)
 FINE_BULGE = 0.015  # m: the model close pairs are refined with (204 balls)
+
+_log = logging.getLogger(__name__)
+_CODE = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()  # a fit of other code is another fit
+
+
+def cache_root() -> Path | None:
+    """Where fitted balls are kept between processes: ``$IDF_CACHE_DIR`` (set but empty: nowhere),
+    else ``$XDG_CACHE_HOME/idf`` or ``~/.cache/idf`` (no home: nowhere)."""
+    root = os.environ.get("IDF_CACHE_DIR")
+    if root is not None:
+        return Path(root) if root.strip() else None
+    if xdg := os.environ.get("XDG_CACHE_HOME"):
+        return Path(xdg) / "idf"
+    try:
+        return Path.home() / ".cache" / "idf"
+    except RuntimeError:  # no home directory (a bare container user): no cache
+        return None
 
 
 def _pattern(n: int) -> np.ndarray:
@@ -131,7 +155,7 @@ def _cover(points: np.ndarray, pieces: np.ndarray, excess: np.ndarray, bulge: fl
 
 
 def fit_sphere_levels(geometry, bulges: Sequence[float] = (COARSE_BULGE,), grid: float = 0.01,
-                      piece: float = 0.01, most: int = 1500) -> list[tuple[np.ndarray, np.ndarray]]:
+                      piece: float = 0.01, most: int = 1500, cache: bool = True) -> list[tuple[np.ndarray, np.ndarray]]:
     """Balls covering one collision object's surface, one set per ``bulges`` entry: each a pair of
     centers (k, 3) m in the object's frame and radii (k,) m.
 
@@ -144,6 +168,10 @@ def fit_sphere_levels(geometry, bulges: Sequence[float] = (COARSE_BULGE,), grid:
     a ball until every piece is taken (a piece no candidate takes within the bulge goes to the one
     needing least); each ball's radius then reaches exactly the farthest vertex of its pieces.
     Smaller bulge: tighter, more balls.
+
+    A mesh's fit (~0.5 s each on the Panda's) is kept under :func:`cache_root` (``cache``),
+    keyed by the mesh, the parameters and this module's code, and taken from there only after
+    checking that its balls cover the mesh's pieces.
     """
     bulges = [float(b) for b in bulges]
     if not bulges or not all(0 < b < np.inf for b in bulges) or not grid > 0 or not piece > 0 or most < 1:
@@ -158,11 +186,65 @@ def fit_sphere_levels(geometry, bulges: Sequence[float] = (COARSE_BULGE,), grid:
         raise ConfigError(f"sphere model: geometry {type(geometry).__name__} is not supported "
                           f"(meshes with triangles, boxes and spheres are)")
     v, tris = mesh
-    points, depth = _interior_grid(v, grid, most)
     pieces = _subdivide(v, tris, piece)
+    root = cache_root() if cache else None
+    path = None
+    if root is not None:
+        h = hashlib.sha256(_CODE.encode())
+        for part in (v, tris, np.array([grid, piece, most, *bulges], np.float64)):
+            h.update(np.ascontiguousarray(part).tobytes())
+        path = root / "spheres" / f"{h.hexdigest()[:40]}.npz"
+        kept = _load_fit(path, len(bulges), pieces)
+        if kept is not None:
+            return kept
+    points, depth = _interior_grid(v, grid, most)
     excess = _reach(points, pieces)
     excess -= depth[None].astype(np.float32)  # (pieces, candidates): the bulge each needs
-    return [_cover(points, pieces, excess, b) for b in bulges]
+    out = [_cover(points, pieces, excess, b) for b in bulges]
+    if path is not None:
+        _store_fit(path, out)
+    return out
+
+
+def _covers(centers: np.ndarray, radii: np.ndarray, pieces: np.ndarray, chunk: int = 4096) -> bool:
+    """Whether each piece (t, 3, 3) lies in one ball: its three vertices inside that ball."""
+    for i in range(0, len(pieces), chunk):
+        p = pieces[i : i + chunk]
+        d = np.linalg.norm(p[:, :, None, :] - centers[None, None], axis=-1)  # (t, 3, k)
+        if not (d <= radii + 1e-9).all(1).any(1).all():
+            return False
+    return True
+
+
+def _load_fit(path: Path, levels: int, pieces: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]] | None:
+    """The balls kept at ``path``, if that file holds ``levels`` sets that cover ``pieces``
+    (checked, so that a damaged or foreign file is refitted, never used); else None."""
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            out = [(np.asarray(f[f"c{i}"], np.float64), np.asarray(f[f"r{i}"], np.float64)) for i in range(levels)]
+    except (OSError, ValueError, KeyError) as exc:
+        _log.warning("sphere cache %s unreadable (%s): fitting again", path, exc)
+        return None
+    for c, r in out:
+        if not (c.ndim == 2 and c.shape[1] == 3 and r.shape == (len(c),) and len(r) > 0
+                and np.isfinite(c).all() and np.isfinite(r).all() and (r > 0).all() and _covers(c, r, pieces)):
+            _log.warning("sphere cache %s does not cover its mesh: fitting again", path)
+            return None
+    return out
+
+
+def _store_fit(path: Path, fit: list[tuple[np.ndarray, np.ndarray]]) -> None:
+    """Keeps ``fit`` at ``path`` (written aside and renamed: readers never see half a file);
+    where the cache cannot be written, the next process fits again."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".tmp", delete=False) as tmp:
+            np.savez(tmp, **{f"c{i}": c for i, (c, _) in enumerate(fit)}, **{f"r{i}": r for i, (_, r) in enumerate(fit)})
+        os.replace(tmp.name, path)
+    except OSError as exc:
+        _log.info("sphere cache %s not written (%s)", path, exc)
 
 
 def fit_spheres(geometry, bulge: float = COARSE_BULGE, **kwargs) -> tuple[np.ndarray, np.ndarray]:
@@ -263,7 +345,8 @@ _FITTED: dict[tuple[str, float], RobotSpheres] = {}  # (robot files, bulge) → 
 
 def robot_spheres(robot, bulges: Sequence[float] = (COARSE_BULGE, FINE_BULGE)) -> tuple[RobotSpheres, ...]:
     """The sphere models of ``robot``, one per ``bulges`` entry (m), each fitted once per process
-    and robot file (the missing ones together; the default, coarse and fine: ~3 s on the Panda)."""
+    and robot file (the missing ones together; the default, coarse and fine: ~3 s on the Panda, ~0.3 s
+    from the cache of an earlier process)."""
     name = f"{robot.config.urdf}|{robot.config.srdf}"
     wanted = [float(b) for b in bulges]
     missing = [b for b in dict.fromkeys(wanted) if (name, b) not in _FITTED]

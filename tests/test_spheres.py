@@ -70,7 +70,8 @@ def test_every_objects_surface_is_covered_and_no_ball_bulges_past_its_level(robo
             pts = np.einsum("tsk,tkd->tsd", w, v[tris]).reshape(-1, 3)
         else:  # a box: uniform in the box
             pts = rng.uniform(-1, 1, (2000, 3)) * geometry.halfSide
-        for bulge, (c, r) in zip((COARSE_BULGE, FINE_BULGE), fit_sphere_levels(geometry, (COARSE_BULGE, FINE_BULGE))):
+        levels = fit_sphere_levels(geometry, (COARSE_BULGE, FINE_BULGE), cache=False)  # the fit itself
+        for bulge, (c, r) in zip((COARSE_BULGE, FINE_BULGE), levels):
             inside = (np.linalg.norm(pts[:, None] - c[None], axis=-1) <= r[None] + 1e-12).any(1)
             assert inside.all(), f"object {gid}, bulge {bulge}: {np.count_nonzero(~inside)} surface points outside"
             b = _bulges(geometry, c, r)
@@ -100,6 +101,73 @@ def test_flat_meshes_spheres_and_unsupported_geometry():
     for bad in (0.0, -0.01, math.nan, math.inf):
         with pytest.raises(ConfigError, match="bulges"):
             fit_spheres(coal.Sphere(0.07), bad)
+
+
+def _box_mesh(a: float, b: float, c: float):
+    """A closed triangle mesh of the box [0, a] × [0, b] × [0, c] m (12 triangles)."""
+    import coal
+
+    v = np.array([[x, y, z] for x in (0, a) for y in (0, b) for z in (0, c)], np.float64)
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    tris = np.array([t for q in quads for t in ((q[0], q[1], q[2]), (q[0], q[2], q[3]))], np.int32)
+    m = coal.BVHModelOBBRSS()
+    m.beginModel(len(tris), len(v))
+    m.addVertices(v)
+    m.addTriangles(tris)
+    m.endModel()
+    return m
+
+
+def test_a_fit_is_kept_between_processes_and_a_bad_file_is_refitted(tmp_path, monkeypatch, caplog):
+    """A mesh's second fit comes from the cache (the fitting does not run) and equals a fit
+    without it; a damaged file, and one whose balls no longer cover the mesh, are refitted and
+    rewritten (with a warning); other parameters are another entry; IDF_CACHE_DIR="" keeps nothing."""
+    import idf.spheres as sph
+
+    def same(x, y):
+        assert len(x) == len(y)
+        for (c, r), (c2, r2) in zip(x, y):
+            np.testing.assert_array_equal(c, c2)
+            np.testing.assert_array_equal(r, r2)
+
+    monkeypatch.setenv("IDF_CACHE_DIR", str(tmp_path))
+    box, bulges = _box_mesh(0.12, 0.06, 0.04), (0.02, 0.008)
+    ref = fit_sphere_levels(box, bulges, cache=False)
+    assert not (tmp_path / "spheres").exists()
+    same(fit_sphere_levels(box, bulges), ref)
+    (entry,) = (tmp_path / "spheres").glob("*.npz")
+    reach = sph._reach
+
+    def fitted_again(*args):
+        raise AssertionError("fitted again")
+
+    monkeypatch.setattr(sph, "_reach", fitted_again)
+    same(fit_sphere_levels(box, bulges), ref)
+    monkeypatch.setattr(sph, "_reach", reach)
+    entry.write_bytes(b"not an npz file")
+    with caplog.at_level("WARNING", logger="idf.spheres"):
+        same(fit_sphere_levels(box, bulges), ref)
+    assert "unreadable" in caplog.text
+    with np.load(entry) as f:  # rewritten
+        kept = dict(f)
+    np.testing.assert_array_equal(kept["r1"], ref[1][1])
+    np.savez(entry, **(kept | {"r1": kept["r1"] * 0.9}))  # readable, but no longer a cover
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="idf.spheres"):
+        same(fit_sphere_levels(box, bulges), ref)
+    assert "does not cover" in caplog.text
+    with np.load(entry) as f:
+        np.testing.assert_array_equal(f["r1"], ref[1][1])
+    fit_sphere_levels(box, (0.03,))
+    assert len(list((tmp_path / "spheres").glob("*.npz"))) == 2
+    home = tmp_path / "home"
+    monkeypatch.setenv("IDF_CACHE_DIR", "")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(home))
+    assert sph.cache_root() is None
+    fit_sphere_levels(box, (0.025,))
+    assert not home.exists() and len(list((tmp_path / "spheres").glob("*"))) == 2
+    monkeypatch.delenv("IDF_CACHE_DIR")
+    assert sph.cache_root() == home / "idf"
 
 
 def _check_bound(bound, minima, link_pairs, slack):
