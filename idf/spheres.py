@@ -238,6 +238,7 @@ def _load_fit(path: Path, levels: int, pieces: np.ndarray) -> list[tuple[np.ndar
 def _store_fit(path: Path, fit: list[tuple[np.ndarray, np.ndarray]]) -> None:
     """Keeps ``fit`` at ``path`` (written aside and renamed: readers never see half a file);
     where the cache cannot be written, the next process fits again."""
+    tmp = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".tmp", delete=False) as tmp:
@@ -245,6 +246,8 @@ def _store_fit(path: Path, fit: list[tuple[np.ndarray, np.ndarray]]) -> None:
         os.replace(tmp.name, path)
     except OSError as exc:
         _log.info("sphere cache %s not written (%s)", path, exc)
+        if tmp is not None:
+            Path(tmp.name).unlink(missing_ok=True)
 
 
 def fit_spheres(geometry, bulge: float = COARSE_BULGE, **kwargs) -> tuple[np.ndarray, np.ndarray]:
@@ -345,8 +348,8 @@ _FITTED: dict[tuple[str, float], RobotSpheres] = {}  # (robot files, bulge) → 
 
 def robot_spheres(robot, bulges: Sequence[float] = (COARSE_BULGE, FINE_BULGE)) -> tuple[RobotSpheres, ...]:
     """The sphere models of ``robot``, one per ``bulges`` entry (m), each fitted once per process
-    and robot file (the missing ones together; the default, coarse and fine: ~3 s on the Panda, ~0.3 s
-    from the cache of an earlier process)."""
+    and robot file (the missing ones together; the default, coarse and fine: ~3 s on the Panda; from the cache
+    of an earlier process 0.8 s on the 2-core VM, mostly reading the meshes and checking the cover)."""
     name = f"{robot.config.urdf}|{robot.config.srdf}"
     wanted = [float(b) for b in bulges]
     missing = [b for b in dict.fromkeys(wanted) if (name, b) not in _FITTED]

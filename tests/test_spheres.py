@@ -121,7 +121,7 @@ def _box_mesh(a: float, b: float, c: float):
 def test_a_fit_is_kept_between_processes_and_a_bad_file_is_refitted(tmp_path, monkeypatch, caplog):
     """A mesh's second fit comes from the cache (the fitting does not run) and equals a fit
     without it; a damaged file, and one whose balls no longer cover the mesh, are refitted and
-    rewritten (with a warning); other parameters are another entry; IDF_CACHE_DIR="" keeps nothing."""
+    rewritten (with a warning); other parameters are another entry; IDF_CACHE_DIR="" keeps nothing, and a cache that cannot be written is skipped."""
     import idf.spheres as sph
 
     def same(x, y):
@@ -168,6 +168,11 @@ def test_a_fit_is_kept_between_processes_and_a_bad_file_is_refitted(tmp_path, mo
     assert not home.exists() and len(list((tmp_path / "spheres").glob("*"))) == 2
     monkeypatch.delenv("IDF_CACHE_DIR")
     assert sph.cache_root() == home / "idf"
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")
+    monkeypatch.setenv("IDF_CACHE_DIR", str(blocked))  # not writable as a folder: fitted, not kept
+    same(fit_sphere_levels(box, bulges), ref)
+    assert blocked.read_text() == ""
 
 
 def _check_bound(bound, minima, link_pairs, slack):
