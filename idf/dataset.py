@@ -48,6 +48,7 @@ from tqdm.auto import tqdm
 from idf import __version__, validate
 from idf.distances import ExactDistance, default_workers, worker_pool
 from idf.errors import ConfigError, IdfError, ValidationError
+from idf.files import save_npz
 from idf.model.data import Q_LIMIT_TOL, read_dataset_file, read_npz, require_float32
 from idf.robot import Robot, RobotConfig
 
@@ -147,20 +148,14 @@ class Dataset:
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write ``path`` (.npz) atomically: a temporary file in the same folder, then a rename."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as f:
-            np.savez(
-                f,
-                q=self.q.astype(np.float32),
-                y=self.y.astype(np.float32),
-                d=self.d.astype(np.float32),
-                links=np.array(self.links),
-                params=np.array(json.dumps(self.params, sort_keys=True)),
-            )
-        os.replace(tmp, path)
-        return path
+        return save_npz(
+            path,
+            q=self.q.astype(np.float32),
+            y=self.y.astype(np.float32),
+            d=self.d.astype(np.float32),
+            links=np.array(self.links),
+            params=np.array(json.dumps(self.params, sort_keys=True)),
+        )
 
 
 def load_dataset(path: str | os.PathLike) -> Dataset:
@@ -441,10 +436,7 @@ def _generate(
             s, e = config.chunk_bounds(i)
             q[s:e], y[s:e], d[s:e] = qc, yc, dc
             if folder is not None:
-                tmp = folder / f"chunk-{i:06d}.npz.tmp"
-                with open(tmp, "wb") as f:
-                    np.savez(f, q=qc, y=yc, d=dc)
-                os.replace(tmp, folder / f"chunk-{i:06d}.npz")
+                save_npz(folder / f"chunk-{i:06d}.npz", q=qc, y=yc, d=dc)
             bar.update(e - s)
     return Dataset(q=q, y=y, d=d, links=robot.link_names, params=params)
 

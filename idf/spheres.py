@@ -38,7 +38,6 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +47,7 @@ import numpy as np
 
 from idf.distances import mesh_arrays
 from idf.errors import ConfigError
+from idf.files import save_npz
 
 __all__ = ["COARSE_BULGE", "FINE_BULGE", "RobotSpheres", "cache_root", "fit_sphere_levels", "fit_spheres",
            "robot_spheres"]
@@ -169,9 +169,9 @@ def fit_sphere_levels(geometry, bulges: Sequence[float] = (COARSE_BULGE,), grid:
     needing least); each ball's radius then reaches exactly the farthest vertex of its pieces.
     Smaller bulge: tighter, more balls.
 
-    A mesh's fit (~0.5 s each on the Panda's) is kept under :func:`cache_root` (``cache``),
-    keyed by the mesh, the parameters and this module's code, and taken from there only after
-    checking that its balls cover the mesh's pieces.
+    A mesh's fit (~0.5 s each on the Panda's) is kept under :func:`cache_root` (``cache``), one
+    file a level keyed by the mesh, the parameters and this module's code, and taken from there
+    only after checking that its balls cover the mesh's pieces; the missing levels are fitted.
     """
     bulges = [float(b) for b in bulges]
     if not bulges or not all(0 < b < np.inf for b in bulges) or not grid > 0 or not piece > 0 or most < 1:
@@ -188,66 +188,63 @@ def fit_sphere_levels(geometry, bulges: Sequence[float] = (COARSE_BULGE,), grid:
     v, tris = mesh
     pieces = _subdivide(v, tris, piece)
     root = cache_root() if cache else None
-    path = None
-    if root is not None:
-        h = hashlib.sha256(_CODE.encode())
-        for part in (v, tris, np.array([grid, piece, most, *bulges], np.float64)):
-            h.update(np.ascontiguousarray(part).tobytes())
-        path = root / "spheres" / f"{h.hexdigest()[:40]}.npz"
-        kept = _load_fit(path, len(bulges), pieces)
-        if kept is not None:
-            return kept
-    points, depth = _interior_grid(v, grid, most)
-    excess = _reach(points, pieces)
-    excess -= depth[None].astype(np.float32)  # (pieces, candidates): the bulge each needs
-    out = [_cover(points, pieces, excess, b) for b in bulges]
-    if path is not None:
-        _store_fit(path, out)
+    paths = [_entry(root, v, tris, (grid, piece, most, b)) if root else None for b in bulges]
+    out = [_load_fit(p, pieces) if p else None for p in paths]
+    if todo := [i for i, o in enumerate(out) if o is None]:  # the missing levels, in one pass
+        points, depth = _interior_grid(v, grid, most)
+        excess = _reach(points, pieces)
+        excess -= depth[None].astype(np.float32)  # (pieces, candidates): the bulge each needs
+        for i in todo:
+            out[i] = _cover(points, pieces, excess, bulges[i])
+            if paths[i] is not None:
+                _store_fit(paths[i], out[i])
     return out
+
+
+def _entry(root: Path, v: np.ndarray, tris: np.ndarray, params: tuple) -> Path:
+    """The cache file of one level's fit: a hash of this module's code, the mesh and ``params``."""
+    h = hashlib.sha256(_CODE.encode())
+    for part in (v, tris, np.array(params, np.float64)):
+        h.update(np.ascontiguousarray(part).tobytes())
+    return root / "spheres" / f"{h.hexdigest()[:40]}.npz"
 
 
 def _covers(centers: np.ndarray, radii: np.ndarray, pieces: np.ndarray, chunk: int = 4096) -> bool:
     """Whether each piece (t, 3, 3) lies in one ball: its three vertices inside that ball."""
+    c2, lim = (centers**2).sum(1), (radii + 1e-9) ** 2
     for i in range(0, len(pieces), chunk):
-        p = pieces[i : i + chunk]
-        d = np.linalg.norm(p[:, :, None, :] - centers[None, None], axis=-1)  # (t, 3, k)
-        if not (d <= radii + 1e-9).all(1).any(1).all():
+        x = pieces[i : i + chunk].reshape(-1, 3)
+        d2 = (x**2).sum(1)[:, None] - 2 * x @ centers.T + c2  # (3t, k) squared distances
+        if not (d2 <= lim).reshape(-1, 3, len(radii)).all(1).any(1).all():
             return False
     return True
 
 
-def _load_fit(path: Path, levels: int, pieces: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]] | None:
-    """The balls kept at ``path``, if that file holds ``levels`` sets that cover ``pieces``
-    (checked, so that a damaged or foreign file is refitted, never used); else None."""
+def _load_fit(path: Path, pieces: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The balls kept at ``path``, if that file holds a set that covers ``pieces`` (checked, so
+    that a damaged or foreign file is refitted, never used); else None."""
     if not path.is_file():
         return None
     try:
         with np.load(path, allow_pickle=False) as f:
-            out = [(np.asarray(f[f"c{i}"], np.float64), np.asarray(f[f"r{i}"], np.float64)) for i in range(levels)]
+            c, r = np.asarray(f["c"], np.float64), np.asarray(f["r"], np.float64)
     except (OSError, ValueError, KeyError) as exc:
         _log.warning("sphere cache %s unreadable (%s): fitting again", path, exc)
         return None
-    for c, r in out:
-        if not (c.ndim == 2 and c.shape[1] == 3 and r.shape == (len(c),) and len(r) > 0
-                and np.isfinite(c).all() and np.isfinite(r).all() and (r > 0).all() and _covers(c, r, pieces)):
-            _log.warning("sphere cache %s does not cover its mesh: fitting again", path)
-            return None
-    return out
+    if not (c.ndim == 2 and c.shape[1] == 3 and r.shape == (len(c),) and len(r) > 0
+            and np.isfinite(c).all() and np.isfinite(r).all() and (r > 0).all() and _covers(c, r, pieces)):
+        _log.warning("sphere cache %s does not cover its mesh: fitting again", path)
+        return None
+    return c, r
 
 
-def _store_fit(path: Path, fit: list[tuple[np.ndarray, np.ndarray]]) -> None:
-    """Keeps ``fit`` at ``path`` (written aside and renamed: readers never see half a file);
-    where the cache cannot be written, the next process fits again."""
-    tmp = None
+def _store_fit(path: Path, fit: tuple[np.ndarray, np.ndarray]) -> None:
+    """Keeps one level's balls at ``path``; where the cache cannot be written, the next process
+    fits again."""
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".tmp", delete=False) as tmp:
-            np.savez(tmp, **{f"c{i}": c for i, (c, _) in enumerate(fit)}, **{f"r{i}": r for i, (_, r) in enumerate(fit)})
-        os.replace(tmp.name, path)
+        save_npz(path, c=fit[0], r=fit[1])
     except OSError as exc:
         _log.info("sphere cache %s not written (%s)", path, exc)
-        if tmp is not None:
-            Path(tmp.name).unlink(missing_ok=True)
 
 
 def fit_spheres(geometry, bulge: float = COARSE_BULGE, **kwargs) -> tuple[np.ndarray, np.ndarray]:
@@ -349,7 +346,7 @@ _FITTED: dict[tuple[str, float], RobotSpheres] = {}  # (robot files, bulge) → 
 def robot_spheres(robot, bulges: Sequence[float] = (COARSE_BULGE, FINE_BULGE)) -> tuple[RobotSpheres, ...]:
     """The sphere models of ``robot``, one per ``bulges`` entry (m), each fitted once per process
     and robot file (the missing ones together; the default, coarse and fine: ~3 s on the Panda; from the cache
-    of an earlier process 0.8 s on the 2-core VM, mostly reading the meshes and checking the cover)."""
+    of an earlier process 0.3 s on the 2-core VM, mostly cutting the meshes and checking the cover)."""
     name = f"{robot.config.urdf}|{robot.config.srdf}"
     wanted = [float(b) for b in bulges]
     missing = [b for b in dict.fromkeys(wanted) if (name, b) not in _FITTED]

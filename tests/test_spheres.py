@@ -120,8 +120,10 @@ def _box_mesh(a: float, b: float, c: float):
 
 def test_a_fit_is_kept_between_processes_and_a_bad_file_is_refitted(tmp_path, monkeypatch, caplog):
     """A mesh's second fit comes from the cache (the fitting does not run) and equals a fit
-    without it; a damaged file, and one whose balls no longer cover the mesh, are refitted and
-    rewritten (with a warning); other parameters are another entry; IDF_CACHE_DIR="" keeps nothing, and a cache that cannot be written is skipped."""
+    without it, one file a level, so another set of levels reuses the ones it shares; a damaged
+    file, and one whose balls no longer cover the mesh, are refitted and rewritten (with a
+    warning); other parameters are another entry; IDF_CACHE_DIR="" keeps nothing, and a cache
+    that cannot be written is skipped."""
     import idf.spheres as sph
 
     def same(x, y):
@@ -130,12 +132,15 @@ def test_a_fit_is_kept_between_processes_and_a_bad_file_is_refitted(tmp_path, mo
             np.testing.assert_array_equal(c, c2)
             np.testing.assert_array_equal(r, r2)
 
+    def entries():
+        return sorted((tmp_path / "spheres").glob("*"))
+
     monkeypatch.setenv("IDF_CACHE_DIR", str(tmp_path))
     box, bulges = _box_mesh(0.12, 0.06, 0.04), (0.02, 0.008)
     ref = fit_sphere_levels(box, bulges, cache=False)
     assert not (tmp_path / "spheres").exists()
     same(fit_sphere_levels(box, bulges), ref)
-    (entry,) = (tmp_path / "spheres").glob("*.npz")
+    assert len(entries()) == 2 and all(e.suffix == ".npz" for e in entries())  # no temporary left
     reach = sph._reach
 
     def fitted_again(*args):
@@ -143,29 +148,31 @@ def test_a_fit_is_kept_between_processes_and_a_bad_file_is_refitted(tmp_path, mo
 
     monkeypatch.setattr(sph, "_reach", fitted_again)
     same(fit_sphere_levels(box, bulges), ref)
+    same(fit_sphere_levels(box, bulges[1:]), ref[1:])  # a level of another set: the same entry
     monkeypatch.setattr(sph, "_reach", reach)
+    (entry,) = [e for e in entries() if np.array_equal(np.load(e)["r"], ref[1][1])]
     entry.write_bytes(b"not an npz file")
     with caplog.at_level("WARNING", logger="idf.spheres"):
         same(fit_sphere_levels(box, bulges), ref)
     assert "unreadable" in caplog.text
     with np.load(entry) as f:  # rewritten
         kept = dict(f)
-    np.testing.assert_array_equal(kept["r1"], ref[1][1])
-    np.savez(entry, **(kept | {"r1": kept["r1"] * 0.9}))  # readable, but no longer a cover
+    np.testing.assert_array_equal(kept["r"], ref[1][1])
+    np.savez(entry, **(kept | {"r": kept["r"] * 0.9}))  # readable, but no longer a cover
     caplog.clear()
     with caplog.at_level("WARNING", logger="idf.spheres"):
         same(fit_sphere_levels(box, bulges), ref)
     assert "does not cover" in caplog.text
     with np.load(entry) as f:
-        np.testing.assert_array_equal(f["r1"], ref[1][1])
+        np.testing.assert_array_equal(f["r"], ref[1][1])
     fit_sphere_levels(box, (0.03,))
-    assert len(list((tmp_path / "spheres").glob("*.npz"))) == 2
+    assert len(entries()) == 3
     home = tmp_path / "home"
     monkeypatch.setenv("IDF_CACHE_DIR", "")
     monkeypatch.setenv("XDG_CACHE_HOME", str(home))
     assert sph.cache_root() is None
     fit_sphere_levels(box, (0.025,))
-    assert not home.exists() and len(list((tmp_path / "spheres").glob("*"))) == 2
+    assert not home.exists() and len(entries()) == 3
     monkeypatch.delenv("IDF_CACHE_DIR")
     assert sph.cache_root() == home / "idf"
     blocked = tmp_path / "a-file"

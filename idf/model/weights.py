@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from idf.errors import ModelFormatError
+from idf.files import save_npz
 from idf.model.data import read_npz
 
 FORMAT = "idf-mlp"
@@ -152,7 +153,6 @@ class IdfWeights:
 
 def save_weights(path: str | os.PathLike, model: IdfWeights) -> None:
     """Write ``model`` to ``path`` (.npz), atomically (a temp file renamed into place)."""
-    path = Path(path)
     meta = dict(model.meta)
     meta.update(
         format=FORMAT,
@@ -163,10 +163,7 @@ def save_weights(path: str | os.PathLike, model: IdfWeights) -> None:
     arrays = {f"W{i}": w for i, w in enumerate(model.weights)}
     arrays.update({f"b{i}": b for i, b in enumerate(model.biases)})
     arrays["meta"] = np.array(json.dumps(meta, sort_keys=True))
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-    os.replace(tmp, path)
+    save_npz(path, **arrays)
 
 
 def load_weights(
