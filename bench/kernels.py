@@ -9,7 +9,9 @@ Cases (one run):
 * ``min`` with gradients for 1 configuration × 1k and × 10k points and 1k configurations × 1k
   points: Warp against torch eager (:class:`idf.control.provider.TorchProvider`).
 
-On the CPU the sizes shrink (Warp runs CPU tile kernels on one thread). Every result is one JSON
+On the CPU the sizes shrink, and the simt kernel runs each launch split over the engine's
+``cpu_threads`` (impl ``warp``) and, as the baseline of that split, on one thread
+(``warp-1thread``). Every result is one JSON
 line (keys: bench, impl, device, precision, mode, configs, points, pairs, gradients, pairs_per_s,
 wall_us, gpu_time_us where measured, and for reduced precision its accuracy against Warp fp32:
 max_dist_err_m, p99_dist_err_m, grad_rel_err = ‖ΔJ‖_F/‖J‖_F). ``pairs_per_s`` uses the GPU time
@@ -166,6 +168,10 @@ def run_kernel_benchmarks(
     engines = {("warp", p): IdfEngine(weights, device, p, cfg) for p in precisions}
     if is_cuda and "fp32" in precisions and cfg.kernel is None:  # exact fp32 on the CUDA cores too
         engines["warp-simt", "fp32"] = IdfEngine(weights, device, "fp32", dataclasses.replace(cfg, kernel="simt"))
+    one = next(iter(engines.values()))
+    if not is_cuda and one.cpu_threads > 1:  # the same kernel on one thread: what the split buys
+        engines["warp-1thread", one.precision] = IdfEngine(weights, device, one.precision,
+                                                           dataclasses.replace(cfg, cpu_threads=1))
     name = next(iter(engines.values())).device_name
     tdev = "cuda" if device == "cuda" else device
     net = IdfMLP.from_weights(weights).to(tdev).eval()
@@ -190,7 +196,7 @@ def run_kernel_benchmarks(
                 elif ref is not None:
                     acc = _accuracy(out[0], out[1], *ref)
                 wall, gpu = engine_time(lambda eng=eng: eng.pairs(q, y, gradients=True), eng, sizes.repeats)
-                rows.append(_row(name, impl, p, "pairs", n, n, n, wall, gpu, **acc))
+                rows.append(_row(name, impl, p, "pairs", n, n, n, wall, gpu, cpu_threads=eng.cpu_threads, **acc))
             if torch_impls:
                 qt = torch.from_numpy(q).to(tdev)
                 yt = torch.from_numpy(y).to(tdev)
@@ -208,7 +214,7 @@ def run_kernel_benchmarks(
             q, y, r = min_inputs(rng, B, P, weights.arch.dof)
             for (impl, p), eng in engines.items():
                 wall, gpu = engine_time(lambda eng=eng: eng.min(q, y, r, gradients=True), eng, sizes.repeats)
-                row = _row(name, impl, p, "min", B, P, B * P, wall, None)
+                row = _row(name, impl, p, "min", B, P, B * P, wall, None, cpu_threads=eng.cpu_threads)
                 if gpu is not None:
                     row["gpu_time_us"] = gpu * 1e3
                 rows.append(row)

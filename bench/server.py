@@ -168,7 +168,10 @@ def main() -> int:
 
     wp.config.quiet = True
     if not args.device.startswith("cuda"):
-        torch.set_num_threads(1)  # Warp's CPU kernels run on one thread: compare like with like
+        from services.idf_server.selection import EngineConfig
+
+        # like with like: torch on as many threads as the engine splits its CPU launches over
+        torch.set_num_threads(EngineConfig.from_env().resolved_cpu_threads())
     weights = load_weights(args.model)
     precisions = tuple(args.precisions.split(",")) if args.precisions else None
     rows = [] if args.e2e_only else run_kernel_benchmarks(weights, args.device, args.quick, precisions)

@@ -596,6 +596,62 @@ def test_simt_kernel_choice_layouts_and_bad_configurations(weights):
         simt_kernel(simt_layout_for(weights, True, 64), 3)
 
 
+def test_a_cpu_launch_split_over_threads_answers_as_one_thread_bit_for_bit(weights):
+    """On the CPU each simt launch runs as block ranges on several threads, a kernel copy each:
+    with 3 threads (uneven ranges) every mode and path gives one thread's numbers exactly —
+    pairs, grid, min with each configuration's points in chunks (C > 1), with configurations
+    packed into a block (G > 1), its Jacobians at the arg-mins, the dense min, a one-block call."""
+    from idf.cpus import available_cpus
+    from services.idf_server.engine import _Split, split_ranges
+    from services.idf_server.selection import AUTO_CPU_THREADS
+
+    for n, p in [(1, 3), (2, 3), (7, 3), (10, 4), (5, 8)]:
+        ranges = split_ranges(n, p)
+        assert ranges[0][0] == 0 and ranges[-1][1] == n and len(ranges) == min(n, p)
+        assert all(a < b for a, b in ranges) and all(b == c for (_, b), (c, _) in zip(ranges, ranges[1:]))
+        assert max(b - a for a, b in ranges) - min(b - a for a, b in ranges) <= 1
+    one = IdfEngine(weights, config=EngineConfig(kernel="simt", cpu_threads=1))
+    three = IdfEngine(weights, config=EngineConfig(kernel="simt", cpu_threads=3, cpu_min_blocks=1))
+    assert (one.cpu_threads, three.cpu_threads, three.describe()["cpu_threads"]) == (1, 3, 3)
+    assert len(three.kernel_modules()) == 3 * len(one.kernel_modules()) and three.kernel_variants == one.kernel_variants
+    assert IdfEngine(weights).cpu_threads == min(AUTO_CPU_THREADS, len(available_cpus()))
+    assert IdfEngine(weights, config=EngineConfig(kernel="tile", cpu_threads=3)).cpu_threads == 1
+    rng = np.random.default_rng(11)
+    q, y = sample(rng, 301)
+    r = rng.uniform(0.0, 0.1, 301)
+    calls = [
+        ("pairs", (q, y, r), dict(gradients=True)),
+        ("pairs", (q, y, r), dict(gradients=False)),
+        ("grid", (q[:37], y[:11], r[:11]), dict(gradients=True)),
+        ("min", (q[:5], y, r), dict(gradients=True)),  # C > 1, Jacobians at the arg-mins
+        ("min", (q, y[:3], r[:3]), dict(gradients=False)),  # G > 1
+        ("min", (q, y[:3], r[:3]), dict(gradients=True)),  # dense: fewer points than links
+        ("min", (q[:1], y[:2], r[:2]), dict(gradients=True)),  # one block
+    ]
+    for name, args, kw in calls:
+        got, want = getattr(three, name)(*args, **kw), getattr(one, name)(*args, **kw)
+        for g, w in zip(got, want):
+            assert (g is None) == (w is None), name
+            if g is not None:
+                np.testing.assert_array_equal(g, w, err_msg=f"{name} {kw}")
+    assert any(isinstance(c, _Split) for plan in three._plans.values() for c in plan.launches)
+    # by default a thread gets at least cpu_min_blocks blocks: a 1 × 2-sphere query stays on one
+    # thread, 4 × 64 pairs (4 blocks) on one, 12 × 64 on three
+    picky = IdfEngine(weights, config=EngineConfig(kernel="simt", cpu_threads=3))
+    for n, pieces in [(2, 1), (4 * 64, 1), (8 * 64, 2), (12 * 64, 3)]:
+        picky.pairs(np.resize(q, (n, 7)), np.resize(y, (n, 3)))  # forward: 64 pairs a block
+        (cmd,) = next(reversed(picky._plans.values())).launches
+        assert (len(cmd.launches) if isinstance(cmd, _Split) else 1) == pieces, n
+    with pytest.raises(ConfigError, match="cpu_min_blocks"):
+        EngineConfig(cpu_min_blocks=0)
+    with pytest.raises(ConfigError, match="cpu_threads"):
+        EngineConfig(cpu_threads=-1)
+    with pytest.raises(ConfigError, match="cpu_threads"):
+        EngineConfig(cpu_threads=True)
+    with pytest.raises(ConfigError, match="cpu_threads"):
+        EngineConfig.parse("cpu_threads=65")
+
+
 def test_fp32_refuses_points_where_the_mlp_overflows():
     """A point ~1e38 m out overflows inside the fp32 MLP; the kernels' ReLU maps the NaN to 0
     and the answer was a plausible 0.47 m. Such points are refused like the half types' far points."""

@@ -27,6 +27,7 @@ import os
 import threading
 import time
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -67,9 +68,45 @@ from services.idf_server.selection import (  # EngineConfig also re-exported: th
 if os.environ.get("IDF_WARP_CUDA_OUTPUT") in ("cubin", "ptx"):
     wp.config.cuda_output = os.environ["IDF_WARP_CUDA_OUTPUT"]
 
-# Warp's CPU tile kernels reach their tile memory through one process-wide pointer, so two CPU
-# launches must never overlap: every CPU engine shares this lock (CUDA engines have their own).
+# Warp's CPU tile kernels reach their tile memory through one pointer per kernel module, so two
+# CPU launches of one module must never overlap: every CPU engine shares this lock (CUDA engines
+# have their own), and a launch split over threads gives each thread its own copy of the module.
 _CPU_LAUNCH_LOCK = threading.Lock()
+_cpu_pool: ThreadPoolExecutor | None = None  # the split launches' helper threads (used under the lock)
+
+
+def _cpu_workers(n: int) -> ThreadPoolExecutor:
+    """The shared pool with at least ``n`` threads (grown by replacing it; called under the lock)."""
+    global _cpu_pool
+    if _cpu_pool is None or _cpu_pool._max_workers < n:
+        old, _cpu_pool = _cpu_pool, ThreadPoolExecutor(n, thread_name_prefix="idf-cpu-launch")
+        if old is not None:
+            old.shutdown(wait=False)
+    return _cpu_pool
+
+
+class _Split:
+    """One CPU launch as launches over disjoint block ranges, each of its own kernel copy, run at
+    once: the first on the calling thread, the others on the pool (a worker's error is raised
+    here once all have finished)."""
+
+    def __init__(self, launches: list):
+        self.launches = launches
+
+    def launch(self) -> None:
+        futures = [_cpu_workers(len(self.launches) - 1).submit(cmd.launch) for cmd in self.launches[1:]]
+        try:
+            self.launches[0].launch()
+        finally:
+            for f in futures:
+                f.result()
+
+
+def split_ranges(n: int, pieces: int) -> list[tuple[int, int]]:
+    """At most ``pieces`` non-empty ranges [a, b) covering [0, n) in order, sizes differing by at most one."""
+    p = max(1, min(pieces, n))
+    bounds = [n * i // p for i in range(p + 1)]
+    return [(a, b) for a, b in zip(bounds, bounds[1:]) if b > a]
 
 
 @dataclass(frozen=True)
@@ -105,7 +142,8 @@ class IdfEngine:
     "fp16x2" (activations split into hi + lo halves, two tensor-core products per matmul);
     "fp16x3" | "bf16x3" (compensated hi + lo halves, three tensor-core products per matmul,
     close to fp32 accuracy). Thread-safe (calls are serialized; on the CPU across all engines of the process);
-    inputs float32/float64 numpy, outputs float32 (argmin int32).
+    inputs float32/float64 numpy, outputs float32 (argmin int32). On the CPU each simt launch is
+    split over :attr:`cpu_threads` threads by block ranges (:attr:`EngineConfig.cpu_threads`).
     """
 
     def __init__(
@@ -138,6 +176,8 @@ class IdfEngine:
         self._layouts = engine_layouts(weights, precision, self.config, self.is_cuda)
         any_layout = next(iter(self._layouts.values()))  # packing is independent of rows
         self.kernel = {MmaLayout: "mma", SimtLayout: "simt"}.get(type(any_layout), "tile")
+        # threads a CPU launch is split over (CUDA and the CPU tile kernel: one launch)
+        self.cpu_threads = 1 if self.is_cuda or self.kernel != "simt" else self.config.resolved_cpu_threads()
         packed = pack_weights(weights, any_layout)  # (MmaLayout has the network fields packing reads)
         dt = STORAGE[precision]
         with wp.ScopedDevice(self._dev):
@@ -266,8 +306,10 @@ class IdfEngine:
         return self.is_cuda and dense_min_is_faster(B, P, K, self.dof, self._layouts.values(), self._dev.sm_count)
 
     def _variants(self) -> list:
-        """Every fused-kernel variant this engine may launch (each layout, with and without tangents)."""
-        return [self._kernel(l, t) for l in self._layouts.values() for t in (0, self.dof) if l.holds(t)]
+        """Every fused-kernel variant this engine may launch (each layout, with and without
+        tangents, and on the CPU each thread's copy)."""
+        return [self._kernel(l, t, c) for l in self._layouts.values() for t in (0, self.dof) if l.holds(t)
+                for c in range(self.cpu_threads)]  # fmt: skip
 
     def kernel_modules(self) -> list:
         """The Warp modules of every fused-kernel variant this engine may launch."""
@@ -298,6 +340,7 @@ class IdfEngine:
             device=self.device,
             device_name=self.device_name,
             precision=self.precision,
+            cpu_threads=self.cpu_threads,
             kernel_variants=self.kernel_variants,
             allocated_bytes=self.allocated_bytes,
             cached_plans=len(self._plans),
@@ -312,11 +355,12 @@ class IdfEngine:
 
     @property
     def kernel_variants(self) -> list[str]:
-        """Names of the fused-kernel variants (precision, tangents, rows, chunks, threads)."""
-        return [k.key for k in self._variants()]
+        """Names of the fused-kernel variants (precision, tangents, rows, chunks, threads; not the
+        CPU threads' copies)."""
+        return [self._kernel(l, t).key for l in self._layouts.values() for t in (0, self.dof) if l.holds(t)]
 
-    def _kernel(self, layout: KernelLayout, tangents: int):
-        return variant_kernel(layout, tangents, self.precision, self.config, self.is_cuda)
+    def _kernel(self, layout: KernelLayout, tangents: int, copy: int = 0):
+        return variant_kernel(layout, tangents, self.precision, self.config, self.is_cuda, copy)
 
     # ------------------------------------------------------------------------------ validation
     def _radii(self, radii, n: int) -> np.ndarray | None:
@@ -416,9 +460,22 @@ class IdfEngine:
             self._links_dev.move_to_end(lk)
         return arr
 
-    def _launch(self, kernel, blocks: int, args: list):
-        block_dim = kernel.module.options["block_dim"]  # every fused kernel names it (simt: per variant)
-        return wp.launch_tiled(kernel, dim=(blocks,), inputs=args, block_dim=block_dim, device=self._dev, record_cmd=True)
+    def _launch(self, layout: KernelLayout, tangents: int, blocks: int, args: list):
+        """The fused kernel over ``blocks`` blocks; the CPU simt kernel takes the first block's
+        index as a last argument, so its launch is one per range of blocks, each of its own
+        kernel copy, run at once on up to :attr:`cpu_threads` threads, each given at least
+        ``cpu_min_blocks`` blocks (:class:`_Split`)."""
+        if self.is_cuda or self.kernel != "simt":
+            kernel = self._kernel(layout, tangents)
+            return wp.launch_tiled(kernel, dim=(blocks,), inputs=args, block_dim=kernel.module.options["block_dim"],
+                                   device=self._dev, record_cmd=True)  # fmt: skip
+        cmds = []
+        pieces = min(self.cpu_threads, blocks // self.config.cpu_min_blocks)
+        for c, (a, b) in enumerate(split_ranges(blocks, pieces)):
+            kernel = self._kernel(layout, tangents, c)
+            cmds.append(wp.launch_tiled(kernel, dim=(b - a,), inputs=[*args, a], block_dim=kernel.module.options["block_dim"],
+                                        device=self._dev, record_cmd=True))  # fmt: skip
+        return cmds[0] if len(cmds) == 1 else _Split(cmds)
 
     def _weights_args(self):
         if self.kernel in ("mma", "simt"):
@@ -440,7 +497,7 @@ class IdfEngine:
         links = self._links_array(lk)
         args = [qv, yv, rv, *self._weights_args(), links, self._dummy_i2,
                 mode, n, ny, 0, 0, out_d, out_g, self._dummy_f2, self._dummy_i2]  # fmt: skip
-        launch = self._launch(self._kernel(lay, T), -(-n // S), args)
+        launch = self._launch(lay, T, -(-n // S), args)
         return _Plan([launch], n_in, n_out, 0, keep=(links,))
 
     def _build_min(self, B: int, P: int, gradients: bool, lk: tuple[int, ...]) -> _Plan:
@@ -461,7 +518,7 @@ class IdfEngine:
         fwd = [qv, yv, rv, *self._weights_args(), links, self._dummy_i2,
                MODE_MIN_PARTIAL, B, P, C, G, self._dummy_f2, self._dummy_f3, part_d, part_i]  # fmt: skip
         launches = [
-            self._launch(self._kernel(lay_f, 0), blocks, fwd),
+            self._launch(lay_f, 0, blocks, fwd),
             wp.launch(min_finish, dim=(B, K), inputs=[part_d, part_i, C, out_d, out_i], device=self._dev,
                       record_cmd=True),  # fmt: skip
         ]
@@ -473,7 +530,7 @@ class IdfEngine:
             out_g = self._out.view(_align(B * K), (B, K, self.dof))
             jac = [qv, yv, rv, *self._weights_args(), links, out_i,
                    MODE_MIN_GRAD, n, P, 0, 0, self._dummy_f2, out_g, self._dummy_f2, self._dummy_i2]  # fmt: skip
-            launches.append(self._launch(self._kernel(lay_g, T), -(-n // S), jac))
+            launches.append(self._launch(lay_g, T, -(-n // S), jac))
         return _Plan(launches, n_in, n_out, B * K, keep=(links,))
 
     def _build_min_dense(self, B: int, P: int, lk: tuple[int, ...]) -> _Plan:
@@ -495,7 +552,7 @@ class IdfEngine:
         out_g = self._out.view(_align(B * K), (B, K, self.dof))
         out_i = self._outi.view(0, (B, K))
         launches = [
-            self._launch(self._kernel(lay, T), -(-n // S), args),
+            self._launch(lay, T, -(-n // S), args),
             wp.launch_tiled(dense_min, dim=(B, K), inputs=[dense_d, dense_g, P, 1, out_d, out_i, out_g],
                             block_dim=REDUCE_BLOCK if self.is_cuda else 1, device=self._dev, record_cmd=True),  # fmt: skip
         ]

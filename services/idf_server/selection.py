@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, replace
 
+from idf.cpus import available_cpus
 from idf.errors import ConfigError, ModelFormatError
 from idf.model.weights import IdfWeights
 from idf.overrides import replace_from_text
@@ -18,6 +19,10 @@ from services.idf_server.kernels.layout import KernelLayout, layout_for
 from services.idf_server.kernels.mlp import ABLATIONS, EPILOGUES, GEMMS, mlp_kernel
 from services.idf_server.kernels.mma import MMA_PRECISIONS, MmaLayout, mma_kernel, mma_layout_for
 from services.idf_server.kernels.simt import SIMT_PRECISIONS, SimtLayout, simt_kernel, simt_layout_for
+
+AUTO_CPU_THREADS = 8  # cpu_threads = 0 takes at most this many (each is a kernel module to compile)
+MAX_CPU_THREADS = 64
+
 
 @dataclass(frozen=True)
 class EngineConfig:
@@ -57,6 +62,14 @@ class EngineConfig:
     graph_after: capture on this many-th call of one signature (the first call compiles/loads).
     plan_cache: most call signatures remembered (least recently used are dropped).
     timing: record CUDA events around the kernels of every call (see ``last_timing``).
+    cpu_threads: threads one CPU call's simt launches are split over (Warp runs a CPU launch on
+        one thread; each thread gets its own copy of the kernel module, as Warp's CPU tile memory
+        is one pointer per module). 0: the CPUs this process may run on (its affinity, so
+        ``--cpus`` pins it too), at most :data:`AUTO_CPU_THREADS`; 1: one thread. The tile
+        kernel on the CPU (chosen only by config) always runs on one thread.
+    cpu_min_blocks: fewest blocks a CPU launch gives a thread (~0.6 ms of work each on the 2-core
+        VM): smaller launches, such as a controller's few-sphere queries, run on fewer threads or
+        one, where waking another thread would cost more than it saves.
     """
 
     max_pairs: int = 1 << 24
@@ -79,6 +92,8 @@ class EngineConfig:
     graph_after: int = 2
     plan_cache: int = 64
     timing: bool = False
+    cpu_threads: int = 0
+    cpu_min_blocks: int = 4
 
     def __post_init__(self) -> None:
         if isinstance(self.min_dense_max_pairs, bool) or not isinstance(self.min_dense_max_pairs, int) \
@@ -91,7 +106,7 @@ class EngineConfig:
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(f"EngineConfig.{name}: expected an integer ≥ 0 (0: whole), got {v!r}")
         names = ["max_pairs", "rows_cpu", "n_chunk_cpu", "rows_cuda_small", "block_dim_cuda", "graph_after",
-                 "plan_cache"] + [n for n in ("n_chunk_cuda", "rows_cuda_large") if getattr(self, n) is not None]  # fmt: skip
+                 "plan_cache", "cpu_min_blocks"] + [n for n in ("n_chunk_cuda", "rows_cuda_large") if getattr(self, n) is not None]  # fmt: skip
         for name in names:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -111,6 +126,17 @@ class EngineConfig:
             raise ConfigError(f"EngineConfig.simt_prefetch: expected 1 or 3, got {self.simt_prefetch!r}")
         if not isinstance(self.simt_sparse, bool):
             raise ConfigError(f"EngineConfig.simt_sparse: expected a bool, got {self.simt_sparse!r}")
+        if isinstance(self.cpu_threads, bool) or not isinstance(self.cpu_threads, int) \
+                or not 0 <= self.cpu_threads <= MAX_CPU_THREADS:
+            raise ConfigError(f"EngineConfig.cpu_threads: expected an integer in [0, {MAX_CPU_THREADS}] (0: auto), "
+                              f"got {self.cpu_threads!r}")
+
+    def resolved_cpu_threads(self) -> int:
+        """:attr:`cpu_threads` with 0 resolved: the CPUs this process may run on now, at most
+        :data:`AUTO_CPU_THREADS`."""
+        if self.cpu_threads:
+            return self.cpu_threads
+        return max(1, min(AUTO_CPU_THREADS, len(available_cpus())))
 
 
     @classmethod
@@ -295,12 +321,15 @@ def kernel_choice(precision: str, config: EngineConfig, cuda: bool) -> str:
     return "mma" if cuda and precision in MMA_PRECISIONS else "tile"
 
 
-def variant_kernel(layout, tangents: int, precision: str, config: EngineConfig, cuda: bool):
-    """The fused kernel ``config`` asks for with ``layout`` (the GEMM choice applies to CUDA only)."""
+def variant_kernel(layout, tangents: int, precision: str, config: EngineConfig, cuda: bool, copy: int = 0):
+    """The fused kernel ``config`` asks for with ``layout`` (the GEMM choice applies to CUDA only);
+    ``copy`` > 0: the simt kernel in a module of its own (:attr:`EngineConfig.cpu_threads`)."""
+    if copy and not isinstance(layout, SimtLayout):
+        raise ConfigError(f"kernel copies are made of the simt kernel only, not of {type(layout).__name__}")
     if isinstance(layout, MmaLayout):
         return mma_kernel(layout, tangents, precision)
     if isinstance(layout, SimtLayout):
-        return simt_kernel(layout, tangents, precision)
+        return simt_kernel(layout, tangents, precision, copy, block_offset=not cuda)
     return mlp_kernel(layout, tangents, precision, tuple(config.ablate), config.gemm_cuda if cuda else "mathdx")
 
 

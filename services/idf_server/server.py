@@ -449,7 +449,8 @@ class IdfServer:
         info = ServerInfo(
             server_id=server_id,
             model_id=weights.model_id,
-            device=f"{self.engine.device} ({self.engine.device_name}, {self.engine.precision})",
+            device=f"{self.engine.device} ({self.engine.device_name}, {self.engine.precision}"
+                   + (f", {self.engine.cpu_threads} threads)" if self.engine.cpu_threads > 1 else ")"),
             dof=weights.arch.dof,
             joint_names=tuple(robot.joint_names),
             link_names=tuple(robot.link_names),
