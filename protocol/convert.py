@@ -43,9 +43,10 @@ from protocol.messages import (
 )
 from protocol.tensors import FLOAT, INT, from_tensor, to_tensor
 
-PROTOCOL_VERSION = (1, 5)  # (major, minor); SPEC.md "Versioning" (1.1: DistanceQuery.omit_argmin,
+PROTOCOL_VERSION = (1, 6)  # (major, minor); SPEC.md "Versioning" (1.1: DistanceQuery.omit_argmin,
 # 1.2: EpisodeMetrics.at_goal_since_s, 1.3: DistanceQuery.timeout_s, 1.4: CancelQuery, client_id,
-# 1.5: EpisodeMetrics.self_collision_count, min_self_clearance_m)
+# 1.5: EpisodeMetrics.self_collision_count, min_self_clearance_m, 1.6: JointState.obstacles_sequence,
+# goal_sequence)
 DEFAULT_DOF = 7            # the Panda arm
 DEFAULT_LINKS = 9          # link0..link7, hand
 REPLY_ENVELOPE_BYTES = 4096  # a reply's bytes besides its arrays: ids (<= 256 B each), tensor headers, version
@@ -149,6 +150,7 @@ def _state_to_pb(m: JointState, out: pb.JointState) -> None:
     out.stamp_ns, out.sequence = m.stamp_ns, m.sequence
     to_tensor(m.positions, out.positions)
     to_tensor(m.velocities, out.velocities)
+    out.obstacles_sequence, out.goal_sequence = m.obstacles_sequence, m.goal_sequence
 
 
 def _command_to_pb(m: JointCommand, out: pb.JointCommand) -> None:
@@ -344,6 +346,8 @@ def _state_from_pb(p: pb.JointState, ctx: Context, prefix: str = "") -> JointSta
         velocities=_tensor(p, "velocities", FLOAT, 1, prefix),
         stamp_ns=p.stamp_ns,
         sequence=p.sequence,
+        obstacles_sequence=p.obstacles_sequence,
+        goal_sequence=p.goal_sequence,
     )
     _check_dof(m.dof, prefix + "positions", ctx)
     return m

@@ -150,18 +150,22 @@ class CancelQuery(_message.Message):
     def __init__(self, client_id: _Optional[int] = ..., request_ids: _Optional[_Iterable[int]] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
 
 class JointState(_message.Message):
-    __slots__ = ("stamp_ns", "sequence", "positions", "velocities", "version")
+    __slots__ = ("stamp_ns", "sequence", "positions", "velocities", "obstacles_sequence", "goal_sequence", "version")
     STAMP_NS_FIELD_NUMBER: _ClassVar[int]
     SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     POSITIONS_FIELD_NUMBER: _ClassVar[int]
     VELOCITIES_FIELD_NUMBER: _ClassVar[int]
+    OBSTACLES_SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    GOAL_SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     stamp_ns: int
     sequence: int
     positions: Tensor
     velocities: Tensor
+    obstacles_sequence: int
+    goal_sequence: int
     version: ProtocolVersion
-    def __init__(self, stamp_ns: _Optional[int] = ..., sequence: _Optional[int] = ..., positions: _Optional[_Union[Tensor, _Mapping]] = ..., velocities: _Optional[_Union[Tensor, _Mapping]] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
+    def __init__(self, stamp_ns: _Optional[int] = ..., sequence: _Optional[int] = ..., positions: _Optional[_Union[Tensor, _Mapping]] = ..., velocities: _Optional[_Union[Tensor, _Mapping]] = ..., obstacles_sequence: _Optional[int] = ..., goal_sequence: _Optional[int] = ..., version: _Optional[_Union[ProtocolVersion, _Mapping]] = ...) -> None: ...
 
 class JointCommand(_message.Message):
     __slots__ = ("stamp_ns", "sequence", "mode", "values", "state_sequence", "version")

@@ -70,7 +70,8 @@ def valid_messages() -> dict[str, tuple[str, Message]]:
     d_min = (np.arange(2 * k, dtype=np.float32).reshape(2, k) * 0.015625 - 0.0625)
     g_min = (np.arange(2 * k * 7, dtype=np.float32).reshape(2, k, 7) * 0.0078125 - 0.5)
     arg_min = (np.arange(2 * k, dtype=np.int32).reshape(2, k) % 3)
-    state = JointState(positions=Q_HOME, velocities=np.linspace(-0.3, 0.3, 7), stamp_ns=1_700_000_000_123_456_789, sequence=42)
+    state = JointState(positions=Q_HOME, velocities=np.linspace(-0.3, 0.3, 7), stamp_ns=1_700_000_000_123_456_789, sequence=42,
+                       obstacles_sequence=40, goal_sequence=3)
     metrics = EpisodeMetrics(scenario="two_spheres", seed=7, sim_time_s=3.5, steps=700, min_clearance_m=0.0425,
                              collision_count=0, reached=True, time_to_goal_s=2.75, stamp_ns=3_500_000_000,
                              at_goal_since_s=3.25, self_collision_count=1, min_self_clearance_m=-0.0015)

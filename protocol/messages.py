@@ -290,12 +290,17 @@ class CancelQuery(Message):
 
 @dataclass(frozen=True, eq=False)
 class JointState(Message):
-    """Measured joint positions (dof,) rad and velocities (dof,) rad/s at ``stamp_ns``."""
+    """Measured joint positions (dof,) rad and velocities (dof,) rad/s at ``stamp_ns``.
+    ``obstacles_sequence`` / ``goal_sequence`` (1.6): the ``sequence`` of the publisher's newest
+    ObstacleSet / Goal when the state was taken (0: not told) — what a lockstep controller waits
+    for before it answers the state, so that it plans with the obstacles of that instant."""
 
     positions: np.ndarray
     velocities: np.ndarray
     stamp_ns: int = 0
     sequence: int = 0
+    obstacles_sequence: int = 0
+    goal_sequence: int = 0
 
     def __post_init__(self) -> None:
         p = float_array(self.positions, "positions", (None,))
@@ -305,6 +310,8 @@ class JointState(Message):
         set_field(self, "velocities", float_array(self.velocities, "velocities", p.shape))
         set_field(self, "stamp_ns", check_stamp(self.stamp_ns, "stamp_ns"))
         set_field(self, "sequence", check_int(self.sequence, "sequence", 0, UINT64_MAX))
+        set_field(self, "obstacles_sequence", check_int(self.obstacles_sequence, "obstacles_sequence", 0, UINT64_MAX))
+        set_field(self, "goal_sequence", check_int(self.goal_sequence, "goal_sequence", 0, UINT64_MAX))
 
     @property
     def dof(self) -> int:

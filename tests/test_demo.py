@@ -23,6 +23,7 @@ import textwrap
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from idf.errors import IdfError
@@ -389,3 +390,49 @@ def test_per_sphere_pairs_constrain_every_link_and_sphere():
     err = np.abs(second.distances - exact.distances).max()
     assert err < 1e-4 and err < 0.2 * np.abs(exact.distances - pairs.distances).max()
     pipe.close()
+
+
+def _lockstep_states(log_dir: Path, periods: int) -> dict[int, tuple]:
+    """(positions, velocities, stamp) of every state the simulator published in the first
+    ``periods`` lockstep periods of the nominal fig2 scene driven by QP-IK, as real processes."""
+    from protocol import Topics
+    from services.demo import CONTROL_PERIOD_S, QP_IK_FLAGS
+    from services.orchestrate import SINGLE_THREAD_ENV, controller_argv, idf_server_argv, sim_argv
+
+    states: dict[int, tuple] = {}
+    with Stack(StackConfig(log_dir=str(log_dir))) as stack:
+        stack.start("idf-server", idf_server_argv(device="cpu"))
+        stack.start("idf-sim", sim_argv("--scenario", "fig2", "--clock", "lockstep", "--control-period",
+                                        str(CONTROL_PERIOD_S["qp-ik"])), env=SINGLE_THREAD_ENV)
+        stack.wait_sim(timeout=120.0)
+        stack.wait_server(timeout=300.0)
+        sub = Topics(stack.session, keys=stack.keys, dof=7).state_subscriber(
+            lambda s: states.setdefault(s.sequence, (s.positions.copy(), s.velocities.copy(), s.stamp_ns)),
+            queue_size=1024)
+        stack.start("qp-ik", controller_argv("qp-ik", *QP_IK_FLAGS, "--id", f"det-{log_dir.name}"), env=SINGLE_THREAD_ENV)
+        stack.wait_until(lambda: len(states) > periods, 120.0, f"{periods} lockstep periods", poll_s=0.05)
+        stack.stop("qp-ik")  # lockstep: sim time stops with it
+        sub.close()
+        report = stack.services["qp-ik"].last_json() or {}
+    assert report.get("counts", {}).get("unsynced_states") == 0, report.get("counts")
+    first = min(states)
+    return {k - first: v for k, v in states.items() if k - first <= periods}
+
+
+def test_a_lockstep_episode_repeats_bit_for_bit(tmp_path):
+    """Two runs of the same lockstep episode (fig2's spheres moving, QP-IK against the CPU
+    server, real processes) publish the same states, bit for bit, for 1.5 s of sim time — the
+    controller plans each period with the obstacles of that period's state (protocol 1.6's
+    ``JointState.obstacles_sequence``): before, ~16 % of the periods used the previous period's
+    obstacle set, whichever message Zenoh delivered first, and the runs drifted apart."""
+    periods = 300
+    a = _lockstep_states(tmp_path / "a", periods)
+    b = _lockstep_states(tmp_path / "b", periods)
+    assert set(a) == set(b) == set(range(periods + 1))
+    moved = np.linalg.norm(a[periods][0] - a[0][0])
+    assert moved > 0.05, moved  # the arm went somewhere (rad)
+    for k in range(periods + 1):
+        (qa, va, ta), (qb, vb, tb) = a[k], b[k]
+        assert ta == tb == round(k * 5e6) + a[0][2], (k, ta, tb)
+        np.testing.assert_array_equal(qa, qb, err_msg=f"period {k}")
+        np.testing.assert_array_equal(va, vb, err_msg=f"period {k}")

@@ -501,6 +501,13 @@ class Latest:
         with self._cond:
             return self._cond.wait_for(lambda: self.count > count, timeout)
 
+    def wait_sequence(self, sequence: int, timeout: float) -> bool:
+        """Wait until the latest message's ``sequence`` is at least ``sequence`` (True; at once
+        for 0, "not told") or ``timeout`` s passed (False)."""
+        with self._cond:
+            return sequence <= 0 or self._cond.wait_for(
+                lambda: self.msg is not None and self.msg.sequence >= sequence, timeout)
+
     def age(self, now: float) -> float:
         return float("inf") if self.t is None else now - self.t
 
@@ -560,6 +567,14 @@ def run_control_loop(cfg, session, keys, ctrl, client: ClientProvider, *, name: 
                 if lockstep:
                     state_in.wait_newer(seen_state, cfg.state_timeout_s)
                 state, _, count = state_in.get()
+                if lockstep and state is not None and count > seen_state:
+                    # the obstacles and goal of this state's instant, which the simulator sent
+                    # before it on other keys (SPEC 6.8 "Lockstep"): runs repeat bit for bit
+                    t_sync = time.monotonic() + cfg.state_timeout_s
+                    synced = obstacles_in.wait_sequence(state.obstacles_sequence, cfg.state_timeout_s)
+                    synced &= goal_in.wait_sequence(state.goal_sequence, max(0.0, t_sync - time.monotonic()))
+                    if not synced:
+                        ctrl.counts["unsynced_states"] += 1
             now = time.monotonic()
             fresh = count > seen_state if lockstep else state_in.age(now) <= cfg.state_timeout_s
             seen_state = count

@@ -142,7 +142,8 @@ class MppiController:
         self._last_stamp: int | None = None
         self._restart = True
         self.counts = {"ticks": 0, "iterations": 0, "idle": 0, "idf_errors": 0, "bad_goals": 0,
-                       "bad_states": 0, "bad_inputs": 0, "policy_restarts": 0, "heuristic_active": 0}
+                       "bad_states": 0, "bad_inputs": 0, "policy_restarts": 0, "heuristic_active": 0,
+                       "unsynced_states": 0}  # lockstep states answered without their obstacles/goal (timeout)
         self.last_idf_error = ""
         self.fc_sum = 0.0
         self.min_rollout_distance_m = float("inf")

@@ -24,6 +24,9 @@ Clocks:
   (counted), so duplicates can't advance time twice. ``Step(n)`` advances n periods with the
   held command (the watchdog runs on sim time). While idle the latest state is re-published
   every ``republish_s`` wall seconds with the *same* sequence, so a late controller gets started.
+  Each state names the newest obstacle set and goal published before it
+  (``JointState.obstacles_sequence`` / ``goal_sequence``, protocol 1.6): a lockstep controller
+  waits for those, as they travel on other keys, so a seeded episode repeats bit for bit.
 
 On either clock a command answering a state from before the latest reset/load/seed (its
 ``state_sequence`` below that episode's first state) is ignored and counted as stale.
@@ -176,7 +179,8 @@ class SimService:
     # ------------------------------------------------------------------------------ messages
     def joint_state(self) -> JointState:
         st = self.sim.state()
-        return JointState(positions=st.q, velocities=st.qd, stamp_ns=_ns(st.t), sequence=self._state_seq)
+        return JointState(positions=st.q, velocities=st.qd, stamp_ns=_ns(st.t), sequence=self._state_seq,
+                          obstacles_sequence=self._obstacle_seq, goal_sequence=self._goal_seq)
 
     def obstacle_set(self) -> ObstacleSet:
         obs = self.sim.obstacles()

@@ -34,7 +34,7 @@ pub use pb::ErrorCode;
 
 /// The protocol version this client speaks (SPEC §5): major must match, minor is additive.
 pub const PROTOCOL_MAJOR: u32 = 1;
-pub const PROTOCOL_MINOR: u32 = 5;
+pub const PROTOCOL_MINOR: u32 = 6;
 /// The longest `timeout_s` a server accepts (SPEC §6.1): a day.
 pub const MAX_TIMEOUT_S: f64 = 86_400.0;
 /// The loopback rendezvous of SPEC §2 and the environment variable that moves it.
