@@ -461,20 +461,18 @@ class IdfEngine:
         return arr
 
     def _launch(self, layout: KernelLayout, tangents: int, blocks: int, args: list):
-        """The fused kernel over ``blocks`` blocks; the CPU simt kernel takes the first block's
-        index as a last argument, so its launch is one per range of blocks, each of its own
-        kernel copy, run at once on up to :attr:`cpu_threads` threads, each given at least
-        ``cpu_min_blocks`` blocks (:class:`_Split`)."""
-        if self.is_cuda or self.kernel != "simt":
-            kernel = self._kernel(layout, tangents)
-            return wp.launch_tiled(kernel, dim=(blocks,), inputs=args, block_dim=kernel.module.options["block_dim"],
-                                   device=self._dev, record_cmd=True)  # fmt: skip
+        """The fused kernel over ``blocks`` blocks. The mma and simt kernels take the first
+        block's index as a last argument, so on the CPU (cpu_threads > 1: simt) the launch is one
+        per range of blocks, each of its own kernel copy, run at once on up to
+        :attr:`cpu_threads` threads, each given at least ``cpu_min_blocks`` blocks (:class:`_Split`)."""
+        offset = self.kernel in ("mma", "simt")  # (native.snippet_kernel's blk0)
+        ranges = split_ranges(blocks, min(self.cpu_threads, blocks // self.config.cpu_min_blocks)) or [(0, 0)]
         cmds = []
-        pieces = min(self.cpu_threads, blocks // self.config.cpu_min_blocks)
-        for c, (a, b) in enumerate(split_ranges(blocks, pieces)):
+        for c, (a, b) in enumerate(ranges):
             kernel = self._kernel(layout, tangents, c)
-            cmds.append(wp.launch_tiled(kernel, dim=(b - a,), inputs=[*args, a], block_dim=kernel.module.options["block_dim"],
-                                        device=self._dev, record_cmd=True))  # fmt: skip
+            cmds.append(wp.launch_tiled(kernel, dim=(b - a,), inputs=[*args, a] if offset else args,
+                                        block_dim=kernel.module.options["block_dim"], device=self._dev,
+                                        record_cmd=True))  # fmt: skip
         return cmds[0] if len(cmds) == 1 else _Split(cmds)
 
     def _weights_args(self):

@@ -329,7 +329,7 @@ def variant_kernel(layout, tangents: int, precision: str, config: EngineConfig, 
     if isinstance(layout, MmaLayout):
         return mma_kernel(layout, tangents, precision)
     if isinstance(layout, SimtLayout):
-        return simt_kernel(layout, tangents, precision, copy, block_offset=not cuda)
+        return simt_kernel(layout, tangents, precision, copy)
     return mlp_kernel(layout, tangents, precision, tuple(config.ablate), config.gemm_cuda if cuda else "mathdx")
 
 

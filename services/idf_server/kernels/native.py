@@ -113,14 +113,14 @@ def check_variant(kind: str, precisions: tuple, layout, tangents: int, precision
         raise ValueError(f"{kind} layout rows {layout.rows} cannot hold a block's pairs with {tangents} tangents each")
 
 
-def snippet_kernel(snippet: str, subs: dict, key: str, words: int, block_dim: int, block_offset: bool = False):
+def snippet_kernel(snippet: str, subs: dict, key: str, words: int, block_dim: int):
     """The Warp kernel ``key`` whose body is ``snippet``: :data:`SAMPLE_FEATURE` and
     :data:`RESULTS` inserted at ``@SAMPLE_FEATURE@`` / ``@RESULTS@``, every ``@NAME@`` of ``subs``
     replaced, run with a shared-memory tile of ``words`` fp32 words and ``block_dim`` threads
     per block (``wp.launch_tiled``). The arguments are those of :func:`.mlp.mlp_kernel` with the
-    weights replaced by (wf, wf_lo, b_hid, b_out) (uint32 words each kernel packs its own way);
-    ``block_offset``: one more, last, argument ``blk0``, the index of the launch's first block
-    (a launch over blocks [blk0, blk0 + dim): how the CPU engine splits one over threads)."""
+    weights replaced by (wf, wf_lo, b_hid, b_out) (uint32 words each kernel packs its own way),
+    and one more, last: ``blk0``, the index of the launch's first block (a launch covers blocks
+    [blk0, blk0 + dim): how the CPU engine splits one over threads; 0 otherwise)."""
     import warp as wp
 
     src = snippet.replace("@SAMPLE_FEATURE@", SAMPLE_FEATURE).replace("@RESULTS@", RESULTS)
@@ -175,40 +175,12 @@ def snippet_kernel(snippet: str, subs: dict, key: str, words: int, block_dim: in
         out_g: wp.array3d[float],
         part_d: wp.array2d[float],
         part_i: wp.array2d[wp.int32],
-    ):
-        blk, lane = wp.tid()
-        smem = wp.tile_empty(shape=(words,), dtype=wp.float32, storage="shared")
-        native(smem, q, y, radii, wf, wf_lo, b_hid, b_out, links, argmin, mode, n_samples, n_points, n_chunks,
-               n_group, out_d, out_g, part_d, part_i, blk, lane)  # fmt: skip
-
-    def kernel_at(
-        q: wp.array2d[float],
-        y: wp.array2d[float],
-        radii: wp.array[float],
-        wf: wp.array[wp.uint32],
-        wf_lo: wp.array[wp.uint32],
-        b_hid: wp.array2d[float],
-        b_out: wp.array[float],
-        links: wp.array[wp.int32],
-        argmin: wp.array2d[wp.int32],
-        mode: int,
-        n_samples: int,
-        n_points: int,
-        n_chunks: int,
-        n_group: int,
-        out_d: wp.array2d[float],
-        out_g: wp.array3d[float],
-        part_d: wp.array2d[float],
-        part_i: wp.array2d[wp.int32],
         blk0: int,
     ):
         blk, lane = wp.tid()
         smem = wp.tile_empty(shape=(words,), dtype=wp.float32, storage="shared")
         native(smem, q, y, radii, wf, wf_lo, b_hid, b_out, links, argmin, mode, n_samples, n_points, n_chunks,
                n_group, out_d, out_g, part_d, part_i, blk0 + blk, lane)  # fmt: skip
-
-    if block_offset:
-        kernel = kernel_at
 
     kernel.__name__ = key
     kernel.__qualname__ = key

@@ -487,12 +487,9 @@ __syncthreads();
 
 
 @functools.cache
-def simt_kernel(
-    layout: SimtLayout, tangents: int, precision: str = "fp32", copy: int = 0, block_offset: bool = False
-) -> wp.Kernel:
+def simt_kernel(layout: SimtLayout, tangents: int, precision: str = "fp32", copy: int = 0) -> wp.Kernel:
     """The SIMT kernel for ``layout`` and ``tangents`` (0 or dof); the arguments are those of
-    :func:`.mma.mma_kernel` (``wf``: :func:`pack_simt`'s words, ``wf_lo`` unused), and with
-    ``block_offset`` the first block's index last (:func:`.native.snippet_kernel`). ``copy`` > 0:
+    :func:`.mma.mma_kernel` (``wf``: :func:`pack_simt`'s words, ``wf_lo`` unused). ``copy`` > 0:
     the same kernel in a module of its own (Warp's CPU tile memory is one pointer per module, so
     CPU launches that overlap in threads each need their own copy)."""
     check_variant("simt", SIMT_PRECISIONS, layout, tangents, precision)
@@ -507,5 +504,5 @@ def simt_kernel(
     nth = layout.threads(tangents)
     sparse = "s" if tangents and layout.sparse else ""
     key = f"idf_simt_{precision}_t{tangents}_r{R}_p{layout.prefetch}{sparse}_b{nth}"
-    key += ("_o" if block_offset else "") + (f"_c{copy}" if copy else "")
-    return snippet_kernel(_SNIPPET.replace("@SPARSE@", _SPARSE), subs, key, words, nth, block_offset)
+    key += f"_c{copy}" if copy else ""
+    return snippet_kernel(_SNIPPET.replace("@SPARSE@", _SPARSE), subs, key, words, nth)
