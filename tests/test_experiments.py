@@ -317,6 +317,17 @@ def test_arms_and_config_validation():
     mp = arms_for(ExperimentConfig("mppi", particles=64, horizon=10, device="cpu"))
     assert [a.flags[-1] for a in mp] == ["off", "on"] and "64" in mp[0].flags
     assert ExperimentConfig("mppi").period_s == 0.01
+    # stacks side by side, unpinned: each CPU server splits over its share of the CPUs
+    from idf.cpus import available_cpus
+    from services.idf_server.selection import EngineConfig
+
+    share = max(1, len(available_cpus()) // 2)
+    env = ExperimentConfig("mppi", jobs=2).server_env({"IDF_ENGINE": "rows_cpu=32"})
+    assert env == {"IDF_ENGINE": f"rows_cpu=32,cpu_threads={share}"}
+    assert EngineConfig.parse(env["IDF_ENGINE"]).resolved_cpu_threads() == share
+    assert ExperimentConfig("mppi", jobs=2).server_env({}) == {"IDF_ENGINE": f"cpu_threads={share}"}
+    assert ExperimentConfig("mppi").server_env({}) == {}  # one stack: the whole machine
+    assert ExperimentConfig("mppi", jobs=2).server_env({"IDF_ENGINE": "cpu_threads=1"}) == {}  # the user's
     for kwargs, match in (({"kind": "lqr"}, "kind: 'lqr' unknown"),
                           ({"kind": "mppi", "trials": 0}, "trials: expected a positive integer, got 0"),
                           ({"kind": "qp-ik", "arms": ("modified",)}, r"arms: unknown \['modified'\]"),

@@ -71,7 +71,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from idf import validate
-from idf.cpus import format_cpus, online_cpus
+from idf.cpus import available_cpus, format_cpus, online_cpus
 from idf.errors import ConfigError, IdfError
 from services.controller.checkpoint import Checkpoint
 from services.controller.experiment_report import (
@@ -149,6 +149,18 @@ class ExperimentConfig:
             return ""
         lo = 1 + job * self.cpus_per_stack
         return format_cpus(set(range(lo, lo + self.cpus_per_stack)))
+
+    def server_env(self, environ: dict[str, str] | None = None) -> dict[str, str]:
+        """The environment a stack's ``idf-server`` adds: when ``jobs`` stacks share the machine
+        unpinned, a CPU server splits its launches over its share of the CPUs (``IDF_ENGINE``
+        ``cpu_threads``; pinned stacks get theirs from the affinity, and an explicit
+        ``cpu_threads`` in $IDF_ENGINE wins). CUDA servers ignore it."""
+        environ = os.environ if environ is None else environ
+        base = environ.get("IDF_ENGINE", "")
+        if self.jobs == 1 or self.cpus_per_stack or "cpu_threads" in base:
+            return {}
+        share = max(1, len(available_cpus()) // self.jobs)
+        return {"IDF_ENGINE": ",".join(p for p in (base, f"cpu_threads={share}") if p)}
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -378,7 +390,8 @@ def run_stack(job: int, shared: _Shared) -> None:
             if shared.stop.is_set():
                 return
         warm = ["--keep-warm"] if cfg.keep_warm else []
-        stack.start("idf-server", idf_server_argv(*pin, *warm, model=cfg.model, device=cfg.device))
+        stack.start("idf-server", idf_server_argv(*pin, *warm, model=cfg.model, device=cfg.device),
+                    env=cfg.server_env())
         try:
             status = stack.wait_server(timeout=cfg.server_timeout_s)
         finally:
