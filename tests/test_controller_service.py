@@ -126,6 +126,13 @@ class Stack:
         with self.lock:
             self._publish_state()
 
+    def republish(self):
+        """Lockstep: the latest state again, same sequence (what idf-sim does when it heard no
+        answer for republish_s)."""
+        with self.lock:
+            self.state_pub.put(JointState(positions=self.q.copy(), velocities=self.v.copy(),
+                                          stamp_ns=time.time_ns(), sequence=self.seq))
+
     def commands_since(self, t: float) -> list:
         with self.lock:
             return [c for tc, c in self.commands if tc >= t]
@@ -274,6 +281,38 @@ def test_lockstep_one_command_per_state(robot):
         stack.close()
     assert report["clock"] == "lockstep" and report["rate_hz_target"] is None
     assert report["safe_stop"]["ticks_by_reason"].get("state_stale", 0) > 0
+
+
+def test_lockstep_a_republished_state_gets_the_same_answer_again(robot):
+    """idf-sim re-publishes an unanswered lockstep state with its sequence: the controller
+    answers it again with the command it already sent for that state, without a new iteration
+    (which would advance its own state and make a run unrepeatable)."""
+    stack = Stack(robot, lockstep=True)
+    proc = stack.controller("--clock", "lockstep", "--dt", str(DT), "--state-timeout", "2.0")
+    try:
+        p0 = robot.ee_pose(READY)[:3, 3]
+        stack.set_goal(p0 + np.array([0.05, 0.05, 0.0]))
+        time.sleep(0.5)
+        stack.kick()
+        assert _wait(lambda: len(stack.commands_since(0)) > 50, 30.0)
+        stack.publishing.clear()  # the "sim" stops advancing
+        time.sleep(0.3)
+        with stack.lock:
+            last = stack.seq
+        first = [c for c in stack.commands_since(0) if c.state_sequence == last]
+        assert len(first) == 1 and np.any(first[0].values != 0.0)
+        for _ in range(3):
+            stack.republish()
+            time.sleep(0.1)
+        again = [c for c in stack.commands_since(0) if c.state_sequence == last]
+        assert len(again) == 4, len(again)
+        for c in again[1:]:
+            np.testing.assert_array_equal(c.values, first[0].values)
+            assert c.mode == first[0].mode and c.stamp_ns == first[0].stamp_ns and c.sequence > first[0].sequence
+    finally:
+        report, _ = _stop(proc)
+        stack.close()
+    assert report["counts"]["repeated_answers"] == 3
 
 
 def test_cli_rejects_bad_flags():

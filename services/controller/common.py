@@ -558,6 +558,7 @@ def run_control_loop(cfg, session, keys, ctrl, client: ClientProvider, *, name: 
     reporter = Reporter(report, cfg.report_interval_s, sys.stderr)
     log(running)
     seen_state, seen_goal = 0, 0
+    answered = None  # lockstep: (state sequence, values, mode, stamp_ns) of the last answer
     reported_rejection = False
     deadline = t_start + cfg.duration_s if cfg.duration_s > 0 else float("inf")
     try:
@@ -567,7 +568,8 @@ def run_control_loop(cfg, session, keys, ctrl, client: ClientProvider, *, name: 
                 if lockstep:
                     state_in.wait_newer(seen_state, cfg.state_timeout_s)
                 state, _, count = state_in.get()
-                if lockstep and state is not None and count > seen_state:
+                repeat = lockstep and state is not None and answered is not None and state.sequence == answered[0]
+                if lockstep and state is not None and count > seen_state and not repeat:
                     # the obstacles and goal of this state's instant, which the simulator sent
                     # before it on other keys (SPEC 6.8 "Lockstep"): runs repeat bit for bit
                     t_sync = time.monotonic() + cfg.state_timeout_s
@@ -591,7 +593,16 @@ def run_control_loop(cfg, session, keys, ctrl, client: ClientProvider, *, name: 
             reported_rejection = rejected
             obstacles_fresh = not rejected and (
                 cfg.obstacle_timeout_s <= 0 or obstacles_in.age(now) <= cfg.obstacle_timeout_s)
-            values, mode, stamp_ns = to_command(ctrl.tick(state, fresh, obstacles, obstacles_fresh), state)
+            if repeat and fresh:
+                # the simulator re-published a state already answered (it heard no answer for
+                # republish_s): the same answer again, not a new iteration, which would advance
+                # the controller's own state (policy, sampler) and make the run unrepeatable
+                _, values, mode, stamp_ns = answered
+                ctrl.counts["repeated_answers"] += 1
+            else:
+                values, mode, stamp_ns = to_command(ctrl.tick(state, fresh, obstacles, obstacles_fresh), state)
+                if lockstep and fresh:
+                    answered = (state.sequence, values, mode, stamp_ns)
             with ctrl.timer.stage("publish"):
                 seq += 1
                 commands.put(JointCommand(values=values, mode=mode, stamp_ns=stamp_ns, sequence=seq,
