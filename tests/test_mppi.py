@@ -689,6 +689,8 @@ def test_service_message_handling(robot, provider):
     assert ctrl.counts["policy_restarts"] == 2 and ctrl.mppi.iteration == 2  # kept, not restarted
     ctrl.tick(state(10, 6), True, obstacles)  # time went back (a reset): policy restarted
     assert ctrl.counts["policy_restarts"] == 3
+    ctrl.tick(state(10, 61), True, obstacles)  # a new state at the same instant (a reset to t = 10 ms)
+    assert ctrl.counts["policy_restarts"] == 4 and ctrl.mppi.iteration == 1
     cmd = ctrl.tick(state(30, 7), True, obstacles, obstacles_fresh=False)
     assert cmd.mode == "velocity" and not cmd.values.any() and ctrl.safe.active == {"obstacles_stale"}
     ctrl.set_goal(_bad_goal())

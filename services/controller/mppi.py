@@ -140,6 +140,7 @@ class MppiController:
         self._obstacles_msg = None
         self._points = (np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))  # points, radii, velocities
         self._last_stamp: int | None = None
+        self._last_seq = 0
         self._restart = True
         self.counts = {"ticks": 0, "iterations": 0, "idle": 0, "idf_errors": 0, "bad_goals": 0,
                        "bad_states": 0, "bad_inputs": 0, "policy_restarts": 0, "heuristic_active": 0,
@@ -181,12 +182,16 @@ class MppiController:
             self._obstacles_msg = obstacles
         return self._points
 
-    def _elapsed(self, stamp_ns: int) -> float | None:
+    def _elapsed(self, stamp_ns: int, sequence: int = 0) -> float | None:
         """Time since the previous state (s) to shift the policy by; None restarts it (first
-        state, time went back: a reset, or a gap over MAX_SHIFT_S). The same state read again (an
-        iteration faster than the state rate, a lockstep re-publish) is 0: no shift."""
+        state, time went back: a reset, a new state at the same instant: a reset to where the
+        last state was, e.g. t = 0 before an episode's first step — or a gap over MAX_SHIFT_S).
+        The same state read again (an iteration faster than the state rate) is 0: no shift."""
         last, self._last_stamp = self._last_stamp, stamp_ns
+        last_seq, self._last_seq = self._last_seq, sequence
         if last is None or stamp_ns < last:
+            return None
+        if stamp_ns == last and sequence and last_seq and sequence != last_seq:
             return None
         dt = (stamp_ns - last) * 1e-9
         return dt if dt <= MAX_SHIFT_S else None
@@ -202,7 +207,7 @@ class MppiController:
             return self.stop()
         q = np.asarray(state.positions, np.float64)
         qd = np.asarray(state.velocities, np.float64)
-        elapsed = self._elapsed(int(state.stamp_ns))
+        elapsed = self._elapsed(int(state.stamp_ns), int(state.sequence))
         if not obstacles_fresh:
             self.safe.update({"obstacles_stale"})
             self._restart = True
