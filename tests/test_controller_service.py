@@ -254,16 +254,20 @@ def test_realtime_commands_reach_goal_and_safe_stop_on_stale_inputs(robot):
     assert "safe-stop" in err and "resumed" in err and "obstacles rejected" in err
 
 
+def _lockstep_until_stopped(stack, robot, commands: int) -> None:
+    """A goal 7 cm off, the first state, ``commands`` lockstep answers; then the "sim" stops."""
+    stack.set_goal(robot.ee_pose(READY)[:3, 3] + np.array([0.05, 0.05, 0.0]))
+    time.sleep(0.5)
+    stack.kick()
+    assert _wait(lambda: len(stack.commands_since(0)) > commands, 30.0)
+    stack.publishing.clear()
+
+
 def test_lockstep_one_command_per_state(robot):
     stack = Stack(robot, lockstep=True)
     proc = stack.controller("--clock", "lockstep", "--dt", str(DT), "--state-timeout", "0.5")
     try:
-        p0 = robot.ee_pose(READY)[:3, 3]
-        stack.set_goal(p0 + np.array([0.05, 0.05, 0.0]))
-        time.sleep(0.5)
-        stack.kick()
-        assert _wait(lambda: len(stack.commands_since(0)) > 100, 30.0)
-        stack.publishing.clear()  # the "sim" stops answering
+        _lockstep_until_stopped(stack, robot, 100)  # then the "sim" stops answering
         time.sleep(0.1)
         with stack.lock:
             cmds = [c for _, c in stack.commands]
@@ -290,12 +294,7 @@ def test_lockstep_a_republished_state_gets_the_same_answer_again(robot):
     stack = Stack(robot, lockstep=True)
     proc = stack.controller("--clock", "lockstep", "--dt", str(DT), "--state-timeout", "2.0")
     try:
-        p0 = robot.ee_pose(READY)[:3, 3]
-        stack.set_goal(p0 + np.array([0.05, 0.05, 0.0]))
-        time.sleep(0.5)
-        stack.kick()
-        assert _wait(lambda: len(stack.commands_since(0)) > 50, 30.0)
-        stack.publishing.clear()  # the "sim" stops advancing
+        _lockstep_until_stopped(stack, robot, 50)  # then the "sim" stops advancing
         time.sleep(0.3)
         with stack.lock:
             last = stack.seq
