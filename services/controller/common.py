@@ -559,6 +559,9 @@ def run_control_loop(cfg, session, keys, ctrl, client: ClientProvider, *, name: 
     log(running)
     seen_state, seen_goal = 0, 0
     answered = None  # lockstep: (state sequence, values, mode, stamp_ns) of the last answer
+    # lockstep states answered without their obstacles/goal (the wait timed out), and states the
+    # sim re-published, answered again as before
+    ctrl.counts.update(unsynced_states=0, repeated_answers=0)
     reported_rejection = False
     deadline = t_start + cfg.duration_s if cfg.duration_s > 0 else float("inf")
     try:

@@ -143,9 +143,7 @@ class MppiController:
         self._last_seq = 0
         self._restart = True
         self.counts = {"ticks": 0, "iterations": 0, "idle": 0, "idf_errors": 0, "bad_goals": 0,
-                       "bad_states": 0, "bad_inputs": 0, "policy_restarts": 0, "heuristic_active": 0,
-                       "unsynced_states": 0,  # lockstep states answered without their obstacles/goal (timeout)
-                       "repeated_answers": 0}  # lockstep states re-published by the sim, answered again as before
+                       "bad_states": 0, "bad_inputs": 0, "policy_restarts": 0, "heuristic_active": 0}
         self.last_idf_error = ""
         self.fc_sum = 0.0
         self.min_rollout_distance_m = float("inf")

@@ -141,9 +141,7 @@ class QpIkController:
         self._obstacles_msg = None
         self._points = (np.zeros((0, 3)), np.zeros(0), np.zeros(0))
         self.counts = {"ticks": 0, "idle": 0, "idf_queries": 0, "idf_errors": 0, "qp_solves": 0,
-                       "qp_failures": 0, "qp_softened": 0, "bad_goals": 0, "bad_states": 0,
-                       "unsynced_states": 0,  # lockstep states answered without their obstacles/goal (timeout)
-                       "repeated_answers": 0}  # lockstep states re-published by the sim, answered again as before
+                       "qp_failures": 0, "qp_softened": 0, "bad_goals": 0, "bad_states": 0}
         self.last_idf_error = ""
         self.qp_iterations = 0
         self.collision_rows = 0

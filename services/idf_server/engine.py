@@ -54,6 +54,7 @@ from services.idf_server.kernels.simt import SimtLayout, pack_simt
 from services.idf_server.selection import (  # EngineConfig also re-exported: the engine's config
     FP32_POINT_LIMIT_M,
     HALF_POINT_LIMIT_M,
+    MAX_CPU_THREADS,
     EngineConfig,
     choose_layout,
     dense_min_is_faster,
@@ -72,17 +73,9 @@ if os.environ.get("IDF_WARP_CUDA_OUTPUT") in ("cubin", "ptx"):
 # CPU launches of one module must never overlap: every CPU engine shares this lock (CUDA engines
 # have their own), and a launch split over threads gives each thread its own copy of the module.
 _CPU_LAUNCH_LOCK = threading.Lock()
-_cpu_pool: ThreadPoolExecutor | None = None  # the split launches' helper threads (used under the lock)
-
-
-def _cpu_workers(n: int) -> ThreadPoolExecutor:
-    """The shared pool with at least ``n`` threads (grown by replacing it; called under the lock)."""
-    global _cpu_pool
-    if _cpu_pool is None or _cpu_pool._max_workers < n:
-        old, _cpu_pool = _cpu_pool, ThreadPoolExecutor(n, thread_name_prefix="idf-cpu-launch")
-        if old is not None:
-            old.shutdown(wait=False)
-    return _cpu_pool
+# the split launches' helper threads, shared by every CPU engine (used under the lock; the
+# executor starts threads only as launches need them)
+_CPU_POOL = ThreadPoolExecutor(MAX_CPU_THREADS - 1, thread_name_prefix="idf-cpu-launch")
 
 
 class _Split:
@@ -94,7 +87,7 @@ class _Split:
         self.launches = launches
 
     def launch(self) -> None:
-        futures = [_cpu_workers(len(self.launches) - 1).submit(cmd.launch) for cmd in self.launches[1:]]
+        futures = [_CPU_POOL.submit(cmd.launch) for cmd in self.launches[1:]]
         try:
             self.launches[0].launch()
         finally:
